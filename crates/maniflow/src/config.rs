@@ -1,0 +1,645 @@
+//! Typed configuration of a ManiFlow run: policy shapes, encoder, DiT-X, objective, data and
+//! training. Defaults are the paper's (SPEC sections 1-5); named presets live in `configs/*.toml`
+//! and are embedded in the binary. Unknown keys are rejected when the TOML is parsed, and
+//! [`Config::validate`] names the offending key of any inconsistent value.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// The whole configuration of a run; serialised into every checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Free-form name of the setup (e.g. `metaworld`).
+    pub name: String,
+    /// Observation / action shapes and the control loop.
+    pub policy: PolicyConfig,
+    /// Point-cloud + proprioception encoder.
+    pub encoder: EncoderConfig,
+    /// DiT-X velocity network.
+    pub model: DitxConfig,
+    /// Training objective.
+    pub objective: ObjectiveConfig,
+    /// Demonstration data.
+    pub data: DataConfig,
+    /// Optimiser, schedule, EMA, logging and checkpoints.
+    pub train: TrainConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            name: "custom".into(),
+            policy: PolicyConfig::default(),
+            encoder: EncoderConfig::default(),
+            model: DitxConfig::default(),
+            objective: ObjectiveConfig::default(),
+            data: DataConfig::default(),
+            train: TrainConfig::default(),
+        }
+    }
+}
+
+/// Shapes of what goes in and out of the policy (the Diffusion Policy glossary).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// Length of the predicted action chunk.
+    pub horizon: usize,
+    /// Number of past observations the policy sees.
+    pub n_obs_steps: usize,
+    /// Actions executed per chunk, starting at index `n_obs_steps - 1`; like the reference, the
+    /// executed slice is cut at the end of the horizon (see [`PolicyConfig::executed_actions`]).
+    pub n_action_steps: usize,
+    /// Action dimension.
+    pub action_dim: usize,
+    /// Proprioception (`agent_pos`) dimension.
+    pub agent_pos_dim: usize,
+    /// Channels per point: 3 (xyz) or 6 (xyz + rgb).
+    pub point_channels: usize,
+    /// Default number of Euler steps at inference.
+    pub num_inference_steps: usize,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 4,
+            n_obs_steps: 2,
+            n_action_steps: 3,
+            action_dim: 4,
+            agent_pos_dim: 9,
+            point_channels: 3,
+            num_inference_steps: 10,
+        }
+    }
+}
+
+impl PolicyConfig {
+    /// Number of actions returned per chunk: `n_action_steps`, cut at the end of the horizon.
+    pub fn executed_actions(&self) -> usize {
+        self.n_action_steps.min(self.horizon + 1 - self.n_obs_steps)
+    }
+}
+
+/// Normalisation applied in the final projection of the point encoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FinalNorm {
+    /// Linear projection followed by LayerNorm (paper default).
+    Layernorm,
+    /// Plain linear projection.
+    None,
+}
+
+/// DP3-style pointwise PointNet encoder with a proprioception MLP (SPEC section 4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EncoderConfig {
+    /// Point tokens per observation step; clouds with more points are reduced by FPS.
+    pub context_points: usize,
+    /// Width of each point feature.
+    pub output_dim: usize,
+    /// Hidden and output widths of the proprioception MLP (ReLU between layers).
+    pub state_mlp: Vec<usize>,
+    /// LayerNorm after each PointNet linear layer.
+    pub use_layernorm: bool,
+    /// Normalisation after the final projection.
+    pub final_norm: FinalNorm,
+    /// Probability of zeroing the proprioception of a training sample.
+    pub proprio_mask_prob: f64,
+    /// Lower corner of the workspace crop box (raw xyz); `None` disables cropping.
+    pub crop_min: Option<[f32; 3]>,
+    /// Upper corner of the workspace crop box (raw xyz).
+    pub crop_max: Option<[f32; 3]>,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self {
+            context_points: 64,
+            output_dim: 128,
+            state_mlp: vec![64, 64],
+            use_layernorm: true,
+            final_norm: FinalNorm::Layernorm,
+            proprio_mask_prob: 0.0,
+            crop_min: None,
+            crop_max: None,
+        }
+    }
+}
+
+impl EncoderConfig {
+    /// Width of one context token: point feature + proprioception feature.
+    pub fn token_dim(&self) -> usize {
+        self.output_dim + self.state_mlp.last().copied().unwrap_or(0)
+    }
+}
+
+/// DiT-X velocity network (SPEC section 3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DitxConfig {
+    /// Number of DiT-X blocks.
+    pub n_layer: usize,
+    /// Attention heads.
+    pub n_head: usize,
+    /// Token width.
+    pub n_emb: usize,
+    /// MLP hidden width as a multiple of `n_emb`.
+    pub mlp_ratio: f64,
+    /// Width of the sinusoidal embedding of t and of dt.
+    pub time_embed_dim: usize,
+    /// Attention-weight dropout in self-attention during training.
+    pub p_drop_attn: f64,
+    /// Bias on the cross-attention q / kv projections.
+    pub qkv_bias: bool,
+    /// Per-head LayerNorm of cross-attention queries and keys.
+    pub qk_norm: bool,
+    /// Adaptive LayerNorm of the context tokens, modulated by the time condition.
+    pub pre_norm_modality: bool,
+    /// Width of language token features appended to the context (`None`: no language).
+    pub lang_feature_dim: Option<usize>,
+}
+
+impl Default for DitxConfig {
+    fn default() -> Self {
+        Self {
+            n_layer: 12,
+            n_head: 8,
+            n_emb: 768,
+            mlp_ratio: 4.0,
+            time_embed_dim: 128,
+            p_drop_attn: 0.1,
+            qkv_bias: false,
+            qk_norm: false,
+            pre_norm_modality: false,
+            lang_feature_dim: None,
+        }
+    }
+}
+
+/// Distribution of the flow time t (ablation Table "Time Scheduler").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TimeSamplerKind {
+    /// `scale * Beta(alpha, beta)` (flow-matching default).
+    Beta,
+    /// U[0, 1].
+    Uniform,
+    /// sigmoid(N(m, s)).
+    Lognorm,
+    /// The "mode" sampler of SD3 with scale `mode_s`.
+    Mode,
+    /// The cosine-map sampler of SD3.
+    Cosmap,
+    /// Uniform on {0, 1/T, ..., (T-1)/T} (consistency default).
+    Discrete,
+}
+
+/// How the step size dt is shown to the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DtMode {
+    /// The network sees dt (paper default).
+    Relative,
+    /// The network sees t + dt (ablation).
+    Absolute,
+}
+
+/// Which training objective drives the velocity network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObjectiveKind {
+    /// Flow matching + continuous-time consistency (ManiFlow).
+    Maniflow,
+}
+
+/// Consistency flow training (SPEC section 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObjectiveConfig {
+    /// Objective.
+    pub kind: ObjectiveKind,
+    /// Fraction of each batch used for flow matching (the first rows).
+    pub flow_batch_ratio: f64,
+    /// Fraction used for consistency training (the last rows).
+    pub consistency_batch_ratio: f64,
+    /// T of the discrete consistency time grid.
+    pub denoise_timesteps: usize,
+    /// Time sampler of the flow-matching part.
+    pub t_sampler_flow: TimeSamplerKind,
+    /// Time sampler of the consistency part.
+    pub t_sampler_consistency: TimeSamplerKind,
+    /// How dt is fed to the network.
+    pub dt_mode: DtMode,
+    /// Beta sampler alpha.
+    pub beta_alpha: f64,
+    /// Beta sampler beta.
+    pub beta_beta: f64,
+    /// Beta sampler scale (cut-off below 1).
+    pub beta_scale: f64,
+    /// Logit-normal location.
+    pub lognorm_m: f64,
+    /// Logit-normal scale.
+    pub lognorm_s: f64,
+    /// Mode sampler scale.
+    pub mode_s: f64,
+}
+
+impl Default for ObjectiveConfig {
+    fn default() -> Self {
+        Self {
+            kind: ObjectiveKind::Maniflow,
+            flow_batch_ratio: 0.75,
+            consistency_batch_ratio: 0.25,
+            denoise_timesteps: 10,
+            t_sampler_flow: TimeSamplerKind::Beta,
+            t_sampler_consistency: TimeSamplerKind::Discrete,
+            dt_mode: DtMode::Relative,
+            beta_alpha: 1.0,
+            beta_beta: 1.5,
+            beta_scale: 0.999,
+            lognorm_m: 0.0,
+            lognorm_s: 1.0,
+            mode_s: 1.29,
+        }
+    }
+}
+
+/// Normaliser fitted on the replay buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NormalizerMode {
+    /// Each channel's [min, max] to [-1, 1].
+    Limits,
+    /// Each channel to zero mean, unit variance.
+    Gaussian,
+}
+
+/// Where the demonstrations are and how they are split.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// Path of the zarr replay buffer (may be given on the CLI instead).
+    pub path: Option<String>,
+    /// Array under `data/` holding the point clouds.
+    pub point_cloud_key: String,
+    /// Array under `data/` holding the proprioception.
+    pub state_key: String,
+    /// Array under `data/` holding the actions.
+    pub action_key: String,
+    /// Fraction of episodes held out for validation.
+    pub val_ratio: f64,
+    /// Cap on training episodes (`None`: all).
+    pub max_train_episodes: Option<usize>,
+    /// Normaliser mode.
+    pub normalizer: NormalizerMode,
+    /// Seed of the episode split.
+    pub seed: u64,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            path: None,
+            point_cloud_key: "point_cloud".into(),
+            state_key: "state".into(),
+            action_key: "action".into(),
+            val_ratio: 0.02,
+            max_train_episodes: None,
+            normalizer: NormalizerMode::Limits,
+            seed: 42,
+        }
+    }
+}
+
+/// Optimiser, schedule, EMA, validation and checkpointing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Batch size.
+    pub batch_size: usize,
+    /// Number of epochs.
+    pub epochs: usize,
+    /// Stop after this many optimiser steps (`None`: run all epochs).
+    pub max_steps: Option<usize>,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// AdamW betas.
+    pub betas: [f64; 2],
+    /// AdamW epsilon.
+    pub eps: f64,
+    /// Weight decay of linear weights (none on biases, norms, embeddings).
+    pub weight_decay: f64,
+    /// Linear warm-up steps before the cosine decay.
+    pub warmup_steps: usize,
+    /// Keep an EMA of the weights (the teacher and the shipped policy).
+    pub use_ema: bool,
+    /// EMA warm-up inverse gamma.
+    pub ema_inv_gamma: f64,
+    /// EMA warm-up power.
+    pub ema_power: f64,
+    /// Upper bound of the EMA decay.
+    pub ema_max_decay: f64,
+    /// Clip the global gradient norm to this value (`None`: no clipping).
+    pub grad_clip_norm: Option<f64>,
+    /// Validation loss every this many epochs.
+    pub val_every: usize,
+    /// Checkpoint every this many epochs (the last epoch is always saved).
+    pub checkpoint_every: usize,
+    /// Keep the best k checkpoints by validation loss (plus the last).
+    pub keep_best: usize,
+    /// Write a metrics line every this many steps.
+    pub log_every: usize,
+    /// Seed of the weights, data order and every training random draw.
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 384,
+            epochs: 3010,
+            max_steps: None,
+            lr: 1e-4,
+            betas: [0.9, 0.95],
+            eps: 1e-8,
+            weight_decay: 1e-3,
+            warmup_steps: 500,
+            use_ema: true,
+            ema_inv_gamma: 1.0,
+            ema_power: 0.75,
+            ema_max_decay: 0.9999,
+            grad_clip_norm: None,
+            val_every: 50,
+            checkpoint_every: 500,
+            keep_best: 1,
+            log_every: 1,
+            seed: 42,
+        }
+    }
+}
+
+/// Named presets shipped in `configs/` and embedded in the binary.
+pub const PRESETS: &[(&str, &str)] = &[
+    ("tiny", include_str!("../../../configs/tiny.toml")),
+    ("small", include_str!("../../../configs/small.toml")),
+    ("metaworld", include_str!("../../../configs/metaworld.toml")),
+    ("adroit", include_str!("../../../configs/adroit.toml")),
+    ("dexart", include_str!("../../../configs/dexart.toml")),
+    ("robotwin1", include_str!("../../../configs/robotwin1.toml")),
+    ("robotwin2", include_str!("../../../configs/robotwin2.toml")),
+];
+
+impl Config {
+    /// Parses a TOML document and applies `key=value` overrides (value in TOML syntax; a bare word
+    /// is taken as a string), then validates. `source_name` is used in error messages.
+    pub fn from_toml_str(text: &str, source_name: &str, overrides: &[String]) -> Result<Self> {
+        let mut value: toml::Table = toml::from_str(text).map_err(|e| Error::ConfigParse {
+            source_name: source_name.to_string(),
+            message: e.message().to_string() + &span_hint(text, e.span()),
+        })?;
+        for expr in overrides {
+            apply_override(&mut value, expr)?;
+        }
+        let config: Config = value.try_into().map_err(|e: toml::de::Error| Error::ConfigParse {
+            source_name: if overrides.is_empty() {
+                source_name.to_string()
+            } else {
+                format!("{source_name} with --set {}", overrides.join(" --set "))
+            },
+            message: e.message().to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Loads a config from a TOML file path, or from a preset name (`tiny`, `metaworld`, ...).
+    pub fn load(path_or_preset: &str, overrides: &[String]) -> Result<Self> {
+        if let Some((_, text)) = PRESETS.iter().find(|(name, _)| *name == path_or_preset) {
+            return Self::from_toml_str(text, &format!("preset `{path_or_preset}`"), overrides);
+        }
+        let text = std::fs::read_to_string(path_or_preset).map_err(|e| Error::ConfigParse {
+            source_name: path_or_preset.to_string(),
+            message: format!(
+                "{e} (not a file, and not a preset; presets: {})",
+                PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+            ),
+        })?;
+        Self::from_toml_str(&text, path_or_preset, overrides)
+    }
+
+    /// The config as TOML text (what a checkpoint stores).
+    pub fn to_toml_string(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises to TOML")
+    }
+
+    /// Checks every value that serde cannot check, naming the key on failure.
+    pub fn validate(&self) -> Result<()> {
+        let p = &self.policy;
+        positive("policy.horizon", p.horizon)?;
+        positive("policy.n_obs_steps", p.n_obs_steps)?;
+        positive("policy.n_action_steps", p.n_action_steps)?;
+        positive("policy.action_dim", p.action_dim)?;
+        positive("policy.num_inference_steps", p.num_inference_steps)?;
+        if p.n_obs_steps > p.horizon || p.n_action_steps > p.horizon {
+            return Err(Error::config(
+                "policy.n_action_steps",
+                format!(
+                    "n_obs_steps = {} and n_action_steps = {} must not exceed horizon = {}",
+                    p.n_obs_steps, p.n_action_steps, p.horizon
+                ),
+            ));
+        }
+        if p.point_channels != 3 && p.point_channels != 6 {
+            return Err(Error::config("policy.point_channels", format!("must be 3 (xyz) or 6 (xyz+rgb), got {}", p.point_channels)));
+        }
+        let e = &self.encoder;
+        positive("encoder.context_points", e.context_points)?;
+        positive("encoder.output_dim", e.output_dim)?;
+        if e.state_mlp.is_empty() || e.state_mlp.contains(&0) {
+            return Err(Error::config("encoder.state_mlp", "must be a non-empty list of positive widths"));
+        }
+        unit_interval("encoder.proprio_mask_prob", e.proprio_mask_prob, true)?;
+        match (e.crop_min, e.crop_max) {
+            (Some(lo), Some(hi)) => {
+                if (0..3).any(|i| lo[i] >= hi[i]) {
+                    return Err(Error::config("encoder.crop_min", format!("each of {lo:?} must be below crop_max {hi:?}")));
+                }
+            }
+            (None, None) => {}
+            _ => return Err(Error::config("encoder.crop_max", "crop_min and crop_max must be given together")),
+        }
+        let m = &self.model;
+        positive("model.n_layer", m.n_layer)?;
+        positive("model.n_head", m.n_head)?;
+        positive("model.n_emb", m.n_emb)?;
+        if m.n_emb % m.n_head != 0 {
+            return Err(Error::config("model.n_head", format!("n_emb = {} must be divisible by n_head = {}", m.n_emb, m.n_head)));
+        }
+        if m.time_embed_dim < 4 || m.time_embed_dim % 2 != 0 {
+            return Err(Error::config("model.time_embed_dim", "must be an even number >= 4"));
+        }
+        if !(m.mlp_ratio > 0.0) {
+            return Err(Error::config("model.mlp_ratio", "must be positive"));
+        }
+        unit_interval("model.p_drop_attn", m.p_drop_attn, false)?;
+        let o = &self.objective;
+        unit_interval("objective.flow_batch_ratio", o.flow_batch_ratio, true)?;
+        unit_interval("objective.consistency_batch_ratio", o.consistency_batch_ratio, true)?;
+        if (o.flow_batch_ratio + o.consistency_batch_ratio - 1.0).abs() > 1e-9 {
+            return Err(Error::config(
+                "objective.consistency_batch_ratio",
+                format!("flow_batch_ratio + consistency_batch_ratio must be 1, got {}", o.flow_batch_ratio + o.consistency_batch_ratio),
+            ));
+        }
+        positive("objective.denoise_timesteps", o.denoise_timesteps)?;
+        if !(o.beta_alpha > 0.0) || !(o.beta_beta > 0.0) {
+            return Err(Error::config("objective.beta_alpha", "beta_alpha and beta_beta must be positive"));
+        }
+        if !(o.beta_scale > 0.0 && o.beta_scale <= 1.0) {
+            return Err(Error::config("objective.beta_scale", "must be in (0, 1]"));
+        }
+        if !(o.lognorm_s > 0.0) {
+            return Err(Error::config("objective.lognorm_s", "must be positive"));
+        }
+        let d = &self.data;
+        if !(0.0..1.0).contains(&d.val_ratio) {
+            return Err(Error::config("data.val_ratio", format!("must be in [0, 1), got {}", d.val_ratio)));
+        }
+        let t = &self.train;
+        positive("train.batch_size", t.batch_size)?;
+        positive("train.epochs", t.epochs)?;
+        if !(t.lr > 0.0) {
+            return Err(Error::config("train.lr", "must be positive"));
+        }
+        for (i, b) in t.betas.iter().enumerate() {
+            if !(0.0..1.0).contains(b) {
+                return Err(Error::config(format!("train.betas[{i}]"), "must be in [0, 1)"));
+            }
+        }
+        if !(t.eps > 0.0) {
+            return Err(Error::config("train.eps", "must be positive"));
+        }
+        if t.weight_decay < 0.0 {
+            return Err(Error::config("train.weight_decay", "must be >= 0"));
+        }
+        if !(t.ema_max_decay >= 0.0 && t.ema_max_decay < 1.0) {
+            return Err(Error::config("train.ema_max_decay", "must be in [0, 1)"));
+        }
+        if !(t.ema_inv_gamma > 0.0) {
+            return Err(Error::config("train.ema_inv_gamma", "must be positive"));
+        }
+        if let Some(c) = t.grad_clip_norm {
+            if !(c > 0.0) {
+                return Err(Error::config("train.grad_clip_norm", "must be positive"));
+            }
+        }
+        positive("train.val_every", t.val_every)?;
+        positive("train.checkpoint_every", t.checkpoint_every)?;
+        positive("train.log_every", t.log_every)?;
+        Ok(())
+    }
+}
+
+fn positive(key: &str, v: usize) -> Result<()> {
+    if v == 0 {
+        Err(Error::config(key, "must be at least 1"))
+    } else {
+        Ok(())
+    }
+}
+
+fn unit_interval(key: &str, v: f64, inclusive_one: bool) -> Result<()> {
+    let ok = v >= 0.0 && if inclusive_one { v <= 1.0 } else { v < 1.0 };
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::config(key, format!("must be in [0, 1{}, got {v}", if inclusive_one { "]" } else { ")" })))
+    }
+}
+
+fn span_hint(text: &str, span: Option<std::ops::Range<usize>>) -> String {
+    match span {
+        Some(r) => {
+            let line = text[..r.start.min(text.len())].matches('\n').count() + 1;
+            format!(" (line {line})")
+        }
+        None => String::new(),
+    }
+}
+
+/// Applies one `a.b.c=value` override to a parsed TOML table. The key must already exist in the
+/// table or be a known config key (checked later by deserialisation, which rejects unknown keys).
+fn apply_override(table: &mut toml::Table, expr: &str) -> Result<()> {
+    let bad = |message: String| Error::ConfigParse { source_name: format!("--set {expr}"), message };
+    let (key, raw) = expr.split_once('=').ok_or_else(|| bad("expected key=value".into()))?;
+    let key = key.trim();
+    let raw = raw.trim();
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(bad(format!("malformed key `{key}`")));
+    }
+    let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").expect("parsed key"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let mut cur = table;
+    for part in &parts[..parts.len() - 1] {
+        let entry = cur.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = entry.as_table_mut().ok_or_else(|| bad(format!("`{part}` is not a section")))?;
+    }
+    cur.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_parse_and_validate() {
+        for (name, _) in PRESETS {
+            let c = Config::load(name, &[]).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(&c.name, name);
+        }
+    }
+
+    #[test]
+    fn paper_defaults() {
+        let c = Config::default();
+        assert_eq!((c.model.n_layer, c.model.n_head, c.model.n_emb), (12, 8, 768));
+        assert_eq!(c.train.betas, [0.9, 0.95]);
+        assert_eq!(c.encoder.token_dim(), 192);
+    }
+
+    #[test]
+    fn unknown_key_is_rejected_with_its_name() {
+        let err = Config::from_toml_str("[model]\nn_layers = 3\n", "x.toml", &[]).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("n_layers"), "{msg}");
+        assert!(msg.contains("x.toml"), "{msg}");
+    }
+
+    #[test]
+    fn override_sets_value_and_bad_value_names_key() {
+        let c = Config::from_toml_str("", "x", &["model.n_layer=3".into(), "name=abc".into()]).unwrap();
+        assert_eq!(c.model.n_layer, 3);
+        assert_eq!(c.name, "abc");
+        let err = Config::from_toml_str("", "x", &["model.n_head=5".into()]).unwrap_err();
+        assert!(err.to_string().contains("model.n_head"), "{err}");
+        let err = Config::from_toml_str("", "x", &["train.lr=-1".into()]).unwrap_err();
+        assert!(err.to_string().contains("train.lr"), "{err}");
+        let err = Config::from_toml_str("", "x", &["train.nope=1".into()]).unwrap_err();
+        assert!(err.to_string().contains("nope"), "{err}");
+    }
+
+    #[test]
+    fn toml_round_trip() {
+        let c = Config::load("tiny", &[]).unwrap();
+        let back = Config::from_toml_str(&c.to_toml_string(), "rt", &[]).unwrap();
+        assert_eq!(c, back);
+    }
+}

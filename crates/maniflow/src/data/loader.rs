@@ -1,0 +1,332 @@
+//! Turns a replay buffer into normalised training samples and serves shuffled batches from a
+//! background thread, so the training step never waits on data.
+//!
+//! Every batch is a pure function of (seed, epoch, batch index): the order of an epoch is a
+//! seeded permutation, so a resumed run sees exactly the batches an uninterrupted run would.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use crossbeam_channel::{bounded, Receiver};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+
+use super::normalizer::{ChannelNormalizer, Normalizer};
+use super::pointcloud::{crop, farthest_point_indices, gather};
+use super::replay_buffer::ReplayBuffer;
+use super::sampler::{split_episodes, SequenceSampler, Window};
+use crate::config::Config;
+use crate::error::{Error, Result};
+
+/// A batch of normalised samples, flattened in C order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Batch {
+    /// Number of samples.
+    pub size: usize,
+    /// `[size, n_obs_steps, context_points, point_channels]`.
+    pub points: Vec<f32>,
+    /// `[size, n_obs_steps, agent_pos_dim]`.
+    pub agent_pos: Vec<f32>,
+    /// `[size, horizon, action_dim]`.
+    pub action: Vec<f32>,
+}
+
+/// Reduces one raw frame `[n, c_in]` to `[k, c_out]`: crop, normalise (all stored channels), FPS
+/// on normalised xyz, keep the first `c_out` channels. Shared by training and inference.
+pub fn preprocess_points(raw: &[f32], c_in: usize, c_out: usize, k: usize, cfg: &Config, norm: &ChannelNormalizer) -> Vec<f32> {
+    let mut pts = match (cfg.encoder.crop_min, cfg.encoder.crop_max) {
+        (Some(lo), Some(hi)) => {
+            let kept = crop(raw, c_in, lo, hi);
+            // An empty crop keeps the raw cloud rather than producing no tokens.
+            if kept.is_empty() {
+                raw.to_vec()
+            } else {
+                kept
+            }
+        }
+        _ => raw.to_vec(),
+    };
+    norm.normalize_in_place(&mut pts, c_in);
+    let idx = farthest_point_indices(&pts, c_in, k);
+    let sel = gather(&pts, c_in, &idx);
+    if c_in == c_out {
+        sel
+    } else {
+        sel.chunks(c_in).flat_map(|p| p[..c_out].iter().copied()).collect()
+    }
+}
+
+/// Normalised, preprocessed frames of a replay buffer plus its train / validation windows.
+#[derive(Debug)]
+pub struct TrainingData {
+    /// Normaliser fitted on the whole buffer.
+    pub normalizer: Normalizer,
+    /// `[T, context_points, point_channels]`, normalised.
+    pub points: Vec<f32>,
+    /// `[T, agent_pos_dim]`, normalised.
+    pub agent_pos: Vec<f32>,
+    /// `[T, action_dim]`, normalised.
+    pub action: Vec<f32>,
+    /// Training windows.
+    pub train: SequenceSampler,
+    /// Validation windows.
+    pub val: SequenceSampler,
+    /// Number of episodes in the buffer.
+    pub n_episodes: usize,
+    cfg: Config,
+}
+
+fn check_shape(path: &Path, key: &str, shape: &[usize], expected: &[Option<usize>], what: &str) -> Result<()> {
+    let ok = shape.len() == expected.len() + 1 && expected.iter().zip(&shape[1..]).all(|(e, s)| e.map_or(true, |e| e == *s));
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::Dataset { path: path.join("data").join(key), reason: format!("shape {shape:?} does not match the config: expected [T, {what}]") })
+    }
+}
+
+impl TrainingData {
+    /// Loads the buffer at `path`, checks its shapes against `cfg`, fits the normaliser and
+    /// preprocesses every frame.
+    pub fn load(path: &Path, cfg: &Config) -> Result<Self> {
+        let d = &cfg.data;
+        let buf = ReplayBuffer::open(path, &[&d.point_cloud_key, &d.state_key, &d.action_key])?;
+        Self::from_buffer(&buf, cfg)
+    }
+
+    /// As [`load`](Self::load), from a buffer already in memory.
+    pub fn from_buffer(buf: &ReplayBuffer, cfg: &Config) -> Result<Self> {
+        let p = &cfg.policy;
+        let d = &cfg.data;
+        let pc = buf.get(&d.point_cloud_key)?;
+        let st = buf.get(&d.state_key)?;
+        let ac = buf.get(&d.action_key)?;
+        let c_in = *pc.shape.last().unwrap_or(&0);
+        if pc.shape.len() != 3 || c_in < p.point_channels || (c_in != 3 && c_in != 6) {
+            return Err(Error::Dataset {
+                path: buf.path.join("data").join(&d.point_cloud_key),
+                reason: format!("shape {:?}: expected [T, N, 3] or [T, N, 6] with at least policy.point_channels = {} channels", pc.shape, p.point_channels),
+            });
+        }
+        check_shape(&buf.path, &d.state_key, &st.shape, &[Some(p.agent_pos_dim)], &format!("policy.agent_pos_dim = {}", p.agent_pos_dim))?;
+        check_shape(&buf.path, &d.action_key, &ac.shape, &[Some(p.action_dim)], &format!("policy.action_dim = {}", p.action_dim))?;
+        let mut normalizer = Normalizer::default();
+        let mode = d.normalizer;
+        let pc_norm = ChannelNormalizer::fit(&pc.data, c_in, mode);
+        let st_norm = ChannelNormalizer::fit(&st.data, p.agent_pos_dim, mode);
+        let ac_norm = ChannelNormalizer::fit(&ac.data, p.action_dim, mode);
+        let t_total = pc.shape[0];
+        let k = cfg.encoder.context_points;
+        let mut points = Vec::with_capacity(t_total * k * p.point_channels);
+        for t in 0..t_total {
+            points.extend(preprocess_points(pc.frame(t), c_in, p.point_channels, k, cfg, &pc_norm));
+        }
+        let mut agent_pos = st.data.clone();
+        st_norm.normalize_in_place(&mut agent_pos, p.agent_pos_dim);
+        let mut action = ac.data.clone();
+        ac_norm.normalize_in_place(&mut action, p.action_dim);
+        normalizer.keys.insert("point_cloud".into(), pc_norm);
+        normalizer.keys.insert("agent_pos".into(), st_norm);
+        normalizer.keys.insert("action".into(), ac_norm);
+        let (train_eps, val_eps) = split_episodes(buf.n_episodes(), d.val_ratio, d.max_train_episodes, d.seed);
+        let (pb, pa) = (p.n_obs_steps - 1, p.n_action_steps - 1);
+        let train = SequenceSampler::new(&buf.episode_ends, &train_eps, p.horizon, pb, pa);
+        let val = SequenceSampler::new(&buf.episode_ends, &val_eps, p.horizon, pb, pa);
+        if train.is_empty() {
+            return Err(Error::Dataset { path: buf.path.clone(), reason: "no training windows (episodes too short or none left after the validation split)".into() });
+        }
+        Ok(Self { normalizer, points, agent_pos, action, train, val, n_episodes: buf.n_episodes(), cfg: cfg.clone() })
+    }
+
+    /// Optimiser steps per epoch (full batches; one partial batch if the data is smaller).
+    pub fn steps_per_epoch(&self) -> usize {
+        (self.train.len() / self.cfg.train.batch_size).max(1)
+    }
+
+    /// Assembles the batch of `windows`; `mask_rng` zeroes proprioception with the configured
+    /// probability (training only).
+    pub fn assemble(&self, windows: &[&Window], mask_rng: Option<&mut rand::rngs::StdRng>) -> Batch {
+        let p = &self.cfg.policy;
+        let k = self.cfg.encoder.context_points;
+        let pf = k * p.point_channels;
+        let (da, ds) = (p.action_dim, p.agent_pos_dim);
+        let mut batch = Batch {
+            size: windows.len(),
+            points: Vec::with_capacity(windows.len() * p.n_obs_steps * pf),
+            agent_pos: Vec::with_capacity(windows.len() * p.n_obs_steps * ds),
+            action: Vec::with_capacity(windows.len() * p.horizon * da),
+        };
+        let mut mask_rng = mask_rng;
+        for w in windows {
+            let masked = match mask_rng.as_deref_mut() {
+                Some(rng) if self.cfg.encoder.proprio_mask_prob > 0.0 => rng.random::<f64>() < self.cfg.encoder.proprio_mask_prob,
+                _ => false,
+            };
+            for &f in &w.frames[..p.n_obs_steps] {
+                batch.points.extend_from_slice(&self.points[f * pf..(f + 1) * pf]);
+                if masked {
+                    batch.agent_pos.extend(std::iter::repeat_n(0.0, ds));
+                } else {
+                    batch.agent_pos.extend_from_slice(&self.agent_pos[f * ds..(f + 1) * ds]);
+                }
+            }
+            for &f in &w.frames {
+                batch.action.extend_from_slice(&self.action[f * da..(f + 1) * da]);
+            }
+        }
+        batch
+    }
+
+    /// The training batch number `index` of `epoch`.
+    pub fn train_batch(&self, epoch: usize, index: usize) -> Batch {
+        let mut order: Vec<usize> = (0..self.train.len()).collect();
+        let seed = self.cfg.train.seed;
+        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(mix(seed, epoch as u64, 0x5eed)));
+        let bs = self.cfg.train.batch_size.min(order.len());
+        let chosen: Vec<&Window> = order[index * bs..(index + 1) * bs].iter().map(|&i| &self.train.windows[i]).collect();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(mix(seed, epoch as u64, index as u64 + 1));
+        self.assemble(&chosen, Some(&mut rng))
+    }
+
+    /// Validation batches (in order, no masking).
+    pub fn val_batches(&self) -> Vec<Batch> {
+        let bs = self.cfg.train.batch_size;
+        let all: Vec<&Window> = self.val.windows.iter().collect();
+        all.chunks(bs).map(|c| self.assemble(c, None)).collect()
+    }
+}
+
+/// Mixes three integers into one seed (SplitMix64 finaliser).
+pub fn mix(a: u64, b: u64, c: u64) -> u64 {
+    let mut z = a.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ b.rotate_left(21) ^ c.rotate_left(42).wrapping_add(0xD1B5_4A32_D192_ED03);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Background producer of training batches, in step order from a starting step.
+pub struct BatchLoader {
+    rx: Receiver<(usize, usize, Batch)>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl BatchLoader {
+    /// Starts producing batches for global steps `start_step..end_step`.
+    pub fn start(data: Arc<TrainingData>, start_step: usize, end_step: usize) -> Self {
+        let (tx, rx) = bounded(4);
+        let spe = data.steps_per_epoch();
+        let handle = std::thread::Builder::new()
+            .name("maniflow-data".into())
+            .spawn(move || {
+                for step in start_step..end_step {
+                    let (epoch, index) = (step / spe, step % spe);
+                    if tx.send((epoch, index, data.train_batch(epoch, index))).is_err() {
+                        return;
+                    }
+                }
+            })
+            .expect("spawn data thread");
+        Self { rx, handle: Some(handle) }
+    }
+
+    /// The next batch with its (epoch, index in epoch), or `None` when the range is exhausted.
+    pub fn next_batch(&self) -> Option<(usize, usize, Batch)> {
+        self.rx.recv().ok()
+    }
+}
+
+impl Drop for BatchLoader {
+    fn drop(&mut self) {
+        // Unblock the producer by dropping the receiver first, then join.
+        let (_, rx) = bounded(0);
+        self.rx = rx;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
+
+/// Builds a small synthetic replay buffer for tests and the README's first command: a point
+/// "object" on a table moves towards a goal; actions are the velocity that reaches the goal, the
+/// state is the object position. Deterministic in `seed`.
+pub fn synthetic_buffer(n_episodes: usize, episode_len: usize, n_points: usize, action_dim: usize, state_dim: usize, seed: u64) -> BTreeMap<String, super::ArrayF32> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let t_total = n_episodes * episode_len;
+    let mut pc = Vec::with_capacity(t_total * n_points * 3);
+    let mut st = Vec::with_capacity(t_total * state_dim);
+    let mut ac = Vec::with_capacity(t_total * action_dim);
+    for _ in 0..n_episodes {
+        let mut pos = [rng.random_range(-0.5f32..0.5), rng.random_range(-0.5f32..0.5)];
+        let goal = [rng.random_range(-0.5f32..0.5), rng.random_range(-0.5f32..0.5)];
+        for _ in 0..episode_len {
+            let vel = [(goal[0] - pos[0]) * 0.3, (goal[1] - pos[1]) * 0.3];
+            for i in 0..n_points {
+                // Half the points on the object (a small disc), half on the goal marker.
+                let (cx, cy, z) = if i % 2 == 0 { (pos[0], pos[1], 0.05) } else { (goal[0], goal[1], 0.0) };
+                let a = i as f32 * 2.399;
+                let r = 0.03 * ((i / 2) as f32 / n_points as f32).sqrt();
+                pc.extend([cx + r * a.cos(), cy + r * a.sin(), z]);
+            }
+            for j in 0..state_dim {
+                st.push(if j < 2 { pos[j] } else { 0.0 });
+            }
+            for j in 0..action_dim {
+                ac.push(if j < 2 { vel[j] } else { 0.0 });
+            }
+            pos = [pos[0] + vel[0], pos[1] + vel[1]];
+        }
+    }
+    let mut arrays = BTreeMap::new();
+    let arr = |shape: Vec<usize>, data: Vec<f32>| super::ArrayF32 { shape, data, stored_dtype: "float32".into() };
+    arrays.insert("point_cloud".into(), arr(vec![t_total, n_points, 3], pc));
+    arrays.insert("state".into(), arr(vec![t_total, state_dim], st));
+    arrays.insert("action".into(), arr(vec![t_total, action_dim], ac));
+    arrays
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_data() -> TrainingData {
+        let cfg = Config::load("tiny", &[]).unwrap();
+        let arrays = synthetic_buffer(6, 20, 24, 2, 3, 0);
+        let ends: Vec<usize> = (1..=6).map(|i| i * 20).collect();
+        let buf = ReplayBuffer { path: "mem".into(), episode_ends: ends, arrays };
+        TrainingData::from_buffer(&buf, &cfg).unwrap()
+    }
+
+    #[test]
+    fn batches_are_deterministic_and_normalised() {
+        let data = tiny_data();
+        let a = data.train_batch(3, 1);
+        assert_eq!(a, data.train_batch(3, 1));
+        assert_ne!(a, data.train_batch(4, 1));
+        assert_eq!(a.action.len(), 32 * 4 * 2);
+        assert_eq!(a.points.len(), 32 * 2 * 16 * 3);
+        assert!(a.action.iter().all(|v| (-1.0001..=1.0001).contains(v)));
+        assert!(a.points.iter().all(|v| (-1.0001..=1.0001).contains(v)));
+    }
+
+    #[test]
+    fn loader_thread_serves_steps_in_order() {
+        let data = Arc::new(tiny_data());
+        let spe = data.steps_per_epoch();
+        let loader = BatchLoader::start(data.clone(), 2, 2 + spe + 1);
+        let (e, i, b) = loader.next_batch().unwrap();
+        assert_eq!((e, i), (2 / spe, 2 % spe));
+        assert_eq!(b, data.train_batch(e, i));
+        drop(loader);
+    }
+
+    #[test]
+    fn shape_mismatch_names_key() {
+        let cfg = Config::load("tiny", &["policy.action_dim=3".into()]).unwrap();
+        let arrays = synthetic_buffer(2, 10, 8, 2, 3, 0);
+        let buf = ReplayBuffer { path: "mem".into(), episode_ends: vec![10, 20], arrays };
+        let err = TrainingData::from_buffer(&buf, &cfg).unwrap_err().to_string();
+        assert!(err.contains("data/action") && err.contains("action_dim = 3"), "{err}");
+    }
+}

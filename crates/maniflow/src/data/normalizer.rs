@@ -1,0 +1,161 @@
+//! Per-channel affine normaliser `y = x * scale + offset`, fitted on the whole replay buffer
+//! (SPEC section 5) and stored with the policy. "limits" maps each last-dimension channel's
+//! [min, max] to [-1, 1]; a channel whose range is below 1e-4 is only centred (`y = x - min`).
+//! "gaussian" maps mean/std to 0/1; a channel with std below 1e-4 is only centred.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::NormalizerMode;
+use crate::error::{Error, Result};
+
+/// Range below which a channel is treated as constant.
+pub const RANGE_EPS: f32 = 1e-4;
+
+/// Affine normaliser of one key, per last-dimension channel.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChannelNormalizer {
+    /// Multiplier per channel.
+    pub scale: Vec<f32>,
+    /// Offset per channel.
+    pub offset: Vec<f32>,
+    /// Fitted statistics per channel: min.
+    pub min: Vec<f32>,
+    /// Fitted statistics per channel: max.
+    pub max: Vec<f32>,
+    /// Fitted statistics per channel: mean.
+    pub mean: Vec<f32>,
+    /// Fitted statistics per channel: standard deviation (population).
+    pub std: Vec<f32>,
+}
+
+impl ChannelNormalizer {
+    /// Fits on `data` whose last dimension has `channels` entries.
+    pub fn fit(data: &[f32], channels: usize, mode: NormalizerMode) -> Self {
+        let n = (data.len() / channels.max(1)).max(1) as f64;
+        let mut min = vec![f32::INFINITY; channels];
+        let mut max = vec![f32::NEG_INFINITY; channels];
+        let mut sum = vec![0f64; channels];
+        let mut sq = vec![0f64; channels];
+        for (i, &v) in data.iter().enumerate() {
+            let c = i % channels;
+            min[c] = min[c].min(v);
+            max[c] = max[c].max(v);
+            sum[c] += v as f64;
+        }
+        let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+        for (i, &v) in data.iter().enumerate() {
+            let c = i % channels;
+            sq[c] += (v as f64 - mean[c]).powi(2);
+        }
+        let std: Vec<f32> = sq.iter().map(|s| (s / n).sqrt() as f32).collect();
+        let mean: Vec<f32> = mean.into_iter().map(|m| m as f32).collect();
+        let (mut scale, mut offset) = (vec![0f32; channels], vec![0f32; channels]);
+        for c in 0..channels {
+            match mode {
+                NormalizerMode::Limits => {
+                    let range = max[c] - min[c];
+                    if range < RANGE_EPS {
+                        scale[c] = 1.0;
+                        offset[c] = -min[c];
+                    } else {
+                        scale[c] = 2.0 / range;
+                        offset[c] = -1.0 - scale[c] * min[c];
+                    }
+                }
+                NormalizerMode::Gaussian => {
+                    let s = if std[c] < RANGE_EPS { 1.0 } else { std[c] };
+                    scale[c] = 1.0 / s;
+                    offset[c] = -mean[c] * scale[c];
+                }
+            }
+        }
+        Self { scale, offset, min, max, mean, std }
+    }
+
+    /// Number of channels.
+    pub fn channels(&self) -> usize {
+        self.scale.len()
+    }
+
+    /// Normalises `data` in place (last dimension = channels; only the first `channels()` entries
+    /// of each group of `stride` values are touched, so xyz of an xyz+rgb cloud can be handled).
+    pub fn normalize_in_place(&self, data: &mut [f32], stride: usize) {
+        let c = self.channels();
+        for row in data.chunks_mut(stride) {
+            for (j, v) in row.iter_mut().take(c).enumerate() {
+                *v = *v * self.scale[j] + self.offset[j];
+            }
+        }
+    }
+
+    /// Inverse of [`normalize_in_place`](Self::normalize_in_place) with stride = channels.
+    pub fn unnormalize_in_place(&self, data: &mut [f32]) {
+        let c = self.channels();
+        for (i, v) in data.iter_mut().enumerate() {
+            *v = (*v - self.offset[i % c]) / self.scale[i % c];
+        }
+    }
+}
+
+/// The normalisers of every key the policy reads or writes (`point_cloud`, `agent_pos`, `action`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Normalizer {
+    /// Per key.
+    pub keys: BTreeMap<String, ChannelNormalizer>,
+}
+
+impl Normalizer {
+    /// The normaliser of `key`, or an error naming it.
+    pub fn get(&self, key: &str) -> Result<&ChannelNormalizer> {
+        self.keys.get(key).ok_or_else(|| Error::Checkpoint {
+            path: "normalizer".into(),
+            reason: format!("no normaliser for key `{key}` (have: {})", self.keys.keys().cloned().collect::<Vec<_>>().join(", ")),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn limits_round_trip_and_constant_channel() {
+        // Two channels: ch0 in [-2, 6], ch1 constant 3.
+        let data = vec![-2.0, 3.0, 6.0, 3.0, 2.0, 3.0];
+        let n = ChannelNormalizer::fit(&data, 2, NormalizerMode::Limits);
+        let mut x = data.clone();
+        n.normalize_in_place(&mut x, 2);
+        assert_eq!(x, vec![-1.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
+        assert_eq!((n.scale[1], n.offset[1]), (1.0, -3.0));
+        n.unnormalize_in_place(&mut x);
+        for (a, b) in x.iter().zip(&data) {
+            assert!((a - b).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn gaussian_maps_to_zero_mean_unit_std() {
+        let data = vec![1.0, 10.0, 3.0, 10.0, 5.0, 10.0];
+        let n = ChannelNormalizer::fit(&data, 2, NormalizerMode::Gaussian);
+        let mut x = data.clone();
+        n.normalize_in_place(&mut x, 2);
+        let ch0: Vec<f32> = x.iter().step_by(2).copied().collect();
+        let mean: f32 = ch0.iter().sum::<f32>() / 3.0;
+        let var: f32 = ch0.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / 3.0;
+        assert!(mean.abs() < 1e-6 && (var - 1.0).abs() < 1e-5);
+        // Constant channel: centred, not scaled.
+        assert!(x.iter().skip(1).step_by(2).all(|v| v.abs() < 1e-6));
+        n.unnormalize_in_place(&mut x);
+        assert!((x[2] - 3.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn stride_leaves_colour_untouched() {
+        let n = ChannelNormalizer { scale: vec![2.0], offset: vec![1.0], min: vec![0.0], max: vec![1.0], mean: vec![0.0], std: vec![1.0] };
+        let mut x = vec![1.0, 5.0, 2.0, 6.0];
+        n.normalize_in_place(&mut x, 2);
+        assert_eq!(x, vec![3.0, 5.0, 5.0, 6.0]);
+    }
+}

@@ -1,0 +1,280 @@
+//! Zarr v2 replay buffers in the Diffusion Policy / DP3 layout: a group `data/` with one array per
+//! key, all concatenated over time along axis 0, and `meta/episode_ends` (cumulative int64 end
+//! indices). Written with Blosc-zstd compression in chunks of 100 frames.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use zarrs::array::{Array, ArrayMetadata, ArrayMetadataV2};
+use zarrs::filesystem::FilesystemStore;
+
+use crate::error::{Error, Result};
+
+/// A dense float array read from the buffer, `[T, ...]` in C order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArrayF32 {
+    /// Shape, time first.
+    pub shape: Vec<usize>,
+    /// Values, C order.
+    pub data: Vec<f32>,
+    /// The dtype stored on disk (`float32`, `float64`, ...).
+    pub stored_dtype: String,
+}
+
+impl ArrayF32 {
+    /// Number of values per frame (product of the non-time dimensions).
+    pub fn frame_len(&self) -> usize {
+        self.shape[1..].iter().product()
+    }
+
+    /// The values of frame `t`.
+    pub fn frame(&self, t: usize) -> &[f32] {
+        let n = self.frame_len();
+        &self.data[t * n..(t + 1) * n]
+    }
+
+    /// Per-channel (last dimension) minimum and maximum.
+    pub fn channel_min_max(&self) -> Vec<(f32, f32)> {
+        let c = *self.shape.last().unwrap_or(&1);
+        let mut out = vec![(f32::INFINITY, f32::NEG_INFINITY); c];
+        for (i, v) in self.data.iter().enumerate() {
+            let e = &mut out[i % c];
+            e.0 = e.0.min(*v);
+            e.1 = e.1.max(*v);
+        }
+        out
+    }
+}
+
+/// A replay buffer loaded into memory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayBuffer {
+    /// Where it was read from.
+    pub path: PathBuf,
+    /// Cumulative episode end indices.
+    pub episode_ends: Vec<usize>,
+    /// Loaded arrays by key.
+    pub arrays: BTreeMap<String, ArrayF32>,
+}
+
+fn dataset_err(path: &Path, reason: impl Into<String>) -> Error {
+    Error::Dataset { path: path.to_path_buf(), reason: reason.into() }
+}
+
+fn open_store(path: &Path) -> Result<Arc<FilesystemStore>> {
+    if !path.is_dir() {
+        return Err(dataset_err(path, "not a directory (expected a zarr v2 replay buffer folder)"));
+    }
+    Ok(Arc::new(FilesystemStore::new(path).map_err(|e| dataset_err(path, e.to_string()))?))
+}
+
+/// Reads one whole array as f32, whatever its numeric dtype.
+fn read_array(store: &Arc<FilesystemStore>, root: &Path, key: &str) -> Result<ArrayF32> {
+    let apath = root.join(key.trim_start_matches('/'));
+    let array = Array::open(store.clone(), key).map_err(|e| dataset_err(&apath, format!("cannot open array: {e}")))?;
+    let shape: Vec<usize> = array.shape().iter().map(|&d| d as usize).collect();
+    let dtype_full = array.data_type().to_string();
+    let dtype = dtype_full.split_whitespace().next().unwrap_or("").to_string();
+    let subset = array.subset_all();
+    let read_err = |e: zarrs::array::ArrayError| dataset_err(&apath, format!("cannot decode ({dtype}): {e}"));
+    let data: Vec<f32> = match dtype.as_str() {
+        "float32" => array.retrieve_array_subset::<Vec<f32>>(&subset).map_err(read_err)?,
+        "float64" => array.retrieve_array_subset::<Vec<f64>>(&subset).map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
+        "int64" => array.retrieve_array_subset::<Vec<i64>>(&subset).map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
+        "int32" => array.retrieve_array_subset::<Vec<i32>>(&subset).map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
+        "uint8" => array.retrieve_array_subset::<Vec<u8>>(&subset).map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
+        other => return Err(dataset_err(&apath, format!("unsupported dtype {other} (expected float32, float64, int64, int32 or uint8)"))),
+    };
+    Ok(ArrayF32 { shape, data, stored_dtype: dtype })
+}
+
+impl ReplayBuffer {
+    /// Names of the arrays under `data/` (folders holding a `.zarray`).
+    pub fn list_keys(path: &Path) -> Result<Vec<String>> {
+        let data = path.join("data");
+        let entries = std::fs::read_dir(&data).map_err(|e| dataset_err(path, format!("no `data/` group: {e}")))?;
+        let mut keys: Vec<String> = entries
+            .filter_map(|e| e.ok())
+            .filter(|e| e.path().join(".zarray").is_file())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        keys.sort();
+        Ok(keys)
+    }
+
+    /// Opens the buffer at `path` and loads `keys` (all of `data/` when empty). Checks that
+    /// `meta/episode_ends` exists and is increasing, that every array has as many frames as the
+    /// last episode end, and that no value is NaN or infinite.
+    pub fn open(path: &Path, keys: &[&str]) -> Result<Self> {
+        let store = open_store(path)?;
+        if !path.join("meta/episode_ends/.zarray").is_file() {
+            return Err(dataset_err(path, "missing `meta/episode_ends` (not a DP3 / Diffusion Policy replay buffer?)"));
+        }
+        let ends = read_array(&store, path, "/meta/episode_ends")?;
+        if ends.shape.len() != 1 {
+            return Err(dataset_err(&path.join("meta/episode_ends"), format!("expected a 1-D array, got shape {:?}", ends.shape)));
+        }
+        let mut episode_ends = Vec::with_capacity(ends.data.len());
+        let mut prev = 0usize;
+        for (i, v) in ends.data.iter().enumerate() {
+            if *v < 0.0 || v.fract() != 0.0 || (*v as usize) <= prev && i > 0 || (i == 0 && *v <= 0.0) {
+                return Err(dataset_err(&path.join("meta/episode_ends"), format!("entry {i} = {v} is not a strictly increasing positive index")));
+            }
+            prev = *v as usize;
+            episode_ends.push(prev);
+        }
+        if episode_ends.is_empty() {
+            return Err(dataset_err(&path.join("meta/episode_ends"), "no episodes"));
+        }
+        let available = Self::list_keys(path)?;
+        let wanted: Vec<String> = if keys.is_empty() { available.clone() } else { keys.iter().map(|k| k.to_string()).collect() };
+        let total = *episode_ends.last().unwrap();
+        let mut arrays = BTreeMap::new();
+        for key in wanted {
+            if !available.contains(&key) {
+                return Err(dataset_err(path, format!("missing key `data/{key}` (available: {})", available.join(", "))));
+            }
+            let arr = read_array(&store, path, &format!("/data/{key}"))?;
+            if arr.shape.first() != Some(&total) {
+                return Err(dataset_err(
+                    &path.join("data").join(&key),
+                    format!("has {} frames (shape {:?}) but meta/episode_ends ends at {total}", arr.shape.first().unwrap_or(&0), arr.shape),
+                ));
+            }
+            if let Some(i) = arr.data.iter().position(|v| !v.is_finite()) {
+                let frame = i / arr.frame_len().max(1);
+                return Err(dataset_err(&path.join("data").join(&key), format!("non-finite value {} at frame {frame} (flat index {i})", arr.data[i])));
+            }
+            arrays.insert(key, arr);
+        }
+        Ok(Self { path: path.to_path_buf(), episode_ends, arrays })
+    }
+
+    /// Number of episodes.
+    pub fn n_episodes(&self) -> usize {
+        self.episode_ends.len()
+    }
+
+    /// `[start, end)` frame range of episode `i`.
+    pub fn episode_range(&self, i: usize) -> std::ops::Range<usize> {
+        let start = if i == 0 { 0 } else { self.episode_ends[i - 1] };
+        start..self.episode_ends[i]
+    }
+
+    /// The array of `key`, or an error naming it.
+    pub fn get(&self, key: &str) -> Result<&ArrayF32> {
+        self.arrays.get(key).ok_or_else(|| dataset_err(&self.path, format!("key `data/{key}` was not loaded")))
+    }
+
+    /// Writes a buffer in the DP3 layout (zarr v2, Blosc zstd level 3 with byte shuffle, chunks of
+    /// 100 frames, float32 data, int64 `meta/episode_ends`). The folder is written under a
+    /// temporary name and renamed into place, so a failure leaves nothing at `path`.
+    pub fn write(path: &Path, episode_ends: &[usize], arrays: &BTreeMap<String, ArrayF32>) -> Result<()> {
+        let total = *episode_ends.last().ok_or_else(|| dataset_err(path, "no episodes to write"))?;
+        if path.exists() {
+            return Err(dataset_err(path, "already exists; refusing to overwrite"));
+        }
+        let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        let tmp = parent.join(format!(".{}.tmp-{}", path.file_name().unwrap_or_default().to_string_lossy(), std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        let result = (|| -> Result<()> {
+            for group in ["", "data", "meta"] {
+                let dir = tmp.join(group);
+                std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+                std::fs::write(dir.join(".zgroup"), "{\n    \"zarr_format\": 2\n}").map_err(|e| Error::io(&dir, e))?;
+            }
+            let store = Arc::new(FilesystemStore::new(&tmp).map_err(|e| dataset_err(&tmp, e.to_string()))?);
+            let ends: Vec<i64> = episode_ends.iter().map(|&e| e as i64).collect();
+            write_array(&store, &tmp, "/meta/episode_ends", &[ends.len()], "<i8", &ends)?;
+            for (key, arr) in arrays {
+                if arr.shape.first() != Some(&total) {
+                    return Err(dataset_err(path, format!("array `{key}` has shape {:?}, expected {total} frames", arr.shape)));
+                }
+                write_array(&store, &tmp, &format!("/data/{key}"), &arr.shape, "<f4", &arr.data)?;
+            }
+            Ok(())
+        })();
+        if let Err(e) = result {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    }
+}
+
+fn write_array<T: zarrs::array::Element>(store: &Arc<FilesystemStore>, root: &Path, key: &str, shape: &[usize], dtype: &str, data: &[T]) -> Result<()> {
+    let apath = root.join(key.trim_start_matches('/'));
+    let mut chunks: Vec<usize> = shape.to_vec();
+    chunks[0] = shape[0].clamp(1, 100);
+    let meta = serde_json::json!({
+        "zarr_format": 2,
+        "shape": shape,
+        "chunks": chunks,
+        "dtype": dtype,
+        "compressor": {"id": "blosc", "cname": "zstd", "clevel": 3, "shuffle": 1, "blocksize": 0},
+        "fill_value": 0,
+        "order": "C",
+        "filters": null,
+    });
+    let meta: ArrayMetadataV2 = serde_json::from_value(meta).map_err(|e| dataset_err(&apath, e.to_string()))?;
+    let array = Array::new_with_metadata(store.clone(), key, ArrayMetadata::V2(meta)).map_err(|e| dataset_err(&apath, e.to_string()))?;
+    array.store_metadata().map_err(|e| dataset_err(&apath, e.to_string()))?;
+    array.store_array_subset(&array.subset_all(), data).map_err(|e| dataset_err(&apath, e.to_string()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn arr(shape: Vec<usize>, f: impl Fn(usize) -> f32) -> ArrayF32 {
+        let n: usize = shape.iter().product();
+        ArrayF32 { shape, data: (0..n).map(f).collect(), stored_dtype: "float32".into() }
+    }
+
+    #[test]
+    fn write_then_read_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("buf.zarr");
+        let mut arrays = BTreeMap::new();
+        arrays.insert("action".to_string(), arr(vec![250, 2], |i| i as f32 * 0.5));
+        arrays.insert("point_cloud".to_string(), arr(vec![250, 4, 3], |i| (i % 17) as f32));
+        ReplayBuffer::write(&path, &[100, 180, 250], &arrays).unwrap();
+        let buf = ReplayBuffer::open(&path, &[]).unwrap();
+        assert_eq!(buf.episode_ends, vec![100, 180, 250]);
+        assert_eq!(buf.arrays, arrays.into_iter().map(|(k, mut v)| { v.stored_dtype = "float32".into(); (k, v) }).collect());
+        assert_eq!(buf.episode_range(1), 100..180);
+        let zarray = std::fs::read_to_string(path.join("data/action/.zarray")).unwrap();
+        assert!(zarray.contains("\"zstd\"") && zarray.contains("100"), "{zarray}");
+    }
+
+    #[test]
+    fn missing_episode_ends_and_keys_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("buf.zarr");
+        let mut arrays = BTreeMap::new();
+        arrays.insert("action".to_string(), arr(vec![10, 2], |i| i as f32));
+        ReplayBuffer::write(&path, &[10], &arrays).unwrap();
+        let err = ReplayBuffer::open(&path, &["state"]).unwrap_err().to_string();
+        assert!(err.contains("data/state") && err.contains("action"), "{err}");
+        std::fs::remove_dir_all(path.join("meta/episode_ends")).unwrap();
+        let err = ReplayBuffer::open(&path, &[]).unwrap_err().to_string();
+        assert!(err.contains("meta/episode_ends"), "{err}");
+    }
+
+    #[test]
+    fn nan_and_frame_mismatch_are_rejected() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("nan.zarr");
+        let mut arrays = BTreeMap::new();
+        arrays.insert("action".to_string(), arr(vec![10, 2], |i| if i == 7 { f32::NAN } else { 0.0 }));
+        ReplayBuffer::write(&path, &[10], &arrays).unwrap();
+        let err = ReplayBuffer::open(&path, &[]).unwrap_err().to_string();
+        assert!(err.contains("non-finite") && err.contains("frame 3"), "{err}");
+        let path2 = dir.path().join("short.zarr");
+        assert!(ReplayBuffer::write(&path2, &[12], &arrays).is_err());
+        assert!(!path2.exists(), "a failed write leaves nothing behind");
+    }
+}

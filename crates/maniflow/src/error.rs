@@ -1,0 +1,82 @@
+//! Typed errors of the library. Every variant carries the file, key or shape that was wrong.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in the library, with the offending input named.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A configuration key holds a value that is out of range or inconsistent.
+    #[error("invalid config value for `{key}`: {reason}")]
+    Config {
+        /// Dotted key, e.g. `model.n_head`.
+        key: String,
+        /// What was expected.
+        reason: String,
+    },
+    /// A TOML file or `--set` override could not be parsed into the config.
+    #[error("cannot parse config {source_name}: {message}")]
+    ConfigParse {
+        /// File path or `--set` expression.
+        source_name: String,
+        /// Parser message (names the key).
+        message: String,
+    },
+    /// A dataset on disk is malformed: missing key, wrong dtype, wrong shape, NaN.
+    #[error("dataset {path}: {reason}")]
+    Dataset {
+        /// The dataset (or array inside it).
+        path: PathBuf,
+        /// What was wrong and what was expected.
+        reason: String,
+    },
+    /// A tensor file (weights, observations, noise) is malformed or does not match.
+    #[error("tensor file {path}: {reason}")]
+    TensorFile {
+        /// The safetensors file.
+        path: PathBuf,
+        /// What was wrong and what was expected.
+        reason: String,
+    },
+    /// A checkpoint folder is incomplete or inconsistent.
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint {
+        /// The checkpoint folder or a file in it.
+        path: PathBuf,
+        /// What was wrong.
+        reason: String,
+    },
+    /// A shape did not match what the config requires.
+    #[error("shape mismatch for `{name}`: expected {expected}, got {got:?}")]
+    Shape {
+        /// Name of the input (e.g. `point_cloud`).
+        name: String,
+        /// Expected shape, in words.
+        expected: String,
+        /// Actual shape.
+        got: Vec<usize>,
+    },
+    /// An I/O error on a named path.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path being read or written.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+impl Error {
+    /// Wraps an I/O error with the path it happened on.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io { path: path.into(), source }
+    }
+
+    /// A config error naming `key`.
+    pub fn config(key: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::Config { key: key.into(), reason: reason.into() }
+    }
+}
+
+/// Result type of the library.
+pub type Result<T, E = Error> = std::result::Result<T, E>;

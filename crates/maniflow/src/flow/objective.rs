@@ -1,0 +1,238 @@
+//! ManiFlow's consistency flow training objective (paper section "Consistency Flow Training").
+//!
+//! Notation: x0 ~ N(0, I) noise, x1 the normalised action chunk, x_t = (1 - t) x0 + t x1.
+//! The first `flow_batch_ratio` of each batch trains instantaneous velocity by flow matching
+//! (dt = 0, target x1 - x0); the rest trains self-consistency: the EMA teacher predicts the
+//! average velocity from t1 = min(t + dt, 1) over dt, extrapolates to x1_hat = x_t1 + (1 - t1) v1,
+//! and the online network at (x_t, t, dt) regresses (x1_hat - x_t) / (1 - t).
+
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use super::time_sampler::TimeSampler;
+use crate::config::{DtMode, ObjectiveConfig};
+use crate::nn::ditx::Ditx;
+
+/// Loss of one batch: the differentiable total and the two parts for logging.
+#[derive(Debug, Clone)]
+pub struct LossParts {
+    /// `loss_flow + loss_ct`, a scalar tensor to back-propagate.
+    pub total: Tensor<1>,
+    /// Mean flow-matching loss.
+    pub flow: f64,
+    /// Mean consistency loss.
+    pub ct: f64,
+}
+
+/// Random draws of one training step, made on the CPU from a seeded RNG.
+#[derive(Debug, Clone)]
+pub struct ObjectiveDraws {
+    /// Noise x0 for every row, `[batch * horizon * action_dim]`.
+    pub noise: Vec<f32>,
+    /// t of every row (flow rows first, then consistency rows).
+    pub t: Vec<f32>,
+    /// dt of every row (0 for flow rows).
+    pub dt: Vec<f32>,
+    /// Number of flow-matching rows.
+    pub n_flow: usize,
+}
+
+/// The ManiFlow objective: flow matching on part of the batch, consistency training on the rest.
+#[derive(Debug, Clone)]
+pub struct ConsistencyFlowObjective {
+    /// Objective settings.
+    pub cfg: ObjectiveConfig,
+    flow_t: TimeSampler,
+    ct_t: TimeSampler,
+}
+
+/// `(1 - t) x0 + t x1` with t broadcast over `[batch, horizon, action_dim]`.
+fn interpolate(x0: Tensor<3>, x1: Tensor<3>, t: Tensor<3>) -> Tensor<3> {
+    x0 * (t.clone().neg() + 1.0) + x1 * t
+}
+
+fn column(values: &[f32], device: &Device) -> Tensor<1> {
+    Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), device)
+}
+
+impl ConsistencyFlowObjective {
+    /// Builds the objective from its config.
+    pub fn new(cfg: &ObjectiveConfig) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            flow_t: TimeSampler::from_config(cfg.t_sampler_flow, cfg),
+            ct_t: TimeSampler::from_config(cfg.t_sampler_consistency, cfg),
+        }
+    }
+
+    /// Number of flow-matching rows in a batch of `batch` (the rest are consistency rows).
+    pub fn flow_rows(&self, batch: usize) -> usize {
+        ((batch as f64) * self.cfg.flow_batch_ratio).floor() as usize
+    }
+
+    /// Draws noise, t and dt for a batch.
+    pub fn draw<R: Rng>(&self, rng: &mut R, batch: usize, chunk_len: usize) -> ObjectiveDraws {
+        let n_flow = self.flow_rows(batch);
+        let mut t: Vec<f32> = self.flow_t.sample_n(rng, n_flow).into_iter().map(|x| x as f32).collect();
+        t.extend(self.ct_t.sample_n(rng, batch - n_flow).into_iter().map(|x| x as f32));
+        let mut dt = vec![0.0f32; n_flow];
+        dt.extend((n_flow..batch).map(|_| rng.random::<f32>()));
+        let noise = (0..batch * chunk_len).map(|_| StandardNormal.sample(rng)).collect();
+        ObjectiveDraws { noise, t, dt, n_flow }
+    }
+
+    /// The step-size input the network sees for (t, dt).
+    fn dt_input(&self, t: f32, dt: f32) -> f32 {
+        match self.cfg.dt_mode {
+            DtMode::Relative => dt,
+            DtMode::Absolute => t + dt,
+        }
+    }
+
+    /// Network inputs and regression targets for a batch (no gradient flows into the targets).
+    ///
+    /// `actions` are the normalised chunks `[batch, horizon, action_dim]` on the plain (inner)
+    /// device; `teacher_ctx` the context tokens for the teacher on that device.
+    ///
+    /// Returns `(x_t, t, dt_input, target)`, all on the plain device.
+    pub fn inputs_and_targets(
+        &self,
+        teacher: &Ditx,
+        teacher_ctx: Tensor<3>,
+        actions: Tensor<3>,
+        draws: &ObjectiveDraws,
+    ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
+        let [b, h, a] = actions.dims();
+        let device = actions.device();
+        let nf = draws.n_flow;
+        let nc = b - nf;
+        let x0 = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), [b, h, a]), &device);
+        let t = column(&draws.t, &device);
+        let t3 = t.clone().reshape([b, 1, 1]);
+        let x_t = interpolate(x0.clone(), actions.clone(), t3.clone());
+
+        let mut dt_in: Vec<f32> = (0..b).map(|i| self.dt_input(draws.t[i], draws.dt[i])).collect();
+        let mut targets = Vec::new();
+        if nf > 0 {
+            targets.push(actions.clone().narrow(0, 0, nf) - x0.clone().narrow(0, 0, nf));
+        }
+        if nc > 0 {
+            // Consistency rows: teacher step from t1 = min(t + dt, 1) with the same dt.
+            let t_ct = &draws.t[nf..];
+            let dt_ct = &draws.dt[nf..];
+            let t1: Vec<f32> = t_ct.iter().zip(dt_ct).map(|(t, d)| (t + d).min(1.0)).collect();
+            let teacher_dt: Vec<f32> = t1.iter().zip(dt_ct).map(|(t1, d)| self.dt_input(*t1, *d)).collect();
+            let t1_col = column(&t1, &device);
+            let x0c = x0.narrow(0, nf, nc);
+            let x1c = actions.narrow(0, nf, nc);
+            let x_t1 = interpolate(x0c, x1c, t1_col.clone().reshape([nc, 1, 1]));
+            let v1 = teacher.forward(x_t1.clone(), t1_col.clone(), column(&teacher_dt, &device), teacher_ctx.narrow(0, nf, nc), None);
+            let one_minus_t1 = t1_col.neg().add_scalar(1.0).reshape([nc, 1, 1]);
+            let x1_hat = x_t1 + v1 * one_minus_t1;
+            let x_tc = x_t.clone().narrow(0, nf, nc);
+            let one_minus_t = t3.narrow(0, nf, nc).neg().add_scalar(1.0).clamp_min(1e-4);
+            targets.push((x1_hat - x_tc) / one_minus_t);
+            // In absolute mode the online network sees t + dt = t1 (unclipped in the reference:
+            // it feeds t_next, which is clipped; use t1).
+            if self.cfg.dt_mode == DtMode::Absolute {
+                for (i, v) in t1.iter().enumerate() {
+                    dt_in[nf + i] = *v;
+                }
+            }
+        }
+        (x_t, t, column(&dt_in, &device), Tensor::cat(targets, 0))
+    }
+
+    /// Splits the per-element squared error of `pred` vs `target` into the flow and consistency
+    /// means and returns the total loss.
+    ///
+    /// # Shapes
+    /// - pred, target: `[batch, horizon, action_dim]`
+    pub fn loss(&self, pred: Tensor<3>, target: Tensor<3>, n_flow: usize) -> LossParts {
+        let b = pred.dims()[0];
+        let sq = (pred - target).square();
+        let mut total: Option<Tensor<1>> = None;
+        let mut parts = [0.0f64; 2];
+        for (k, (start, len)) in [(0, n_flow), (n_flow, b - n_flow)].into_iter().enumerate() {
+            if len == 0 {
+                continue;
+            }
+            let m = sq.clone().narrow(0, start, len).mean();
+            parts[k] = m.clone().inner().into_scalar::<f32>() as f64;
+            total = Some(match total {
+                Some(acc) => acc + m,
+                None => m,
+            });
+        }
+        LossParts { total: total.expect("non-empty batch"), flow: parts[0], ct: parts[1] }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::DitxConfig;
+    use burn::module::{Module, Param};
+
+    /// A network whose output is a constant velocity `v` everywhere: zero weights except the
+    /// last bias.
+    fn constant_velocity_net(v: [f32; 2], device: &Device) -> Ditx {
+        let cfg = DitxConfig { n_layer: 1, n_head: 1, n_emb: 4, time_embed_dim: 4, ..DitxConfig::default() };
+        let mut net = Ditx::new(&cfg, 2, 1, 3, 1, device);
+        net.final_layer.ffn_final.fc2.bias = Some(Param::from_tensor(Tensor::from_floats(v, device)));
+        net
+    }
+
+    #[test]
+    fn consistency_target_matches_hand_computation() {
+        let device = Device::flex();
+        let v = [0.5f32, -1.0];
+        let teacher = constant_velocity_net(v, &device);
+        let obj = ConsistencyFlowObjective::new(&ObjectiveConfig { flow_batch_ratio: 0.5, consistency_batch_ratio: 0.5, ..ObjectiveConfig::default() });
+        // Row 0: flow. Row 1: consistency with t = 0.2, dt = 0.5 -> t1 = 0.7.
+        let draws = ObjectiveDraws { noise: vec![1.0, 2.0, -1.0, 0.5], t: vec![0.3, 0.2], dt: vec![0.0, 0.5], n_flow: 1 };
+        let actions = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 1.0, 2.0, -2.0], [2, 1, 2]), &device);
+        let ctx = Tensor::<3>::zeros([2, 1, 3], &device);
+        let (x_t, t, dt_in, target) = obj.inputs_and_targets(&teacher, ctx, actions, &draws);
+        let x_t = x_t.into_data().try_to_vec::<f32>().unwrap();
+        let target = target.into_data().try_to_vec::<f32>().unwrap();
+        // Flow row: x_t = 0.7 x0 + 0.3 x1, target x1 - x0.
+        assert!((x_t[0] - 0.7).abs() < 1e-6 && (x_t[1] - (1.4 + 0.3)).abs() < 1e-6);
+        assert!((target[0] - -1.0).abs() < 1e-6 && (target[1] - -1.0).abs() < 1e-6);
+        // Consistency row, channel 0: x0 = -1, x1 = 2.
+        // x_t = 0.8*-1 + 0.2*2 = -0.4; x_t1 = 0.3*-1 + 0.7*2 = 1.1; x1_hat = 1.1 + 0.3*0.5 = 1.25;
+        // target = (1.25 - -0.4) / 0.8 = 2.0625.
+        assert!((x_t[2] - -0.4).abs() < 1e-6);
+        assert!((target[2] - 2.0625).abs() < 1e-5, "{}", target[2]);
+        // Channel 1: x0 = 0.5, x1 = -2. x_t = 0.4 - 0.4 = 0.0; x_t1 = 0.15 - 1.4 = -1.25;
+        // x1_hat = -1.25 + 0.3*-1 = -1.55; target = -1.55 / 0.8 = -1.9375.
+        assert!((target[3] - -1.9375).abs() < 1e-5, "{}", target[3]);
+        assert_eq!(t.into_data().try_to_vec::<f32>().unwrap(), vec![0.3, 0.2]);
+        assert_eq!(dt_in.into_data().try_to_vec::<f32>().unwrap(), vec![0.0, 0.5]);
+        let _ = teacher.num_params();
+    }
+
+    #[test]
+    fn loss_parts_are_means_of_each_half() {
+        let device = Device::flex();
+        let obj = ConsistencyFlowObjective::new(&ObjectiveConfig::default());
+        let pred = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 1.0, 3.0, 3.0], [2, 1, 2]), &device);
+        let target = Tensor::<3>::zeros([2, 1, 2], &device);
+        let parts = obj.loss(pred, target, 1);
+        assert!((parts.flow - 1.0).abs() < 1e-9 && (parts.ct - 9.0).abs() < 1e-9);
+        assert!((parts.total.into_scalar::<f32>() - 10.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn draws_follow_the_split() {
+        use rand::SeedableRng;
+        let obj = ConsistencyFlowObjective::new(&ObjectiveConfig::default());
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let d = obj.draw(&mut rng, 8, 6);
+        assert_eq!(d.n_flow, 6);
+        assert!(d.dt[..6].iter().all(|x| *x == 0.0));
+        assert!(d.t[6..].iter().all(|t| ((t * 10.0).round() - t * 10.0).abs() < 1e-5));
+        assert_eq!(d.noise.len(), 48);
+    }
+}

@@ -1,0 +1,36 @@
+//! Euler integration of the learned velocity field from noise (t = 0) to actions (t = 1).
+
+use burn::tensor::Tensor;
+
+use crate::config::DtMode;
+use crate::nn::ditx::{Ditx, EmbeddedContext};
+
+/// Integrates `x <- x + dt v(x, t_i, dt)` for `t_i = i / steps`, starting from `x0`.
+/// Cross-attention keys/values are computed once unless the context depends on t.
+///
+/// # Shapes
+/// - x0: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
+pub fn euler_sample(net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize, dt_mode: DtMode) -> Tensor<3> {
+    let b = x0.dims()[0];
+    let device = x0.device();
+    let dt = 1.0 / steps as f64;
+    let mut x = x0;
+    let mut cached_kv = None;
+    for i in 0..steps {
+        let t_i = i as f64 / steps as f64;
+        let dt_in = match dt_mode {
+            DtMode::Relative => dt,
+            DtMode::Absolute => t_i + dt,
+        };
+        let c = net.time_condition(Tensor::full([b], t_i, &device), Tensor::full([b], dt_in, &device));
+        let v = if net.context_depends_on_time() {
+            let kv = net.context_kv(ctx, &c);
+            net.forward_cached(x.clone(), c, &kv)
+        } else {
+            let kv = cached_kv.get_or_insert_with(|| net.context_kv(ctx, &c));
+            net.forward_cached(x.clone(), c, kv)
+        };
+        x = x + v * dt;
+    }
+    x
+}

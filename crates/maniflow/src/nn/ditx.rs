@@ -1,0 +1,341 @@
+//! DiT-X, the velocity network of ManiFlow (paper section "DiT-X", SPEC section 3).
+//!
+//! Action tokens attend to themselves, then to the context tokens (point cloud, image, language),
+//! then pass an MLP; each of the three sub-layers is scaled, shifted and gated by AdaLN-Zero
+//! modulation vectors computed from the time condition `c = f(t, dt)`. A fresh network predicts
+//! exactly zero, and every block starts as the identity.
+//!
+//! For fast sampling, the context embedding and every block's cross-attention keys/values depend
+//! only on the observation: [`Ditx::embed_context`] and [`Ditx::context_kv`] compute them once per
+//! observation, [`Ditx::forward_cached`] reuses them at every Euler step (unless
+//! `pre_norm_modality` makes the context depend on t).
+
+use burn::module::{Module, Param};
+use burn::nn::{Linear, RmsNorm, RmsNormConfig};
+use burn::tensor::activation::silu;
+use burn::tensor::{Device, Tensor};
+
+use super::attention::{CrossAttention, CrossKv, SelfAttention};
+use super::embedding::TimestepEncoder;
+use super::{layer_norm_plain, linear, modulate, Init, Mlp};
+use crate::config::DitxConfig;
+
+/// AdaLN-Zero modulation vectors of one block, in the reference's chunk order.
+#[derive(Debug, Clone)]
+pub struct Modulation {
+    /// Shift, scale, gate of self-attention, each `[batch, 1, width]`.
+    pub msa: [Tensor<3>; 3],
+    /// Shift, scale, gate of cross-attention.
+    pub cross: [Tensor<3>; 3],
+    /// Shift, scale, gate of the MLP.
+    pub mlp: [Tensor<3>; 3],
+}
+
+/// One DiT-X block: modulated self-attention, modulated cross-attention, modulated MLP.
+#[derive(Module, Debug)]
+pub struct DitxBlock {
+    /// Self-attention over action tokens.
+    pub self_attn: SelfAttention,
+    /// Cross-attention to the context tokens.
+    pub cross_attn: CrossAttention,
+    /// Feed-forward network (width -> mlp_ratio width -> width).
+    pub mlp: Mlp,
+    /// `SiLU -> Linear(width -> 9 width)`, zero-initialised (PyTorch `adaLN_modulation.1`).
+    pub adaln_modulation: Linear,
+}
+
+impl DitxBlock {
+    fn new(cfg: &DitxConfig, device: &Device) -> Self {
+        let w = cfg.n_emb;
+        Self {
+            self_attn: SelfAttention::new(w, cfg.n_head, cfg.p_drop_attn, device),
+            cross_attn: CrossAttention::new(w, cfg.n_head, cfg.qkv_bias, cfg.qk_norm, device),
+            mlp: Mlp::new(w, (w as f64 * cfg.mlp_ratio) as usize, w, Init::Xavier, Init::Xavier, device),
+            adaln_modulation: linear(w, 9 * w, true, Init::Zeros, device),
+        }
+    }
+
+    /// The nine modulation vectors from the time condition, chunked in the order
+    /// (shift, scale, gate) x (self-attention, cross-attention, MLP).
+    ///
+    /// # Shapes
+    /// - c: `[batch, width]`
+    pub fn modulation(&self, c: Tensor<2>) -> Modulation {
+        let chunks: Vec<Tensor<3>> =
+            self.adaln_modulation.forward(silu(c)).chunk(9, 1).into_iter().map(|t| t.unsqueeze_dim(1)).collect();
+        let mut it = chunks.into_iter();
+        let mut next3 = || [it.next().unwrap(), it.next().unwrap(), it.next().unwrap()];
+        Modulation { msa: next3(), cross: next3(), mlp: next3() }
+    }
+
+    /// # Shapes
+    /// - x: `[batch, horizon, width]`, c: `[batch, width]` -> `[batch, horizon, width]`
+    pub fn forward(&self, x: Tensor<3>, c: Tensor<2>, kv: &CrossKv) -> Tensor<3> {
+        let m = self.modulation(c);
+        let [shift, scale, gate] = m.msa;
+        let h = self.self_attn.forward(modulate(x.clone(), shift, scale));
+        let x = x + gate * h;
+        let [shift, scale, gate] = m.cross;
+        let h = self.cross_attn.forward(modulate(x.clone(), shift, scale), kv);
+        let x = x + gate * h;
+        let [shift, scale, gate] = m.mlp;
+        let h = self.mlp.forward(modulate(x.clone(), shift, scale));
+        x + gate * h
+    }
+}
+
+/// Adaptive LayerNorm of context tokens: `LN(x) * gamma(c) + beta(c)` (pre-norm modality).
+#[derive(Module, Debug)]
+pub struct AdaptiveLayerNorm {
+    /// `SiLU -> Linear(width -> 2 width)`: zero weight, bias 1 for gamma and 0 for beta.
+    pub cond_linear: Linear,
+}
+
+impl AdaptiveLayerNorm {
+    fn new(width: usize, device: &Device) -> Self {
+        let mut cond_linear = linear(width, 2 * width, true, Init::Zeros, device);
+        let bias = Tensor::cat(vec![Tensor::<1>::ones([width], device), Tensor::zeros([width], device)], 0);
+        cond_linear.bias = Some(Param::from_tensor(bias));
+        Self { cond_linear }
+    }
+
+    /// # Shapes
+    /// - x: `[batch, tokens, width]`, c: `[batch, width]` -> `[batch, tokens, width]`
+    pub fn forward(&self, x: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
+        let gb: Vec<Tensor<3>> = self.cond_linear.forward(silu(c)).unsqueeze_dim::<3>(1).chunk(2, 2);
+        let [gamma, beta]: [Tensor<3>; 2] = gb.try_into().expect("two chunks");
+        layer_norm_plain(x, 1e-5) * gamma + beta
+    }
+}
+
+/// RMSNorm then MLP(width -> width -> action_dim); the last linear starts at zero.
+#[derive(Module, Debug)]
+pub struct FinalLayer {
+    /// RMSNorm with learned scale, eps 1e-6.
+    pub norm_final: RmsNorm,
+    /// Output MLP (`ffn_final.fc1`, `ffn_final.fc2`).
+    pub ffn_final: Mlp,
+}
+
+/// Context tokens after embedding, before the optional time-conditioned pre-norm.
+#[derive(Debug, Clone)]
+pub struct EmbeddedContext {
+    /// Observation tokens, `[batch, context_len, width]`.
+    pub vis: Tensor<3>,
+    /// Language tokens, `[batch, lang_len, width]`.
+    pub lang: Option<Tensor<3>>,
+}
+
+/// The DiT-X velocity network `v(x_t, t, dt | context)`.
+#[derive(Module, Debug)]
+pub struct Ditx {
+    /// `Linear(action_dim -> width)` on noisy actions.
+    pub input_emb: Linear,
+    /// Learned positional embedding of action tokens, `[1, horizon, width]`.
+    pub pos_emb: Param<Tensor<3>>,
+    /// `Linear(token_dim -> width)` on observation tokens.
+    pub vis_cond_obs_emb: Linear,
+    /// Learned positional embedding of observation tokens, `[1, max_context_len, width]`.
+    pub vis_cond_pos_embed: Param<Tensor<3>>,
+    /// Pre-norm of observation tokens (`pre_norm_modality`).
+    pub vis_norm: Option<AdaptiveLayerNorm>,
+    /// 2-layer GELU MLP on language token features.
+    pub lang_adaptor: Option<Mlp>,
+    /// Pre-norm of language tokens (`pre_norm_modality` with language).
+    pub lang_norm: Option<AdaptiveLayerNorm>,
+    /// Embedding of t.
+    pub flow_timestep_encoder: TimestepEncoder,
+    /// Embedding of dt (or t + dt in absolute mode).
+    pub flow_target_t_encoder: TimestepEncoder,
+    /// `Linear(2 width -> width)` merging the two time embeddings into c.
+    pub timestep_target_t_adaptor: Linear,
+    /// The DiT-X blocks.
+    pub blocks: Vec<DitxBlock>,
+    /// Output head.
+    pub final_layer: FinalLayer,
+    /// Horizon (number of action tokens).
+    #[module(skip)]
+    pub horizon: usize,
+}
+
+impl Ditx {
+    /// Builds DiT-X with the reference initialisation: Xavier-uniform linear weights and zero
+    /// biases, zero AdaLN modulation, zero last output layer, N(0, 0.02) action / time / context
+    /// embeddings and action positional embedding. The context positional embedding starts at zero,
+    /// as in the reference (it is never re-initialised there).
+    ///
+    /// `token_dim` is the width of an observation token, `context_len` the maximal number of
+    /// observation tokens (points per step x n_obs_steps).
+    pub fn new(cfg: &DitxConfig, action_dim: usize, horizon: usize, token_dim: usize, context_len: usize, device: &Device) -> Self {
+        let w = cfg.n_emb;
+        let lang_adaptor = cfg.lang_feature_dim.map(|d| Mlp::new(d, w, w, Init::Normal002, Init::Normal002, device));
+        let prenorm = |on: bool| on.then(|| AdaptiveLayerNorm::new(w, device));
+        Self {
+            input_emb: linear(action_dim, w, true, Init::Normal002, device),
+            pos_emb: Param::from_tensor(Tensor::random([1, horizon, w], burn::tensor::Distribution::Normal(0.0, 0.02), device)),
+            vis_cond_obs_emb: linear(token_dim, w, true, Init::Normal002, device),
+            vis_cond_pos_embed: Param::from_tensor(Tensor::zeros([1, context_len, w], device)),
+            vis_norm: prenorm(cfg.pre_norm_modality),
+            lang_norm: prenorm(cfg.pre_norm_modality && cfg.lang_feature_dim.is_some()),
+            lang_adaptor,
+            flow_timestep_encoder: TimestepEncoder::new(cfg.time_embed_dim, w, device),
+            flow_target_t_encoder: TimestepEncoder::new(cfg.time_embed_dim, w, device),
+            timestep_target_t_adaptor: linear(2 * w, w, true, Init::Normal002, device),
+            blocks: (0..cfg.n_layer).map(|_| DitxBlock::new(cfg, device)).collect(),
+            final_layer: FinalLayer {
+                norm_final: RmsNormConfig::new(w).with_epsilon(1e-6).init(device),
+                ffn_final: Mlp::new(w, w, action_dim, Init::Xavier, Init::Zeros, device),
+            },
+            horizon,
+        }
+    }
+
+    /// The time condition c from t and the step-size input (dt, or t + dt in absolute mode).
+    ///
+    /// # Shapes
+    /// - t, dt: `[batch]` -> `[batch, width]`
+    pub fn time_condition(&self, t: Tensor<1>, dt: Tensor<1>) -> Tensor<2> {
+        let te = self.flow_timestep_encoder.forward(t);
+        let de = self.flow_target_t_encoder.forward(dt);
+        self.timestep_target_t_adaptor.forward(Tensor::cat(vec![te, de], 1))
+    }
+
+    /// Embeds observation tokens (and language token features) into width-wide context tokens.
+    ///
+    /// # Shapes
+    /// - vis_cond: `[batch, context_len, token_dim]`, lang: `[batch, lang_len, lang_feature_dim]`
+    pub fn embed_context(&self, vis_cond: Tensor<3>, lang: Option<Tensor<3>>) -> EmbeddedContext {
+        let len = vis_cond.dims()[1];
+        let vis = self.vis_cond_obs_emb.forward(vis_cond) + self.vis_cond_pos_embed.val().narrow(1, 0, len);
+        let lang = match (lang, &self.lang_adaptor) {
+            (Some(l), Some(adaptor)) => Some(adaptor.forward(l)),
+            _ => None,
+        };
+        EmbeddedContext { vis, lang }
+    }
+
+    /// Whether the cross-attention keys/values depend on the time condition (pre-norm modality),
+    /// in which case they must be recomputed at every sampling step.
+    pub fn context_depends_on_time(&self) -> bool {
+        self.vis_norm.is_some()
+    }
+
+    /// Cross-attention keys/values of every block. `c` is only used with pre-norm modality.
+    ///
+    /// # Shapes
+    /// - c: `[batch, width]`
+    pub fn context_kv(&self, ctx: &EmbeddedContext, c: &Tensor<2>) -> Vec<CrossKv> {
+        let mut vis = ctx.vis.clone();
+        if let Some(norm) = &self.vis_norm {
+            vis = norm.forward(vis, c.clone());
+        }
+        let tokens = match &ctx.lang {
+            Some(lang) => {
+                let lang = match &self.lang_norm {
+                    Some(norm) => norm.forward(lang.clone(), c.clone()),
+                    None => lang.clone(),
+                };
+                Tensor::cat(vec![vis, lang], 1)
+            }
+            None => vis,
+        };
+        self.blocks.iter().map(|b| b.cross_attn.context_kv(tokens.clone())).collect()
+    }
+
+    /// Velocity from precomputed time condition and context keys/values.
+    ///
+    /// # Shapes
+    /// - x: `[batch, horizon, action_dim]`, c: `[batch, width]` -> `[batch, horizon, action_dim]`
+    pub fn forward_cached(&self, x: Tensor<3>, c: Tensor<2>, kv: &[CrossKv]) -> Tensor<3> {
+        let mut h = self.input_emb.forward(x) + self.pos_emb.val();
+        for (block, kv) in self.blocks.iter().zip(kv) {
+            h = block.forward(h, c.clone(), kv);
+        }
+        self.final_layer.ffn_final.forward(self.final_layer.norm_final.forward(h))
+    }
+
+    /// Full forward pass.
+    ///
+    /// # Shapes
+    /// - x: `[batch, horizon, action_dim]`, t / dt: `[batch]`,
+    ///   vis_cond: `[batch, context_len, token_dim]` -> `[batch, horizon, action_dim]`
+    pub fn forward(&self, x: Tensor<3>, t: Tensor<1>, dt: Tensor<1>, vis_cond: Tensor<3>, lang: Option<Tensor<3>>) -> Tensor<3> {
+        let c = self.time_condition(t, dt);
+        let ctx = self.embed_context(vis_cond, lang);
+        let kv = self.context_kv(&ctx, &c);
+        self.forward_cached(x, c, &kv)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn cfg() -> DitxConfig {
+        DitxConfig { n_layer: 2, n_head: 2, n_emb: 16, time_embed_dim: 8, ..DitxConfig::default() }
+    }
+
+    #[test]
+    fn fresh_network_outputs_exactly_zero() {
+        let device = Device::flex();
+        let net = Ditx::new(&cfg(), 3, 4, 10, 12, &device);
+        let x = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &device);
+        let t = Tensor::<1>::from_floats([0.1, 0.7], &device);
+        let dt = Tensor::<1>::from_floats([0.0, 0.3], &device);
+        let ctx = Tensor::<3>::random([2, 12, 10], Distribution::Normal(0.0, 1.0), &device);
+        let out = net.forward(x, t, dt, ctx, None).into_data().try_to_vec::<f32>().unwrap();
+        assert!(out.iter().all(|v| *v == 0.0));
+        assert_eq!(out.len(), 2 * 4 * 3);
+    }
+
+    #[test]
+    fn fresh_blocks_are_identity() {
+        let device = Device::flex();
+        let net = Ditx::new(&cfg(), 3, 4, 10, 12, &device);
+        let h = Tensor::<3>::random([2, 4, 16], Distribution::Normal(0.0, 1.0), &device);
+        let c = Tensor::<2>::random([2, 16], Distribution::Normal(0.0, 1.0), &device);
+        let ctx = net.embed_context(Tensor::random([2, 12, 10], Distribution::Normal(0.0, 1.0), &device), None);
+        let kv = net.context_kv(&ctx, &c);
+        let out = net.blocks[0].forward(h.clone(), c, &kv[0]);
+        let diff = (out - h).abs().max().into_scalar::<f32>();
+        assert_eq!(diff, 0.0);
+    }
+
+    #[test]
+    fn modulation_chunk_order_is_shift_scale_gate_per_sublayer() {
+        let device = Device::flex();
+        let mut net = Ditx::new(&cfg(), 3, 4, 10, 12, &device);
+        let w = 16;
+        // Bias chunk k filled with the value k, zero weight: chunk k of the output is exactly k.
+        let bias: Vec<f32> = (0..9 * w).map(|i| (i / w) as f32).collect();
+        net.blocks[0].adaln_modulation.bias = Some(Param::from_tensor(Tensor::from_floats(bias.as_slice(), &device)));
+        let m = net.blocks[0].modulation(Tensor::zeros([1, w], &device));
+        let all = [m.msa, m.cross, m.mlp];
+        for (i, triple) in all.iter().enumerate() {
+            for (j, t) in triple.iter().enumerate() {
+                let v = t.clone().into_data().try_to_vec::<f32>().unwrap();
+                assert!(v.iter().all(|x| *x == (3 * i + j) as f32), "chunk {i},{j}: {v:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn cached_forward_equals_full_forward() {
+        let device = Device::flex();
+        let mut net = Ditx::new(&cfg(), 3, 4, 10, 12, &device);
+        // Make the network non-trivial.
+        net = net.map(&mut crate::weights::tests_support::Perturb { std: 0.3, seed: 3 });
+        let x = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &device);
+        let t = Tensor::<1>::from_floats([0.1, 0.7], &device);
+        let dt = Tensor::<1>::from_floats([0.5, 0.5], &device);
+        let vis = Tensor::<3>::random([2, 12, 10], Distribution::Normal(0.0, 1.0), &device);
+        let full = net.forward(x.clone(), t.clone(), dt.clone(), vis.clone(), None);
+        let c = net.time_condition(t, dt);
+        let kv = net.context_kv(&net.embed_context(vis, None), &c);
+        let cached = net.forward_cached(x, c, &kv);
+        let diff = (full.clone() - cached).abs().max().into_scalar::<f32>();
+        assert!(diff < 1e-6);
+        assert!(full.abs().max().into_scalar::<f32>() > 1e-3);
+    }
+}

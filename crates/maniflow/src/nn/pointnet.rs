@@ -1,0 +1,164 @@
+//! DP3-style observation encoder (SPEC section 4): a pointwise PointNet (no max pooling, every
+//! point stays a token) and a proprioception MLP whose feature is concatenated to every point.
+
+use burn::module::Module;
+use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Tensor};
+
+use super::{linear, Init};
+use crate::config::{EncoderConfig, FinalNorm};
+
+/// One PointNet stage: `Linear`, optional LayerNorm, optional ReLU.
+#[derive(Module, Debug)]
+pub struct PointStage {
+    /// The linear layer.
+    pub linear: Linear,
+    /// LayerNorm after it (`use_layernorm`).
+    pub norm: Option<LayerNorm>,
+    /// Whether a ReLU follows.
+    #[module(skip)]
+    pub relu: bool,
+}
+
+impl PointStage {
+    fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let mut x = self.linear.forward(x);
+        if let Some(norm) = &self.norm {
+            x = norm.forward(x);
+        }
+        if self.relu {
+            x = relu(x);
+        }
+        x
+    }
+}
+
+/// Pointwise PointNet: xyz uses stages (64, 128, 256) each with LN + ReLU; xyz+rgb uses
+/// (64, 128, 256) with LN + ReLU and a fourth plain stage to 512. Then a projection to
+/// `output_dim` with optional LayerNorm.
+#[derive(Module, Debug)]
+pub struct PointNet {
+    /// The MLP stages (PyTorch `extractor.mlp.*`).
+    pub stages: Vec<PointStage>,
+    /// Final projection (PyTorch `extractor.final_projection.0`, or `.final_projection`).
+    pub final_projection: Linear,
+    /// LayerNorm after the projection (PyTorch `extractor.final_projection.1`).
+    pub final_norm: Option<LayerNorm>,
+}
+
+impl PointNet {
+    /// Builds the encoder for 3 (xyz) or 6 (xyz+rgb) input channels with PyTorch's default init.
+    pub fn new(in_channels: usize, cfg: &EncoderConfig, device: &Device) -> Self {
+        let mut widths = vec![64, 128, 256];
+        if in_channels == 6 {
+            widths.push(512);
+        }
+        let mut stages = Vec::new();
+        let mut d_in = in_channels;
+        for (i, &w) in widths.iter().enumerate() {
+            let hidden = i < 3;
+            stages.push(PointStage {
+                linear: linear(d_in, w, true, Init::TorchDefault, device),
+                norm: (hidden && cfg.use_layernorm).then(|| LayerNormConfig::new(w).init(device)),
+                relu: hidden,
+            });
+            d_in = w;
+        }
+        Self {
+            stages,
+            final_projection: linear(d_in, cfg.output_dim, true, Init::TorchDefault, device),
+            final_norm: (cfg.final_norm == FinalNorm::Layernorm).then(|| LayerNormConfig::new(cfg.output_dim).init(device)),
+        }
+    }
+
+    /// # Shapes
+    /// - points: `[frames, points, channels]` -> `[frames, points, output_dim]`
+    pub fn forward(&self, points: Tensor<3>) -> Tensor<3> {
+        let mut x = points;
+        for stage in &self.stages {
+            x = stage.forward(x);
+        }
+        let x = self.final_projection.forward(x);
+        match &self.final_norm {
+            Some(norm) => norm.forward(x),
+            None => x,
+        }
+    }
+}
+
+/// Point cloud + proprioception encoder producing one context token per point.
+#[derive(Module, Debug)]
+pub struct ObsEncoder {
+    /// Pointwise PointNet.
+    pub extractor: PointNet,
+    /// Proprioception MLP (ReLU between layers, none after the last).
+    pub state_mlp: Vec<Linear>,
+}
+
+impl ObsEncoder {
+    /// Builds the encoder for `point_channels` input channels and `agent_pos_dim` proprioception.
+    pub fn new(point_channels: usize, agent_pos_dim: usize, cfg: &EncoderConfig, device: &Device) -> Self {
+        let mut state_mlp = Vec::new();
+        let mut d_in = agent_pos_dim;
+        for &w in &cfg.state_mlp {
+            state_mlp.push(linear(d_in, w, true, Init::TorchDefault, device));
+            d_in = w;
+        }
+        Self { extractor: PointNet::new(point_channels, cfg, device), state_mlp }
+    }
+
+    /// Encodes a batch of observation histories into context tokens.
+    ///
+    /// # Shapes
+    /// - points: `[batch, n_obs_steps, points, channels]` (normalised)
+    /// - agent_pos: `[batch, n_obs_steps, agent_pos_dim]` (normalised)
+    /// - output: `[batch, n_obs_steps * points, output_dim + state_width]`
+    pub fn forward(&self, points: Tensor<4>, agent_pos: Tensor<3>) -> Tensor<3> {
+        let [b, to, n, ch] = points.dims();
+        let pn = self.extractor.forward(points.reshape([b * to, n, ch])); // [b*to, n, f]
+        let d = agent_pos.dims()[2];
+        let mut s = agent_pos.reshape([b * to, d]);
+        let last = self.state_mlp.len() - 1;
+        for (i, layer) in self.state_mlp.iter().enumerate() {
+            s = layer.forward(s);
+            if i < last {
+                s = relu(s);
+            }
+        }
+        let sw = s.dims()[1];
+        let s = s.unsqueeze_dim::<3>(1).expand([b * to, n, sw]);
+        let feat = Tensor::cat(vec![pn, s], 2); // [b*to, n, f + sw]
+        let f = feat.dims()[2];
+        feat.reshape([b, to * n, f])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn tokens_per_point_and_state_feature_repeated() {
+        let device = Device::flex();
+        let cfg = EncoderConfig { output_dim: 8, state_mlp: vec![4, 4], ..EncoderConfig::default() };
+        let enc = ObsEncoder::new(3, 5, &cfg, &device);
+        let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
+        let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);
+        let out = enc.forward(pts, pos);
+        assert_eq!(out.dims(), [2, 14, 12]);
+        // The state part is the same for all 7 points of one frame.
+        let state = out.narrow(2, 8, 4).narrow(1, 0, 7);
+        let first = state.clone().narrow(1, 0, 1).repeat_dim(1, 7);
+        assert!((state - first).abs().max().into_scalar::<f32>() < 1e-7);
+    }
+
+    #[test]
+    fn rgb_variant_has_four_stages() {
+        let device = Device::flex();
+        let enc = PointNet::new(6, &EncoderConfig::default(), &device);
+        assert_eq!(enc.stages.len(), 4);
+        assert!(enc.stages[3].norm.is_none() && !enc.stages[3].relu);
+    }
+}
