@@ -25,6 +25,7 @@ pub mod error;
 pub mod flow;
 pub mod nn;
 pub mod policy;
+pub mod reference;
 pub mod weights;
 
 pub use config::Config;

@@ -1,0 +1,48 @@
+//! Parity against the authors' PyTorch policy: the fixtures under `tests/fixtures/parity/` were
+//! generated once with their code (see `tests/fixtures/README.md`). On the same weights,
+//! observations and noise, our `predict` must match their `action_pred` to 1e-4.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use maniflow::weights::read_safetensors;
+use maniflow::{Config, Observation};
+
+fn fixture(case: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity").join(case)
+}
+
+fn check_case(case: &str) -> f32 {
+    let dir = fixture(case);
+    let device = Device::flex();
+    let config = Config::load(dir.join("config.toml").to_str().unwrap(), &[]).unwrap();
+    let (sd, _) = read_safetensors(&dir.join("state_dict.safetensors")).unwrap();
+    let policy = maniflow::reference::policy_from_state_dict(&sd, &config, &dir, &device).unwrap();
+    let (obs, _) = read_safetensors(&dir.join("obs.safetensors")).unwrap();
+    let (noise, _) = read_safetensors(&dir.join("noise.safetensors")).unwrap();
+    let (expected, _) = read_safetensors(&dir.join("expected.safetensors")).unwrap();
+    let obs = Observation { point_cloud: obs["point_cloud"].clone(), agent_pos: obs["agent_pos"].clone() };
+    let mut worst = 0f32;
+    for steps in [1usize, 2, 10] {
+        let pred = policy.predict(&obs, Some(&noise["noise"]), steps, 0, &device).unwrap();
+        for (name, got) in [("action_pred", &pred.action_pred), ("action", &pred.action)] {
+            let want = &expected[&format!("{name}_steps{steps}")];
+            assert_eq!(got.shape, want.shape, "{case} {name} steps {steps}");
+            let err = got.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            eprintln!("{case}: {name} steps={steps}: max |diff| = {err:.3e}");
+            assert!(err < 1e-4, "{case} {name} steps {steps}: max abs diff {err}");
+            worst = worst.max(err);
+        }
+    }
+    worst
+}
+
+#[test]
+fn xyz_policy_matches_reference() {
+    check_case("xyz");
+}
+
+#[test]
+fn rgb_prenorm_qknorm_policy_matches_reference() {
+    check_case("rgb");
+}
