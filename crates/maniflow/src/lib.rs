@@ -26,6 +26,7 @@ pub mod flow;
 pub mod nn;
 pub mod policy;
 pub mod reference;
+pub mod train;
 pub mod weights;
 
 pub use config::Config;

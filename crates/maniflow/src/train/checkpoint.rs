@@ -1,0 +1,166 @@
+//! Checkpoints: a folder holding everything needed to act or to resume training.
+//!
+//! ```text
+//! epoch_0010/
+//!   config.toml          the config that produced it
+//!   model.safetensors    online network
+//!   ema.safetensors      EMA network (the one that acts)
+//!   optimizer.safetensors AdamW moments (m.<path>, v.<path>)
+//!   normalizer.json      per-key normaliser
+//!   state.json           step, epoch, losses, elapsed time
+//! ```
+//!
+//! A checkpoint is written into a temporary folder next to its final place and renamed into
+//! place, so a crash never leaves a half-written checkpoint under a valid name. The run folder's
+//! `checkpoints/LATEST` names the newest one and is itself replaced atomically.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::data::Normalizer;
+use crate::error::{Error, Result};
+use crate::policy::{Policy, PolicyNet};
+use crate::weights::{collect, load_into, read_safetensors, to_safetensors_bytes, write_atomic, HostTensor};
+
+/// Version of the checkpoint layout.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// Training progress stored with a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointState {
+    /// Layout version.
+    pub format_version: u32,
+    /// Optimiser steps taken.
+    pub step: usize,
+    /// Epochs completed (the epoch index the next step belongs to may be the same epoch when a
+    /// run stopped mid-epoch at `max_steps`).
+    pub epoch: usize,
+    /// Validation loss at this checkpoint, if computed.
+    pub val_loss: Option<f64>,
+    /// Mean training loss of the last epoch.
+    pub train_loss: Option<f64>,
+    /// Seconds of training before this checkpoint (summed over resumed runs).
+    pub elapsed_s: f64,
+}
+
+/// A checkpoint read back from disk, with host copies of its tensors.
+#[derive(Debug, Clone)]
+pub struct Checkpoint {
+    /// Its folder.
+    pub path: PathBuf,
+    /// Config.
+    pub config: Config,
+    /// Normaliser.
+    pub normalizer: Normalizer,
+    /// Progress.
+    pub state: CheckpointState,
+    /// Online weights.
+    pub model: std::collections::BTreeMap<String, HostTensor>,
+    /// EMA weights.
+    pub ema: std::collections::BTreeMap<String, HostTensor>,
+    /// Optimiser moments.
+    pub optimizer: std::collections::BTreeMap<String, HostTensor>,
+}
+
+fn ckpt_err(path: &Path, reason: impl Into<String>) -> Error {
+    Error::Checkpoint { path: path.to_path_buf(), reason: reason.into() }
+}
+
+/// Writes a checkpoint folder at `dir` atomically. Fails if `dir` exists.
+#[allow(clippy::too_many_arguments)]
+pub fn save(
+    dir: &Path,
+    config: &Config,
+    normalizer: &Normalizer,
+    online: &PolicyNet,
+    ema: &PolicyNet,
+    optimizer: &std::collections::BTreeMap<String, HostTensor>,
+    state: &CheckpointState,
+) -> Result<()> {
+    if dir.exists() {
+        return Err(ckpt_err(dir, "already exists"));
+    }
+    let parent = dir.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+    let tmp = parent.join(format!(".{}.partial", dir.file_name().unwrap_or_default().to_string_lossy()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    let write = |name: &str, bytes: &[u8]| -> Result<()> {
+        let p = tmp.join(name);
+        std::fs::write(&p, bytes).map_err(|e| Error::io(&p, e))
+    };
+    let meta = |kind: &str| Some([("maniflow".to_string(), kind.to_string()), ("format_version".to_string(), FORMAT_VERSION.to_string())].into_iter().collect());
+    write("config.toml", config.to_toml_string().as_bytes())?;
+    write("model.safetensors", &to_safetensors_bytes(&collect(online), meta("online")))?;
+    write("ema.safetensors", &to_safetensors_bytes(&collect(ema), meta("ema")))?;
+    write("optimizer.safetensors", &to_safetensors_bytes(optimizer, meta("adamw")))?;
+    write("normalizer.json", serde_json::to_string_pretty(normalizer).expect("normaliser json").as_bytes())?;
+    write("state.json", serde_json::to_string_pretty(state).expect("state json").as_bytes())?;
+    // Make the files durable before the rename publishes them.
+    for entry in std::fs::read_dir(&tmp).map_err(|e| Error::io(&tmp, e))? {
+        let p = entry.map_err(|e| Error::io(&tmp, e))?.path();
+        std::fs::File::open(&p).and_then(|f| f.sync_all()).map_err(|e| Error::io(&p, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| Error::io(dir, e))
+}
+
+/// Reads a checkpoint folder. Missing, truncated or inconsistent files give an error naming them.
+pub fn load(dir: &Path) -> Result<Checkpoint> {
+    if !dir.join("state.json").is_file() {
+        return Err(ckpt_err(dir, "not a checkpoint folder (no state.json)"));
+    }
+    let read_text = |name: &str| -> Result<String> {
+        let p = dir.join(name);
+        std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))
+    };
+    let config = Config::from_toml_str(&read_text("config.toml")?, &dir.join("config.toml").display().to_string(), &[])?;
+    let normalizer: Normalizer = serde_json::from_str(&read_text("normalizer.json")?).map_err(|e| ckpt_err(&dir.join("normalizer.json"), e.to_string()))?;
+    let state: CheckpointState = serde_json::from_str(&read_text("state.json")?).map_err(|e| ckpt_err(&dir.join("state.json"), e.to_string()))?;
+    if state.format_version != FORMAT_VERSION {
+        return Err(ckpt_err(&dir.join("state.json"), format!("format_version {} is not supported (expected {FORMAT_VERSION})", state.format_version)));
+    }
+    let (model, _) = read_safetensors(&dir.join("model.safetensors"))?;
+    let (ema, _) = read_safetensors(&dir.join("ema.safetensors"))?;
+    let (optimizer, _) = read_safetensors(&dir.join("optimizer.safetensors"))?;
+    Ok(Checkpoint { path: dir.to_path_buf(), config, normalizer, state, model, ema, optimizer })
+}
+
+impl Checkpoint {
+    /// The acting policy (EMA weights) on `device`.
+    pub fn policy(&self, device: &Device) -> Result<Policy> {
+        let net = load_into(PolicyNet::new(&self.config, device), &self.ema, &self.path.join("ema.safetensors"))?;
+        Ok(Policy { config: self.config.clone(), normalizer: self.normalizer.clone(), net })
+    }
+}
+
+/// Resolves `path` to a checkpoint folder: the folder itself, or the newest checkpoint of a run
+/// folder (`<run>/checkpoints/LATEST`).
+pub fn resolve(path: &Path) -> Result<PathBuf> {
+    if path.join("state.json").is_file() {
+        return Ok(path.to_path_buf());
+    }
+    for latest in [path.join("checkpoints/LATEST"), path.join("LATEST")] {
+        if latest.is_file() {
+            let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
+            let dir = latest.parent().unwrap().join(name.trim());
+            if dir.join("state.json").is_file() {
+                return Ok(dir);
+            }
+            return Err(ckpt_err(&latest, format!("names `{}`, which is not a checkpoint", name.trim())));
+        }
+    }
+    Err(ckpt_err(path, "neither a checkpoint folder (state.json) nor a run folder (checkpoints/LATEST)"))
+}
+
+/// Points `<checkpoints>/LATEST` at `name`, atomically.
+pub fn set_latest(checkpoints: &Path, name: &str) -> Result<()> {
+    write_atomic(&checkpoints.join("LATEST"), name.as_bytes())
+}
+
+/// Loads the acting policy from a checkpoint or run folder.
+pub fn load_policy(path: &Path, device: &Device) -> Result<Policy> {
+    load(&resolve(path)?)?.policy(device)
+}

@@ -1,0 +1,77 @@
+//! `metrics.jsonl`: one JSON object per logged step (step, epoch, loss, loss_flow, loss_ct, lr,
+//! time) and one per validation (step, epoch, val_loss, time), appended as training runs.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct MetricsLine {
+    /// Optimiser steps taken so far.
+    pub step: usize,
+    /// Epoch (0-based) of the step.
+    pub epoch: usize,
+    /// Total training loss.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub loss: Option<f64>,
+    /// Flow-matching part.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub loss_flow: Option<f64>,
+    /// Consistency part.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub loss_ct: Option<f64>,
+    /// Learning rate of the step.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lr: Option<f64>,
+    /// Gradient norm before clipping.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub grad_norm: Option<f64>,
+    /// Validation loss (validation lines only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub val_loss: Option<f64>,
+    /// Seconds of training so far.
+    pub time: f64,
+}
+
+/// Appends metrics lines to a file.
+pub struct MetricsWriter {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+impl MetricsWriter {
+    /// Opens `path` for appending, first dropping lines after `keep_up_to_step` (used on resume,
+    /// so the file continues exactly where the checkpoint left off).
+    pub fn open(path: &Path, keep_up_to_step: Option<usize>) -> Result<Self> {
+        if let (Some(limit), true) = (keep_up_to_step, path.is_file()) {
+            let kept: Vec<String> = read(path)?.into_iter().filter(|l| l.step <= limit).map(|l| serde_json::to_string(&l).unwrap()).collect();
+            let mut text = kept.join("\n");
+            if !text.is_empty() {
+                text.push('\n');
+            }
+            crate::weights::write_atomic(path, text.as_bytes())?;
+        }
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(|e| Error::io(path, e))?;
+        Ok(Self { path: path.to_path_buf(), file })
+    }
+
+    /// Appends one line.
+    pub fn write(&mut self, line: &MetricsLine) -> Result<()> {
+        let text = serde_json::to_string(line).expect("metrics json");
+        writeln!(self.file, "{text}").map_err(|e| Error::io(&self.path, e))
+    }
+}
+
+/// Reads every line of a metrics file.
+pub fn read(path: &Path) -> Result<Vec<MetricsLine>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| Error::TensorFile { path: path.to_path_buf(), reason: format!("line {}: {e}", i + 1) }))
+        .collect()
+}

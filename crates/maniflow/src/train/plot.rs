@@ -1,0 +1,163 @@
+//! A dependency-light PNG plot of the loss curves (log scale) written next to `metrics.jsonl`,
+//! with axis ticks and a legend drawn in a built-in 3x5 pixel font.
+
+use std::path::Path;
+
+use super::metrics::MetricsLine;
+use crate::error::{Error, Result};
+
+const W: usize = 900;
+const H: usize = 520;
+const LEFT: usize = 90;
+const RIGHT: usize = 20;
+const TOP: usize = 20;
+const BOTTOM: usize = 50;
+
+struct Canvas {
+    px: Vec<[u8; 3]>,
+}
+
+impl Canvas {
+    fn new() -> Self {
+        Self { px: vec![[255, 255, 255]; W * H] }
+    }
+
+    fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
+        if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
+            self.px[y as usize * W + x as usize] = c;
+        }
+    }
+
+    fn line(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: [u8; 3]) {
+        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
+        let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
+        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
+        loop {
+            self.set(x, y, c);
+            if x == x1 && y == y1 {
+                break;
+            }
+            let e2 = 2 * err;
+            if e2 >= dy {
+                err += dy;
+                x += sx;
+            }
+            if e2 <= dx {
+                err += dx;
+                y += sy;
+            }
+        }
+    }
+
+    fn text(&mut self, x: i64, y: i64, s: &str, c: [u8; 3]) {
+        const SCALE: i64 = 2;
+        for (i, ch) in s.chars().enumerate() {
+            let rows = glyph(ch);
+            for (r, bits) in rows.iter().enumerate() {
+                for col in 0..3 {
+                    if bits >> (2 - col) & 1 == 1 {
+                        for a in 0..SCALE {
+                            for b in 0..SCALE {
+                                self.set(x + (i as i64 * 4 + col) * SCALE + a, y + r as i64 * SCALE + b, c);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn glyph(c: char) -> [u8; 5] {
+    match c.to_ascii_lowercase() {
+        '0' | 'o' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' | 's' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '.' => [0, 0, 0, 0, 2],
+        '-' => [0, 0, 7, 0, 0],
+        '_' => [0, 0, 0, 0, 7],
+        'e' => [7, 4, 7, 4, 7],
+        'a' => [2, 5, 7, 5, 5],
+        'c' => [7, 4, 4, 4, 7],
+        'f' => [7, 4, 6, 4, 4],
+        'l' => [4, 4, 4, 4, 7],
+        't' => [7, 2, 2, 2, 2],
+        'v' => [5, 5, 5, 5, 2],
+        'p' => [7, 5, 7, 4, 4],
+        'w' => [5, 5, 7, 7, 5],
+        _ => [0; 5],
+    }
+}
+
+/// Renders loss, loss_flow, loss_ct (lines) and val_loss (dots) against step on a log scale.
+pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
+    let series: [(&str, [u8; 3], Box<dyn Fn(&MetricsLine) -> Option<f64>>); 4] = [
+        ("loss", [20, 20, 20], Box::new(|l: &MetricsLine| l.loss)),
+        ("flow", [31, 119, 180], Box::new(|l: &MetricsLine| l.loss_flow)),
+        ("ct", [255, 127, 14], Box::new(|l: &MetricsLine| l.loss_ct)),
+        ("val", [214, 39, 40], Box::new(|l: &MetricsLine| l.val_loss)),
+    ];
+    let points: Vec<Vec<(f64, f64)>> = series
+        .iter()
+        .map(|(_, _, f)| lines.iter().filter_map(|l| f(l).filter(|v| v.is_finite() && *v > 0.0).map(|v| (l.step as f64, v.log10()))).collect())
+        .collect();
+    let all: Vec<&(f64, f64)> = points.iter().flatten().collect();
+    let mut canvas = Canvas::new();
+    let (x0, x1) = (LEFT as i64, (W - RIGHT) as i64);
+    let (y0, y1) = (TOP as i64, (H - BOTTOM) as i64);
+    if !all.is_empty() {
+        let xmax = all.iter().map(|p| p.0).fold(1.0, f64::max);
+        let (mut ymin, mut ymax) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        if ymax - ymin < 0.1 {
+            ymin -= 0.05;
+            ymax += 0.05;
+        }
+        let px = |x: f64| x0 + ((x / xmax) * (x1 - x0) as f64) as i64;
+        let py = |y: f64| y1 - (((y - ymin) / (ymax - ymin)) * (y1 - y0) as f64) as i64;
+        for k in 0..=4 {
+            let fy = ymin + (ymax - ymin) * k as f64 / 4.0;
+            let y = py(fy);
+            canvas.line((x0, y), (x1, y), [225, 225, 225]);
+            canvas.text(4, y - 5, &format!("{:.2e}", 10f64.powf(fy)), [60, 60, 60]);
+            let fx = xmax * k as f64 / 4.0;
+            let x = px(fx);
+            canvas.line((x, y0), (x, y1), [235, 235, 235]);
+            canvas.text(x - 10, y1 + 10, &format!("{}", fx.round() as i64), [60, 60, 60]);
+        }
+        canvas.text((x0 + x1) / 2 - 16, y1 + 30, "step", [60, 60, 60]);
+        for (i, ((name, color, _), pts)) in series.iter().zip(&points).enumerate() {
+            if *name == "val" {
+                for &(x, y) in pts {
+                    for d in -2..=2 {
+                        canvas.line((px(x) - 2, py(y) + d), (px(x) + 2, py(y) + d), *color);
+                    }
+                }
+            } else {
+                for w in pts.windows(2) {
+                    canvas.line((px(w[0].0), py(w[0].1)), (px(w[1].0), py(w[1].1)), *color);
+                }
+            }
+            let ly = y0 + 10 + 16 * i as i64;
+            canvas.line((x1 - 110, ly + 4), (x1 - 85, ly + 4), *color);
+            canvas.line((x1 - 110, ly + 5), (x1 - 85, ly + 5), *color);
+            canvas.text(x1 - 78, ly, name, *color);
+        }
+    }
+    canvas.line((x0, y0), (x0, y1), [0, 0, 0]);
+    canvas.line((x0, y1), (x1, y1), [0, 0, 0]);
+    let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    let mut writer = enc.write_header().map_err(|e| Error::io(path, std::io::Error::other(e)))?;
+    let data: Vec<u8> = canvas.px.iter().flatten().copied().collect();
+    writer.write_image_data(&data).map_err(|e| Error::io(path, std::io::Error::other(e)))?;
+    Ok(())
+}

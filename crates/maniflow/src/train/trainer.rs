@@ -1,0 +1,330 @@
+//! The training loop: encode the batch once, build flow-matching and consistency targets with
+//! the EMA teacher, one backward pass, AdamW, EMA update; validation, checkpoints, metrics and
+//! the loss plot at epoch ends; exact resume from the newest checkpoint.
+//!
+//! Every random draw of step `k` (noise, t, dt, dropout masks, proprioception masks, data order)
+//! is a function of (seed, k), so a resumed run continues exactly as an uninterrupted one.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use super::adamw::{AdamW, AdamWConfig};
+use super::checkpoint::{self, CheckpointState};
+use super::ema::{self, EmaSchedule};
+use super::metrics::{self, MetricsLine, MetricsWriter};
+use super::plot::plot_losses;
+use super::schedule::cosine_with_warmup;
+use crate::config::Config;
+use crate::data::loader::mix;
+use crate::data::{Batch, BatchLoader, TrainingData};
+use crate::error::{Error, Result};
+use crate::flow::ConsistencyFlowObjective;
+use crate::policy::PolicyNet;
+use crate::weights::load_into;
+
+/// Where and how to train.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// Replay buffer to train on.
+    pub data_path: PathBuf,
+    /// Run folder (config, metrics, plot, checkpoints).
+    pub out_dir: PathBuf,
+    /// Continue from the newest checkpoint in `out_dir`.
+    pub resume: bool,
+    /// Plain (non-autodiff) device; autodiff is enabled on top of it for training.
+    pub device: Device,
+}
+
+/// Values logged for one optimiser step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepLog {
+    /// Steps taken (after this one).
+    pub step: usize,
+    /// Epoch of the step (0-based).
+    pub epoch: usize,
+    /// Total loss.
+    pub loss: f64,
+    /// Flow-matching part.
+    pub loss_flow: f64,
+    /// Consistency part.
+    pub loss_ct: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Seconds of training so far.
+    pub elapsed_s: f64,
+}
+
+/// Progress reported to the caller (the CLI draws a progress bar from it).
+#[derive(Debug)]
+pub enum TrainEvent<'a> {
+    /// Training starts (or resumes at `start_step`).
+    Started {
+        /// First step of this run.
+        start_step: usize,
+        /// Last step (exclusive).
+        end_step: usize,
+        /// Steps per epoch.
+        steps_per_epoch: usize,
+        /// Trainable parameters.
+        n_params: usize,
+        /// Training windows.
+        n_train: usize,
+        /// Validation windows.
+        n_val: usize,
+    },
+    /// A step finished.
+    Step(&'a StepLog),
+    /// A validation loss was computed.
+    Validation {
+        /// Step.
+        step: usize,
+        /// Mean validation loss.
+        val_loss: f64,
+    },
+    /// A checkpoint was written.
+    Checkpoint(&'a Path),
+}
+
+/// Result of a training run.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// Steps taken in total.
+    pub final_step: usize,
+    /// Newest checkpoint.
+    pub last_checkpoint: Option<PathBuf>,
+    /// Best validation loss seen.
+    pub best_val_loss: Option<f64>,
+    /// Mean training loss of the last epoch (or partial epoch).
+    pub final_train_loss: f64,
+    /// Seconds of training in total.
+    pub elapsed_s: f64,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct IndexEntry {
+    name: String,
+    step: usize,
+    val_loss: Option<f64>,
+    train_loss: Option<f64>,
+}
+
+fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (Tensor<4>, Tensor<3>, Tensor<3>) {
+    let p = &cfg.policy;
+    let k = cfg.encoder.context_points;
+    (
+        Tensor::from_data(TensorData::new(b.points.clone(), [b.size, p.n_obs_steps, k, p.point_channels]), device),
+        Tensor::from_data(TensorData::new(b.agent_pos.clone(), [b.size, p.n_obs_steps, p.agent_pos_dim]), device),
+        Tensor::from_data(TensorData::new(b.action.clone(), [b.size, p.horizon, p.action_dim]), device),
+    )
+}
+
+/// Loss of one batch. `online` may be on the autodiff device (training) or plain (validation).
+fn batch_loss(
+    online: &PolicyNet,
+    teacher: &crate::nn::ditx::Ditx,
+    objective: &ConsistencyFlowObjective,
+    batch: &Batch,
+    cfg: &Config,
+    seed: u64,
+    device: &Device,
+) -> crate::flow::LossParts {
+    let plain = device.clone().inner();
+    let (points, agent_pos, actions) = batch_tensors(batch, cfg, device);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let draws = objective.draw(&mut rng, batch.size, cfg.policy.horizon * cfg.policy.action_dim);
+    let vis = online.encode(points, agent_pos);
+    let (x_t, t, dt_in, target) = objective.inputs_and_targets(teacher, vis.clone().detach().inner(), actions.inner().to_device(&plain), &draws);
+    let lift = |x: Tensor<3>| if device.is_autodiff() { x.autodiff() } else { x };
+    let lift1 = |x: Tensor<1>| if device.is_autodiff() { x.autodiff() } else { x };
+    let pred = online.model.forward(lift(x_t), lift1(t), lift1(dt_in), vis, None);
+    objective.loss(pred, lift(target), draws.n_flow)
+}
+
+fn validation_loss(online: &PolicyNet, teacher: &crate::nn::ditx::Ditx, objective: &ConsistencyFlowObjective, data: &TrainingData, cfg: &Config, device: &Device) -> Option<f64> {
+    let batches = data.val_batches();
+    if batches.is_empty() {
+        return None;
+    }
+    let net = online.valid();
+    let mut total = 0.0;
+    let mut n = 0usize;
+    for (i, b) in batches.iter().enumerate() {
+        let parts = batch_loss(&net, teacher, objective, b, cfg, mix(cfg.train.seed, 0x7a1, i as u64), device);
+        total += (parts.flow + parts.ct) * b.size as f64;
+        n += b.size;
+    }
+    Some(total / n as f64)
+}
+
+fn read_index(path: &Path) -> Result<Vec<IndexEntry>> {
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })
+}
+
+/// Keeps the newest checkpoint plus the best `keep_best` by validation loss; deletes the rest.
+fn prune(ckpt_dir: &Path, index: &mut Vec<IndexEntry>, latest: &str, keep_best: usize) -> Result<()> {
+    let mut ranked: Vec<&IndexEntry> = index.iter().filter(|e| e.val_loss.is_some()).collect();
+    ranked.sort_by(|a, b| a.val_loss.partial_cmp(&b.val_loss).unwrap());
+    let mut keep: Vec<String> = ranked.iter().take(keep_best).map(|e| e.name.clone()).collect();
+    keep.push(latest.to_string());
+    let (kept, dropped): (Vec<IndexEntry>, Vec<IndexEntry>) = index.drain(..).partition(|e| keep.contains(&e.name));
+    *index = kept;
+    crate::weights::write_atomic(&ckpt_dir.join("index.json"), serde_json::to_string_pretty(index).unwrap().as_bytes())?;
+    for e in dropped {
+        let _ = std::fs::remove_dir_all(ckpt_dir.join(&e.name));
+    }
+    Ok(())
+}
+
+fn same_section<T: PartialEq + Serialize>(a: &T, b: &T, name: &str, ckpt: &Path) -> Result<()> {
+    if a == b {
+        Ok(())
+    } else {
+        Err(Error::Checkpoint {
+            path: ckpt.to_path_buf(),
+            reason: format!("config section [{name}] differs from the checkpoint's; resume with the run's own config.toml (only [train] and [data] may change)"),
+        })
+    }
+}
+
+/// Trains a ManiFlow policy. Reports progress through `on_event`.
+pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEvent)) -> Result<TrainSummary> {
+    cfg.validate()?;
+    let data = Arc::new(TrainingData::load(&opts.data_path, cfg)?);
+    let out = &opts.out_dir;
+    let ckpt_dir = out.join("checkpoints");
+    let device = opts.device.clone().inner();
+    let ad = device.clone().autodiff();
+    let t = &cfg.train;
+
+    let resume_from = if opts.resume { Some(checkpoint::load(&checkpoint::resolve(out)?)?) } else { None };
+    if !opts.resume && ckpt_dir.join("LATEST").exists() {
+        return Err(Error::Checkpoint { path: ckpt_dir, reason: "the run folder already has checkpoints; pass --resume to continue it, or choose a new --out".into() });
+    }
+    std::fs::create_dir_all(&ckpt_dir).map_err(|e| Error::io(&ckpt_dir, e))?;
+    crate::weights::write_atomic(&out.join("config.toml"), cfg.to_toml_string().as_bytes())?;
+
+    ad.seed(t.seed);
+    let mut online = PolicyNet::new(cfg, &ad);
+    let mut ema_net = online.valid();
+    let mut opt = AdamW::new(AdamWConfig { betas: t.betas, eps: t.eps, weight_decay: t.weight_decay, decay_all: false });
+    let mut start_step = 0;
+    let mut elapsed_before = 0.0;
+    let mut normalizer = data.normalizer.clone();
+    if let Some(ck) = &resume_from {
+        same_section(&ck.config.policy, &cfg.policy, "policy", &ck.path)?;
+        same_section(&ck.config.encoder, &cfg.encoder, "encoder", &ck.path)?;
+        same_section(&ck.config.model, &cfg.model, "model", &ck.path)?;
+        same_section(&ck.config.objective, &cfg.objective, "objective", &ck.path)?;
+        online = load_into(online, &ck.model, &ck.path.join("model.safetensors"))?;
+        ema_net = load_into(ema_net, &ck.ema, &ck.path.join("ema.safetensors"))?;
+        opt.load_state(ck.state.step, &ck.optimizer, &device);
+        start_step = ck.state.step;
+        elapsed_before = ck.state.elapsed_s;
+        normalizer = ck.normalizer.clone();
+    }
+    let spe = data.steps_per_epoch();
+    let total = spe * t.epochs;
+    let end_step = t.max_steps.map_or(total, |m| m.min(total));
+    let objective = ConsistencyFlowObjective::new(&cfg.objective);
+    let ema_sched = EmaSchedule { inv_gamma: t.ema_inv_gamma, power: t.ema_power, max_decay: t.ema_max_decay };
+    let metrics_path = out.join("metrics.jsonl");
+    let mut writer = MetricsWriter::open(&metrics_path, Some(start_step))?;
+    let mut index = read_index(&ckpt_dir.join("index.json"))?;
+    on_event(TrainEvent::Started {
+        start_step,
+        end_step,
+        steps_per_epoch: spe,
+        n_params: online.num_params(),
+        n_train: data.train.len(),
+        n_val: data.val.len(),
+    });
+
+    let started = Instant::now();
+    let elapsed = || elapsed_before + started.elapsed().as_secs_f64();
+    let mut summary = TrainSummary { final_step: start_step, last_checkpoint: resume_from.as_ref().map(|c| c.path.clone()), best_val_loss: None, final_train_loss: f64::NAN, elapsed_s: elapsed_before };
+    let mut epoch_losses: Vec<f64> = Vec::new();
+    let mut last_val: Option<f64> = None;
+    let loader = BatchLoader::start(data.clone(), start_step, end_step);
+    for step in start_step..end_step {
+        let (epoch, index_in_epoch, batch) = loader.next_batch().expect("loader covers the step range");
+        let lr = cosine_with_warmup(t.lr, step, t.warmup_steps, total);
+        ad.seed(mix(t.seed, step as u64, 2));
+        let loss = {
+            let teacher = if t.use_ema { ema_net.model.clone() } else { online.valid().model };
+            batch_loss(&online, &teacher, &objective, &batch, cfg, mix(t.seed, step as u64, 1), &ad)
+        };
+        let grads = loss.total.backward();
+        let (next, grad_norm) = opt.step(online, &grads, lr, t.grad_clip_norm);
+        online = next;
+        ema_net = if t.use_ema { ema::update(ema_net, &online, ema_sched.decay(step)) } else { online.valid() };
+        let total_loss = loss.flow + loss.ct;
+        if !total_loss.is_finite() {
+            return Err(Error::config("train.lr", format!("the loss became {total_loss} at step {step}; lower the learning rate or enable train.grad_clip_norm")));
+        }
+        epoch_losses.push(total_loss);
+        let log = StepLog { step: step + 1, epoch, loss: total_loss, loss_flow: loss.flow, loss_ct: loss.ct, lr, grad_norm, elapsed_s: elapsed() };
+        if (step + 1) % t.log_every == 0 || step + 1 == end_step {
+            writer.write(&MetricsLine {
+                step: log.step,
+                epoch,
+                loss: Some(log.loss),
+                loss_flow: Some(log.loss_flow),
+                loss_ct: Some(log.loss_ct),
+                lr: Some(lr),
+                grad_norm: Some(grad_norm),
+                val_loss: None,
+                time: log.elapsed_s,
+            })?;
+        }
+        on_event(TrainEvent::Step(&log));
+        summary.final_step = step + 1;
+
+        let epoch_done = index_in_epoch + 1 == spe;
+        let stopping = step + 1 == end_step;
+        if !(epoch_done || stopping) {
+            continue;
+        }
+        let completed = if epoch_done { epoch + 1 } else { epoch };
+        let train_loss = epoch_losses.iter().sum::<f64>() / epoch_losses.len().max(1) as f64;
+        summary.final_train_loss = train_loss;
+        epoch_losses.clear();
+        if epoch_done && completed % t.val_every == 0 || stopping {
+            if let Some(v) = validation_loss(&online, &ema_net.model, &objective, &data, cfg, &device) {
+                last_val = Some(v);
+                summary.best_val_loss = Some(summary.best_val_loss.map_or(v, |b: f64| b.min(v)));
+                writer.write(&MetricsLine { step: step + 1, epoch, val_loss: Some(v), time: elapsed(), ..Default::default() })?;
+                on_event(TrainEvent::Validation { step: step + 1, val_loss: v });
+            }
+        }
+        if epoch_done && completed % t.checkpoint_every == 0 || stopping {
+            let name = format!("step_{:07}", step + 1);
+            let dir = ckpt_dir.join(&name);
+            if !dir.exists() {
+                let state = CheckpointState { format_version: checkpoint::FORMAT_VERSION, step: step + 1, epoch: completed, val_loss: last_val, train_loss: Some(train_loss), elapsed_s: elapsed() };
+                checkpoint::save(&dir, cfg, &normalizer, &online.valid(), &ema_net, &opt.state_tensors(), &state)?;
+                checkpoint::set_latest(&ckpt_dir, &name)?;
+                index.retain(|e| e.name != name);
+                index.push(IndexEntry { name: name.clone(), step: step + 1, val_loss: last_val, train_loss: Some(train_loss) });
+                prune(&ckpt_dir, &mut index, &name, t.keep_best)?;
+                on_event(TrainEvent::Checkpoint(&dir));
+            }
+            summary.last_checkpoint = Some(dir);
+            plot_losses(&metrics::read(&metrics_path)?, &out.join("loss.png"))?;
+        }
+    }
+    summary.elapsed_s = elapsed();
+    plot_losses(&metrics::read(&metrics_path)?, &out.join("loss.png"))?;
+    Ok(summary)
+}

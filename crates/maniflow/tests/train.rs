@@ -1,0 +1,107 @@
+//! Whole-path tests: train the tiny config on a generated dataset, checkpoint, load, act,
+//! resume.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::Device;
+use maniflow::data::loader::synthetic_buffer;
+use maniflow::data::ReplayBuffer;
+use maniflow::train::{checkpoint, metrics, train, TrainEvent, TrainOptions};
+use maniflow::weights::HostTensor;
+use maniflow::{Config, Observation};
+
+/// Burn's random generator (weight init, dropout masks) is process-global: training runs in one
+/// test binary must not interleave, or their draws would mix.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn dataset(dir: &Path) -> PathBuf {
+    let path = dir.join("demo.zarr");
+    let ends: Vec<usize> = (1..=12).map(|i| i * 30).collect();
+    ReplayBuffer::write(&path, &ends, &synthetic_buffer(12, 30, 48, 2, 3, 7)).unwrap();
+    path
+}
+
+fn options(data: &Path, out: &Path, resume: bool) -> TrainOptions {
+    TrainOptions { data_path: data.to_path_buf(), out_dir: out.to_path_buf(), resume, device: Device::flex() }
+}
+
+fn losses(out: &Path) -> Vec<(usize, f64)> {
+    metrics::read(&out.join("metrics.jsonl")).unwrap().into_iter().filter_map(|l| l.loss.map(|v| (l.step, v))).collect()
+}
+
+#[test]
+fn tiny_policy_learns_saves_loads_and_acts() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let out = dir.path().join("run");
+    let cfg = Config::load("tiny", &["train.epochs=30".into()]).unwrap();
+    let mut steps = 0;
+    let summary = train(&cfg, &options(&data, &out, false), &mut |e| {
+        if let TrainEvent::Step(_) = e {
+            steps += 1
+        }
+    })
+    .unwrap();
+    assert_eq!(steps, summary.final_step);
+    let l = losses(&out);
+    let first: f64 = l[..5].iter().map(|x| x.1).sum::<f64>() / 5.0;
+    let last: f64 = l[l.len() - 5..].iter().map(|x| x.1).sum::<f64>() / 5.0;
+    eprintln!("steps {} loss {first:.4} -> {last:.4}, val {:?}", summary.final_step, summary.best_val_loss);
+    // Flow matching on normalised actions starts near E|x1 - x0|^2 ~ 2; the tiny policy must
+    // learn well below it.
+    assert!(first > 1.0, "initial loss {first}");
+    assert!(last < 0.5, "final loss {last} (from {first})");
+    assert!(out.join("loss.png").is_file());
+
+    // Load the checkpoint and act; the same noise gives the same actions, and a second load
+    // gives identical results.
+    let ckpt = checkpoint::resolve(&out).unwrap();
+    let device = Device::flex();
+    let policy = checkpoint::load_policy(&ckpt, &device).unwrap();
+    let buf = ReplayBuffer::open(&data, &[]).unwrap();
+    let pc = buf.get("point_cloud").unwrap();
+    let st = buf.get("state").unwrap();
+    let frames = [1usize, 2];
+    let obs = Observation {
+        point_cloud: HostTensor::new(vec![1, 2, 48, 3], frames.iter().flat_map(|&f| pc.frame(f).to_vec()).collect()),
+        agent_pos: HostTensor::new(vec![1, 2, 3], frames.iter().flat_map(|&f| st.frame(f).to_vec()).collect()),
+    };
+    let noise = HostTensor::new(vec![1, 4, 2], vec![0.3, -0.2, 0.1, 0.0, -0.5, 0.4, 0.2, -0.1]);
+    let a = policy.predict(&obs, Some(&noise), 1, 0, &device).unwrap();
+    let again = checkpoint::load_policy(&out, &device).unwrap().predict(&obs, Some(&noise), 1, 0, &device).unwrap();
+    assert_eq!(a, again);
+    assert_eq!(a.action.shape, vec![1, 3, 2]);
+    // The demonstrated action at frame 2 is the velocity towards the goal; the policy's first
+    // executed action (index n_obs_steps - 1 = frame 2) must be close to it.
+    let demo = buf.get("action").unwrap().frame(2).to_vec();
+    let err: f32 = a.action.data[..2].iter().zip(&demo).map(|(x, y)| (x - y).abs()).sum();
+    let scale: f32 = demo.iter().map(|v| v.abs()).sum::<f32>().max(0.05);
+    eprintln!("predicted {:?} demo {demo:?}", &a.action.data[..2]);
+    assert!(err < 0.3 * scale + 0.02, "action error {err} vs demo magnitude {scale}");
+}
+
+#[test]
+fn resume_continues_exactly() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let cfg = Config::load("tiny", &["train.epochs=4".into(), "train.checkpoint_every=1".into()]).unwrap();
+    let full = dir.path().join("full");
+    train(&cfg, &options(&data, &full, false), &mut |_| {}).unwrap();
+    let reference = losses(&full);
+
+    let part = dir.path().join("part");
+    let stop_at = reference.len() / 2 + 1; // mid-epoch
+    let cfg_stop = Config::load("tiny", &["train.epochs=4".into(), "train.checkpoint_every=1".into(), format!("train.max_steps={stop_at}")]).unwrap();
+    train(&cfg_stop, &options(&data, &part, false), &mut |_| {}).unwrap();
+    // Without --resume an existing run is refused and left alone.
+    assert!(train(&cfg, &options(&data, &part, false), &mut |_| {}).is_err());
+    train(&cfg, &options(&data, &part, true), &mut |_| {}).unwrap();
+    let resumed = losses(&part);
+    assert_eq!(resumed.len(), reference.len());
+    for ((s1, a), (s2, b)) in reference.iter().zip(&resumed) {
+        assert_eq!(s1, s2);
+        assert!((a - b).abs() <= 1e-6 * a.abs().max(1.0), "step {s1}: {a} vs {b}");
+    }
+}
