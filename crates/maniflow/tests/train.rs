@@ -35,7 +35,7 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path());
     let out = dir.path().join("run");
-    let cfg = Config::load("tiny", &["train.epochs=30".into()]).unwrap();
+    let cfg = Config::load("tiny", &["train.epochs=40".into()]).unwrap();
     let mut steps = 0;
     let summary = train(&cfg, &options(&data, &out, false), &mut |e| {
         if let TrainEvent::Step(_) = e {
@@ -72,13 +72,26 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     let again = checkpoint::load_policy(&out, &device).unwrap().predict(&obs, Some(&noise), 1, 0, &device).unwrap();
     assert_eq!(a, again);
     assert_eq!(a.action.shape, vec![1, 3, 2]);
-    // The demonstrated action at frame 2 is the velocity towards the goal; the policy's first
-    // executed action (index n_obs_steps - 1 = frame 2) must be close to it.
-    let demo = buf.get("action").unwrap().frame(2).to_vec();
-    let err: f32 = a.action.data[..2].iter().zip(&demo).map(|(x, y)| (x - y).abs()).sum();
-    let scale: f32 = demo.iter().map(|v| v.abs()).sum::<f32>().max(0.05);
-    eprintln!("predicted {:?} demo {demo:?}", &a.action.data[..2]);
-    assert!(err < 0.3 * scale + 0.02, "action error {err} vs demo magnitude {scale}");
+    // Across many observations, the executed action must be much closer to the demonstrated one
+    // than the best constant guess (the mean action) is.
+    let actions = buf.get("action").unwrap();
+    let mean: Vec<f32> = (0..2).map(|c| actions.data.iter().skip(c).step_by(2).sum::<f32>() / (actions.data.len() / 2) as f32).collect();
+    let (mut err_policy, mut err_mean) = (0f32, 0f32);
+    for ep in 0..12 {
+        for t in [1usize, 3, 5] {
+            let f = ep * 30 + t;
+            let obs = Observation {
+                point_cloud: HostTensor::new(vec![1, 2, 48, 3], [f - 1, f].iter().flat_map(|&f| pc.frame(f).to_vec()).collect()),
+                agent_pos: HostTensor::new(vec![1, 2, 3], [f - 1, f].iter().flat_map(|&f| st.frame(f).to_vec()).collect()),
+            };
+            let pred = policy.predict(&obs, None, 2, f as u64, &device).unwrap();
+            let demo = actions.frame(f);
+            err_policy += pred.action.data[..2].iter().zip(demo).map(|(a, b)| (a - b).abs()).sum::<f32>();
+            err_mean += mean.iter().zip(demo).map(|(a, b)| (a - b).abs()).sum::<f32>();
+        }
+    }
+    eprintln!("mean abs action error: policy {err_policy:.4}, constant mean {err_mean:.4}");
+    assert!(err_policy < 0.5 * err_mean, "policy error {err_policy} vs constant {err_mean}");
 }
 
 #[test]

@@ -249,8 +249,9 @@ impl Drop for BatchLoader {
 }
 
 /// Builds a small synthetic replay buffer for tests and the README's first command: a point
-/// "object" on a table moves towards a goal; actions are the velocity that reaches the goal, the
-/// state is the object position. Deterministic in `seed`.
+/// "object" on a table moves at constant speed towards a goal marker (both visible in the point
+/// cloud); actions are the object's velocity, the state is its position. The action direction is
+/// only known from the point cloud, so a policy must use it. Deterministic in `seed`.
 pub fn synthetic_buffer(n_episodes: usize, episode_len: usize, n_points: usize, action_dim: usize, state_dim: usize, seed: u64) -> BTreeMap<String, super::ArrayF32> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let t_total = n_episodes * episode_len;
@@ -261,7 +262,10 @@ pub fn synthetic_buffer(n_episodes: usize, episode_len: usize, n_points: usize, 
         let mut pos = [rng.random_range(-0.5f32..0.5), rng.random_range(-0.5f32..0.5)];
         let goal = [rng.random_range(-0.5f32..0.5), rng.random_range(-0.5f32..0.5)];
         for _ in 0..episode_len {
-            let vel = [(goal[0] - pos[0]) * 0.3, (goal[1] - pos[1]) * 0.3];
+            let (dx, dy) = (goal[0] - pos[0], goal[1] - pos[1]);
+            let dist = (dx * dx + dy * dy).sqrt();
+            let speed = dist.min(0.04);
+            let vel = if dist > 1e-6 { [dx / dist * speed, dy / dist * speed] } else { [0.0, 0.0] };
             for i in 0..n_points {
                 // Half the points on the object (a small disc), half on the goal marker.
                 let (cx, cy, z) = if i % 2 == 0 { (pos[0], pos[1], 0.05) } else { (goal[0], goal[1], 0.0) };
