@@ -28,7 +28,7 @@ pub struct AdamWConfig {
 /// norm parameters (`gamma`, `beta`) and positional embeddings (`pos_emb`, `vis_cond_pos_embed`)
 /// do not.
 pub fn decays(path: &str) -> bool {
-    path.ends_with(".weight")
+    path == "weight" || path.ends_with(".weight")
 }
 
 /// Moment estimates and step count.
