@@ -1,1 +1,60 @@
-fn main() {}
+//! `maniflow`: train, evaluate and serve ManiFlow policies from one binary.
+//!
+//! The binary is thin glue: arguments are parsed and validated here, the work is done by the
+//! `maniflow` library. Errors are printed once with their chain and a `hint:` line.
+
+#[cfg(feature = "mimalloc")]
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+mod cmd;
+mod device;
+
+use clap::{Parser, Subcommand};
+
+/// ManiFlow: consistency flow training of a DiT-X manipulation policy.
+#[derive(Parser, Debug)]
+#[command(name = "maniflow", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Generate a small demo dataset, train the tiny policy on it, predict (the main job).
+    Quickstart(cmd::quickstart::Args),
+    /// Train a policy on a zarr replay buffer.
+    Train(cmd::train::Args),
+    /// Run a checkpoint's EMA policy on observations from a safetensors file.
+    Predict(cmd::predict::Args),
+    /// Dataset tools.
+    #[command(subcommand)]
+    Data(cmd::data::Command),
+    /// Build a checkpoint from the authors' PyTorch state_dict.
+    ConvertReference(cmd::convert::Args),
+    /// Time one training step and batch-1 inference.
+    Bench(cmd::bench::Args),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Quickstart(a) => cmd::quickstart::run(a),
+        Command::Train(a) => cmd::train::run(a),
+        Command::Predict(a) => cmd::predict::run(a),
+        Command::Data(c) => cmd::data::run(c),
+        Command::ConvertReference(a) => cmd::convert::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
+    };
+    if let Err(err) = result {
+        eprintln!("error: {err}");
+        for cause in err.chain().skip(1) {
+            eprintln!("  caused by: {cause}");
+        }
+        if let Some(hint) = cmd::hint(&err) {
+            eprintln!("hint: {hint}");
+        }
+        std::process::exit(1);
+    }
+}

@@ -10,4 +10,4 @@ pub mod schedule;
 pub mod trainer;
 
 pub use checkpoint::{Checkpoint, CheckpointState};
-pub use trainer::{train, StepLog, TrainEvent, TrainOptions, TrainSummary};
+pub use trainer::{train, StepLog, StepOutcome, TrainEvent, TrainOptions, TrainState, TrainSummary};

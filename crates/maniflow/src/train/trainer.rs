@@ -148,6 +148,71 @@ fn batch_loss(
     objective.loss(pred, lift(target), draws.n_flow)
 }
 
+/// Online network, EMA network and optimiser: everything one training step updates.
+pub struct TrainState {
+    /// Online network on the autodiff device.
+    pub online: PolicyNet,
+    /// EMA network on the plain device (teacher and shipped policy).
+    pub ema: PolicyNet,
+    /// Optimiser state.
+    pub opt: AdamW,
+    objective: ConsistencyFlowObjective,
+    ema_sched: EmaSchedule,
+    cfg: Config,
+    ad: Device,
+}
+
+/// Losses and gradient norm of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutcome {
+    /// Flow-matching loss.
+    pub loss_flow: f64,
+    /// Consistency loss.
+    pub loss_ct: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+}
+
+impl TrainState {
+    /// Fresh networks (seeded by `train.seed`) on `device` (autodiff is enabled on top of it).
+    pub fn new(cfg: &Config, device: &Device) -> Self {
+        let t = &cfg.train;
+        let ad = device.clone().inner().autodiff();
+        ad.seed(t.seed);
+        let online = PolicyNet::new(cfg, &ad);
+        let ema = online.valid();
+        Self {
+            online,
+            ema,
+            opt: AdamW::new(AdamWConfig { betas: t.betas, eps: t.eps, weight_decay: t.weight_decay, decay_all: false }),
+            objective: ConsistencyFlowObjective::new(&cfg.objective),
+            ema_sched: EmaSchedule { inv_gamma: t.ema_inv_gamma, power: t.ema_power, max_decay: t.ema_max_decay },
+            cfg: cfg.clone(),
+            ad,
+        }
+    }
+
+    /// One optimiser step on `batch` as global step `step` with learning rate `lr`: encode the
+    /// batch once, build targets with the EMA teacher, backward, AdamW, EMA update.
+    pub fn step(&mut self, batch: &Batch, step: usize, lr: f64) -> StepOutcome {
+        let t = &self.cfg.train;
+        self.ad.seed(mix(t.seed, step as u64, 2));
+        let loss = {
+            let teacher = if t.use_ema { self.ema.model.clone() } else { self.online.valid().model };
+            batch_loss(&self.online, &teacher, &self.objective, batch, &self.cfg, mix(t.seed, step as u64, 1), &self.ad)
+        };
+        let grads = loss.total.backward();
+        let online = std::mem::replace(&mut self.online, self.ema.clone());
+        let (next, grad_norm) = self.opt.step(online, &grads, lr, t.grad_clip_norm);
+        self.online = next;
+        let ema = std::mem::replace(&mut self.ema, self.online.valid());
+        if t.use_ema {
+            self.ema = ema::update(ema, &self.online, self.ema_sched.decay(step));
+        }
+        StepOutcome { loss_flow: loss.flow, loss_ct: loss.ct, grad_norm }
+    }
+}
+
 fn validation_loss(online: &PolicyNet, teacher: &crate::nn::ditx::Ditx, objective: &ConsistencyFlowObjective, data: &TrainingData, cfg: &Config, device: &Device) -> Option<f64> {
     let batches = data.val_batches();
     if batches.is_empty() {
@@ -205,7 +270,6 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
     let out = &opts.out_dir;
     let ckpt_dir = out.join("checkpoints");
     let device = opts.device.clone().inner();
-    let ad = device.clone().autodiff();
     let t = &cfg.train;
 
     let resume_from = if opts.resume { Some(checkpoint::load(&checkpoint::resolve(out)?)?) } else { None };
@@ -215,10 +279,7 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
     std::fs::create_dir_all(&ckpt_dir).map_err(|e| Error::io(&ckpt_dir, e))?;
     crate::weights::write_atomic(&out.join("config.toml"), cfg.to_toml_string().as_bytes())?;
 
-    ad.seed(t.seed);
-    let mut online = PolicyNet::new(cfg, &ad);
-    let mut ema_net = online.valid();
-    let mut opt = AdamW::new(AdamWConfig { betas: t.betas, eps: t.eps, weight_decay: t.weight_decay, decay_all: false });
+    let mut state = TrainState::new(cfg, &device);
     let mut start_step = 0;
     let mut elapsed_before = 0.0;
     let mut normalizer = data.normalizer.clone();
@@ -227,9 +288,9 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
         same_section(&ck.config.encoder, &cfg.encoder, "encoder", &ck.path)?;
         same_section(&ck.config.model, &cfg.model, "model", &ck.path)?;
         same_section(&ck.config.objective, &cfg.objective, "objective", &ck.path)?;
-        online = load_into(online, &ck.model, &ck.path.join("model.safetensors"))?;
-        ema_net = load_into(ema_net, &ck.ema, &ck.path.join("ema.safetensors"))?;
-        opt.load_state(ck.state.step, &ck.optimizer, &device);
+        state.online = load_into(state.online, &ck.model, &ck.path.join("model.safetensors"))?;
+        state.ema = load_into(state.ema, &ck.ema, &ck.path.join("ema.safetensors"))?;
+        state.opt.load_state(ck.state.step, &ck.optimizer, &device);
         start_step = ck.state.step;
         elapsed_before = ck.state.elapsed_s;
         normalizer = ck.normalizer.clone();
@@ -238,7 +299,6 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
     let total = spe * t.epochs;
     let end_step = t.max_steps.map_or(total, |m| m.min(total));
     let objective = ConsistencyFlowObjective::new(&cfg.objective);
-    let ema_sched = EmaSchedule { inv_gamma: t.ema_inv_gamma, power: t.ema_power, max_decay: t.ema_max_decay };
     let metrics_path = out.join("metrics.jsonl");
     let mut writer = MetricsWriter::open(&metrics_path, Some(start_step))?;
     let mut index = read_index(&ckpt_dir.join("index.json"))?;
@@ -246,7 +306,7 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
         start_step,
         end_step,
         steps_per_epoch: spe,
-        n_params: online.num_params(),
+        n_params: state.online.num_params(),
         n_train: data.train.len(),
         n_val: data.val.len(),
     });
@@ -260,21 +320,14 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
     for step in start_step..end_step {
         let (epoch, index_in_epoch, batch) = loader.next_batch().expect("loader covers the step range");
         let lr = cosine_with_warmup(t.lr, step, t.warmup_steps, total);
-        ad.seed(mix(t.seed, step as u64, 2));
-        let loss = {
-            let teacher = if t.use_ema { ema_net.model.clone() } else { online.valid().model };
-            batch_loss(&online, &teacher, &objective, &batch, cfg, mix(t.seed, step as u64, 1), &ad)
-        };
-        let grads = loss.total.backward();
-        let (next, grad_norm) = opt.step(online, &grads, lr, t.grad_clip_norm);
-        online = next;
-        ema_net = if t.use_ema { ema::update(ema_net, &online, ema_sched.decay(step)) } else { online.valid() };
-        let total_loss = loss.flow + loss.ct;
+        let outcome = state.step(&batch, step, lr);
+        let (loss_flow, loss_ct, grad_norm) = (outcome.loss_flow, outcome.loss_ct, outcome.grad_norm);
+        let total_loss = loss_flow + loss_ct;
         if !total_loss.is_finite() {
             return Err(Error::config("train.lr", format!("the loss became {total_loss} at step {step}; lower the learning rate or enable train.grad_clip_norm")));
         }
         epoch_losses.push(total_loss);
-        let log = StepLog { step: step + 1, epoch, loss: total_loss, loss_flow: loss.flow, loss_ct: loss.ct, lr, grad_norm, elapsed_s: elapsed() };
+        let log = StepLog { step: step + 1, epoch, loss: total_loss, loss_flow, loss_ct, lr, grad_norm, elapsed_s: elapsed() };
         if (step + 1) % t.log_every == 0 || step + 1 == end_step {
             writer.write(&MetricsLine {
                 step: log.step,
@@ -301,7 +354,7 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
         summary.final_train_loss = train_loss;
         epoch_losses.clear();
         if epoch_done && completed % t.val_every == 0 || stopping {
-            if let Some(v) = validation_loss(&online, &ema_net.model, &objective, &data, cfg, &device) {
+            if let Some(v) = validation_loss(&state.online, &state.ema.model, &objective, &data, cfg, &device) {
                 last_val = Some(v);
                 summary.best_val_loss = Some(summary.best_val_loss.map_or(v, |b: f64| b.min(v)));
                 writer.write(&MetricsLine { step: step + 1, epoch, val_loss: Some(v), time: elapsed(), ..Default::default() })?;
@@ -312,8 +365,8 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
             let name = format!("step_{:07}", step + 1);
             let dir = ckpt_dir.join(&name);
             if !dir.exists() {
-                let state = CheckpointState { format_version: checkpoint::FORMAT_VERSION, step: step + 1, epoch: completed, val_loss: last_val, train_loss: Some(train_loss), elapsed_s: elapsed() };
-                checkpoint::save(&dir, cfg, &normalizer, &online.valid(), &ema_net, &opt.state_tensors(), &state)?;
+                let ck_state = CheckpointState { format_version: checkpoint::FORMAT_VERSION, step: step + 1, epoch: completed, val_loss: last_val, train_loss: Some(train_loss), elapsed_s: elapsed() };
+                checkpoint::save(&dir, cfg, &normalizer, &state.online.valid(), &state.ema, &state.opt.state_tensors(), &ck_state)?;
                 checkpoint::set_latest(&ckpt_dir, &name)?;
                 index.retain(|e| e.name != name);
                 index.push(IndexEntry { name: name.clone(), step: step + 1, val_loss: last_val, train_loss: Some(train_loss) });

@@ -1,0 +1,76 @@
+//! `maniflow data`: inspect a replay buffer, or write the synthetic demo dataset.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use maniflow::data::loader::synthetic_buffer;
+use maniflow::data::ReplayBuffer;
+
+/// Dataset subcommands.
+#[derive(clap::Subcommand, Debug)]
+pub enum Command {
+    /// Episodes, keys, shapes, dtypes and per-channel min/max of a zarr replay buffer.
+    Inspect {
+        /// The `.zarr` folder.
+        path: PathBuf,
+    },
+    /// Write the synthetic reaching dataset used by `quickstart` and the tests.
+    Synth {
+        /// Output `.zarr` folder (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// Episodes.
+        #[arg(long, default_value_t = 12)]
+        episodes: usize,
+        /// Frames per episode.
+        #[arg(long, default_value_t = 30)]
+        length: usize,
+        /// Points per cloud.
+        #[arg(long, default_value_t = 48)]
+        points: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+/// Runs a `maniflow data` subcommand.
+pub fn run(cmd: Command) -> Result<()> {
+    match cmd {
+        Command::Inspect { path } => inspect(&path),
+        Command::Synth { out, episodes, length, points, seed } => {
+            if episodes == 0 || length == 0 || points == 0 {
+                anyhow::bail!("--episodes, --length and --points must be at least 1");
+            }
+            let ends: Vec<usize> = (1..=episodes).map(|i| i * length).collect();
+            ReplayBuffer::write(&out, &ends, &synthetic_buffer(episodes, length, points, 2, 3, seed))?;
+            println!("wrote {} ({episodes} episodes x {length} frames, {points} points)", out.display());
+            Ok(())
+        }
+    }
+}
+
+fn inspect(path: &std::path::Path) -> Result<()> {
+    let buf = ReplayBuffer::open(path, &[])?;
+    let lens: Vec<usize> = (0..buf.n_episodes()).map(|i| buf.episode_range(i).len()).collect();
+    println!("{}", path.display());
+    println!(
+        "episodes: {}  frames: {}  length min/mean/max: {}/{:.1}/{}",
+        buf.n_episodes(),
+        buf.episode_ends.last().unwrap(),
+        lens.iter().min().unwrap(),
+        lens.iter().sum::<usize>() as f64 / lens.len() as f64,
+        lens.iter().max().unwrap()
+    );
+    for (key, arr) in &buf.arrays {
+        println!("data/{key}: shape {:?} dtype {}", arr.shape, arr.stored_dtype);
+        let mm = arr.channel_min_max();
+        if mm.len() <= 32 {
+            let fmt: Vec<String> = mm.iter().map(|(a, b)| format!("[{a:.4}, {b:.4}]")).collect();
+            println!("  per-channel min/max: {}", fmt.join(" "));
+        } else {
+            println!("  {} channels; overall min/max: [{:.4}, {:.4}]", mm.len(), mm.iter().map(|m| m.0).fold(f32::INFINITY, f32::min), mm.iter().map(|m| m.1).fold(f32::NEG_INFINITY, f32::max));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,63 @@
+//! `maniflow predict`: run a checkpoint's EMA policy on observations from a safetensors file.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use maniflow::train::checkpoint;
+use maniflow::weights::{read_safetensors, to_safetensors_bytes, write_atomic};
+use maniflow::{Error, Observation};
+
+/// Arguments of `maniflow predict`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Checkpoint folder, or a run folder (uses its newest checkpoint).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Observations: `point_cloud` [B, n_obs_steps, N, 3 or 6] and `agent_pos` [B, n_obs_steps, D],
+    /// raw (unnormalised).
+    #[arg(long)]
+    pub obs: PathBuf,
+    /// Initial noise [B, horizon, action_dim] (`noise`); makes the result deterministic.
+    #[arg(long)]
+    pub noise: Option<PathBuf>,
+    /// Euler steps (default: policy.num_inference_steps of the checkpoint).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Seed of the noise when --noise is not given.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output file: `action_pred` [B, horizon, action_dim] and `action` [B, n_action_steps, action_dim].
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Device: cpu or cuda[:N].
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+fn take(map: &mut BTreeMap<String, maniflow::weights::HostTensor>, key: &str, file: &std::path::Path) -> Result<maniflow::weights::HostTensor> {
+    map.remove(key).ok_or_else(|| {
+        Error::TensorFile { path: file.to_path_buf(), reason: format!("missing tensor `{key}` (found: {})", map.keys().cloned().collect::<Vec<_>>().join(", ")) }.into()
+    })
+}
+
+/// Runs `maniflow predict`.
+pub fn run(args: Args) -> Result<()> {
+    let device = crate::device::parse(&args.device)?;
+    let dir = checkpoint::resolve(&args.checkpoint)?;
+    let policy = checkpoint::load(&dir)?.policy(&device).with_context(|| format!("loading {}", dir.display()))?;
+    let (mut obs, _) = read_safetensors(&args.obs)?;
+    let obs = Observation { point_cloud: take(&mut obs, "point_cloud", &args.obs)?, agent_pos: take(&mut obs, "agent_pos", &args.obs)? };
+    let noise = match &args.noise {
+        Some(p) => Some(take(&mut read_safetensors(p)?.0, "noise", p)?),
+        None => None,
+    };
+    let steps = args.steps.unwrap_or(policy.config.policy.num_inference_steps);
+    let pred = policy.predict(&obs, noise.as_ref(), steps, args.seed, &device).with_context(|| format!("predicting on {}", args.obs.display()))?;
+    let mut out = BTreeMap::new();
+    out.insert("action_pred".to_string(), pred.action_pred.clone());
+    out.insert("action".to_string(), pred.action.clone());
+    write_atomic(&args.out, &to_safetensors_bytes(&out, None))?;
+    println!("wrote {} (action_pred {:?}, action {:?}, {steps} steps)", args.out.display(), pred.action_pred.shape, pred.action.shape);
+    Ok(())
+}
