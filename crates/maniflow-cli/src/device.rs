@@ -9,7 +9,11 @@ pub fn parse(name: &str) -> Result<Device> {
         "cpu" | "flex" => Ok(Device::flex()),
         #[cfg(feature = "cuda")]
         n if n == "cuda" || n.starts_with("cuda:") => {
-            let idx: usize = n.strip_prefix("cuda:").map(|s| s.parse()).transpose()?.unwrap_or(0);
+            let idx: usize = n
+                .strip_prefix("cuda:")
+                .map(|s| s.parse())
+                .transpose()?
+                .unwrap_or(0);
             Ok(Device::cuda(idx))
         }
         n if n.starts_with("cuda") => bail!("device `{n}` needs a build with `--features cuda`"),

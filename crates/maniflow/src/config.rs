@@ -404,14 +404,16 @@ impl Config {
         for expr in overrides {
             apply_override(&mut value, expr)?;
         }
-        let config: Config = value.try_into().map_err(|e: toml::de::Error| Error::ConfigParse {
-            source_name: if overrides.is_empty() {
-                source_name.to_string()
-            } else {
-                format!("{source_name} with --set {}", overrides.join(" --set "))
-            },
-            message: e.message().to_string(),
-        })?;
+        let config: Config = value
+            .try_into()
+            .map_err(|e: toml::de::Error| Error::ConfigParse {
+                source_name: if overrides.is_empty() {
+                    source_name.to_string()
+                } else {
+                    format!("{source_name} with --set {}", overrides.join(" --set "))
+                },
+                message: e.message().to_string(),
+            })?;
         config.validate()?;
         Ok(config)
     }
@@ -425,7 +427,11 @@ impl Config {
             source_name: path_or_preset.to_string(),
             message: format!(
                 "{e} (not a file, and not a preset; presets: {})",
-                PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+                PRESETS
+                    .iter()
+                    .map(|(n, _)| *n)
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ),
         })?;
         Self::from_toml_str(&text, path_or_preset, overrides)
@@ -454,86 +460,125 @@ impl Config {
             ));
         }
         if p.point_channels != 3 && p.point_channels != 6 {
-            return Err(Error::config("policy.point_channels", format!("must be 3 (xyz) or 6 (xyz+rgb), got {}", p.point_channels)));
+            return Err(Error::config(
+                "policy.point_channels",
+                format!("must be 3 (xyz) or 6 (xyz+rgb), got {}", p.point_channels),
+            ));
         }
         let e = &self.encoder;
         positive("encoder.context_points", e.context_points)?;
         positive("encoder.output_dim", e.output_dim)?;
         if e.state_mlp.is_empty() || e.state_mlp.contains(&0) {
-            return Err(Error::config("encoder.state_mlp", "must be a non-empty list of positive widths"));
+            return Err(Error::config(
+                "encoder.state_mlp",
+                "must be a non-empty list of positive widths",
+            ));
         }
         unit_interval("encoder.proprio_mask_prob", e.proprio_mask_prob, true)?;
         match (e.crop_min, e.crop_max) {
             (Some(lo), Some(hi)) => {
                 if (0..3).any(|i| lo[i] >= hi[i]) {
-                    return Err(Error::config("encoder.crop_min", format!("each of {lo:?} must be below crop_max {hi:?}")));
+                    return Err(Error::config(
+                        "encoder.crop_min",
+                        format!("each of {lo:?} must be below crop_max {hi:?}"),
+                    ));
                 }
             }
             (None, None) => {}
-            _ => return Err(Error::config("encoder.crop_max", "crop_min and crop_max must be given together")),
+            _ => {
+                return Err(Error::config(
+                    "encoder.crop_max",
+                    "crop_min and crop_max must be given together",
+                ))
+            }
         }
         let m = &self.model;
         positive("model.n_layer", m.n_layer)?;
         positive("model.n_head", m.n_head)?;
         positive("model.n_emb", m.n_emb)?;
-        if m.n_emb % m.n_head != 0 {
-            return Err(Error::config("model.n_head", format!("n_emb = {} must be divisible by n_head = {}", m.n_emb, m.n_head)));
+        if !m.n_emb.is_multiple_of(m.n_head) {
+            return Err(Error::config(
+                "model.n_head",
+                format!(
+                    "n_emb = {} must be divisible by n_head = {}",
+                    m.n_emb, m.n_head
+                ),
+            ));
         }
-        if m.time_embed_dim < 4 || m.time_embed_dim % 2 != 0 {
-            return Err(Error::config("model.time_embed_dim", "must be an even number >= 4"));
+        if m.time_embed_dim < 4 || !m.time_embed_dim.is_multiple_of(2) {
+            return Err(Error::config(
+                "model.time_embed_dim",
+                "must be an even number >= 4",
+            ));
         }
-        if !(m.mlp_ratio > 0.0) {
+        if not_positive(m.mlp_ratio) {
             return Err(Error::config("model.mlp_ratio", "must be positive"));
         }
         unit_interval("model.p_drop_attn", m.p_drop_attn, false)?;
         let o = &self.objective;
         unit_interval("objective.flow_batch_ratio", o.flow_batch_ratio, true)?;
-        unit_interval("objective.consistency_batch_ratio", o.consistency_batch_ratio, true)?;
+        unit_interval(
+            "objective.consistency_batch_ratio",
+            o.consistency_batch_ratio,
+            true,
+        )?;
         if (o.flow_batch_ratio + o.consistency_batch_ratio - 1.0).abs() > 1e-9 {
             return Err(Error::config(
                 "objective.consistency_batch_ratio",
-                format!("flow_batch_ratio + consistency_batch_ratio must be 1, got {}", o.flow_batch_ratio + o.consistency_batch_ratio),
+                format!(
+                    "flow_batch_ratio + consistency_batch_ratio must be 1, got {}",
+                    o.flow_batch_ratio + o.consistency_batch_ratio
+                ),
             ));
         }
         positive("objective.denoise_timesteps", o.denoise_timesteps)?;
-        if !(o.beta_alpha > 0.0) || !(o.beta_beta > 0.0) {
-            return Err(Error::config("objective.beta_alpha", "beta_alpha and beta_beta must be positive"));
+        if not_positive(o.beta_alpha) || not_positive(o.beta_beta) {
+            return Err(Error::config(
+                "objective.beta_alpha",
+                "beta_alpha and beta_beta must be positive",
+            ));
         }
-        if !(o.beta_scale > 0.0 && o.beta_scale <= 1.0) {
+        if not_positive(o.beta_scale) || o.beta_scale > 1.0 {
             return Err(Error::config("objective.beta_scale", "must be in (0, 1]"));
         }
-        if !(o.lognorm_s > 0.0) {
+        if not_positive(o.lognorm_s) {
             return Err(Error::config("objective.lognorm_s", "must be positive"));
         }
         let d = &self.data;
         if !(0.0..1.0).contains(&d.val_ratio) {
-            return Err(Error::config("data.val_ratio", format!("must be in [0, 1), got {}", d.val_ratio)));
+            return Err(Error::config(
+                "data.val_ratio",
+                format!("must be in [0, 1), got {}", d.val_ratio),
+            ));
         }
         let t = &self.train;
         positive("train.batch_size", t.batch_size)?;
         positive("train.epochs", t.epochs)?;
-        if !(t.lr > 0.0) {
+        if not_positive(t.lr) {
             return Err(Error::config("train.lr", "must be positive"));
         }
         for (i, b) in t.betas.iter().enumerate() {
             if !(0.0..1.0).contains(b) {
-                return Err(Error::config(format!("train.betas[{i}]"), "must be in [0, 1)"));
+                return Err(Error::config(
+                    format!("train.betas[{i}]"),
+                    "must be in [0, 1)",
+                ));
             }
         }
-        if !(t.eps > 0.0) {
+        if not_positive(t.eps) {
             return Err(Error::config("train.eps", "must be positive"));
         }
         if t.weight_decay < 0.0 {
             return Err(Error::config("train.weight_decay", "must be >= 0"));
         }
-        if !(t.ema_max_decay >= 0.0 && t.ema_max_decay < 1.0) {
+        if !(0.0..1.0).contains(&t.ema_max_decay) {
             return Err(Error::config("train.ema_max_decay", "must be in [0, 1)"));
         }
-        if !(t.ema_inv_gamma > 0.0) {
+        if not_positive(t.ema_inv_gamma) {
             return Err(Error::config("train.ema_inv_gamma", "must be positive"));
         }
         if let Some(c) = t.grad_clip_norm {
-            if !(c > 0.0) {
+            if not_positive(c) {
                 return Err(Error::config("train.grad_clip_norm", "must be positive"));
             }
         }
@@ -542,6 +587,11 @@ impl Config {
         positive("train.log_every", t.log_every)?;
         Ok(())
     }
+}
+
+/// True for zero, negative and NaN values.
+fn not_positive(x: f64) -> bool {
+    x.is_nan() || x <= 0.0
 }
 
 fn positive(key: &str, v: usize) -> Result<()> {
@@ -557,7 +607,13 @@ fn unit_interval(key: &str, v: f64, inclusive_one: bool) -> Result<()> {
     if ok {
         Ok(())
     } else {
-        Err(Error::config(key, format!("must be in [0, 1{}, got {v}", if inclusive_one { "]" } else { ")" })))
+        Err(Error::config(
+            key,
+            format!(
+                "must be in [0, 1{}, got {v}",
+                if inclusive_one { "]" } else { ")" }
+            ),
+        ))
     }
 }
 
@@ -574,8 +630,13 @@ fn span_hint(text: &str, span: Option<std::ops::Range<usize>>) -> String {
 /// Applies one `a.b.c=value` override to a parsed TOML table. The key must already exist in the
 /// table or be a known config key (checked later by deserialisation, which rejects unknown keys).
 fn apply_override(table: &mut toml::Table, expr: &str) -> Result<()> {
-    let bad = |message: String| Error::ConfigParse { source_name: format!("--set {expr}"), message };
-    let (key, raw) = expr.split_once('=').ok_or_else(|| bad("expected key=value".into()))?;
+    let bad = |message: String| Error::ConfigParse {
+        source_name: format!("--set {expr}"),
+        message,
+    };
+    let (key, raw) = expr
+        .split_once('=')
+        .ok_or_else(|| bad("expected key=value".into()))?;
     let key = key.trim();
     let raw = raw.trim();
     let parts: Vec<&str> = key.split('.').collect();
@@ -588,8 +649,12 @@ fn apply_override(table: &mut toml::Table, expr: &str) -> Result<()> {
     };
     let mut cur = table;
     for part in &parts[..parts.len() - 1] {
-        let entry = cur.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        cur = entry.as_table_mut().ok_or_else(|| bad(format!("`{part}` is not a section")))?;
+        let entry = cur
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = entry
+            .as_table_mut()
+            .ok_or_else(|| bad(format!("`{part}` is not a section")))?;
     }
     cur.insert(parts[parts.len() - 1].to_string(), value);
     Ok(())
@@ -610,7 +675,10 @@ mod tests {
     #[test]
     fn paper_defaults() {
         let c = Config::default();
-        assert_eq!((c.model.n_layer, c.model.n_head, c.model.n_emb), (12, 8, 768));
+        assert_eq!(
+            (c.model.n_layer, c.model.n_head, c.model.n_emb),
+            (12, 8, 768)
+        );
         assert_eq!(c.train.betas, [0.9, 0.95]);
         assert_eq!(c.encoder.token_dim(), 192);
     }
@@ -625,7 +693,8 @@ mod tests {
 
     #[test]
     fn override_sets_value_and_bad_value_names_key() {
-        let c = Config::from_toml_str("", "x", &["model.n_layer=3".into(), "name=abc".into()]).unwrap();
+        let c =
+            Config::from_toml_str("", "x", &["model.n_layer=3".into(), "name=abc".into()]).unwrap();
         assert_eq!(c.model.n_layer, 3);
         assert_eq!(c.name, "abc");
         let err = Config::from_toml_str("", "x", &["model.n_head=5".into()]).unwrap_err();

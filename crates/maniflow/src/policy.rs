@@ -33,7 +33,14 @@ impl PolicyNet {
         let context_len = cfg.encoder.context_points * p.n_obs_steps;
         Self {
             obs_encoder: ObsEncoder::new(p.point_channels, p.agent_pos_dim, &cfg.encoder, device),
-            model: Ditx::new(&cfg.model, p.action_dim, p.horizon, token_dim, context_len, device),
+            model: Ditx::new(
+                &cfg.model,
+                p.action_dim,
+                p.horizon,
+                token_dim,
+                context_len,
+                device,
+            ),
         }
     }
 
@@ -79,7 +86,11 @@ pub struct Policy {
 }
 
 fn shape_err(name: &str, expected: String, got: &[usize]) -> Error {
-    Error::Shape { name: name.to_string(), expected, got: got.to_vec() }
+    Error::Shape {
+        name: name.to_string(),
+        expected,
+        got: got.to_vec(),
+    }
 }
 
 impl Policy {
@@ -98,10 +109,27 @@ impl Policy {
         }
         let ap = &obs.agent_pos.shape;
         if ap.len() != 3 || ap[0] != pc[0] || ap[1] < p.n_obs_steps || ap[2] != p.agent_pos_dim {
-            return Err(shape_err("agent_pos", format!("[batch = {}, >= n_obs_steps = {}, agent_pos_dim = {}]", pc[0], p.n_obs_steps, p.agent_pos_dim), ap));
+            return Err(shape_err(
+                "agent_pos",
+                format!(
+                    "[batch = {}, >= n_obs_steps = {}, agent_pos_dim = {}]",
+                    pc[0], p.n_obs_steps, p.agent_pos_dim
+                ),
+                ap,
+            ));
         }
-        if let Some(v) = obs.point_cloud.data.iter().chain(&obs.agent_pos.data).find(|v| !v.is_finite()) {
-            return Err(Error::Shape { name: "observation".into(), expected: format!("finite values, found {v}"), got: pc.clone() });
+        if let Some(v) = obs
+            .point_cloud
+            .data
+            .iter()
+            .chain(&obs.agent_pos.data)
+            .find(|v| !v.is_finite())
+        {
+            return Err(Error::Shape {
+                name: "observation".into(),
+                expected: format!("finite values, found {v}"),
+                got: pc.clone(),
+            });
         }
         Ok((pc[0], pc[2], pc[3]))
     }
@@ -126,7 +154,14 @@ impl Policy {
         for i in 0..b {
             for s in 0..p.n_obs_steps {
                 let off = (i * steps_pc + s) * frame;
-                points.extend(preprocess_points(&obs.point_cloud.data[off..off + frame], c_in, p.point_channels, k, &self.config, pc_norm));
+                points.extend(preprocess_points(
+                    &obs.point_cloud.data[off..off + frame],
+                    c_in,
+                    p.point_channels,
+                    k,
+                    &self.config,
+                    pc_norm,
+                ));
                 let off = (i * steps_ap + s) * p.agent_pos_dim;
                 let mut ap = obs.agent_pos.data[off..off + p.agent_pos_dim].to_vec();
                 ap_norm.normalize_in_place(&mut ap, p.agent_pos_dim);
@@ -134,24 +169,48 @@ impl Policy {
             }
         }
         Ok((
-            Tensor::from_data(TensorData::new(points, [b, p.n_obs_steps, k, p.point_channels]), device),
-            Tensor::from_data(TensorData::new(agent_pos, [b, p.n_obs_steps, p.agent_pos_dim]), device),
+            Tensor::from_data(
+                TensorData::new(points, [b, p.n_obs_steps, k, p.point_channels]),
+                device,
+            ),
+            Tensor::from_data(
+                TensorData::new(agent_pos, [b, p.n_obs_steps, p.agent_pos_dim]),
+                device,
+            ),
         ))
     }
 
     /// Predicts action chunks with `steps` Euler steps. `noise` (`[batch, horizon, action_dim]`)
     /// makes the result deterministic; without it, noise is drawn from `seed`.
-    pub fn predict(&self, obs: &Observation, noise: Option<&HostTensor>, steps: usize, seed: u64, device: &Device) -> Result<Prediction> {
+    pub fn predict(
+        &self,
+        obs: &Observation,
+        noise: Option<&HostTensor>,
+        steps: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Prediction> {
         let p = &self.config.policy;
         let (points, agent_pos) = self.preprocess(obs, device)?;
         let b = points.dims()[0];
         let expected = vec![b, p.horizon, p.action_dim];
         let x0 = match noise {
-            Some(n) if n.shape != expected => return Err(shape_err("noise", format!("{expected:?} ([batch, horizon, action_dim])"), &n.shape)),
+            Some(n) if n.shape != expected => {
+                return Err(shape_err(
+                    "noise",
+                    format!("{expected:?} ([batch, horizon, action_dim])"),
+                    &n.shape,
+                ))
+            }
             Some(n) => n.clone(),
             None => {
                 let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-                HostTensor::new(expected.clone(), (0..b * p.horizon * p.action_dim).map(|_| StandardNormal.sample(&mut rng)).collect())
+                HostTensor::new(
+                    expected.clone(),
+                    (0..b * p.horizon * p.action_dim)
+                        .map(|_| StandardNormal.sample(&mut rng))
+                        .collect(),
+                )
             }
         };
         if steps == 0 {
@@ -159,9 +218,17 @@ impl Policy {
         }
         let ctx_tokens = self.net.encode(points, agent_pos);
         let ctx = self.net.model.embed_context(ctx_tokens, None);
-        let x = euler_sample(&self.net.model, &ctx, x0.to_tensor(device), steps, self.config.objective.dt_mode);
+        let x = euler_sample(
+            &self.net.model,
+            &ctx,
+            x0.to_tensor(device),
+            steps,
+            self.config.objective.dt_mode,
+        );
         let mut pred = HostTensor::from_tensor(&x);
-        self.normalizer.get("action")?.unnormalize_in_place(&mut pred.data);
+        self.normalizer
+            .get("action")?
+            .unnormalize_in_place(&mut pred.data);
         let start = p.n_obs_steps - 1;
         let n_act = p.executed_actions();
         let a = p.action_dim;
@@ -170,6 +237,9 @@ impl Policy {
             let off = (i * p.horizon + start) * a;
             action.extend_from_slice(&pred.data[off..off + n_act * a]);
         }
-        Ok(Prediction { action: HostTensor::new(vec![b, n_act, a], action), action_pred: pred })
+        Ok(Prediction {
+            action: HostTensor::new(vec![b, n_act, a], action),
+            action_pred: pred,
+        })
     }
 }

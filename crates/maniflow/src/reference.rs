@@ -36,7 +36,10 @@ use crate::weights::{load_into, HostTensor};
 
 /// Renames one PyTorch key; `None` for keys that carry no parameter of ours.
 pub fn map_name(name: &str) -> Option<String> {
-    if name == "_dummy_variable" || name.contains(".cond_modulation.") || name.starts_with("normalizer.") {
+    if name == "_dummy_variable"
+        || name.contains(".cond_modulation.")
+        || name.starts_with("normalizer.")
+    {
         return None;
     }
     let parts: Vec<&str> = name.split('.').collect();
@@ -50,7 +53,11 @@ pub fn map_name(name: &str) -> Option<String> {
             ("mlp", Some(k)) if out.last().map(String::as_str) == Some("extractor") => {
                 out.push("stages".into());
                 out.push((k / 3).to_string());
-                out.push(if k % 3 == 0 { "linear".into() } else { "norm".into() });
+                out.push(if k % 3 == 0 {
+                    "linear".into()
+                } else {
+                    "norm".into()
+                });
                 i += 2;
             }
             ("final_projection", Some(0)) => {
@@ -107,12 +114,20 @@ pub fn map_name(name: &str) -> Option<String> {
 }
 
 /// Builds the normaliser from the `normalizer.params_dict.*` tensors.
-fn normalizer_from_state_dict(sd: &BTreeMap<String, HostTensor>, source: &Path) -> Result<Normalizer> {
+fn normalizer_from_state_dict(
+    sd: &BTreeMap<String, HostTensor>,
+    source: &Path,
+) -> Result<Normalizer> {
     let mut norm = Normalizer::default();
     for key in ["point_cloud", "agent_pos", "action"] {
         let get = |field: &str| -> Result<Vec<f32>> {
             let name = format!("normalizer.params_dict.{key}.{field}");
-            sd.get(&name).map(|t| t.data.clone()).ok_or_else(|| Error::TensorFile { path: source.to_path_buf(), reason: format!("missing normaliser tensor `{name}`") })
+            sd.get(&name)
+                .map(|t| t.data.clone())
+                .ok_or_else(|| Error::TensorFile {
+                    path: source.to_path_buf(),
+                    reason: format!("missing normaliser tensor `{name}`"),
+                })
         };
         norm.keys.insert(
             key.to_string(),
@@ -130,7 +145,12 @@ fn normalizer_from_state_dict(sd: &BTreeMap<String, HostTensor>, source: &Path) 
 }
 
 /// Converts a reference state_dict (already read from `source`) into a policy for `config`.
-pub fn policy_from_state_dict(sd: &BTreeMap<String, HostTensor>, config: &Config, source: &Path, device: &Device) -> Result<Policy> {
+pub fn policy_from_state_dict(
+    sd: &BTreeMap<String, HostTensor>,
+    config: &Config,
+    source: &Path,
+    device: &Device,
+) -> Result<Policy> {
     let mut mapped = BTreeMap::new();
     for (name, t) in sd {
         let Some(new) = map_name(name) else { continue };
@@ -147,16 +167,29 @@ pub fn policy_from_state_dict(sd: &BTreeMap<String, HostTensor>, config: &Config
             t.clone()
         };
         if mapped.insert(new.clone(), t).is_some() {
-            return Err(Error::TensorFile { path: source.to_path_buf(), reason: format!("two tensors map to `{new}`") });
+            return Err(Error::TensorFile {
+                path: source.to_path_buf(),
+                reason: format!("two tensors map to `{new}`"),
+            });
         }
     }
     let net = load_into(PolicyNet::new(config, device), &mapped, source)?;
     let normalizer = normalizer_from_state_dict(sd, source)?;
     let pc = normalizer.get("point_cloud")?.channels();
     if pc < config.policy.point_channels {
-        return Err(Error::TensorFile { path: source.to_path_buf(), reason: format!("point-cloud normaliser has {pc} channels, config needs {}", config.policy.point_channels) });
+        return Err(Error::TensorFile {
+            path: source.to_path_buf(),
+            reason: format!(
+                "point-cloud normaliser has {pc} channels, config needs {}",
+                config.policy.point_channels
+            ),
+        });
     }
-    Ok(Policy { config: config.clone(), normalizer, net })
+    Ok(Policy {
+        config: config.clone(),
+        normalizer,
+        net,
+    })
 }
 
 #[cfg(test)]
@@ -166,18 +199,54 @@ mod tests {
     #[test]
     fn names_map_as_documented() {
         let cases = [
-            ("obs_encoder.extractor.mlp.0.weight", "obs_encoder.extractor.stages.0.linear.weight"),
-            ("obs_encoder.extractor.mlp.4.bias", "obs_encoder.extractor.stages.1.norm.beta"),
-            ("obs_encoder.extractor.mlp.9.weight", "obs_encoder.extractor.stages.3.linear.weight"),
-            ("obs_encoder.extractor.final_projection.1.weight", "obs_encoder.extractor.final_norm.gamma"),
-            ("obs_encoder.state_mlp.2.bias", "obs_encoder.state_mlp.1.bias"),
-            ("model.flow_target_t_encoder.3.weight", "model.flow_target_t_encoder.fc2.weight"),
-            ("model.blocks.1.self_attn.in_proj_weight", "model.blocks.1.self_attn.in_proj.weight"),
-            ("model.blocks.0.adaLN_modulation.1.bias", "model.blocks.0.adaln_modulation.bias"),
-            ("model.blocks.2.cross_attn.q_norm.weight", "model.blocks.2.cross_attn.q_norm.gamma"),
-            ("model.final_layer.norm_final.weight", "model.final_layer.norm_final.gamma"),
-            ("model.final_layer.ffn_final.fc2.bias", "model.final_layer.ffn_final.fc2.bias"),
-            ("model.vis_norm.cond_linear.weight", "model.vis_norm.cond_linear.weight"),
+            (
+                "obs_encoder.extractor.mlp.0.weight",
+                "obs_encoder.extractor.stages.0.linear.weight",
+            ),
+            (
+                "obs_encoder.extractor.mlp.4.bias",
+                "obs_encoder.extractor.stages.1.norm.beta",
+            ),
+            (
+                "obs_encoder.extractor.mlp.9.weight",
+                "obs_encoder.extractor.stages.3.linear.weight",
+            ),
+            (
+                "obs_encoder.extractor.final_projection.1.weight",
+                "obs_encoder.extractor.final_norm.gamma",
+            ),
+            (
+                "obs_encoder.state_mlp.2.bias",
+                "obs_encoder.state_mlp.1.bias",
+            ),
+            (
+                "model.flow_target_t_encoder.3.weight",
+                "model.flow_target_t_encoder.fc2.weight",
+            ),
+            (
+                "model.blocks.1.self_attn.in_proj_weight",
+                "model.blocks.1.self_attn.in_proj.weight",
+            ),
+            (
+                "model.blocks.0.adaLN_modulation.1.bias",
+                "model.blocks.0.adaln_modulation.bias",
+            ),
+            (
+                "model.blocks.2.cross_attn.q_norm.weight",
+                "model.blocks.2.cross_attn.q_norm.gamma",
+            ),
+            (
+                "model.final_layer.norm_final.weight",
+                "model.final_layer.norm_final.gamma",
+            ),
+            (
+                "model.final_layer.ffn_final.fc2.bias",
+                "model.final_layer.ffn_final.fc2.bias",
+            ),
+            (
+                "model.vis_norm.cond_linear.weight",
+                "model.vis_norm.cond_linear.weight",
+            ),
             ("model.pos_emb", "model.pos_emb"),
         ];
         for (a, b) in cases {

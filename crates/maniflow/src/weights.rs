@@ -24,19 +24,30 @@ pub struct HostTensor {
 impl HostTensor {
     /// Wraps values with a shape (panics if they disagree: a programming error).
     pub fn new(shape: Vec<usize>, data: Vec<f32>) -> Self {
-        assert_eq!(shape.iter().product::<usize>(), data.len(), "shape {shape:?} vs {} values", data.len());
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            data.len(),
+            "shape {shape:?} vs {} values",
+            data.len()
+        );
         Self { shape, data }
     }
 
     /// Copies a device tensor to the host.
     pub fn from_tensor<const D: usize>(t: &Tensor<D>) -> Self {
         let data = t.to_data().convert::<f32>();
-        Self { shape: data.shape().to_vec(), data: data.try_to_vec::<f32>().expect("f32 data") }
+        Self {
+            shape: data.shape().to_vec(),
+            data: data.try_to_vec::<f32>().expect("f32 data"),
+        }
     }
 
     /// Moves to a device tensor of rank `D`.
     pub fn to_tensor<const D: usize>(&self, device: &burn::tensor::Device) -> Tensor<D> {
-        Tensor::from_data(TensorData::new(self.data.clone(), self.shape.clone()), device)
+        Tensor::from_data(
+            TensorData::new(self.data.clone(), self.shape.clone()),
+            device,
+        )
     }
 }
 
@@ -55,13 +66,17 @@ impl ModuleVisitor for Collector {
     }
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.out.insert(self.path.join("."), HostTensor::from_tensor(&param.val()));
+        self.out
+            .insert(self.path.join("."), HostTensor::from_tensor(&param.val()));
     }
 }
 
 /// Every float parameter of `module` by dotted path.
 pub fn collect<M: Module>(module: &M) -> BTreeMap<String, HostTensor> {
-    let mut c = Collector { path: Vec::new(), out: BTreeMap::new() };
+    let mut c = Collector {
+        path: Vec::new(),
+        out: BTreeMap::new(),
+    };
     module.visit(&mut c);
     c.out
 }
@@ -75,7 +90,10 @@ pub(crate) struct PathMapper<F> {
 
 impl<F> PathMapper<F> {
     pub(crate) fn new(f: F) -> Self {
-        Self { path: Vec::new(), f }
+        Self {
+            path: Vec::new(),
+            f,
+        }
     }
 }
 
@@ -99,7 +117,11 @@ impl<F: FnMut(&str, &[usize]) -> Replacement> ModuleMapper for PathMapper<F> {
                 let device = old.device();
                 let req = old.is_require_grad();
                 let t: Tensor<D> = new.to_tensor(&device.clone().inner());
-                let t = if device.is_autodiff() { t.autodiff() } else { t };
+                let t = if device.is_autodiff() {
+                    t.autodiff()
+                } else {
+                    t
+                };
                 if req {
                     t.require_grad()
                 } else {
@@ -114,23 +136,32 @@ impl<F: FnMut(&str, &[usize]) -> Replacement> ModuleMapper for PathMapper<F> {
 /// Replaces the parameters of `module` by the tensors of `tensors` (by path). Every parameter must
 /// be present with the right shape; extra tensors are an error too. `source` names the file in
 /// errors.
-pub fn load_into<M: Module>(module: M, tensors: &BTreeMap<String, HostTensor>, source: &Path) -> Result<M> {
+pub fn load_into<M: Module>(
+    module: M,
+    tensors: &BTreeMap<String, HostTensor>,
+    source: &Path,
+) -> Result<M> {
     let mut problems = Vec::new();
     let mut used = std::collections::BTreeSet::new();
-    let module = module.map(&mut PathMapper::new(|name: &str, shape: &[usize]| match tensors.get(name) {
-        Some(t) if t.shape == shape => {
-            used.insert(name.to_string());
-            Some(t.clone())
-        }
-        Some(t) => {
-            problems.push(format!("`{name}` has shape {:?}, the model expects {shape:?}", t.shape));
-            None
-        }
-        None => {
-            problems.push(format!("missing tensor `{name}` (shape {shape:?})"));
-            None
-        }
-    }));
+    let module = module.map(&mut PathMapper::new(
+        |name: &str, shape: &[usize]| match tensors.get(name) {
+            Some(t) if t.shape == shape => {
+                used.insert(name.to_string());
+                Some(t.clone())
+            }
+            Some(t) => {
+                problems.push(format!(
+                    "`{name}` has shape {:?}, the model expects {shape:?}",
+                    t.shape
+                ));
+                None
+            }
+            None => {
+                problems.push(format!("missing tensor `{name}` (shape {shape:?})"));
+                None
+            }
+        },
+    ));
     for name in tensors.keys() {
         if !used.contains(name) && !problems.iter().any(|p| p.contains(&format!("`{name}`"))) {
             problems.push(format!("unexpected tensor `{name}`"));
@@ -149,43 +180,89 @@ pub fn load_into<M: Module>(module: M, tensors: &BTreeMap<String, HostTensor>, s
 }
 
 /// Serialises named tensors (f32) with optional string metadata to safetensors bytes.
-pub fn to_safetensors_bytes(tensors: &BTreeMap<String, HostTensor>, metadata: Option<HashMap<String, String>>) -> Vec<u8> {
+pub fn to_safetensors_bytes(
+    tensors: &BTreeMap<String, HostTensor>,
+    metadata: Option<HashMap<String, String>>,
+) -> Vec<u8> {
     let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
-        .map(|(k, t)| (k.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect(), t.shape.clone()))
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                t.shape.clone(),
+            )
+        })
         .collect();
     let views: Vec<(String, TensorView<'_>)> = bytes
         .iter()
-        .map(|(k, b, s)| (k.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("consistent view")))
+        .map(|(k, b, s)| {
+            (
+                k.clone(),
+                TensorView::new(Dtype::F32, s.clone(), b).expect("consistent view"),
+            )
+        })
         .collect();
     safetensors::serialize(views, metadata).expect("serialise safetensors")
 }
 
 /// Reads every tensor of a safetensors file as f32 (f64, f16, bf16 and integer tensors are
 /// converted), with its metadata. Truncated or foreign files give an error naming the file.
-pub fn read_safetensors(path: &Path) -> Result<(BTreeMap<String, HostTensor>, HashMap<String, String>)> {
+pub fn read_safetensors(
+    path: &Path,
+) -> Result<(BTreeMap<String, HostTensor>, HashMap<String, String>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     parse_safetensors(&bytes, path)
 }
 
 /// As [`read_safetensors`], from bytes; `path` is only used in errors.
-pub fn parse_safetensors(bytes: &[u8], path: &Path) -> Result<(BTreeMap<String, HostTensor>, HashMap<String, String>)> {
-    let bad = |reason: String| Error::TensorFile { path: path.to_path_buf(), reason };
-    let st = SafeTensors::deserialize(bytes).map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
-    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("bad header ({e})")))?;
+pub fn parse_safetensors(
+    bytes: &[u8],
+    path: &Path,
+) -> Result<(BTreeMap<String, HostTensor>, HashMap<String, String>)> {
+    let bad = |reason: String| Error::TensorFile {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let st = SafeTensors::deserialize(bytes)
+        .map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+    let (_, meta) =
+        SafeTensors::read_metadata(bytes).map_err(|e| bad(format!("bad header ({e})")))?;
     let metadata = meta.metadata().clone().unwrap_or_default();
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
         let raw = view.data();
         let data: Vec<f32> = match view.dtype() {
-            Dtype::F32 => raw.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
-            Dtype::F64 => raw.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
-            Dtype::F16 => raw.chunks_exact(2).map(|c| half_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
-            Dtype::BF16 => raw.chunks_exact(2).map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16)).collect(),
-            Dtype::I64 => raw.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
-            Dtype::I32 => raw.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f32).collect(),
+            Dtype::F32 => raw
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+            Dtype::F64 => raw
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
+                .collect(),
+            Dtype::F16 => raw
+                .chunks_exact(2)
+                .map(|c| half_to_f32(u16::from_le_bytes([c[0], c[1]])))
+                .collect(),
+            Dtype::BF16 => raw
+                .chunks_exact(2)
+                .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
+                .collect(),
+            Dtype::I64 => raw
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f32)
+                .collect(),
+            Dtype::I32 => raw
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f32)
+                .collect(),
             Dtype::U8 | Dtype::BOOL => raw.iter().map(|&b| b as f32).collect(),
-            other => return Err(bad(format!("tensor `{name}` has unsupported dtype {other:?}"))),
+            other => {
+                return Err(bad(format!(
+                    "tensor `{name}` has unsupported dtype {other:?}"
+                )))
+            }
         };
         out.insert(name, HostTensor::new(view.shape().to_vec(), data));
     }
@@ -217,10 +294,19 @@ fn half_to_f32(h: u16) -> f32 {
 /// Writes bytes to `path` atomically: a temporary file in the same folder, fsync, rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let tmp = parent.join(format!(".{}.tmp-{}", path.file_name().unwrap_or_default().to_string_lossy(), std::process::id()));
+    let parent = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let tmp = parent.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().unwrap_or_default().to_string_lossy(),
+        std::process::id()
+    ));
     let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    f.write_all(bytes).and_then(|_| f.sync_all()).map_err(|e| Error::io(&tmp, e))?;
+    f.write_all(bytes)
+        .and_then(|_| f.sync_all())
+        .map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
@@ -264,7 +350,10 @@ mod tests {
     }
 
     fn two(device: &Device) -> Two {
-        Two { a: LinearConfig::new(2, 3).init(device), layers: vec![LinearConfig::new(3, 1).init(device)] }
+        Two {
+            a: LinearConfig::new(2, 3).init(device),
+            layers: vec![LinearConfig::new(3, 1).init(device)],
+        }
     }
 
     #[test]
@@ -273,7 +362,10 @@ mod tests {
         let m = two(&device);
         let params = collect(&m);
         let names: Vec<&str> = params.keys().map(|s| s.as_str()).collect();
-        assert_eq!(names, vec!["a.bias", "a.weight", "layers.0.bias", "layers.0.weight"]);
+        assert_eq!(
+            names,
+            vec!["a.bias", "a.weight", "layers.0.bias", "layers.0.weight"]
+        );
         let bytes = to_safetensors_bytes(&params, None);
         let (back, _) = parse_safetensors(&bytes, Path::new("mem")).unwrap();
         assert_eq!(back, params);
@@ -286,11 +378,23 @@ mod tests {
         let device = Device::flex();
         let mut params = collect(&two(&device));
         params.remove("a.bias");
-        params.insert("layers.0.weight".into(), HostTensor::new(vec![1, 3], vec![0.0; 3]));
-        let err = load_into(two(&device), &params, Path::new("w.safetensors")).unwrap_err().to_string();
-        assert!(err.contains("missing tensor `a.bias`") && err.contains("layers.0.weight") && err.contains("w.safetensors"), "{err}");
+        params.insert(
+            "layers.0.weight".into(),
+            HostTensor::new(vec![1, 3], vec![0.0; 3]),
+        );
+        let err = load_into(two(&device), &params, Path::new("w.safetensors"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("missing tensor `a.bias`")
+                && err.contains("layers.0.weight")
+                && err.contains("w.safetensors"),
+            "{err}"
+        );
         let bytes = to_safetensors_bytes(&collect(&two(&device)), None);
-        let err = parse_safetensors(&bytes[..bytes.len() - 3], Path::new("cut.safetensors")).unwrap_err().to_string();
+        let err = parse_safetensors(&bytes[..bytes.len() - 3], Path::new("cut.safetensors"))
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("cut.safetensors"), "{err}");
         assert!(parse_safetensors(b"hello world, not tensors", Path::new("x")).is_err());
     }

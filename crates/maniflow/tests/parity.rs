@@ -9,7 +9,9 @@ use maniflow::weights::read_safetensors;
 use maniflow::{Config, Observation};
 
 fn fixture(case: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity").join(case)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/parity")
+        .join(case)
 }
 
 fn check_case(case: &str) -> f32 {
@@ -21,16 +23,29 @@ fn check_case(case: &str) -> f32 {
     let (obs, _) = read_safetensors(&dir.join("obs.safetensors")).unwrap();
     let (noise, _) = read_safetensors(&dir.join("noise.safetensors")).unwrap();
     let (expected, _) = read_safetensors(&dir.join("expected.safetensors")).unwrap();
-    let obs = Observation { point_cloud: obs["point_cloud"].clone(), agent_pos: obs["agent_pos"].clone() };
+    let obs = Observation {
+        point_cloud: obs["point_cloud"].clone(),
+        agent_pos: obs["agent_pos"].clone(),
+    };
     let mut worst = 0f32;
     for steps in [1usize, 2, 10] {
-        let pred = policy.predict(&obs, Some(&noise["noise"]), steps, 0, &device).unwrap();
+        let pred = policy
+            .predict(&obs, Some(&noise["noise"]), steps, 0, &device)
+            .unwrap();
         for (name, got) in [("action_pred", &pred.action_pred), ("action", &pred.action)] {
             let want = &expected[&format!("{name}_steps{steps}")];
             assert_eq!(got.shape, want.shape, "{case} {name} steps {steps}");
-            let err = got.data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let err = got
+                .data
+                .iter()
+                .zip(&want.data)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
             eprintln!("{case}: {name} steps={steps}: max |diff| = {err:.3e}");
-            assert!(err < 1e-4, "{case} {name} steps {steps}: max abs diff {err}");
+            assert!(
+                err < 1e-4,
+                "{case} {name} steps {steps}: max abs diff {err}"
+            );
             worst = worst.max(err);
         }
     }

@@ -22,11 +22,20 @@ fn dataset(dir: &Path) -> PathBuf {
 }
 
 fn options(data: &Path, out: &Path, resume: bool) -> TrainOptions {
-    TrainOptions { data_path: data.to_path_buf(), out_dir: out.to_path_buf(), resume, device: Device::flex() }
+    TrainOptions {
+        data_path: data.to_path_buf(),
+        out_dir: out.to_path_buf(),
+        resume,
+        device: Device::flex(),
+    }
 }
 
 fn losses(out: &Path) -> Vec<(usize, f64)> {
-    metrics::read(&out.join("metrics.jsonl")).unwrap().into_iter().filter_map(|l| l.loss.map(|v| (l.step, v))).collect()
+    metrics::read(&out.join("metrics.jsonl"))
+        .unwrap()
+        .into_iter()
+        .filter_map(|l| l.loss.map(|v| (l.step, v)))
+        .collect()
 }
 
 #[test]
@@ -47,7 +56,10 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     let l = losses(&out);
     let first: f64 = l[..5].iter().map(|x| x.1).sum::<f64>() / 5.0;
     let last: f64 = l[l.len() - 5..].iter().map(|x| x.1).sum::<f64>() / 5.0;
-    eprintln!("steps {} loss {first:.4} -> {last:.4}, val {:?}", summary.final_step, summary.best_val_loss);
+    eprintln!(
+        "steps {} loss {first:.4} -> {last:.4}, val {:?}",
+        summary.final_step, summary.best_val_loss
+    );
     // Flow matching on normalised actions starts near E|x1 - x0|^2 ~ 2; the tiny policy must
     // learn well below it.
     assert!(first > 1.0, "initial loss {first}");
@@ -64,34 +76,73 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     let st = buf.get("state").unwrap();
     let frames = [1usize, 2];
     let obs = Observation {
-        point_cloud: HostTensor::new(vec![1, 2, 48, 3], frames.iter().flat_map(|&f| pc.frame(f).to_vec()).collect()),
-        agent_pos: HostTensor::new(vec![1, 2, 3], frames.iter().flat_map(|&f| st.frame(f).to_vec()).collect()),
+        point_cloud: HostTensor::new(
+            vec![1, 2, 48, 3],
+            frames.iter().flat_map(|&f| pc.frame(f).to_vec()).collect(),
+        ),
+        agent_pos: HostTensor::new(
+            vec![1, 2, 3],
+            frames.iter().flat_map(|&f| st.frame(f).to_vec()).collect(),
+        ),
     };
-    let noise = HostTensor::new(vec![1, 4, 2], vec![0.3, -0.2, 0.1, 0.0, -0.5, 0.4, 0.2, -0.1]);
+    let noise = HostTensor::new(
+        vec![1, 4, 2],
+        vec![0.3, -0.2, 0.1, 0.0, -0.5, 0.4, 0.2, -0.1],
+    );
     let a = policy.predict(&obs, Some(&noise), 1, 0, &device).unwrap();
-    let again = checkpoint::load_policy(&out, &device).unwrap().predict(&obs, Some(&noise), 1, 0, &device).unwrap();
+    let again = checkpoint::load_policy(&out, &device)
+        .unwrap()
+        .predict(&obs, Some(&noise), 1, 0, &device)
+        .unwrap();
     assert_eq!(a, again);
     assert_eq!(a.action.shape, vec![1, 3, 2]);
     // Across many observations, the executed action must be much closer to the demonstrated one
     // than the best constant guess (the mean action) is.
     let actions = buf.get("action").unwrap();
-    let mean: Vec<f32> = (0..2).map(|c| actions.data.iter().skip(c).step_by(2).sum::<f32>() / (actions.data.len() / 2) as f32).collect();
+    let mean: Vec<f32> = (0..2)
+        .map(|c| {
+            actions.data.iter().skip(c).step_by(2).sum::<f32>() / (actions.data.len() / 2) as f32
+        })
+        .collect();
     let (mut err_policy, mut err_mean) = (0f32, 0f32);
     for ep in 0..12 {
         for t in [1usize, 3, 5] {
             let f = ep * 30 + t;
             let obs = Observation {
-                point_cloud: HostTensor::new(vec![1, 2, 48, 3], [f - 1, f].iter().flat_map(|&f| pc.frame(f).to_vec()).collect()),
-                agent_pos: HostTensor::new(vec![1, 2, 3], [f - 1, f].iter().flat_map(|&f| st.frame(f).to_vec()).collect()),
+                point_cloud: HostTensor::new(
+                    vec![1, 2, 48, 3],
+                    [f - 1, f]
+                        .iter()
+                        .flat_map(|&f| pc.frame(f).to_vec())
+                        .collect(),
+                ),
+                agent_pos: HostTensor::new(
+                    vec![1, 2, 3],
+                    [f - 1, f]
+                        .iter()
+                        .flat_map(|&f| st.frame(f).to_vec())
+                        .collect(),
+                ),
             };
             let pred = policy.predict(&obs, None, 2, f as u64, &device).unwrap();
             let demo = actions.frame(f);
-            err_policy += pred.action.data[..2].iter().zip(demo).map(|(a, b)| (a - b).abs()).sum::<f32>();
-            err_mean += mean.iter().zip(demo).map(|(a, b)| (a - b).abs()).sum::<f32>();
+            err_policy += pred.action.data[..2]
+                .iter()
+                .zip(demo)
+                .map(|(a, b)| (a - b).abs())
+                .sum::<f32>();
+            err_mean += mean
+                .iter()
+                .zip(demo)
+                .map(|(a, b)| (a - b).abs())
+                .sum::<f32>();
         }
     }
     eprintln!("mean abs action error: policy {err_policy:.4}, constant mean {err_mean:.4}");
-    assert!(err_policy < 0.5 * err_mean, "policy error {err_policy} vs constant {err_mean}");
+    assert!(
+        err_policy < 0.5 * err_mean,
+        "policy error {err_policy} vs constant {err_mean}"
+    );
 }
 
 #[test]
@@ -99,14 +150,26 @@ fn resume_continues_exactly() {
     let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path());
-    let cfg = Config::load("tiny", &["train.epochs=4".into(), "train.checkpoint_every=1".into()]).unwrap();
+    let cfg = Config::load(
+        "tiny",
+        &["train.epochs=4".into(), "train.checkpoint_every=1".into()],
+    )
+    .unwrap();
     let full = dir.path().join("full");
     train(&cfg, &options(&data, &full, false), &mut |_| {}).unwrap();
     let reference = losses(&full);
 
     let part = dir.path().join("part");
     let stop_at = reference.len() / 2 + 1; // mid-epoch
-    let cfg_stop = Config::load("tiny", &["train.epochs=4".into(), "train.checkpoint_every=1".into(), format!("train.max_steps={stop_at}")]).unwrap();
+    let cfg_stop = Config::load(
+        "tiny",
+        &[
+            "train.epochs=4".into(),
+            "train.checkpoint_every=1".into(),
+            format!("train.max_steps={stop_at}"),
+        ],
+    )
+    .unwrap();
     train(&cfg_stop, &options(&data, &part, false), &mut |_| {}).unwrap();
     // Without --resume an existing run is refused and left alone.
     assert!(train(&cfg, &options(&data, &part, false), &mut |_| {}).is_err());
@@ -115,6 +178,9 @@ fn resume_continues_exactly() {
     assert_eq!(resumed.len(), reference.len());
     for ((s1, a), (s2, b)) in reference.iter().zip(&resumed) {
         assert_eq!(s1, s2);
-        assert!((a - b).abs() <= 1e-6 * a.abs().max(1.0), "step {s1}: {a} vs {b}");
+        assert!(
+            (a - b).abs() <= 1e-6 * a.abs().max(1.0),
+            "step {s1}: {a} vs {b}"
+        );
     }
 }

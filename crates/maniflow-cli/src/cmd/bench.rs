@@ -46,22 +46,43 @@ fn stats(mut xs: Vec<f64>) -> (f64, f64) {
 }
 
 fn identity_normalizer(channels: usize) -> ChannelNormalizer {
-    ChannelNormalizer { scale: vec![1.0; channels], offset: vec![0.0; channels], min: vec![-1.0; channels], max: vec![1.0; channels], mean: vec![0.0; channels], std: vec![1.0; channels] }
+    ChannelNormalizer {
+        scale: vec![1.0; channels],
+        offset: vec![0.0; channels],
+        min: vec![-1.0; channels],
+        max: vec![1.0; channels],
+        mean: vec![0.0; channels],
+        std: vec![1.0; channels],
+    }
 }
 
 /// Runs `maniflow bench`.
 pub fn run(args: Args) -> Result<()> {
     let device = crate::device::parse(&args.device)?;
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let mut results = Vec::new();
-    println!("device {}, {threads} hardware threads, features: x86-v4={} mimalloc={}", args.device, cfg!(feature = "x86-v4"), cfg!(feature = "mimalloc"));
+    println!(
+        "device {}, {threads} hardware threads, features: x86-v4={} mimalloc={}",
+        args.device,
+        cfg!(feature = "x86-v4"),
+        cfg!(feature = "mimalloc")
+    );
     for name in &args.configs {
-        let cfg = Config::load(name, &args.batch.map(|b| vec![format!("train.batch_size={b}")]).unwrap_or_default())?;
+        let cfg = Config::load(
+            name,
+            &args
+                .batch
+                .map(|b| vec![format!("train.batch_size={b}")])
+                .unwrap_or_default(),
+        )?;
         let p = &cfg.policy;
         let k = cfg.encoder.context_points;
         let b = cfg.train.batch_size;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-        let mut rand_vec = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+        let mut rand_vec =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
         let batch = Batch {
             size: b,
             points: rand_vec(b * p.n_obs_steps * k * p.point_channels),
@@ -81,16 +102,35 @@ pub fn run(args: Args) -> Result<()> {
             train_times.push(t0.elapsed().as_secs_f64());
         }
         let (train_med, train_p90) = stats(train_times);
-        println!("{name}: {n_params} parameters; training step (batch {b}): median {:.3} s, p90 {:.3} s", train_med, train_p90);
+        println!(
+            "{name}: {n_params} parameters; training step (batch {b}): median {:.3} s, p90 {:.3} s",
+            train_med, train_p90
+        );
 
         let mut normalizer = Normalizer::default();
-        normalizer.keys.insert("point_cloud".into(), identity_normalizer(p.point_channels));
-        normalizer.keys.insert("agent_pos".into(), identity_normalizer(p.agent_pos_dim));
-        normalizer.keys.insert("action".into(), identity_normalizer(p.action_dim));
-        let policy = Policy { config: cfg.clone(), normalizer, net: state.ema.clone() };
+        normalizer
+            .keys
+            .insert("point_cloud".into(), identity_normalizer(p.point_channels));
+        normalizer
+            .keys
+            .insert("agent_pos".into(), identity_normalizer(p.agent_pos_dim));
+        normalizer
+            .keys
+            .insert("action".into(), identity_normalizer(p.action_dim));
+        let policy = Policy {
+            config: cfg.clone(),
+            normalizer,
+            net: state.ema.clone(),
+        };
         let obs = Observation {
-            point_cloud: HostTensor::new(vec![1, p.n_obs_steps, k, p.point_channels], rand_vec(p.n_obs_steps * k * p.point_channels)),
-            agent_pos: HostTensor::new(vec![1, p.n_obs_steps, p.agent_pos_dim], rand_vec(p.n_obs_steps * p.agent_pos_dim)),
+            point_cloud: HostTensor::new(
+                vec![1, p.n_obs_steps, k, p.point_channels],
+                rand_vec(p.n_obs_steps * k * p.point_channels),
+            ),
+            agent_pos: HostTensor::new(
+                vec![1, p.n_obs_steps, p.agent_pos_dim],
+                rand_vec(p.n_obs_steps * p.agent_pos_dim),
+            ),
         };
         let mut infer = Vec::new();
         for &steps in &args.steps {
@@ -104,7 +144,9 @@ pub fn run(args: Args) -> Result<()> {
                 times.push(t0.elapsed().as_secs_f64() * 1e3);
             }
             let (med, p90) = stats(times);
-            println!("{name}: batch-1 inference, {steps:>2} steps: median {med:.2} ms, p90 {p90:.2} ms");
+            println!(
+                "{name}: batch-1 inference, {steps:>2} steps: median {med:.2} ms, p90 {p90:.2} ms"
+            );
             infer.push(serde_json::json!({"steps": steps, "median_ms": med, "p90_ms": p90}));
         }
         results.push(serde_json::json!({
@@ -113,7 +155,8 @@ pub fn run(args: Args) -> Result<()> {
         }));
     }
     if let Some(out) = &args.out {
-        let doc = serde_json::json!({"device": args.device, "threads": threads, "results": results});
+        let doc =
+            serde_json::json!({"device": args.device, "threads": threads, "results": results});
         std::fs::write(out, serde_json::to_string_pretty(&doc)?)?;
         println!("wrote {}", out.display());
     }

@@ -33,9 +33,28 @@ pub fn run(args: Args) -> Result<()> {
     let (sd, _) = read_safetensors(&args.state_dict)?;
     let policy = maniflow::reference::policy_from_state_dict(&sd, &cfg, &args.state_dict, &device)
         .with_context(|| format!("converting {}", args.state_dict.display()))?;
-    let state = CheckpointState { format_version: checkpoint::FORMAT_VERSION, step: 0, epoch: 0, val_loss: None, train_loss: None, elapsed_s: 0.0 };
+    let state = CheckpointState {
+        format_version: checkpoint::FORMAT_VERSION,
+        step: 0,
+        epoch: 0,
+        val_loss: None,
+        train_loss: None,
+        elapsed_s: 0.0,
+    };
     // The reference's weights serve as both the online and the EMA network; no optimiser state.
-    checkpoint::save(&args.out, &cfg, &policy.normalizer, &policy.net, &policy.net, &BTreeMap::new(), &state)?;
-    println!("wrote checkpoint {} from {} tensors", args.out.display(), sd.len());
+    checkpoint::save(
+        &args.out,
+        &cfg,
+        &policy.normalizer,
+        &policy.net,
+        &policy.net,
+        &BTreeMap::new(),
+        &state,
+    )?;
+    println!(
+        "wrote checkpoint {} from {} tensors",
+        args.out.display(),
+        sd.len()
+    );
     Ok(())
 }

@@ -38,13 +38,26 @@ pub enum Command {
 pub fn run(cmd: Command) -> Result<()> {
     match cmd {
         Command::Inspect { path } => inspect(&path),
-        Command::Synth { out, episodes, length, points, seed } => {
+        Command::Synth {
+            out,
+            episodes,
+            length,
+            points,
+            seed,
+        } => {
             if episodes == 0 || length == 0 || points == 0 {
                 anyhow::bail!("--episodes, --length and --points must be at least 1");
             }
             let ends: Vec<usize> = (1..=episodes).map(|i| i * length).collect();
-            ReplayBuffer::write(&out, &ends, &synthetic_buffer(episodes, length, points, 2, 3, seed))?;
-            println!("wrote {} ({episodes} episodes x {length} frames, {points} points)", out.display());
+            ReplayBuffer::write(
+                &out,
+                &ends,
+                &synthetic_buffer(episodes, length, points, 2, 3, seed),
+            )?;
+            println!(
+                "wrote {} ({episodes} episodes x {length} frames, {points} points)",
+                out.display()
+            );
             Ok(())
         }
     }
@@ -52,7 +65,9 @@ pub fn run(cmd: Command) -> Result<()> {
 
 fn inspect(path: &std::path::Path) -> Result<()> {
     let buf = ReplayBuffer::open(path, &[])?;
-    let lens: Vec<usize> = (0..buf.n_episodes()).map(|i| buf.episode_range(i).len()).collect();
+    let lens: Vec<usize> = (0..buf.n_episodes())
+        .map(|i| buf.episode_range(i).len())
+        .collect();
     println!("{}", path.display());
     println!(
         "episodes: {}  frames: {}  length min/mean/max: {}/{:.1}/{}",
@@ -63,13 +78,24 @@ fn inspect(path: &std::path::Path) -> Result<()> {
         lens.iter().max().unwrap()
     );
     for (key, arr) in &buf.arrays {
-        println!("data/{key}: shape {:?} dtype {}", arr.shape, arr.stored_dtype);
+        println!(
+            "data/{key}: shape {:?} dtype {}",
+            arr.shape, arr.stored_dtype
+        );
         let mm = arr.channel_min_max();
         if mm.len() <= 32 {
-            let fmt: Vec<String> = mm.iter().map(|(a, b)| format!("[{a:.4}, {b:.4}]")).collect();
+            let fmt: Vec<String> = mm
+                .iter()
+                .map(|(a, b)| format!("[{a:.4}, {b:.4}]"))
+                .collect();
             println!("  per-channel min/max: {}", fmt.join(" "));
         } else {
-            println!("  {} channels; overall min/max: [{:.4}, {:.4}]", mm.len(), mm.iter().map(|m| m.0).fold(f32::INFINITY, f32::min), mm.iter().map(|m| m.1).fold(f32::NEG_INFINITY, f32::max));
+            println!(
+                "  {} channels; overall min/max: [{:.4}, {:.4}]",
+                mm.len(),
+                mm.iter().map(|m| m.0).fold(f32::INFINITY, f32::min),
+                mm.iter().map(|m| m.1).fold(f32::NEG_INFINITY, f32::max)
+            );
         }
     }
     Ok(())

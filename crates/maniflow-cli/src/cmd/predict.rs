@@ -35,9 +35,20 @@ pub struct Args {
     pub device: String,
 }
 
-fn take(map: &mut BTreeMap<String, maniflow::weights::HostTensor>, key: &str, file: &std::path::Path) -> Result<maniflow::weights::HostTensor> {
+fn take(
+    map: &mut BTreeMap<String, maniflow::weights::HostTensor>,
+    key: &str,
+    file: &std::path::Path,
+) -> Result<maniflow::weights::HostTensor> {
     map.remove(key).ok_or_else(|| {
-        Error::TensorFile { path: file.to_path_buf(), reason: format!("missing tensor `{key}` (found: {})", map.keys().cloned().collect::<Vec<_>>().join(", ")) }.into()
+        Error::TensorFile {
+            path: file.to_path_buf(),
+            reason: format!(
+                "missing tensor `{key}` (found: {})",
+                map.keys().cloned().collect::<Vec<_>>().join(", ")
+            ),
+        }
+        .into()
     })
 }
 
@@ -45,19 +56,33 @@ fn take(map: &mut BTreeMap<String, maniflow::weights::HostTensor>, key: &str, fi
 pub fn run(args: Args) -> Result<()> {
     let device = crate::device::parse(&args.device)?;
     let dir = checkpoint::resolve(&args.checkpoint)?;
-    let policy = checkpoint::load(&dir)?.policy(&device).with_context(|| format!("loading {}", dir.display()))?;
+    let policy = checkpoint::load(&dir)?
+        .policy(&device)
+        .with_context(|| format!("loading {}", dir.display()))?;
     let (mut obs, _) = read_safetensors(&args.obs)?;
-    let obs = Observation { point_cloud: take(&mut obs, "point_cloud", &args.obs)?, agent_pos: take(&mut obs, "agent_pos", &args.obs)? };
+    let obs = Observation {
+        point_cloud: take(&mut obs, "point_cloud", &args.obs)?,
+        agent_pos: take(&mut obs, "agent_pos", &args.obs)?,
+    };
     let noise = match &args.noise {
         Some(p) => Some(take(&mut read_safetensors(p)?.0, "noise", p)?),
         None => None,
     };
-    let steps = args.steps.unwrap_or(policy.config.policy.num_inference_steps);
-    let pred = policy.predict(&obs, noise.as_ref(), steps, args.seed, &device).with_context(|| format!("predicting on {}", args.obs.display()))?;
+    let steps = args
+        .steps
+        .unwrap_or(policy.config.policy.num_inference_steps);
+    let pred = policy
+        .predict(&obs, noise.as_ref(), steps, args.seed, &device)
+        .with_context(|| format!("predicting on {}", args.obs.display()))?;
     let mut out = BTreeMap::new();
     out.insert("action_pred".to_string(), pred.action_pred.clone());
     out.insert("action".to_string(), pred.action.clone());
     write_atomic(&args.out, &to_safetensors_bytes(&out, None))?;
-    println!("wrote {} (action_pred {:?}, action {:?}, {steps} steps)", args.out.display(), pred.action_pred.shape, pred.action.shape);
+    println!(
+        "wrote {} (action_pred {:?}, action {:?}, {steps} steps)",
+        args.out.display(),
+        pred.action_pred.shape,
+        pred.action.shape
+    );
     Ok(())
 }

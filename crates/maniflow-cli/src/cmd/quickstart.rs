@@ -35,23 +35,68 @@ pub fn run(args: Args) -> Result<()> {
     let data = args.out.join("demos.zarr");
     if !data.exists() {
         let ends: Vec<usize> = (1..=episodes).map(|i| i * length).collect();
-        ReplayBuffer::write(&data, &ends, &synthetic_buffer(episodes, length, points, cfg.policy.action_dim, cfg.policy.agent_pos_dim, 0))?;
-        eprintln!("1/3 wrote {episodes} synthetic reaching demonstrations to {}", data.display());
+        ReplayBuffer::write(
+            &data,
+            &ends,
+            &synthetic_buffer(
+                episodes,
+                length,
+                points,
+                cfg.policy.action_dim,
+                cfg.policy.agent_pos_dim,
+                0,
+            ),
+        )?;
+        eprintln!(
+            "1/3 wrote {episodes} synthetic reaching demonstrations to {}",
+            data.display()
+        );
     } else {
         eprintln!("1/3 reusing demonstrations in {}", data.display());
     }
     let run_dir = args.out.join("run");
     let resume = run_dir.join("checkpoints/LATEST").exists();
-    eprintln!("2/3 training the `tiny` ManiFlow policy{}", if resume { " (resuming)" } else { "" });
-    let summary = super::train::train_with_progress(&cfg, &TrainOptions { data_path: data.clone(), out_dir: run_dir.clone(), resume, device: device.clone() })?;
+    eprintln!(
+        "2/3 training the `tiny` ManiFlow policy{}",
+        if resume { " (resuming)" } else { "" }
+    );
+    let summary = super::train::train_with_progress(
+        &cfg,
+        &TrainOptions {
+            data_path: data.clone(),
+            out_dir: run_dir.clone(),
+            resume,
+            device: device.clone(),
+        },
+    )?;
     eprintln!("3/3 predicting with the EMA policy on fresh episodes");
-    let policy = checkpoint::load_policy(&run_dir, &device).context("loading the trained policy")?;
+    let policy =
+        checkpoint::load_policy(&run_dir, &device).context("loading the trained policy")?;
     // Fresh episodes (a different seed): the policy has never seen these goals.
-    let test = synthetic_buffer(8, length, points, cfg.policy.action_dim, cfg.policy.agent_pos_dim, 99);
+    let test = synthetic_buffer(
+        8,
+        length,
+        points,
+        cfg.policy.action_dim,
+        cfg.policy.agent_pos_dim,
+        99,
+    );
     let (pc, st, ac) = (&test["point_cloud"], &test["state"], &test["action"]);
-    let mean: Vec<f32> = (0..cfg.policy.action_dim).map(|c| ac.data.iter().skip(c).step_by(cfg.policy.action_dim).sum::<f32>() / ac.shape[0] as f32).collect();
+    let mean: Vec<f32> = (0..cfg.policy.action_dim)
+        .map(|c| {
+            ac.data
+                .iter()
+                .skip(c)
+                .step_by(cfg.policy.action_dim)
+                .sum::<f32>()
+                / ac.shape[0] as f32
+        })
+        .collect();
     println!();
-    println!("{:<8} {:>6} {:>22} {:>14}", "method", "steps", "mean |action error|", "latency (ms)");
+    println!(
+        "{:<8} {:>6} {:>22} {:>14}",
+        "method", "steps", "mean |action error|", "latency (ms)"
+    );
     let mut baseline = 0f32;
     let mut n = 0;
     let mut rows = Vec::new();
@@ -64,15 +109,29 @@ pub fn run(args: Args) -> Result<()> {
                 let f = ep * length + t;
                 let frames = [f - 1, f];
                 let obs = Observation {
-                    point_cloud: HostTensor::new(vec![1, 2, points, 3], frames.iter().flat_map(|&f| pc.frame(f).to_vec()).collect()),
-                    agent_pos: HostTensor::new(vec![1, 2, cfg.policy.agent_pos_dim], frames.iter().flat_map(|&f| st.frame(f).to_vec()).collect()),
+                    point_cloud: HostTensor::new(
+                        vec![1, 2, points, 3],
+                        frames.iter().flat_map(|&f| pc.frame(f).to_vec()).collect(),
+                    ),
+                    agent_pos: HostTensor::new(
+                        vec![1, 2, cfg.policy.agent_pos_dim],
+                        frames.iter().flat_map(|&f| st.frame(f).to_vec()).collect(),
+                    ),
                 };
                 let t0 = std::time::Instant::now();
                 let pred = policy.predict(&obs, None, steps, f as u64, &device)?;
                 ms += t0.elapsed().as_secs_f64() * 1e3;
                 let demo = ac.frame(f);
-                err += pred.action.data[..demo.len()].iter().zip(demo).map(|(a, b)| (a - b).abs()).sum::<f32>();
-                baseline += mean.iter().zip(demo).map(|(a, b)| (a - b).abs()).sum::<f32>();
+                err += pred.action.data[..demo.len()]
+                    .iter()
+                    .zip(demo)
+                    .map(|(a, b)| (a - b).abs())
+                    .sum::<f32>();
+                baseline += mean
+                    .iter()
+                    .zip(demo)
+                    .map(|(a, b)| (a - b).abs())
+                    .sum::<f32>();
                 n += 1;
             }
         }
@@ -81,9 +140,21 @@ pub fn run(args: Args) -> Result<()> {
     for (steps, err, ms) in rows {
         println!("{:<8} {:>6} {:>22.4} {:>14.2}", "ManiFlow", steps, err, ms);
     }
-    println!("{:<8} {:>6} {:>22.4} {:>14}", "mean", "-", baseline / n as f32, "-");
+    println!(
+        "{:<8} {:>6} {:>22.4} {:>14}",
+        "mean",
+        "-",
+        baseline / n as f32,
+        "-"
+    );
     println!();
-    println!("trained {} steps in {:.0} s (final train loss {:.4})", summary.final_step, summary.elapsed_s, summary.final_train_loss);
-    println!("run folder: {}  (metrics.jsonl, loss.png, checkpoints/)", run_dir.display());
+    println!(
+        "trained {} steps in {:.0} s (final train loss {:.4})",
+        summary.final_step, summary.elapsed_s, summary.final_train_loss
+    );
+    println!(
+        "run folder: {}  (metrics.jsonl, loss.png, checkpoints/)",
+        run_dir.display()
+    );
     Ok(())
 }

@@ -40,7 +40,14 @@ pub fn train_with_progress(cfg: &Config, opts: &TrainOptions) -> Result<TrainSum
     let mut range = (0usize, 1usize);
     let started = std::time::Instant::now();
     let summary = train(cfg, opts, &mut |event| match event {
-        TrainEvent::Started { start_step, end_step, steps_per_epoch, n_params, n_train, n_val } => {
+        TrainEvent::Started {
+            start_step,
+            end_step,
+            steps_per_epoch,
+            n_params,
+            n_train,
+            n_val,
+        } => {
             eprintln!(
                 "training `{}`: {n_params} parameters, {n_train} training / {n_val} validation windows, {steps_per_epoch} steps per epoch, steps {start_step}..{end_step}",
                 cfg.name
@@ -53,24 +60,35 @@ pub fn train_with_progress(cfg: &Config, opts: &TrainOptions) -> Result<TrainSum
             bar.set_position(start_step as u64);
             bar.reset_eta();
             bar.set_style(
-                ProgressStyle::with_template("{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]").expect("template"),
+                ProgressStyle::with_template(
+                    "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
+                )
+                .expect("template"),
             );
         }
         TrainEvent::Step(log) => {
             let every = ((range.1 - range.0) / 20).max(1);
-            if plain && ((log.step - range.0) % every == 0 || log.step == range.1) {
+            if plain && ((log.step - range.0).is_multiple_of(every) || log.step == range.1) {
                 let done = (log.step - range.0) as f64;
-                let eta = started.elapsed().as_secs_f64() / done.max(1.0) * (range.1 - log.step) as f64;
+                let eta =
+                    started.elapsed().as_secs_f64() / done.max(1.0) * (range.1 - log.step) as f64;
                 eprintln!(
                     "step {}/{} epoch {} loss {:.4} (flow {:.4}, ct {:.4}) lr {:.2e} eta {:.0} s",
                     log.step, range.1, log.epoch, log.loss, log.loss_flow, log.loss_ct, log.lr, eta
                 );
             }
             bar.set_position(log.step as u64);
-            bar.set_message(format!("epoch {} loss {:.4} (flow {:.4}, ct {:.4}) lr {:.2e}", log.epoch, log.loss, log.loss_flow, log.loss_ct, log.lr));
+            bar.set_message(format!(
+                "epoch {} loss {:.4} (flow {:.4}, ct {:.4}) lr {:.2e}",
+                log.epoch, log.loss, log.loss_flow, log.loss_ct, log.lr
+            ));
         }
-        TrainEvent::Validation { step, val_loss } => report(&bar, plain, format!("step {step}: val_loss {val_loss:.4}")),
-        TrainEvent::Checkpoint(path) => report(&bar, plain, format!("checkpoint {}", path.display())),
+        TrainEvent::Validation { step, val_loss } => {
+            report(&bar, plain, format!("step {step}: val_loss {val_loss:.4}"))
+        }
+        TrainEvent::Checkpoint(path) => {
+            report(&bar, plain, format!("checkpoint {}", path.display()))
+        }
     });
     bar.finish_and_clear();
     Ok(summary?)
@@ -89,27 +107,44 @@ pub fn run(args: Args) -> Result<()> {
     let config_src = match (&args.config, args.resume) {
         (Some(c), _) => c.clone(),
         (None, true) => args.out.join("config.toml").display().to_string(),
-        (None, false) => anyhow::bail!("--config is required (a file or a preset such as `tiny` or `metaworld`)"),
+        (None, false) => {
+            anyhow::bail!("--config is required (a file or a preset such as `tiny` or `metaworld`)")
+        }
     };
-    let cfg = Config::load(&config_src, &args.set).with_context(|| format!("loading config {config_src}"))?;
+    let cfg = Config::load(&config_src, &args.set)
+        .with_context(|| format!("loading config {config_src}"))?;
     let data = match (&args.data, &cfg.data.path) {
         (Some(d), _) => d.clone(),
         (None, Some(p)) => PathBuf::from(p),
-        (None, None) => anyhow::bail!("no dataset: pass --data PATH or set data.path in the config"),
+        (None, None) => {
+            anyhow::bail!("no dataset: pass --data PATH or set data.path in the config")
+        }
     };
     let device = crate::device::parse(&args.device)?;
-    let opts = TrainOptions { data_path: data.clone(), out_dir: args.out.clone(), resume: args.resume, device };
-    let summary = train_with_progress(&cfg, &opts).with_context(|| format!("training on {}", data.display()))?;
+    let opts = TrainOptions {
+        data_path: data.clone(),
+        out_dir: args.out.clone(),
+        resume: args.resume,
+        device,
+    };
+    let summary = train_with_progress(&cfg, &opts)
+        .with_context(|| format!("training on {}", data.display()))?;
     println!(
         "trained {} steps in {:.1} s: final train loss {:.4}, best val loss {}",
         summary.final_step,
         summary.elapsed_s,
         summary.final_train_loss,
-        summary.best_val_loss.map_or("n/a".into(), |v| format!("{v:.4}"))
+        summary
+            .best_val_loss
+            .map_or("n/a".into(), |v| format!("{v:.4}"))
     );
     if let Some(c) = summary.last_checkpoint {
         println!("checkpoint: {}", c.display());
     }
-    println!("metrics: {}  plot: {}", args.out.join("metrics.jsonl").display(), args.out.join("loss.png").display());
+    println!(
+        "metrics: {}  plot: {}",
+        args.out.join("metrics.jsonl").display(),
+        args.out.join("loss.png").display()
+    );
     Ok(())
 }

@@ -35,7 +35,14 @@ pub struct Batch {
 
 /// Reduces one raw frame `[n, c_in]` to `[k, c_out]`: crop, normalise (all stored channels), FPS
 /// on normalised xyz, keep the first `c_out` channels. Shared by training and inference.
-pub fn preprocess_points(raw: &[f32], c_in: usize, c_out: usize, k: usize, cfg: &Config, norm: &ChannelNormalizer) -> Vec<f32> {
+pub fn preprocess_points(
+    raw: &[f32],
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    cfg: &Config,
+    norm: &ChannelNormalizer,
+) -> Vec<f32> {
     let mut pts = match (cfg.encoder.crop_min, cfg.encoder.crop_max) {
         (Some(lo), Some(hi)) => {
             let kept = crop(raw, c_in, lo, hi);
@@ -54,7 +61,9 @@ pub fn preprocess_points(raw: &[f32], c_in: usize, c_out: usize, k: usize, cfg: 
     if c_in == c_out {
         sel
     } else {
-        sel.chunks(c_in).flat_map(|p| p[..c_out].iter().copied()).collect()
+        sel.chunks(c_in)
+            .flat_map(|p| p[..c_out].iter().copied())
+            .collect()
     }
 }
 
@@ -78,12 +87,25 @@ pub struct TrainingData {
     cfg: Config,
 }
 
-fn check_shape(path: &Path, key: &str, shape: &[usize], expected: &[Option<usize>], what: &str) -> Result<()> {
-    let ok = shape.len() == expected.len() + 1 && expected.iter().zip(&shape[1..]).all(|(e, s)| e.map_or(true, |e| e == *s));
+fn check_shape(
+    path: &Path,
+    key: &str,
+    shape: &[usize],
+    expected: &[Option<usize>],
+    what: &str,
+) -> Result<()> {
+    let ok = shape.len() == expected.len() + 1
+        && expected
+            .iter()
+            .zip(&shape[1..])
+            .all(|(e, s)| e.is_none_or(|e| e == *s));
     if ok {
         Ok(())
     } else {
-        Err(Error::Dataset { path: path.join("data").join(key), reason: format!("shape {shape:?} does not match the config: expected [T, {what}]") })
+        Err(Error::Dataset {
+            path: path.join("data").join(key),
+            reason: format!("shape {shape:?} does not match the config: expected [T, {what}]"),
+        })
     }
 }
 
@@ -110,8 +132,20 @@ impl TrainingData {
                 reason: format!("shape {:?}: expected [T, N, 3] or [T, N, 6] with at least policy.point_channels = {} channels", pc.shape, p.point_channels),
             });
         }
-        check_shape(&buf.path, &d.state_key, &st.shape, &[Some(p.agent_pos_dim)], &format!("policy.agent_pos_dim = {}", p.agent_pos_dim))?;
-        check_shape(&buf.path, &d.action_key, &ac.shape, &[Some(p.action_dim)], &format!("policy.action_dim = {}", p.action_dim))?;
+        check_shape(
+            &buf.path,
+            &d.state_key,
+            &st.shape,
+            &[Some(p.agent_pos_dim)],
+            &format!("policy.agent_pos_dim = {}", p.agent_pos_dim),
+        )?;
+        check_shape(
+            &buf.path,
+            &d.action_key,
+            &ac.shape,
+            &[Some(p.action_dim)],
+            &format!("policy.action_dim = {}", p.action_dim),
+        )?;
         let mut normalizer = Normalizer::default();
         let mode = d.normalizer;
         let pc_norm = ChannelNormalizer::fit(&pc.data, c_in, mode);
@@ -121,7 +155,14 @@ impl TrainingData {
         let k = cfg.encoder.context_points;
         let mut points = Vec::with_capacity(t_total * k * p.point_channels);
         for t in 0..t_total {
-            points.extend(preprocess_points(pc.frame(t), c_in, p.point_channels, k, cfg, &pc_norm));
+            points.extend(preprocess_points(
+                pc.frame(t),
+                c_in,
+                p.point_channels,
+                k,
+                cfg,
+                &pc_norm,
+            ));
         }
         let mut agent_pos = st.data.clone();
         st_norm.normalize_in_place(&mut agent_pos, p.agent_pos_dim);
@@ -130,14 +171,24 @@ impl TrainingData {
         normalizer.keys.insert("point_cloud".into(), pc_norm);
         normalizer.keys.insert("agent_pos".into(), st_norm);
         normalizer.keys.insert("action".into(), ac_norm);
-        let (train_eps, val_eps) = split_episodes(buf.n_episodes(), d.val_ratio, d.max_train_episodes, d.seed);
+        let (train_eps, val_eps) =
+            split_episodes(buf.n_episodes(), d.val_ratio, d.max_train_episodes, d.seed);
         let (pb, pa) = (p.n_obs_steps - 1, p.n_action_steps - 1);
         let train = SequenceSampler::new(&buf.episode_ends, &train_eps, p.horizon, pb, pa);
         let val = SequenceSampler::new(&buf.episode_ends, &val_eps, p.horizon, pb, pa);
         if train.is_empty() {
             return Err(Error::Dataset { path: buf.path.clone(), reason: "no training windows (episodes too short or none left after the validation split)".into() });
         }
-        Ok(Self { normalizer, points, agent_pos, action, train, val, n_episodes: buf.n_episodes(), cfg: cfg.clone() })
+        Ok(Self {
+            normalizer,
+            points,
+            agent_pos,
+            action,
+            train,
+            val,
+            n_episodes: buf.n_episodes(),
+            cfg: cfg.clone(),
+        })
     }
 
     /// Optimiser steps per epoch (full batches; one partial batch if the data is smaller).
@@ -147,7 +198,11 @@ impl TrainingData {
 
     /// Assembles the batch of `windows`; `mask_rng` zeroes proprioception with the configured
     /// probability (training only).
-    pub fn assemble(&self, windows: &[&Window], mask_rng: Option<&mut rand::rngs::StdRng>) -> Batch {
+    pub fn assemble(
+        &self,
+        windows: &[&Window],
+        mask_rng: Option<&mut rand::rngs::StdRng>,
+    ) -> Batch {
         let p = &self.cfg.policy;
         let k = self.cfg.encoder.context_points;
         let pf = k * p.point_channels;
@@ -161,19 +216,27 @@ impl TrainingData {
         let mut mask_rng = mask_rng;
         for w in windows {
             let masked = match mask_rng.as_deref_mut() {
-                Some(rng) if self.cfg.encoder.proprio_mask_prob > 0.0 => rng.random::<f64>() < self.cfg.encoder.proprio_mask_prob,
+                Some(rng) if self.cfg.encoder.proprio_mask_prob > 0.0 => {
+                    rng.random::<f64>() < self.cfg.encoder.proprio_mask_prob
+                }
                 _ => false,
             };
             for &f in &w.frames[..p.n_obs_steps] {
-                batch.points.extend_from_slice(&self.points[f * pf..(f + 1) * pf]);
+                batch
+                    .points
+                    .extend_from_slice(&self.points[f * pf..(f + 1) * pf]);
                 if masked {
                     batch.agent_pos.extend(std::iter::repeat_n(0.0, ds));
                 } else {
-                    batch.agent_pos.extend_from_slice(&self.agent_pos[f * ds..(f + 1) * ds]);
+                    batch
+                        .agent_pos
+                        .extend_from_slice(&self.agent_pos[f * ds..(f + 1) * ds]);
                 }
             }
             for &f in &w.frames {
-                batch.action.extend_from_slice(&self.action[f * da..(f + 1) * da]);
+                batch
+                    .action
+                    .extend_from_slice(&self.action[f * da..(f + 1) * da]);
             }
         }
         batch
@@ -183,9 +246,16 @@ impl TrainingData {
     pub fn train_batch(&self, epoch: usize, index: usize) -> Batch {
         let mut order: Vec<usize> = (0..self.train.len()).collect();
         let seed = self.cfg.train.seed;
-        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(mix(seed, epoch as u64, 0x5eed)));
+        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(mix(
+            seed,
+            epoch as u64,
+            0x5eed,
+        )));
         let bs = self.cfg.train.batch_size.min(order.len());
-        let chosen: Vec<&Window> = order[index * bs..(index + 1) * bs].iter().map(|&i| &self.train.windows[i]).collect();
+        let chosen: Vec<&Window> = order[index * bs..(index + 1) * bs]
+            .iter()
+            .map(|&i| &self.train.windows[i])
+            .collect();
         let mut rng = rand::rngs::StdRng::seed_from_u64(mix(seed, epoch as u64, index as u64 + 1));
         self.assemble(&chosen, Some(&mut rng))
     }
@@ -200,7 +270,9 @@ impl TrainingData {
 
 /// Mixes three integers into one seed (SplitMix64 finaliser).
 pub fn mix(a: u64, b: u64, c: u64) -> u64 {
-    let mut z = a.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ b.rotate_left(21) ^ c.rotate_left(42).wrapping_add(0xD1B5_4A32_D192_ED03);
+    let mut z = a.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ b.rotate_left(21)
+        ^ c.rotate_left(42).wrapping_add(0xD1B5_4A32_D192_ED03);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
@@ -222,13 +294,19 @@ impl BatchLoader {
             .spawn(move || {
                 for step in start_step..end_step {
                     let (epoch, index) = (step / spe, step % spe);
-                    if tx.send((epoch, index, data.train_batch(epoch, index))).is_err() {
+                    if tx
+                        .send((epoch, index, data.train_batch(epoch, index)))
+                        .is_err()
+                    {
                         return;
                     }
                 }
             })
             .expect("spawn data thread");
-        Self { rx, handle: Some(handle) }
+        Self {
+            rx,
+            handle: Some(handle),
+        }
     }
 
     /// The next batch with its (epoch, index in epoch), or `None` when the range is exhausted.
@@ -252,38 +330,59 @@ impl Drop for BatchLoader {
 /// "object" on a table moves at constant speed towards a goal marker (both visible in the point
 /// cloud); actions are the object's velocity, the state is its position. The action direction is
 /// only known from the point cloud, so a policy must use it. Deterministic in `seed`.
-pub fn synthetic_buffer(n_episodes: usize, episode_len: usize, n_points: usize, action_dim: usize, state_dim: usize, seed: u64) -> BTreeMap<String, super::ArrayF32> {
+pub fn synthetic_buffer(
+    n_episodes: usize,
+    episode_len: usize,
+    n_points: usize,
+    action_dim: usize,
+    state_dim: usize,
+    seed: u64,
+) -> BTreeMap<String, super::ArrayF32> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let t_total = n_episodes * episode_len;
     let mut pc = Vec::with_capacity(t_total * n_points * 3);
     let mut st = Vec::with_capacity(t_total * state_dim);
     let mut ac = Vec::with_capacity(t_total * action_dim);
     for _ in 0..n_episodes {
-        let mut pos = [rng.random_range(-0.5f32..0.5), rng.random_range(-0.5f32..0.5)];
-        let goal = [rng.random_range(-0.5f32..0.5), rng.random_range(-0.5f32..0.5)];
+        let mut pos = [
+            rng.random_range(-0.5f32..0.5),
+            rng.random_range(-0.5f32..0.5),
+        ];
+        let goal = [
+            rng.random_range(-0.5f32..0.5),
+            rng.random_range(-0.5f32..0.5),
+        ];
         for _ in 0..episode_len {
             let (dx, dy) = (goal[0] - pos[0], goal[1] - pos[1]);
             let dist = (dx * dx + dy * dy).sqrt();
             let speed = dist.min(0.04);
-            let vel = if dist > 1e-6 { [dx / dist * speed, dy / dist * speed] } else { [0.0, 0.0] };
+            let vel = if dist > 1e-6 {
+                [dx / dist * speed, dy / dist * speed]
+            } else {
+                [0.0, 0.0]
+            };
             for i in 0..n_points {
                 // Half the points on the object (a small disc), half on the goal marker.
-                let (cx, cy, z) = if i % 2 == 0 { (pos[0], pos[1], 0.05) } else { (goal[0], goal[1], 0.0) };
+                let (cx, cy, z) = if i % 2 == 0 {
+                    (pos[0], pos[1], 0.05)
+                } else {
+                    (goal[0], goal[1], 0.0)
+                };
                 let a = i as f32 * 2.399;
                 let r = 0.03 * ((i / 2) as f32 / n_points as f32).sqrt();
                 pc.extend([cx + r * a.cos(), cy + r * a.sin(), z]);
             }
-            for j in 0..state_dim {
-                st.push(if j < 2 { pos[j] } else { 0.0 });
-            }
-            for j in 0..action_dim {
-                ac.push(if j < 2 { vel[j] } else { 0.0 });
-            }
+            st.extend((0..state_dim).map(|j| pos.get(j).copied().unwrap_or(0.0)));
+            ac.extend((0..action_dim).map(|j| vel.get(j).copied().unwrap_or(0.0)));
             pos = [pos[0] + vel[0], pos[1] + vel[1]];
         }
     }
     let mut arrays = BTreeMap::new();
-    let arr = |shape: Vec<usize>, data: Vec<f32>| super::ArrayF32 { shape, data, stored_dtype: "float32".into() };
+    let arr = |shape: Vec<usize>, data: Vec<f32>| super::ArrayF32 {
+        shape,
+        data,
+        stored_dtype: "float32".into(),
+    };
     arrays.insert("point_cloud".into(), arr(vec![t_total, n_points, 3], pc));
     arrays.insert("state".into(), arr(vec![t_total, state_dim], st));
     arrays.insert("action".into(), arr(vec![t_total, action_dim], ac));
@@ -298,7 +397,11 @@ mod tests {
         let cfg = Config::load("tiny", &[]).unwrap();
         let arrays = synthetic_buffer(6, 20, 24, 2, 3, 0);
         let ends: Vec<usize> = (1..=6).map(|i| i * 20).collect();
-        let buf = ReplayBuffer { path: "mem".into(), episode_ends: ends, arrays };
+        let buf = ReplayBuffer {
+            path: "mem".into(),
+            episode_ends: ends,
+            arrays,
+        };
         TrainingData::from_buffer(&buf, &cfg).unwrap()
     }
 
@@ -329,8 +432,17 @@ mod tests {
     fn shape_mismatch_names_key() {
         let cfg = Config::load("tiny", &["policy.action_dim=3".into()]).unwrap();
         let arrays = synthetic_buffer(2, 10, 8, 2, 3, 0);
-        let buf = ReplayBuffer { path: "mem".into(), episode_ends: vec![10, 20], arrays };
-        let err = TrainingData::from_buffer(&buf, &cfg).unwrap_err().to_string();
-        assert!(err.contains("data/action") && err.contains("action_dim = 3"), "{err}");
+        let buf = ReplayBuffer {
+            path: "mem".into(),
+            episode_ends: vec![10, 20],
+            arrays,
+        };
+        let err = TrainingData::from_buffer(&buf, &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("data/action") && err.contains("action_dim = 3"),
+            "{err}"
+        );
     }
 }

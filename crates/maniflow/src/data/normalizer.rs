@@ -71,7 +71,14 @@ impl ChannelNormalizer {
                 }
             }
         }
-        Self { scale, offset, min, max, mean, std }
+        Self {
+            scale,
+            offset,
+            min,
+            max,
+            mean,
+            std,
+        }
     }
 
     /// Number of channels.
@@ -111,7 +118,10 @@ impl Normalizer {
     pub fn get(&self, key: &str) -> Result<&ChannelNormalizer> {
         self.keys.get(key).ok_or_else(|| Error::Checkpoint {
             path: "normalizer".into(),
-            reason: format!("no normaliser for key `{key}` (have: {})", self.keys.keys().cloned().collect::<Vec<_>>().join(", ")),
+            reason: format!(
+                "no normaliser for key `{key}` (have: {})",
+                self.keys.keys().cloned().collect::<Vec<_>>().join(", ")
+            ),
         })
     }
 }
@@ -153,7 +163,14 @@ mod tests {
 
     #[test]
     fn stride_leaves_colour_untouched() {
-        let n = ChannelNormalizer { scale: vec![2.0], offset: vec![1.0], min: vec![0.0], max: vec![1.0], mean: vec![0.0], std: vec![1.0] };
+        let n = ChannelNormalizer {
+            scale: vec![2.0],
+            offset: vec![1.0],
+            min: vec![0.0],
+            max: vec![1.0],
+            mean: vec![0.0],
+            std: vec![1.0],
+        };
         let mut x = vec![1.0, 5.0, 2.0, 6.0];
         n.normalize_in_place(&mut x, 2);
         assert_eq!(x, vec![3.0, 5.0, 5.0, 6.0]);

@@ -24,7 +24,13 @@ pub fn farthest_point_indices(points: &[f32], channels: usize, k: usize) -> Vec<
     if n <= k {
         return (0..k).map(|i| i % n).collect();
     }
-    let xyz = |i: usize| [points[i * channels], points[i * channels + 1], points[i * channels + 2]];
+    let xyz = |i: usize| {
+        [
+            points[i * channels],
+            points[i * channels + 1],
+            points[i * channels + 2],
+        ]
+    };
     let mut dist = vec![f32::INFINITY; n];
     let mut chosen = Vec::with_capacity(k);
     let mut current = 0usize;
@@ -49,7 +55,9 @@ pub fn farthest_point_indices(points: &[f32], channels: usize, k: usize) -> Vec<
 
 /// Gathers points by index.
 pub fn gather(points: &[f32], channels: usize, idx: &[usize]) -> Vec<f32> {
-    idx.iter().flat_map(|&i| points[i * channels..(i + 1) * channels].iter().copied()).collect()
+    idx.iter()
+        .flat_map(|&i| points[i * channels..(i + 1) * channels].iter().copied())
+        .collect()
 }
 
 #[cfg(test)]

@@ -59,41 +59,88 @@ pub struct ReplayBuffer {
 }
 
 fn dataset_err(path: &Path, reason: impl Into<String>) -> Error {
-    Error::Dataset { path: path.to_path_buf(), reason: reason.into() }
+    Error::Dataset {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
 }
 
 fn open_store(path: &Path) -> Result<Arc<FilesystemStore>> {
     if !path.is_dir() {
-        return Err(dataset_err(path, "not a directory (expected a zarr v2 replay buffer folder)"));
+        return Err(dataset_err(
+            path,
+            "not a directory (expected a zarr v2 replay buffer folder)",
+        ));
     }
-    Ok(Arc::new(FilesystemStore::new(path).map_err(|e| dataset_err(path, e.to_string()))?))
+    Ok(Arc::new(
+        FilesystemStore::new(path).map_err(|e| dataset_err(path, e.to_string()))?,
+    ))
 }
 
 /// Reads one whole array as f32, whatever its numeric dtype.
 fn read_array(store: &Arc<FilesystemStore>, root: &Path, key: &str) -> Result<ArrayF32> {
     let apath = root.join(key.trim_start_matches('/'));
-    let array = Array::open(store.clone(), key).map_err(|e| dataset_err(&apath, format!("cannot open array: {e}")))?;
+    let array = Array::open(store.clone(), key)
+        .map_err(|e| dataset_err(&apath, format!("cannot open array: {e}")))?;
     let shape: Vec<usize> = array.shape().iter().map(|&d| d as usize).collect();
     let dtype_full = array.data_type().to_string();
-    let dtype = dtype_full.split_whitespace().next().unwrap_or("").to_string();
+    let dtype = dtype_full
+        .split_whitespace()
+        .next()
+        .unwrap_or("")
+        .to_string();
     let subset = array.subset_all();
-    let read_err = |e: zarrs::array::ArrayError| dataset_err(&apath, format!("cannot decode ({dtype}): {e}"));
-    let data: Vec<f32> = match dtype.as_str() {
-        "float32" => array.retrieve_array_subset::<Vec<f32>>(&subset).map_err(read_err)?,
-        "float64" => array.retrieve_array_subset::<Vec<f64>>(&subset).map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
-        "int64" => array.retrieve_array_subset::<Vec<i64>>(&subset).map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
-        "int32" => array.retrieve_array_subset::<Vec<i32>>(&subset).map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
-        "uint8" => array.retrieve_array_subset::<Vec<u8>>(&subset).map_err(read_err)?.into_iter().map(|v| v as f32).collect(),
-        other => return Err(dataset_err(&apath, format!("unsupported dtype {other} (expected float32, float64, int64, int32 or uint8)"))),
-    };
-    Ok(ArrayF32 { shape, data, stored_dtype: dtype })
+    let read_err =
+        |e: zarrs::array::ArrayError| dataset_err(&apath, format!("cannot decode ({dtype}): {e}"));
+    let data: Vec<f32> =
+        match dtype.as_str() {
+            "float32" => array
+                .retrieve_array_subset::<Vec<f32>>(&subset)
+                .map_err(read_err)?,
+            "float64" => array
+                .retrieve_array_subset::<Vec<f64>>(&subset)
+                .map_err(read_err)?
+                .into_iter()
+                .map(|v| v as f32)
+                .collect(),
+            "int64" => array
+                .retrieve_array_subset::<Vec<i64>>(&subset)
+                .map_err(read_err)?
+                .into_iter()
+                .map(|v| v as f32)
+                .collect(),
+            "int32" => array
+                .retrieve_array_subset::<Vec<i32>>(&subset)
+                .map_err(read_err)?
+                .into_iter()
+                .map(|v| v as f32)
+                .collect(),
+            "uint8" => array
+                .retrieve_array_subset::<Vec<u8>>(&subset)
+                .map_err(read_err)?
+                .into_iter()
+                .map(|v| v as f32)
+                .collect(),
+            other => return Err(dataset_err(
+                &apath,
+                format!(
+                    "unsupported dtype {other} (expected float32, float64, int64, int32 or uint8)"
+                ),
+            )),
+        };
+    Ok(ArrayF32 {
+        shape,
+        data,
+        stored_dtype: dtype,
+    })
 }
 
 impl ReplayBuffer {
     /// Names of the arrays under `data/` (folders holding a `.zarray`).
     pub fn list_keys(path: &Path) -> Result<Vec<String>> {
         let data = path.join("data");
-        let entries = std::fs::read_dir(&data).map_err(|e| dataset_err(path, format!("no `data/` group: {e}")))?;
+        let entries = std::fs::read_dir(&data)
+            .map_err(|e| dataset_err(path, format!("no `data/` group: {e}")))?;
         let mut keys: Vec<String> = entries
             .filter_map(|e| e.ok())
             .filter(|e| e.path().join(".zarray").is_file())
@@ -109,17 +156,30 @@ impl ReplayBuffer {
     pub fn open(path: &Path, keys: &[&str]) -> Result<Self> {
         let store = open_store(path)?;
         if !path.join("meta/episode_ends/.zarray").is_file() {
-            return Err(dataset_err(path, "missing `meta/episode_ends` (not a DP3 / Diffusion Policy replay buffer?)"));
+            return Err(dataset_err(
+                path,
+                "missing `meta/episode_ends` (not a DP3 / Diffusion Policy replay buffer?)",
+            ));
         }
         let ends = read_array(&store, path, "/meta/episode_ends")?;
         if ends.shape.len() != 1 {
-            return Err(dataset_err(&path.join("meta/episode_ends"), format!("expected a 1-D array, got shape {:?}", ends.shape)));
+            return Err(dataset_err(
+                &path.join("meta/episode_ends"),
+                format!("expected a 1-D array, got shape {:?}", ends.shape),
+            ));
         }
         let mut episode_ends = Vec::with_capacity(ends.data.len());
         let mut prev = 0usize;
         for (i, v) in ends.data.iter().enumerate() {
-            if *v < 0.0 || v.fract() != 0.0 || (*v as usize) <= prev && i > 0 || (i == 0 && *v <= 0.0) {
-                return Err(dataset_err(&path.join("meta/episode_ends"), format!("entry {i} = {v} is not a strictly increasing positive index")));
+            if *v < 0.0
+                || v.fract() != 0.0
+                || (*v as usize) <= prev && i > 0
+                || (i == 0 && *v <= 0.0)
+            {
+                return Err(dataset_err(
+                    &path.join("meta/episode_ends"),
+                    format!("entry {i} = {v} is not a strictly increasing positive index"),
+                ));
             }
             prev = *v as usize;
             episode_ends.push(prev);
@@ -128,27 +188,51 @@ impl ReplayBuffer {
             return Err(dataset_err(&path.join("meta/episode_ends"), "no episodes"));
         }
         let available = Self::list_keys(path)?;
-        let wanted: Vec<String> = if keys.is_empty() { available.clone() } else { keys.iter().map(|k| k.to_string()).collect() };
+        let wanted: Vec<String> = if keys.is_empty() {
+            available.clone()
+        } else {
+            keys.iter().map(|k| k.to_string()).collect()
+        };
         let total = *episode_ends.last().unwrap();
         let mut arrays = BTreeMap::new();
         for key in wanted {
             if !available.contains(&key) {
-                return Err(dataset_err(path, format!("missing key `data/{key}` (available: {})", available.join(", "))));
+                return Err(dataset_err(
+                    path,
+                    format!(
+                        "missing key `data/{key}` (available: {})",
+                        available.join(", ")
+                    ),
+                ));
             }
             let arr = read_array(&store, path, &format!("/data/{key}"))?;
             if arr.shape.first() != Some(&total) {
                 return Err(dataset_err(
                     &path.join("data").join(&key),
-                    format!("has {} frames (shape {:?}) but meta/episode_ends ends at {total}", arr.shape.first().unwrap_or(&0), arr.shape),
+                    format!(
+                        "has {} frames (shape {:?}) but meta/episode_ends ends at {total}",
+                        arr.shape.first().unwrap_or(&0),
+                        arr.shape
+                    ),
                 ));
             }
             if let Some(i) = arr.data.iter().position(|v| !v.is_finite()) {
                 let frame = i / arr.frame_len().max(1);
-                return Err(dataset_err(&path.join("data").join(&key), format!("non-finite value {} at frame {frame} (flat index {i})", arr.data[i])));
+                return Err(dataset_err(
+                    &path.join("data").join(&key),
+                    format!(
+                        "non-finite value {} at frame {frame} (flat index {i})",
+                        arr.data[i]
+                    ),
+                ));
             }
             arrays.insert(key, arr);
         }
-        Ok(Self { path: path.to_path_buf(), episode_ends, arrays })
+        Ok(Self {
+            path: path.to_path_buf(),
+            episode_ends,
+            arrays,
+        })
     }
 
     /// Number of episodes.
@@ -164,35 +248,72 @@ impl ReplayBuffer {
 
     /// The array of `key`, or an error naming it.
     pub fn get(&self, key: &str) -> Result<&ArrayF32> {
-        self.arrays.get(key).ok_or_else(|| dataset_err(&self.path, format!("key `data/{key}` was not loaded")))
+        self.arrays
+            .get(key)
+            .ok_or_else(|| dataset_err(&self.path, format!("key `data/{key}` was not loaded")))
     }
 
     /// Writes a buffer in the DP3 layout (zarr v2, Blosc zstd level 3 with byte shuffle, chunks of
     /// 100 frames, float32 data, int64 `meta/episode_ends`). The folder is written under a
     /// temporary name and renamed into place, so a failure leaves nothing at `path`.
-    pub fn write(path: &Path, episode_ends: &[usize], arrays: &BTreeMap<String, ArrayF32>) -> Result<()> {
-        let total = *episode_ends.last().ok_or_else(|| dataset_err(path, "no episodes to write"))?;
+    pub fn write(
+        path: &Path,
+        episode_ends: &[usize],
+        arrays: &BTreeMap<String, ArrayF32>,
+    ) -> Result<()> {
+        let total = *episode_ends
+            .last()
+            .ok_or_else(|| dataset_err(path, "no episodes to write"))?;
         if path.exists() {
             return Err(dataset_err(path, "already exists; refusing to overwrite"));
         }
-        let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let parent = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-        let tmp = parent.join(format!(".{}.tmp-{}", path.file_name().unwrap_or_default().to_string_lossy(), std::process::id()));
+        let tmp = parent.join(format!(
+            ".{}.tmp-{}",
+            path.file_name().unwrap_or_default().to_string_lossy(),
+            std::process::id()
+        ));
         let _ = std::fs::remove_dir_all(&tmp);
         let result = (|| -> Result<()> {
             for group in ["", "data", "meta"] {
                 let dir = tmp.join(group);
                 std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-                std::fs::write(dir.join(".zgroup"), "{\n    \"zarr_format\": 2\n}").map_err(|e| Error::io(&dir, e))?;
+                std::fs::write(dir.join(".zgroup"), "{\n    \"zarr_format\": 2\n}")
+                    .map_err(|e| Error::io(&dir, e))?;
             }
-            let store = Arc::new(FilesystemStore::new(&tmp).map_err(|e| dataset_err(&tmp, e.to_string()))?);
+            let store =
+                Arc::new(FilesystemStore::new(&tmp).map_err(|e| dataset_err(&tmp, e.to_string()))?);
             let ends: Vec<i64> = episode_ends.iter().map(|&e| e as i64).collect();
-            write_array(&store, &tmp, "/meta/episode_ends", &[ends.len()], "<i8", &ends)?;
+            write_array(
+                &store,
+                &tmp,
+                "/meta/episode_ends",
+                &[ends.len()],
+                "<i8",
+                &ends,
+            )?;
             for (key, arr) in arrays {
                 if arr.shape.first() != Some(&total) {
-                    return Err(dataset_err(path, format!("array `{key}` has shape {:?}, expected {total} frames", arr.shape)));
+                    return Err(dataset_err(
+                        path,
+                        format!(
+                            "array `{key}` has shape {:?}, expected {total} frames",
+                            arr.shape
+                        ),
+                    ));
                 }
-                write_array(&store, &tmp, &format!("/data/{key}"), &arr.shape, "<f4", &arr.data)?;
+                write_array(
+                    &store,
+                    &tmp,
+                    &format!("/data/{key}"),
+                    &arr.shape,
+                    "<f4",
+                    &arr.data,
+                )?;
             }
             Ok(())
         })();
@@ -204,7 +325,14 @@ impl ReplayBuffer {
     }
 }
 
-fn write_array<T: zarrs::array::Element>(store: &Arc<FilesystemStore>, root: &Path, key: &str, shape: &[usize], dtype: &str, data: &[T]) -> Result<()> {
+fn write_array<T: zarrs::array::Element>(
+    store: &Arc<FilesystemStore>,
+    root: &Path,
+    key: &str,
+    shape: &[usize],
+    dtype: &str,
+    data: &[T],
+) -> Result<()> {
     let apath = root.join(key.trim_start_matches('/'));
     let mut chunks: Vec<usize> = shape.to_vec();
     chunks[0] = shape[0].clamp(1, 100);
@@ -218,10 +346,16 @@ fn write_array<T: zarrs::array::Element>(store: &Arc<FilesystemStore>, root: &Pa
         "order": "C",
         "filters": null,
     });
-    let meta: ArrayMetadataV2 = serde_json::from_value(meta).map_err(|e| dataset_err(&apath, e.to_string()))?;
-    let array = Array::new_with_metadata(store.clone(), key, ArrayMetadata::V2(meta)).map_err(|e| dataset_err(&apath, e.to_string()))?;
-    array.store_metadata().map_err(|e| dataset_err(&apath, e.to_string()))?;
-    array.store_array_subset(&array.subset_all(), data).map_err(|e| dataset_err(&apath, e.to_string()))?;
+    let meta: ArrayMetadataV2 =
+        serde_json::from_value(meta).map_err(|e| dataset_err(&apath, e.to_string()))?;
+    let array = Array::new_with_metadata(store.clone(), key, ArrayMetadata::V2(meta))
+        .map_err(|e| dataset_err(&apath, e.to_string()))?;
+    array
+        .store_metadata()
+        .map_err(|e| dataset_err(&apath, e.to_string()))?;
+    array
+        .store_array_subset(&array.subset_all(), data)
+        .map_err(|e| dataset_err(&apath, e.to_string()))?;
     Ok(())
 }
 
@@ -231,7 +365,11 @@ mod tests {
 
     fn arr(shape: Vec<usize>, f: impl Fn(usize) -> f32) -> ArrayF32 {
         let n: usize = shape.iter().product();
-        ArrayF32 { shape, data: (0..n).map(f).collect(), stored_dtype: "float32".into() }
+        ArrayF32 {
+            shape,
+            data: (0..n).map(f).collect(),
+            stored_dtype: "float32".into(),
+        }
     }
 
     #[test]
@@ -240,14 +378,29 @@ mod tests {
         let path = dir.path().join("buf.zarr");
         let mut arrays = BTreeMap::new();
         arrays.insert("action".to_string(), arr(vec![250, 2], |i| i as f32 * 0.5));
-        arrays.insert("point_cloud".to_string(), arr(vec![250, 4, 3], |i| (i % 17) as f32));
+        arrays.insert(
+            "point_cloud".to_string(),
+            arr(vec![250, 4, 3], |i| (i % 17) as f32),
+        );
         ReplayBuffer::write(&path, &[100, 180, 250], &arrays).unwrap();
         let buf = ReplayBuffer::open(&path, &[]).unwrap();
         assert_eq!(buf.episode_ends, vec![100, 180, 250]);
-        assert_eq!(buf.arrays, arrays.into_iter().map(|(k, mut v)| { v.stored_dtype = "float32".into(); (k, v) }).collect());
+        assert_eq!(
+            buf.arrays,
+            arrays
+                .into_iter()
+                .map(|(k, mut v)| {
+                    v.stored_dtype = "float32".into();
+                    (k, v)
+                })
+                .collect()
+        );
         assert_eq!(buf.episode_range(1), 100..180);
         let zarray = std::fs::read_to_string(path.join("data/action/.zarray")).unwrap();
-        assert!(zarray.contains("\"zstd\"") && zarray.contains("100"), "{zarray}");
+        assert!(
+            zarray.contains("\"zstd\"") && zarray.contains("100"),
+            "{zarray}"
+        );
     }
 
     #[test]
@@ -257,8 +410,13 @@ mod tests {
         let mut arrays = BTreeMap::new();
         arrays.insert("action".to_string(), arr(vec![10, 2], |i| i as f32));
         ReplayBuffer::write(&path, &[10], &arrays).unwrap();
-        let err = ReplayBuffer::open(&path, &["state"]).unwrap_err().to_string();
-        assert!(err.contains("data/state") && err.contains("action"), "{err}");
+        let err = ReplayBuffer::open(&path, &["state"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("data/state") && err.contains("action"),
+            "{err}"
+        );
         std::fs::remove_dir_all(path.join("meta/episode_ends")).unwrap();
         let err = ReplayBuffer::open(&path, &[]).unwrap_err().to_string();
         assert!(err.contains("meta/episode_ends"), "{err}");
@@ -269,10 +427,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("nan.zarr");
         let mut arrays = BTreeMap::new();
-        arrays.insert("action".to_string(), arr(vec![10, 2], |i| if i == 7 { f32::NAN } else { 0.0 }));
+        arrays.insert(
+            "action".to_string(),
+            arr(vec![10, 2], |i| if i == 7 { f32::NAN } else { 0.0 }),
+        );
         ReplayBuffer::write(&path, &[10], &arrays).unwrap();
         let err = ReplayBuffer::open(&path, &[]).unwrap_err().to_string();
-        assert!(err.contains("non-finite") && err.contains("frame 3"), "{err}");
+        assert!(
+            err.contains("non-finite") && err.contains("frame 3"),
+            "{err}"
+        );
         let path2 = dir.path().join("short.zarr");
         assert!(ReplayBuffer::write(&path2, &[12], &arrays).is_err());
         assert!(!path2.exists(), "a failed write leaves nothing behind");

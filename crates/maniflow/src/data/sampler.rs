@@ -23,7 +23,13 @@ pub struct SequenceSampler {
 
 impl SequenceSampler {
     /// Builds the windows of the episodes in `episodes` (indices into `episode_ends`).
-    pub fn new(episode_ends: &[usize], episodes: &[usize], horizon: usize, pad_before: usize, pad_after: usize) -> Self {
+    pub fn new(
+        episode_ends: &[usize],
+        episodes: &[usize],
+        horizon: usize,
+        pad_before: usize,
+        pad_after: usize,
+    ) -> Self {
         let mut windows = Vec::new();
         for &ep in episodes {
             let start = if ep == 0 { 0 } else { episode_ends[ep - 1] };
@@ -32,8 +38,13 @@ impl SequenceSampler {
             let min_start = -(pad_before as i64);
             let max_start = len - horizon as i64 + pad_after as i64;
             for s in min_start..=max_start {
-                let frames = (0..horizon as i64).map(|k| (s + k).clamp(0, len - 1) as usize + start).collect();
-                windows.push(Window { episode: ep, frames });
+                let frames = (0..horizon as i64)
+                    .map(|k| (s + k).clamp(0, len - 1) as usize + start)
+                    .collect();
+                windows.push(Window {
+                    episode: ep,
+                    frames,
+                });
             }
         }
         Self { windows }
@@ -53,7 +64,12 @@ impl SequenceSampler {
 /// Seeded episode split: returns (train episodes, validation episodes). At least one episode is
 /// held out when `val_ratio > 0` and there are two or more; at most `max_train` are kept for
 /// training (a seeded subset).
-pub fn split_episodes(n_episodes: usize, val_ratio: f64, max_train: Option<usize>, seed: u64) -> (Vec<usize>, Vec<usize>) {
+pub fn split_episodes(
+    n_episodes: usize,
+    val_ratio: f64,
+    max_train: Option<usize>,
+    seed: u64,
+) -> (Vec<usize>, Vec<usize>) {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut order: Vec<usize> = (0..n_episodes).collect();
     order.shuffle(&mut rng);
@@ -81,10 +97,23 @@ mod tests {
         // Episode 0: frames 0..3 (len 3); episode 1: frames 3..8 (len 5). horizon 4,
         // pad_before 1 (n_obs 2), pad_after 2 (n_action 3).
         let s = SequenceSampler::new(&[3, 8], &[0, 1], 4, 1, 2);
-        let ep0: Vec<Vec<usize>> = s.windows.iter().filter(|w| w.episode == 0).map(|w| w.frames.clone()).collect();
+        let ep0: Vec<Vec<usize>> = s
+            .windows
+            .iter()
+            .filter(|w| w.episode == 0)
+            .map(|w| w.frames.clone())
+            .collect();
         // Starts -1..=1 (len 3 - 4 + 2 = 1).
-        assert_eq!(ep0, vec![vec![0, 0, 1, 2], vec![0, 1, 2, 2], vec![1, 2, 2, 2]]);
-        let ep1: Vec<Vec<usize>> = s.windows.iter().filter(|w| w.episode == 1).map(|w| w.frames.clone()).collect();
+        assert_eq!(
+            ep0,
+            vec![vec![0, 0, 1, 2], vec![0, 1, 2, 2], vec![1, 2, 2, 2]]
+        );
+        let ep1: Vec<Vec<usize>> = s
+            .windows
+            .iter()
+            .filter(|w| w.episode == 1)
+            .map(|w| w.frames.clone())
+            .collect();
         // Starts -1..=3: 5 windows, never crossing into episode 0.
         assert_eq!(ep1.len(), 5);
         assert_eq!(ep1[0], vec![3, 3, 4, 5]);

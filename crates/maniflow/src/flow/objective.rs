@@ -74,12 +74,29 @@ impl ConsistencyFlowObjective {
     /// Draws noise, t and dt for a batch.
     pub fn draw<R: Rng>(&self, rng: &mut R, batch: usize, chunk_len: usize) -> ObjectiveDraws {
         let n_flow = self.flow_rows(batch);
-        let mut t: Vec<f32> = self.flow_t.sample_n(rng, n_flow).into_iter().map(|x| x as f32).collect();
-        t.extend(self.ct_t.sample_n(rng, batch - n_flow).into_iter().map(|x| x as f32));
+        let mut t: Vec<f32> = self
+            .flow_t
+            .sample_n(rng, n_flow)
+            .into_iter()
+            .map(|x| x as f32)
+            .collect();
+        t.extend(
+            self.ct_t
+                .sample_n(rng, batch - n_flow)
+                .into_iter()
+                .map(|x| x as f32),
+        );
         let mut dt = vec![0.0f32; n_flow];
         dt.extend((n_flow..batch).map(|_| rng.random::<f32>()));
-        let noise = (0..batch * chunk_len).map(|_| StandardNormal.sample(rng)).collect();
-        ObjectiveDraws { noise, t, dt, n_flow }
+        let noise = (0..batch * chunk_len)
+            .map(|_| StandardNormal.sample(rng))
+            .collect();
+        ObjectiveDraws {
+            noise,
+            t,
+            dt,
+            n_flow,
+        }
     }
 
     /// The step-size input the network sees for (t, dt).
@@ -112,7 +129,9 @@ impl ConsistencyFlowObjective {
         let t3 = t.clone().reshape([b, 1, 1]);
         let x_t = interpolate(x0.clone(), actions.clone(), t3.clone());
 
-        let mut dt_in: Vec<f32> = (0..b).map(|i| self.dt_input(draws.t[i], draws.dt[i])).collect();
+        let mut dt_in: Vec<f32> = (0..b)
+            .map(|i| self.dt_input(draws.t[i], draws.dt[i]))
+            .collect();
         let mut targets = Vec::new();
         if nf > 0 {
             targets.push(actions.clone().narrow(0, 0, nf) - x0.clone().narrow(0, 0, nf));
@@ -121,13 +140,27 @@ impl ConsistencyFlowObjective {
             // Consistency rows: teacher step from t1 = min(t + dt, 1) with the same dt.
             let t_ct = &draws.t[nf..];
             let dt_ct = &draws.dt[nf..];
-            let t1: Vec<f32> = t_ct.iter().zip(dt_ct).map(|(t, d)| (t + d).min(1.0)).collect();
-            let teacher_dt: Vec<f32> = t1.iter().zip(dt_ct).map(|(t1, d)| self.dt_input(*t1, *d)).collect();
+            let t1: Vec<f32> = t_ct
+                .iter()
+                .zip(dt_ct)
+                .map(|(t, d)| (t + d).min(1.0))
+                .collect();
+            let teacher_dt: Vec<f32> = t1
+                .iter()
+                .zip(dt_ct)
+                .map(|(t1, d)| self.dt_input(*t1, *d))
+                .collect();
             let t1_col = column(&t1, &device);
             let x0c = x0.narrow(0, nf, nc);
             let x1c = actions.narrow(0, nf, nc);
             let x_t1 = interpolate(x0c, x1c, t1_col.clone().reshape([nc, 1, 1]));
-            let v1 = teacher.forward(x_t1.clone(), t1_col.clone(), column(&teacher_dt, &device), teacher_ctx.narrow(0, nf, nc), None);
+            let v1 = teacher.forward(
+                x_t1.clone(),
+                t1_col.clone(),
+                column(&teacher_dt, &device),
+                teacher_ctx.narrow(0, nf, nc),
+                None,
+            );
             let one_minus_t1 = t1_col.neg().add_scalar(1.0).reshape([nc, 1, 1]);
             let x1_hat = x_t1 + v1 * one_minus_t1;
             let x_tc = x_t.clone().narrow(0, nf, nc);
@@ -165,7 +198,11 @@ impl ConsistencyFlowObjective {
                 None => m,
             });
         }
-        LossParts { total: total.expect("non-empty batch"), flow: parts[0], ct: parts[1] }
+        LossParts {
+            total: total.expect("non-empty batch"),
+            flow: parts[0],
+            ct: parts[1],
+        }
     }
 }
 
@@ -178,9 +215,16 @@ mod tests {
     /// A network whose output is a constant velocity `v` everywhere: zero weights except the
     /// last bias.
     fn constant_velocity_net(v: [f32; 2], device: &Device) -> Ditx {
-        let cfg = DitxConfig { n_layer: 1, n_head: 1, n_emb: 4, time_embed_dim: 4, ..DitxConfig::default() };
+        let cfg = DitxConfig {
+            n_layer: 1,
+            n_head: 1,
+            n_emb: 4,
+            time_embed_dim: 4,
+            ..DitxConfig::default()
+        };
         let mut net = Ditx::new(&cfg, 2, 1, 3, 1, device);
-        net.final_layer.ffn_final.fc2.bias = Some(Param::from_tensor(Tensor::from_floats(v, device)));
+        net.final_layer.ffn_final.fc2.bias =
+            Some(Param::from_tensor(Tensor::from_floats(v, device)));
         net
     }
 
@@ -189,10 +233,22 @@ mod tests {
         let device = Device::flex();
         let v = [0.5f32, -1.0];
         let teacher = constant_velocity_net(v, &device);
-        let obj = ConsistencyFlowObjective::new(&ObjectiveConfig { flow_batch_ratio: 0.5, consistency_batch_ratio: 0.5, ..ObjectiveConfig::default() });
+        let obj = ConsistencyFlowObjective::new(&ObjectiveConfig {
+            flow_batch_ratio: 0.5,
+            consistency_batch_ratio: 0.5,
+            ..ObjectiveConfig::default()
+        });
         // Row 0: flow. Row 1: consistency with t = 0.2, dt = 0.5 -> t1 = 0.7.
-        let draws = ObjectiveDraws { noise: vec![1.0, 2.0, -1.0, 0.5], t: vec![0.3, 0.2], dt: vec![0.0, 0.5], n_flow: 1 };
-        let actions = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 1.0, 2.0, -2.0], [2, 1, 2]), &device);
+        let draws = ObjectiveDraws {
+            noise: vec![1.0, 2.0, -1.0, 0.5],
+            t: vec![0.3, 0.2],
+            dt: vec![0.0, 0.5],
+            n_flow: 1,
+        };
+        let actions = Tensor::<3>::from_data(
+            TensorData::new(vec![0.0f32, 1.0, 2.0, -2.0], [2, 1, 2]),
+            &device,
+        );
         let ctx = Tensor::<3>::zeros([2, 1, 3], &device);
         let (x_t, t, dt_in, target) = obj.inputs_and_targets(&teacher, ctx, actions, &draws);
         let x_t = x_t.into_data().try_to_vec::<f32>().unwrap();
@@ -209,7 +265,10 @@ mod tests {
         // x1_hat = -1.25 + 0.3*-1 = -1.55; target = -1.55 / 0.8 = -1.9375.
         assert!((target[3] - -1.9375).abs() < 1e-5, "{}", target[3]);
         assert_eq!(t.into_data().try_to_vec::<f32>().unwrap(), vec![0.3, 0.2]);
-        assert_eq!(dt_in.into_data().try_to_vec::<f32>().unwrap(), vec![0.0, 0.5]);
+        assert_eq!(
+            dt_in.into_data().try_to_vec::<f32>().unwrap(),
+            vec![0.0, 0.5]
+        );
         let _ = teacher.num_params();
     }
 
@@ -217,7 +276,10 @@ mod tests {
     fn loss_parts_are_means_of_each_half() {
         let device = Device::flex();
         let obj = ConsistencyFlowObjective::new(&ObjectiveConfig::default());
-        let pred = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 1.0, 3.0, 3.0], [2, 1, 2]), &device);
+        let pred = Tensor::<3>::from_data(
+            TensorData::new(vec![1.0f32, 1.0, 3.0, 3.0], [2, 1, 2]),
+            &device,
+        );
         let target = Tensor::<3>::zeros([2, 1, 2], &device);
         let parts = obj.loss(pred, target, 1);
         assert!((parts.flow - 1.0).abs() < 1e-9 && (parts.ct - 9.0).abs() < 1e-9);
@@ -232,7 +294,9 @@ mod tests {
         let d = obj.draw(&mut rng, 8, 6);
         assert_eq!(d.n_flow, 6);
         assert!(d.dt[..6].iter().all(|x| *x == 0.0));
-        assert!(d.t[6..].iter().all(|t| ((t * 10.0).round() - t * 10.0).abs() < 1e-5));
+        assert!(d.t[6..]
+            .iter()
+            .all(|t| ((t * 10.0).round() - t * 10.0).abs() < 1e-5));
         assert_eq!(d.noise.len(), 48);
     }
 }

@@ -10,7 +10,13 @@ use crate::nn::ditx::{Ditx, EmbeddedContext};
 ///
 /// # Shapes
 /// - x0: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
-pub fn euler_sample(net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize, dt_mode: DtMode) -> Tensor<3> {
+pub fn euler_sample(
+    net: &Ditx,
+    ctx: &EmbeddedContext,
+    x0: Tensor<3>,
+    steps: usize,
+    dt_mode: DtMode,
+) -> Tensor<3> {
     let b = x0.dims()[0];
     let device = x0.device();
     let dt = 1.0 / steps as f64;
@@ -22,7 +28,10 @@ pub fn euler_sample(net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usi
             DtMode::Relative => dt,
             DtMode::Absolute => t_i + dt,
         };
-        let c = net.time_condition(Tensor::full([b], t_i, &device), Tensor::full([b], dt_in, &device));
+        let c = net.time_condition(
+            Tensor::full([b], t_i, &device),
+            Tensor::full([b], dt_in, &device),
+        );
         let v = if net.context_depends_on_time() {
             let kv = net.context_kv(ctx, &c);
             net.forward_cached(x.clone(), c, &kv)

@@ -45,12 +45,21 @@ impl TimeSampler {
     /// The sampler of `kind` with the parameters of `cfg`.
     pub fn from_config(kind: TimeSamplerKind, cfg: &ObjectiveConfig) -> Self {
         match kind {
-            TimeSamplerKind::Beta => TimeSampler::Beta { alpha: cfg.beta_alpha, beta: cfg.beta_beta, scale: cfg.beta_scale },
+            TimeSamplerKind::Beta => TimeSampler::Beta {
+                alpha: cfg.beta_alpha,
+                beta: cfg.beta_beta,
+                scale: cfg.beta_scale,
+            },
             TimeSamplerKind::Uniform => TimeSampler::Uniform,
-            TimeSamplerKind::Lognorm => TimeSampler::LogitNormal { m: cfg.lognorm_m, s: cfg.lognorm_s },
+            TimeSamplerKind::Lognorm => TimeSampler::LogitNormal {
+                m: cfg.lognorm_m,
+                s: cfg.lognorm_s,
+            },
             TimeSamplerKind::Mode => TimeSampler::Mode { s: cfg.mode_s },
             TimeSamplerKind::Cosmap => TimeSampler::Cosmap,
-            TimeSamplerKind::Discrete => TimeSampler::Discrete { steps: cfg.denoise_timesteps },
+            TimeSamplerKind::Discrete => TimeSampler::Discrete {
+                steps: cfg.denoise_timesteps,
+            },
         }
     }
 
@@ -58,7 +67,12 @@ impl TimeSampler {
     pub fn sample<R: Rng + ?Sized>(&self, rng: &mut R) -> f64 {
         use std::f64::consts::PI;
         match *self {
-            TimeSampler::Beta { alpha, beta, scale } => scale * Beta::new(alpha, beta).expect("validated beta parameters").sample(rng),
+            TimeSampler::Beta { alpha, beta, scale } => {
+                scale
+                    * Beta::new(alpha, beta)
+                        .expect("validated beta parameters")
+                        .sample(rng)
+            }
             TimeSampler::Uniform => rng.random::<f64>(),
             TimeSampler::LogitNormal { m, s } => {
                 let z: f64 = StandardNormal.sample(rng);
@@ -101,7 +115,10 @@ mod tests {
         let k = 200_000;
         let xs: Vec<f64> = (0..k).map(|i| g((i as f64 + 0.5) / k as f64)).collect();
         let m = xs.iter().sum::<f64>() / k as f64;
-        (m, xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / k as f64)
+        (
+            m,
+            xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / k as f64,
+        )
     }
 
     fn check(s: TimeSampler, mean: f64, var: f64) {
@@ -118,7 +135,15 @@ mod tests {
         let (a, b, c): (f64, f64, f64) = (1.0, 1.5, 0.999);
         let mean = a / (a + b);
         let var = a * b / ((a + b).powi(2) * (a + b + 1.0));
-        check(TimeSampler::Beta { alpha: a, beta: b, scale: c }, c * mean, c * c * var);
+        check(
+            TimeSampler::Beta {
+                alpha: a,
+                beta: b,
+                scale: c,
+            },
+            c * mean,
+            c * c * var,
+        );
     }
 
     #[test]
@@ -150,26 +175,55 @@ mod tests {
     fn mode_and_cosmap_match_numerical_moments() {
         use std::f64::consts::PI;
         let s = 1.29;
-        let (mean, var) = integrate(|u| (1.0 - u - s * ((PI / 2.0 * u).cos().powi(2) - 1.0 + u)).clamp(0.0, 1.0));
+        let (mean, var) =
+            integrate(|u| (1.0 - u - s * ((PI / 2.0 * u).cos().powi(2) - 1.0 + u)).clamp(0.0, 1.0));
         check(TimeSampler::Mode { s }, mean, var);
         let (mean, var) = integrate(|u| (1.0 - 1.0 / ((PI / 2.0 * u).tan() + 1.0)).clamp(0.0, 1.0));
         check(TimeSampler::Cosmap, mean, var);
     }
 
     /// Acklam's rational approximation of the standard normal quantile (|error| < 1.2e-9).
+    #[allow(clippy::excessive_precision)]
     fn inverse_normal_cdf(p: f64) -> f64 {
-        let a = [-3.969683028665376e1, 2.209460984245205e2, -2.759285104469687e2, 1.383577518672690e2, -3.066479806614716e1, 2.506628277459239];
-        let b = [-5.447609879822406e1, 1.615858368580409e2, -1.556989798598866e2, 6.680131188771972e1, -1.328068155288572e1];
-        let c = [-7.784894002430293e-3, -3.223964580411365e-1, -2.400758277161838, -2.549732539343734, 4.374664141464968, 2.938163982698783];
-        let d = [7.784695709041462e-3, 3.224671290700398e-1, 2.445134137142996, 3.754408661907416];
+        let a = [
+            -3.969683028665376e1,
+            2.209460984245205e2,
+            -2.759285104469687e2,
+            1.383577518672690e2,
+            -3.066479806614716e1,
+            2.506628277459239,
+        ];
+        let b = [
+            -5.447609879822406e1,
+            1.615858368580409e2,
+            -1.556989798598866e2,
+            6.680131188771972e1,
+            -1.328068155288572e1,
+        ];
+        let c = [
+            -7.784894002430293e-3,
+            -3.223964580411365e-1,
+            -2.400758277161838,
+            -2.549732539343734,
+            4.374664141464968,
+            2.938163982698783,
+        ];
+        let d = [
+            7.784695709041462e-3,
+            3.224671290700398e-1,
+            2.445134137142996,
+            3.754408661907416,
+        ];
         let pl = 0.02425;
         if p < pl {
             let q = (-2.0 * p.ln()).sqrt();
-            (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5]) / ((((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1.0)
+            (((((c[0] * q + c[1]) * q + c[2]) * q + c[3]) * q + c[4]) * q + c[5])
+                / ((((d[0] * q + d[1]) * q + d[2]) * q + d[3]) * q + 1.0)
         } else if p <= 1.0 - pl {
             let q = p - 0.5;
             let r = q * q;
-            (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1.0)
+            (((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q
+                / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1.0)
         } else {
             -inverse_normal_cdf(1.0 - p)
         }

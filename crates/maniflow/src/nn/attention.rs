@@ -25,7 +25,12 @@ fn merge_heads(x: Tensor<4>) -> Tensor<3> {
 ///
 /// # Shapes
 /// - q: `[batch, heads, n_q, d]`, k / v: `[batch, heads, n_k, d]` -> `[batch, heads, n_q, d]`
-fn scaled_dot_product(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, dropout: Option<&Dropout>) -> Tensor<4> {
+fn scaled_dot_product(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    dropout: Option<&Dropout>,
+) -> Tensor<4> {
     let d = q.dims()[3];
     let scores = q.matmul(k.swap_dims(2, 3)) * (1.0 / (d as f64).sqrt());
     let mut weights = softmax(scores, 3);
@@ -106,9 +111,21 @@ pub struct CrossAttention {
 
 impl CrossAttention {
     /// Xavier-uniform weights, zero biases; `qkv_bias` puts biases on `q` and `kv`.
-    pub fn new(width: usize, n_head: usize, qkv_bias: bool, qk_norm: bool, device: &Device) -> Self {
+    pub fn new(
+        width: usize,
+        n_head: usize,
+        qkv_bias: bool,
+        qk_norm: bool,
+        device: &Device,
+    ) -> Self {
         let head_dim = width / n_head;
-        let norm = || qk_norm.then(|| LayerNormConfig::new(head_dim).with_epsilon(1e-5).init(device));
+        let norm = || {
+            qk_norm.then(|| {
+                LayerNormConfig::new(head_dim)
+                    .with_epsilon(1e-5)
+                    .init(device)
+            })
+        };
         Self {
             q: linear(width, width, qkv_bias, Init::Xavier, device),
             kv: linear(width, 2 * width, qkv_bias, Init::Xavier, device),
@@ -131,7 +148,10 @@ impl CrossAttention {
         if let Some(norm) = &self.k_norm {
             k = norm.forward(k);
         }
-        CrossKv { k, v: split_heads(v, self.n_head) }
+        CrossKv {
+            k,
+            v: split_heads(v, self.n_head),
+        }
     }
 
     /// # Shapes

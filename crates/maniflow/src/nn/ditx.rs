@@ -50,7 +50,14 @@ impl DitxBlock {
         Self {
             self_attn: SelfAttention::new(w, cfg.n_head, cfg.p_drop_attn, device),
             cross_attn: CrossAttention::new(w, cfg.n_head, cfg.qkv_bias, cfg.qk_norm, device),
-            mlp: Mlp::new(w, (w as f64 * cfg.mlp_ratio) as usize, w, Init::Xavier, Init::Xavier, device),
+            mlp: Mlp::new(
+                w,
+                (w as f64 * cfg.mlp_ratio) as usize,
+                w,
+                Init::Xavier,
+                Init::Xavier,
+                device,
+            ),
             adaln_modulation: linear(w, 9 * w, true, Init::Zeros, device),
         }
     }
@@ -61,11 +68,20 @@ impl DitxBlock {
     /// # Shapes
     /// - c: `[batch, width]`
     pub fn modulation(&self, c: Tensor<2>) -> Modulation {
-        let chunks: Vec<Tensor<3>> =
-            self.adaln_modulation.forward(silu(c)).chunk(9, 1).into_iter().map(|t| t.unsqueeze_dim(1)).collect();
+        let chunks: Vec<Tensor<3>> = self
+            .adaln_modulation
+            .forward(silu(c))
+            .chunk(9, 1)
+            .into_iter()
+            .map(|t| t.unsqueeze_dim(1))
+            .collect();
         let mut it = chunks.into_iter();
         let mut next3 = || [it.next().unwrap(), it.next().unwrap(), it.next().unwrap()];
-        Modulation { msa: next3(), cross: next3(), mlp: next3() }
+        Modulation {
+            msa: next3(),
+            cross: next3(),
+            mlp: next3(),
+        }
     }
 
     /// # Shapes
@@ -76,7 +92,9 @@ impl DitxBlock {
         let h = self.self_attn.forward(modulate(x.clone(), shift, scale));
         let x = x + gate * h;
         let [shift, scale, gate] = m.cross;
-        let h = self.cross_attn.forward(modulate(x.clone(), shift, scale), kv);
+        let h = self
+            .cross_attn
+            .forward(modulate(x.clone(), shift, scale), kv);
         let x = x + gate * h;
         let [shift, scale, gate] = m.mlp;
         let h = self.mlp.forward(modulate(x.clone(), shift, scale));
@@ -94,7 +112,13 @@ pub struct AdaptiveLayerNorm {
 impl AdaptiveLayerNorm {
     fn new(width: usize, device: &Device) -> Self {
         let mut cond_linear = linear(width, 2 * width, true, Init::Zeros, device);
-        let bias = Tensor::cat(vec![Tensor::<1>::ones([width], device), Tensor::zeros([width], device)], 0);
+        let bias = Tensor::cat(
+            vec![
+                Tensor::<1>::ones([width], device),
+                Tensor::zeros([width], device),
+            ],
+            0,
+        );
         cond_linear.bias = Some(Param::from_tensor(bias));
         Self { cond_linear }
     }
@@ -102,7 +126,11 @@ impl AdaptiveLayerNorm {
     /// # Shapes
     /// - x: `[batch, tokens, width]`, c: `[batch, width]` -> `[batch, tokens, width]`
     pub fn forward(&self, x: Tensor<3>, c: Tensor<2>) -> Tensor<3> {
-        let gb: Vec<Tensor<3>> = self.cond_linear.forward(silu(c)).unsqueeze_dim::<3>(1).chunk(2, 2);
+        let gb: Vec<Tensor<3>> = self
+            .cond_linear
+            .forward(silu(c))
+            .unsqueeze_dim::<3>(1)
+            .chunk(2, 2);
         let [gamma, beta]: [Tensor<3>; 2] = gb.try_into().expect("two chunks");
         layer_norm_plain(x, 1e-5) * gamma + beta
     }
@@ -166,13 +194,26 @@ impl Ditx {
     ///
     /// `token_dim` is the width of an observation token, `context_len` the maximal number of
     /// observation tokens (points per step x n_obs_steps).
-    pub fn new(cfg: &DitxConfig, action_dim: usize, horizon: usize, token_dim: usize, context_len: usize, device: &Device) -> Self {
+    pub fn new(
+        cfg: &DitxConfig,
+        action_dim: usize,
+        horizon: usize,
+        token_dim: usize,
+        context_len: usize,
+        device: &Device,
+    ) -> Self {
         let w = cfg.n_emb;
-        let lang_adaptor = cfg.lang_feature_dim.map(|d| Mlp::new(d, w, w, Init::Normal002, Init::Normal002, device));
+        let lang_adaptor = cfg
+            .lang_feature_dim
+            .map(|d| Mlp::new(d, w, w, Init::Normal002, Init::Normal002, device));
         let prenorm = |on: bool| on.then(|| AdaptiveLayerNorm::new(w, device));
         Self {
             input_emb: linear(action_dim, w, true, Init::Normal002, device),
-            pos_emb: Param::from_tensor(Tensor::random([1, horizon, w], burn::tensor::Distribution::Normal(0.0, 0.02), device)),
+            pos_emb: Param::from_tensor(Tensor::random(
+                [1, horizon, w],
+                burn::tensor::Distribution::Normal(0.0, 0.02),
+                device,
+            )),
             vis_cond_obs_emb: linear(token_dim, w, true, Init::Normal002, device),
             vis_cond_pos_embed: Param::from_tensor(Tensor::zeros([1, context_len, w], device)),
             vis_norm: prenorm(cfg.pre_norm_modality),
@@ -181,7 +222,9 @@ impl Ditx {
             flow_timestep_encoder: TimestepEncoder::new(cfg.time_embed_dim, w, device),
             flow_target_t_encoder: TimestepEncoder::new(cfg.time_embed_dim, w, device),
             timestep_target_t_adaptor: linear(2 * w, w, true, Init::Normal002, device),
-            blocks: (0..cfg.n_layer).map(|_| DitxBlock::new(cfg, device)).collect(),
+            blocks: (0..cfg.n_layer)
+                .map(|_| DitxBlock::new(cfg, device))
+                .collect(),
             final_layer: FinalLayer {
                 norm_final: RmsNormConfig::new(w).with_epsilon(1e-6).init(device),
                 ffn_final: Mlp::new(w, w, action_dim, Init::Xavier, Init::Zeros, device),
@@ -197,7 +240,8 @@ impl Ditx {
     pub fn time_condition(&self, t: Tensor<1>, dt: Tensor<1>) -> Tensor<2> {
         let te = self.flow_timestep_encoder.forward(t);
         let de = self.flow_target_t_encoder.forward(dt);
-        self.timestep_target_t_adaptor.forward(Tensor::cat(vec![te, de], 1))
+        self.timestep_target_t_adaptor
+            .forward(Tensor::cat(vec![te, de], 1))
     }
 
     /// Embeds observation tokens (and language token features) into width-wide context tokens.
@@ -206,7 +250,8 @@ impl Ditx {
     /// - vis_cond: `[batch, context_len, token_dim]`, lang: `[batch, lang_len, lang_feature_dim]`
     pub fn embed_context(&self, vis_cond: Tensor<3>, lang: Option<Tensor<3>>) -> EmbeddedContext {
         let len = vis_cond.dims()[1];
-        let vis = self.vis_cond_obs_emb.forward(vis_cond) + self.vis_cond_pos_embed.val().narrow(1, 0, len);
+        let vis = self.vis_cond_obs_emb.forward(vis_cond)
+            + self.vis_cond_pos_embed.val().narrow(1, 0, len);
         let lang = match (lang, &self.lang_adaptor) {
             (Some(l), Some(adaptor)) => Some(adaptor.forward(l)),
             _ => None,
@@ -239,7 +284,10 @@ impl Ditx {
             }
             None => vis,
         };
-        self.blocks.iter().map(|b| b.cross_attn.context_kv(tokens.clone())).collect()
+        self.blocks
+            .iter()
+            .map(|b| b.cross_attn.context_kv(tokens.clone()))
+            .collect()
     }
 
     /// Velocity from precomputed time condition and context keys/values.
@@ -251,7 +299,9 @@ impl Ditx {
         for (block, kv) in self.blocks.iter().zip(kv) {
             h = block.forward(h, c.clone(), kv);
         }
-        self.final_layer.ffn_final.forward(self.final_layer.norm_final.forward(h))
+        self.final_layer
+            .ffn_final
+            .forward(self.final_layer.norm_final.forward(h))
     }
 
     /// Full forward pass.
@@ -259,7 +309,14 @@ impl Ditx {
     /// # Shapes
     /// - x: `[batch, horizon, action_dim]`, t / dt: `[batch]`,
     ///   vis_cond: `[batch, context_len, token_dim]` -> `[batch, horizon, action_dim]`
-    pub fn forward(&self, x: Tensor<3>, t: Tensor<1>, dt: Tensor<1>, vis_cond: Tensor<3>, lang: Option<Tensor<3>>) -> Tensor<3> {
+    pub fn forward(
+        &self,
+        x: Tensor<3>,
+        t: Tensor<1>,
+        dt: Tensor<1>,
+        vis_cond: Tensor<3>,
+        lang: Option<Tensor<3>>,
+    ) -> Tensor<3> {
         let c = self.time_condition(t, dt);
         let ctx = self.embed_context(vis_cond, lang);
         let kv = self.context_kv(&ctx, &c);
@@ -273,7 +330,13 @@ mod tests {
     use burn::tensor::Distribution;
 
     fn cfg() -> DitxConfig {
-        DitxConfig { n_layer: 2, n_head: 2, n_emb: 16, time_embed_dim: 8, ..DitxConfig::default() }
+        DitxConfig {
+            n_layer: 2,
+            n_head: 2,
+            n_emb: 16,
+            time_embed_dim: 8,
+            ..DitxConfig::default()
+        }
     }
 
     #[test]
@@ -284,7 +347,11 @@ mod tests {
         let t = Tensor::<1>::from_floats([0.1, 0.7], &device);
         let dt = Tensor::<1>::from_floats([0.0, 0.3], &device);
         let ctx = Tensor::<3>::random([2, 12, 10], Distribution::Normal(0.0, 1.0), &device);
-        let out = net.forward(x, t, dt, ctx, None).into_data().try_to_vec::<f32>().unwrap();
+        let out = net
+            .forward(x, t, dt, ctx, None)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         assert!(out.iter().all(|v| *v == 0.0));
         assert_eq!(out.len(), 2 * 4 * 3);
     }
@@ -295,7 +362,10 @@ mod tests {
         let net = Ditx::new(&cfg(), 3, 4, 10, 12, &device);
         let h = Tensor::<3>::random([2, 4, 16], Distribution::Normal(0.0, 1.0), &device);
         let c = Tensor::<2>::random([2, 16], Distribution::Normal(0.0, 1.0), &device);
-        let ctx = net.embed_context(Tensor::random([2, 12, 10], Distribution::Normal(0.0, 1.0), &device), None);
+        let ctx = net.embed_context(
+            Tensor::random([2, 12, 10], Distribution::Normal(0.0, 1.0), &device),
+            None,
+        );
         let kv = net.context_kv(&ctx, &c);
         let out = net.blocks[0].forward(h.clone(), c, &kv[0]);
         let diff = (out - h).abs().max().into_scalar::<f32>();
@@ -309,13 +379,19 @@ mod tests {
         let w = 16;
         // Bias chunk k filled with the value k, zero weight: chunk k of the output is exactly k.
         let bias: Vec<f32> = (0..9 * w).map(|i| (i / w) as f32).collect();
-        net.blocks[0].adaln_modulation.bias = Some(Param::from_tensor(Tensor::from_floats(bias.as_slice(), &device)));
+        net.blocks[0].adaln_modulation.bias = Some(Param::from_tensor(Tensor::from_floats(
+            bias.as_slice(),
+            &device,
+        )));
         let m = net.blocks[0].modulation(Tensor::zeros([1, w], &device));
         let all = [m.msa, m.cross, m.mlp];
         for (i, triple) in all.iter().enumerate() {
             for (j, t) in triple.iter().enumerate() {
                 let v = t.clone().into_data().try_to_vec::<f32>().unwrap();
-                assert!(v.iter().all(|x| *x == (3 * i + j) as f32), "chunk {i},{j}: {v:?}");
+                assert!(
+                    v.iter().all(|x| *x == (3 * i + j) as f32),
+                    "chunk {i},{j}: {v:?}"
+                );
             }
         }
     }

@@ -16,7 +16,9 @@ pub fn sinusoidal_embedding(x: Tensor<1>, dim: usize) -> Tensor<2> {
     let half = dim / 2;
     let device = x.device();
     let step = (10000f64).ln() / (half as f64 - 1.0);
-    let freqs: Vec<f32> = (0..half).map(|i| (-(i as f64) * step).exp() as f32).collect();
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(i as f64) * step).exp() as f32)
+        .collect();
     let freqs = Tensor::<1>::from_floats(freqs.as_slice(), &device).unsqueeze_dim::<2>(0); // [1, half]
     let args = x.unsqueeze_dim::<2>(1) * freqs; // [batch, half]
     Tensor::cat(vec![args.clone().sin(), args.cos()], 1)
@@ -60,7 +62,10 @@ mod tests {
     fn sinusoidal_values_match_formula() {
         let device = Device::flex();
         let t = Tensor::<1>::from_floats([0.0, 0.5], &device);
-        let e = sinusoidal_embedding(t, 8).into_data().try_to_vec::<f32>().unwrap();
+        let e = sinusoidal_embedding(t, 8)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         // t = 0: sin = 0, cos = 1.
         assert_eq!(&e[0..8], &[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
         // t = 0.5, i = 1: f = exp(-ln(1e4) / 3).

@@ -30,11 +30,20 @@ pub(crate) enum Init {
 pub(crate) fn linear(d_in: usize, d_out: usize, bias: bool, init: Init, device: &Device) -> Linear {
     let initializer = match init {
         Init::Xavier => Initializer::XavierUniform { gain: 1.0 },
-        Init::Normal002 => Initializer::Normal { mean: 0.0, std: 0.02 },
+        Init::Normal002 => Initializer::Normal {
+            mean: 0.0,
+            std: 0.02,
+        },
         Init::Zeros => Initializer::Zeros,
-        Init::TorchDefault => Initializer::KaimingUniform { gain: 1.0 / 3f64.sqrt(), fan_out_only: false },
+        Init::TorchDefault => Initializer::KaimingUniform {
+            gain: 1.0 / 3f64.sqrt(),
+            fan_out_only: false,
+        },
     };
-    let mut layer = LinearConfig::new(d_in, d_out).with_bias(bias).with_initializer(initializer).init(device);
+    let mut layer = LinearConfig::new(d_in, d_out)
+        .with_bias(bias)
+        .with_initializer(initializer)
+        .init(device);
     if init != Init::TorchDefault && bias {
         layer.bias = Some(Param::from_tensor(Tensor::zeros([d_out], device)));
     }
@@ -70,13 +79,25 @@ pub struct Mlp {
 
 impl Mlp {
     /// Builds `Linear(d_in -> d_hidden) -> GELU(tanh) -> Linear(d_hidden -> d_out)`.
-    pub(crate) fn new(d_in: usize, d_hidden: usize, d_out: usize, init1: Init, init2: Init, device: &Device) -> Self {
-        Self { fc1: linear(d_in, d_hidden, true, init1, device), fc2: linear(d_hidden, d_out, true, init2, device) }
+    pub(crate) fn new(
+        d_in: usize,
+        d_hidden: usize,
+        d_out: usize,
+        init1: Init,
+        init2: Init,
+        device: &Device,
+    ) -> Self {
+        Self {
+            fc1: linear(d_in, d_hidden, true, init1, device),
+            fc2: linear(d_hidden, d_out, true, init2, device),
+        }
     }
 
     /// # Shapes
     /// - x: `[..., d_in]` -> `[..., d_out]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        self.fc2.forward(burn::tensor::activation::gelu_approximate(self.fc1.forward(x)))
+        self.fc2.forward(burn::tensor::activation::gelu_approximate(
+            self.fc1.forward(x),
+        ))
     }
 }

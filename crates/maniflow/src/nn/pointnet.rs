@@ -68,7 +68,8 @@ impl PointNet {
         Self {
             stages,
             final_projection: linear(d_in, cfg.output_dim, true, Init::TorchDefault, device),
-            final_norm: (cfg.final_norm == FinalNorm::Layernorm).then(|| LayerNormConfig::new(cfg.output_dim).init(device)),
+            final_norm: (cfg.final_norm == FinalNorm::Layernorm)
+                .then(|| LayerNormConfig::new(cfg.output_dim).init(device)),
         }
     }
 
@@ -98,14 +99,22 @@ pub struct ObsEncoder {
 
 impl ObsEncoder {
     /// Builds the encoder for `point_channels` input channels and `agent_pos_dim` proprioception.
-    pub fn new(point_channels: usize, agent_pos_dim: usize, cfg: &EncoderConfig, device: &Device) -> Self {
+    pub fn new(
+        point_channels: usize,
+        agent_pos_dim: usize,
+        cfg: &EncoderConfig,
+        device: &Device,
+    ) -> Self {
         let mut state_mlp = Vec::new();
         let mut d_in = agent_pos_dim;
         for &w in &cfg.state_mlp {
             state_mlp.push(linear(d_in, w, true, Init::TorchDefault, device));
             d_in = w;
         }
-        Self { extractor: PointNet::new(point_channels, cfg, device), state_mlp }
+        Self {
+            extractor: PointNet::new(point_channels, cfg, device),
+            state_mlp,
+        }
     }
 
     /// Encodes a batch of observation histories into context tokens.
@@ -142,7 +151,11 @@ mod tests {
     #[test]
     fn tokens_per_point_and_state_feature_repeated() {
         let device = Device::flex();
-        let cfg = EncoderConfig { output_dim: 8, state_mlp: vec![4, 4], ..EncoderConfig::default() };
+        let cfg = EncoderConfig {
+            output_dim: 8,
+            state_mlp: vec![4, 4],
+            ..EncoderConfig::default()
+        };
         let enc = ObsEncoder::new(3, 5, &cfg, &device);
         let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);

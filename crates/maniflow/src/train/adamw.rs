@@ -80,8 +80,14 @@ impl ModuleMapper for Step<'_> {
     }
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let name = self.path.join(".");
-        let Some(g) = self.grads.get(&name).cloned() else { return param };
-        let g = if self.grad_scale != 1.0 { g * self.grad_scale } else { g };
+        let Some(g) = self.grads.get(&name).cloned() else {
+            return param;
+        };
+        let g = if self.grad_scale != 1.0 {
+            g * self.grad_scale
+        } else {
+            g
+        };
         let c = self.opt.cfg;
         let [b1, b2] = c.betas;
         let t = self.opt.step as i32 + 1;
@@ -96,7 +102,11 @@ impl ModuleMapper for Step<'_> {
         let bc1 = 1.0 - b1.powi(t);
         let bc2 = 1.0 - b2.powi(t);
         let update = (m.clone() / bc1) / ((v.clone() / bc2).sqrt() + c.eps);
-        let wd = if c.decay_all || decays(&name) { c.weight_decay } else { 0.0 };
+        let wd = if c.decay_all || decays(&name) {
+            c.weight_decay
+        } else {
+            0.0
+        };
         let lr = self.lr;
         self.opt.m.insert(name.clone(), m);
         self.opt.v.insert(name, v);
@@ -104,7 +114,11 @@ impl ModuleMapper for Step<'_> {
             let req = p.is_require_grad();
             let dims = p.dims();
             let plain = p.inner();
-            let decayed = if wd > 0.0 { plain.clone() * (1.0 - lr * wd) } else { plain };
+            let decayed = if wd > 0.0 {
+                plain.clone() * (1.0 - lr * wd)
+            } else {
+                plain
+            };
             let new = decayed - update.reshape(dims) * lr;
             let new = new.autodiff();
             if req {
@@ -119,31 +133,56 @@ impl ModuleMapper for Step<'_> {
 impl AdamW {
     /// A fresh optimiser.
     pub fn new(cfg: AdamWConfig) -> Self {
-        Self { cfg, step: 0, m: BTreeMap::new(), v: BTreeMap::new() }
+        Self {
+            cfg,
+            step: 0,
+            m: BTreeMap::new(),
+            v: BTreeMap::new(),
+        }
     }
 
     /// Gradients of every parameter of `module`, by path, on the plain device.
     pub fn gradients<M: Module>(module: &M, grads: &Gradients) -> BTreeMap<String, Tensor<1>> {
-        let mut g = GradGrab { path: Vec::new(), grads, out: BTreeMap::new() };
+        let mut g = GradGrab {
+            path: Vec::new(),
+            grads,
+            out: BTreeMap::new(),
+        };
         module.visit(&mut g);
         g.out
     }
 
     /// Global L2 norm of a set of gradients.
     pub fn global_norm(grads: &BTreeMap<String, Tensor<1>>) -> f64 {
-        grads.values().map(|g| g.clone().square().sum().into_scalar::<f32>() as f64).sum::<f64>().sqrt()
+        grads
+            .values()
+            .map(|g| g.clone().square().sum().into_scalar::<f32>() as f64)
+            .sum::<f64>()
+            .sqrt()
     }
 
     /// One AdamW step with learning rate `lr`; `clip_norm` rescales the gradients so that their
     /// global norm is at most that value. Returns the updated module and the gradient norm.
-    pub fn step<M: Module>(&mut self, module: M, grads: &Gradients, lr: f64, clip_norm: Option<f64>) -> (M, f64) {
+    pub fn step<M: Module>(
+        &mut self,
+        module: M,
+        grads: &Gradients,
+        lr: f64,
+        clip_norm: Option<f64>,
+    ) -> (M, f64) {
         let g = Self::gradients(&module, grads);
         let norm = Self::global_norm(&g);
         let grad_scale = match clip_norm {
             Some(max) if norm > max => max / (norm + 1e-6),
             _ => 1.0,
         };
-        let module = module.map(&mut Step { path: Vec::new(), grads: &g, opt: self, lr, grad_scale });
+        let module = module.map(&mut Step {
+            path: Vec::new(),
+            grads: &g,
+            opt: self,
+            lr,
+            grad_scale,
+        });
         self.step += 1;
         (module, norm)
     }
@@ -160,7 +199,12 @@ impl AdamW {
     }
 
     /// Restores moment estimates saved by [`state_tensors`](Self::state_tensors).
-    pub fn load_state(&mut self, step: usize, tensors: &BTreeMap<String, HostTensor>, device: &Device) {
+    pub fn load_state(
+        &mut self,
+        step: usize,
+        tensors: &BTreeMap<String, HostTensor>,
+        device: &Device,
+    ) {
         self.step = step;
         self.m.clear();
         self.v.clear();
@@ -193,16 +237,36 @@ mod tests {
         // coordinate by lr * sign(grad) (bias-corrected m / sqrt(v) = g / |g|), plus decay.
         let device = Device::flex().autodiff();
         let lin: Linear = LinearConfig::new(2, 1).with_bias(false).init(&device);
-        let w0 = lin.weight.val().inner().into_data().try_to_vec::<f32>().unwrap();
+        let w0 = lin
+            .weight
+            .val()
+            .inner()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         let x = Tensor::<2>::from_floats([[2.0, -3.0]], &device);
         let loss = lin.forward(x).sum();
         let grads = loss.backward();
-        let mut opt = AdamW::new(AdamWConfig { betas: [0.9, 0.95], eps: 1e-8, weight_decay: 0.1, decay_all: false });
+        let mut opt = AdamW::new(AdamWConfig {
+            betas: [0.9, 0.95],
+            eps: 1e-8,
+            weight_decay: 0.1,
+            decay_all: false,
+        });
         let (lin, norm) = opt.step(lin, &grads, 0.01, None);
         assert!((norm - 13f64.sqrt()).abs() < 1e-5);
-        let w1 = lin.weight.val().inner().into_data().try_to_vec::<f32>().unwrap();
+        let w1 = lin
+            .weight
+            .val()
+            .inner()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         let expect = [w0[0] * (1.0 - 0.001) - 0.01, w0[1] * (1.0 - 0.001) + 0.01];
-        assert!((w1[0] - expect[0]).abs() < 1e-6 && (w1[1] - expect[1]).abs() < 1e-6, "{w1:?} vs {expect:?}");
+        assert!(
+            (w1[0] - expect[0]).abs() < 1e-6 && (w1[1] - expect[1]).abs() < 1e-6,
+            "{w1:?} vs {expect:?}"
+        );
         assert!(lin.weight.val().is_require_grad());
         assert_eq!(opt.step, 1);
         assert_eq!(opt.state_tensors().len(), 2);

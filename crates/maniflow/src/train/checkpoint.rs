@@ -23,7 +23,9 @@ use crate::config::Config;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
 use crate::policy::{Policy, PolicyNet};
-use crate::weights::{collect, load_into, read_safetensors, to_safetensors_bytes, write_atomic, HostTensor};
+use crate::weights::{
+    collect, load_into, read_safetensors, to_safetensors_bytes, write_atomic, HostTensor,
+};
 
 /// Version of the checkpoint layout.
 pub const FORMAT_VERSION: u32 = 1;
@@ -66,7 +68,10 @@ pub struct Checkpoint {
 }
 
 fn ckpt_err(path: &Path, reason: impl Into<String>) -> Error {
-    Error::Checkpoint { path: path.to_path_buf(), reason: reason.into() }
+    Error::Checkpoint {
+        path: path.to_path_buf(),
+        reason: reason.into(),
+    }
 }
 
 /// Writes a checkpoint folder at `dir` atomically. Fails if `dir` exists.
@@ -85,24 +90,57 @@ pub fn save(
     }
     let parent = dir.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
-    let tmp = parent.join(format!(".{}.partial", dir.file_name().unwrap_or_default().to_string_lossy()));
+    let tmp = parent.join(format!(
+        ".{}.partial",
+        dir.file_name().unwrap_or_default().to_string_lossy()
+    ));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let write = |name: &str, bytes: &[u8]| -> Result<()> {
         let p = tmp.join(name);
         std::fs::write(&p, bytes).map_err(|e| Error::io(&p, e))
     };
-    let meta = |kind: &str| Some([("maniflow".to_string(), kind.to_string()), ("format_version".to_string(), FORMAT_VERSION.to_string())].into_iter().collect());
+    let meta = |kind: &str| {
+        Some(
+            [
+                ("maniflow".to_string(), kind.to_string()),
+                ("format_version".to_string(), FORMAT_VERSION.to_string()),
+            ]
+            .into_iter()
+            .collect(),
+        )
+    };
     write("config.toml", config.to_toml_string().as_bytes())?;
-    write("model.safetensors", &to_safetensors_bytes(&collect(online), meta("online")))?;
-    write("ema.safetensors", &to_safetensors_bytes(&collect(ema), meta("ema")))?;
-    write("optimizer.safetensors", &to_safetensors_bytes(optimizer, meta("adamw")))?;
-    write("normalizer.json", serde_json::to_string_pretty(normalizer).expect("normaliser json").as_bytes())?;
-    write("state.json", serde_json::to_string_pretty(state).expect("state json").as_bytes())?;
+    write(
+        "model.safetensors",
+        &to_safetensors_bytes(&collect(online), meta("online")),
+    )?;
+    write(
+        "ema.safetensors",
+        &to_safetensors_bytes(&collect(ema), meta("ema")),
+    )?;
+    write(
+        "optimizer.safetensors",
+        &to_safetensors_bytes(optimizer, meta("adamw")),
+    )?;
+    write(
+        "normalizer.json",
+        serde_json::to_string_pretty(normalizer)
+            .expect("normaliser json")
+            .as_bytes(),
+    )?;
+    write(
+        "state.json",
+        serde_json::to_string_pretty(state)
+            .expect("state json")
+            .as_bytes(),
+    )?;
     // Make the files durable before the rename publishes them.
     for entry in std::fs::read_dir(&tmp).map_err(|e| Error::io(&tmp, e))? {
         let p = entry.map_err(|e| Error::io(&tmp, e))?.path();
-        std::fs::File::open(&p).and_then(|f| f.sync_all()).map_err(|e| Error::io(&p, e))?;
+        std::fs::File::open(&p)
+            .and_then(|f| f.sync_all())
+            .map_err(|e| Error::io(&p, e))?;
     }
     std::fs::rename(&tmp, dir).map_err(|e| Error::io(dir, e))
 }
@@ -116,23 +154,51 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
         let p = dir.join(name);
         std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))
     };
-    let config = Config::from_toml_str(&read_text("config.toml")?, &dir.join("config.toml").display().to_string(), &[])?;
-    let normalizer: Normalizer = serde_json::from_str(&read_text("normalizer.json")?).map_err(|e| ckpt_err(&dir.join("normalizer.json"), e.to_string()))?;
-    let state: CheckpointState = serde_json::from_str(&read_text("state.json")?).map_err(|e| ckpt_err(&dir.join("state.json"), e.to_string()))?;
+    let config = Config::from_toml_str(
+        &read_text("config.toml")?,
+        &dir.join("config.toml").display().to_string(),
+        &[],
+    )?;
+    let normalizer: Normalizer = serde_json::from_str(&read_text("normalizer.json")?)
+        .map_err(|e| ckpt_err(&dir.join("normalizer.json"), e.to_string()))?;
+    let state: CheckpointState = serde_json::from_str(&read_text("state.json")?)
+        .map_err(|e| ckpt_err(&dir.join("state.json"), e.to_string()))?;
     if state.format_version != FORMAT_VERSION {
-        return Err(ckpt_err(&dir.join("state.json"), format!("format_version {} is not supported (expected {FORMAT_VERSION})", state.format_version)));
+        return Err(ckpt_err(
+            &dir.join("state.json"),
+            format!(
+                "format_version {} is not supported (expected {FORMAT_VERSION})",
+                state.format_version
+            ),
+        ));
     }
     let (model, _) = read_safetensors(&dir.join("model.safetensors"))?;
     let (ema, _) = read_safetensors(&dir.join("ema.safetensors"))?;
     let (optimizer, _) = read_safetensors(&dir.join("optimizer.safetensors"))?;
-    Ok(Checkpoint { path: dir.to_path_buf(), config, normalizer, state, model, ema, optimizer })
+    Ok(Checkpoint {
+        path: dir.to_path_buf(),
+        config,
+        normalizer,
+        state,
+        model,
+        ema,
+        optimizer,
+    })
 }
 
 impl Checkpoint {
     /// The acting policy (EMA weights) on `device`.
     pub fn policy(&self, device: &Device) -> Result<Policy> {
-        let net = load_into(PolicyNet::new(&self.config, device), &self.ema, &self.path.join("ema.safetensors"))?;
-        Ok(Policy { config: self.config.clone(), normalizer: self.normalizer.clone(), net })
+        let net = load_into(
+            PolicyNet::new(&self.config, device),
+            &self.ema,
+            &self.path.join("ema.safetensors"),
+        )?;
+        Ok(Policy {
+            config: self.config.clone(),
+            normalizer: self.normalizer.clone(),
+            net,
+        })
     }
 }
 
@@ -149,10 +215,16 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
             if dir.join("state.json").is_file() {
                 return Ok(dir);
             }
-            return Err(ckpt_err(&latest, format!("names `{}`, which is not a checkpoint", name.trim())));
+            return Err(ckpt_err(
+                &latest,
+                format!("names `{}`, which is not a checkpoint", name.trim()),
+            ));
         }
     }
-    Err(ckpt_err(path, "neither a checkpoint folder (state.json) nor a run folder (checkpoints/LATEST)"))
+    Err(ckpt_err(
+        path,
+        "neither a checkpoint folder (state.json) nor a run folder (checkpoints/LATEST)",
+    ))
 }
 
 /// Points `<checkpoints>/LATEST` at `name`, atomically.

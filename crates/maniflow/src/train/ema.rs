@@ -65,7 +65,11 @@ impl ModuleMapper for Blend<'_> {
     }
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let name = self.path.join(".");
-        let online = self.online.get(&name).unwrap_or_else(|| panic!("EMA and online networks differ at `{name}`")).clone();
+        let online = self
+            .online
+            .get(&name)
+            .unwrap_or_else(|| panic!("EMA and online networks differ at `{name}`"))
+            .clone();
         let decay = self.decay;
         param.map(|ema| {
             let dims = ema.dims();
@@ -77,9 +81,16 @@ impl ModuleMapper for Blend<'_> {
 /// `ema <- decay * ema + (1 - decay) * online`, parameter by parameter (matched by path).
 /// `ema` lives on the plain device; `online` may be on the autodiff device.
 pub fn update<M: Module>(ema: M, online: &M, decay: f64) -> M {
-    let mut grab = Grab { path: Vec::new(), out: BTreeMap::new() };
+    let mut grab = Grab {
+        path: Vec::new(),
+        out: BTreeMap::new(),
+    };
     online.visit(&mut grab);
-    ema.map(&mut Blend { path: Vec::new(), online: &grab.out, decay })
+    ema.map(&mut Blend {
+        path: Vec::new(),
+        online: &grab.out,
+        decay,
+    })
 }
 
 #[cfg(test)]
@@ -90,7 +101,11 @@ mod tests {
 
     #[test]
     fn decay_at_steps_0_1_10_1000() {
-        let s = EmaSchedule { inv_gamma: 1.0, power: 0.75, max_decay: 0.9999 };
+        let s = EmaSchedule {
+            inv_gamma: 1.0,
+            power: 0.75,
+            max_decay: 0.9999,
+        };
         assert_eq!(s.decay(0), 0.0);
         assert_eq!(s.decay(1), 0.0);
         assert!((s.decay(10) - (1.0 - 10f64.powf(-0.75))).abs() < 1e-12);
@@ -108,6 +123,12 @@ mod tests {
         let wb = b.weight.val();
         let mixed = update(a, &b, 0.25);
         let expected = wa * 0.25 + wb * 0.75;
-        assert!((mixed.weight.val() - expected).abs().max().into_scalar::<f32>() < 1e-7);
+        assert!(
+            (mixed.weight.val() - expected)
+                .abs()
+                .max()
+                .into_scalar::<f32>()
+                < 1e-7
+        );
     }
 }

@@ -48,15 +48,26 @@ impl MetricsWriter {
     /// so the file continues exactly where the checkpoint left off).
     pub fn open(path: &Path, keep_up_to_step: Option<usize>) -> Result<Self> {
         if let (Some(limit), true) = (keep_up_to_step, path.is_file()) {
-            let kept: Vec<String> = read(path)?.into_iter().filter(|l| l.step <= limit).map(|l| serde_json::to_string(&l).unwrap()).collect();
+            let kept: Vec<String> = read(path)?
+                .into_iter()
+                .filter(|l| l.step <= limit)
+                .map(|l| serde_json::to_string(&l).unwrap())
+                .collect();
             let mut text = kept.join("\n");
             if !text.is_empty() {
                 text.push('\n');
             }
             crate::weights::write_atomic(path, text.as_bytes())?;
         }
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(path).map_err(|e| Error::io(path, e))?;
-        Ok(Self { path: path.to_path_buf(), file })
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| Error::io(path, e))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            file,
+        })
     }
 
     /// Appends one line.
@@ -72,6 +83,11 @@ pub fn read(path: &Path) -> Result<Vec<MetricsLine>> {
     text.lines()
         .filter(|l| !l.trim().is_empty())
         .enumerate()
-        .map(|(i, l)| serde_json::from_str(l).map_err(|e| Error::TensorFile { path: path.to_path_buf(), reason: format!("line {}: {e}", i + 1) }))
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| Error::TensorFile {
+                path: path.to_path_buf(),
+                reason: format!("line {}: {e}", i + 1),
+            })
+        })
         .collect()
 }

@@ -10,4 +10,6 @@ pub mod schedule;
 pub mod trainer;
 
 pub use checkpoint::{Checkpoint, CheckpointState};
-pub use trainer::{train, StepLog, StepOutcome, TrainEvent, TrainOptions, TrainState, TrainSummary};
+pub use trainer::{
+    train, StepLog, StepOutcome, TrainEvent, TrainOptions, TrainState, TrainSummary,
+};

@@ -19,7 +19,9 @@ struct Canvas {
 
 impl Canvas {
     fn new() -> Self {
-        Self { px: vec![[255, 255, 255]; W * H] }
+        Self {
+            px: vec![[255, 255, 255]; W * H],
+        }
     }
 
     fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
@@ -58,7 +60,11 @@ impl Canvas {
                     if bits >> (2 - col) & 1 == 1 {
                         for a in 0..SCALE {
                             for b in 0..SCALE {
-                                self.set(x + (i as i64 * 4 + col) * SCALE + a, y + r as i64 * SCALE + b, c);
+                                self.set(
+                                    x + (i as i64 * 4 + col) * SCALE + a,
+                                    y + r as i64 * SCALE + b,
+                                    c,
+                                );
                             }
                         }
                     }
@@ -98,15 +104,24 @@ fn glyph(c: char) -> [u8; 5] {
 
 /// Renders loss, loss_flow, loss_ct (lines) and val_loss (dots) against step on a log scale.
 pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
-    let series: [(&str, [u8; 3], Box<dyn Fn(&MetricsLine) -> Option<f64>>); 4] = [
-        ("loss", [20, 20, 20], Box::new(|l: &MetricsLine| l.loss)),
-        ("flow", [31, 119, 180], Box::new(|l: &MetricsLine| l.loss_flow)),
-        ("ct", [255, 127, 14], Box::new(|l: &MetricsLine| l.loss_ct)),
-        ("val", [214, 39, 40], Box::new(|l: &MetricsLine| l.val_loss)),
+    type Field = fn(&MetricsLine) -> Option<f64>;
+    let series: [(&str, [u8; 3], Field); 4] = [
+        ("loss", [20, 20, 20], |l| l.loss),
+        ("flow", [31, 119, 180], |l| l.loss_flow),
+        ("ct", [255, 127, 14], |l| l.loss_ct),
+        ("val", [214, 39, 40], |l| l.val_loss),
     ];
     let points: Vec<Vec<(f64, f64)>> = series
         .iter()
-        .map(|(_, _, f)| lines.iter().filter_map(|l| f(l).filter(|v| v.is_finite() && *v > 0.0).map(|v| (l.step as f64, v.log10()))).collect())
+        .map(|(_, _, f)| {
+            lines
+                .iter()
+                .filter_map(|l| {
+                    f(l).filter(|v| v.is_finite() && *v > 0.0)
+                        .map(|v| (l.step as f64, v.log10()))
+                })
+                .collect()
+        })
         .collect();
     let all: Vec<&(f64, f64)> = points.iter().flatten().collect();
     let mut canvas = Canvas::new();
@@ -114,7 +129,11 @@ pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
     let (y0, y1) = (TOP as i64, (H - BOTTOM) as i64);
     if !all.is_empty() {
         let xmax = all.iter().map(|p| p.0).fold(1.0, f64::max);
-        let (mut ymin, mut ymax) = all.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let (mut ymin, mut ymax) = all
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(p.1), b.max(p.1))
+            });
         if ymax - ymin < 0.1 {
             ymin -= 0.05;
             ymax += 0.05;
@@ -129,7 +148,12 @@ pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
             let fx = xmax * k as f64 / 4.0;
             let x = px(fx);
             canvas.line((x, y0), (x, y1), [235, 235, 235]);
-            canvas.text(x - 10, y1 + 10, &format!("{}", fx.round() as i64), [60, 60, 60]);
+            canvas.text(
+                x - 10,
+                y1 + 10,
+                &format!("{}", fx.round() as i64),
+                [60, 60, 60],
+            );
         }
         canvas.text((x0 + x1) / 2 - 16, y1 + 30, "step", [60, 60, 60]);
         for (i, ((name, color, _), pts)) in series.iter().zip(&points).enumerate() {
@@ -156,8 +180,12 @@ pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
     let mut enc = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    let mut writer = enc.write_header().map_err(|e| Error::io(path, std::io::Error::other(e)))?;
+    let mut writer = enc
+        .write_header()
+        .map_err(|e| Error::io(path, std::io::Error::other(e)))?;
     let data: Vec<u8> = canvas.px.iter().flatten().copied().collect();
-    writer.write_image_data(&data).map_err(|e| Error::io(path, std::io::Error::other(e)))?;
+    writer
+        .write_image_data(&data)
+        .map_err(|e| Error::io(path, std::io::Error::other(e)))?;
     Ok(())
 }

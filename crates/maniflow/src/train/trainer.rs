@@ -120,9 +120,24 @@ fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (Tensor<4>, Tensor
     let p = &cfg.policy;
     let k = cfg.encoder.context_points;
     (
-        Tensor::from_data(TensorData::new(b.points.clone(), [b.size, p.n_obs_steps, k, p.point_channels]), device),
-        Tensor::from_data(TensorData::new(b.agent_pos.clone(), [b.size, p.n_obs_steps, p.agent_pos_dim]), device),
-        Tensor::from_data(TensorData::new(b.action.clone(), [b.size, p.horizon, p.action_dim]), device),
+        Tensor::from_data(
+            TensorData::new(
+                b.points.clone(),
+                [b.size, p.n_obs_steps, k, p.point_channels],
+            ),
+            device,
+        ),
+        Tensor::from_data(
+            TensorData::new(
+                b.agent_pos.clone(),
+                [b.size, p.n_obs_steps, p.agent_pos_dim],
+            ),
+            device,
+        ),
+        Tensor::from_data(
+            TensorData::new(b.action.clone(), [b.size, p.horizon, p.action_dim]),
+            device,
+        ),
     )
 }
 
@@ -139,12 +154,35 @@ fn batch_loss(
     let plain = device.clone().inner();
     let (points, agent_pos, actions) = batch_tensors(batch, cfg, device);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let draws = objective.draw(&mut rng, batch.size, cfg.policy.horizon * cfg.policy.action_dim);
+    let draws = objective.draw(
+        &mut rng,
+        batch.size,
+        cfg.policy.horizon * cfg.policy.action_dim,
+    );
     let vis = online.encode(points, agent_pos);
-    let (x_t, t, dt_in, target) = objective.inputs_and_targets(teacher, vis.clone().detach().inner(), actions.inner().to_device(&plain), &draws);
-    let lift = |x: Tensor<3>| if device.is_autodiff() { x.autodiff() } else { x };
-    let lift1 = |x: Tensor<1>| if device.is_autodiff() { x.autodiff() } else { x };
-    let pred = online.model.forward(lift(x_t), lift1(t), lift1(dt_in), vis, None);
+    let (x_t, t, dt_in, target) = objective.inputs_and_targets(
+        teacher,
+        vis.clone().detach().inner(),
+        actions.inner().to_device(&plain),
+        &draws,
+    );
+    let lift = |x: Tensor<3>| {
+        if device.is_autodiff() {
+            x.autodiff()
+        } else {
+            x
+        }
+    };
+    let lift1 = |x: Tensor<1>| {
+        if device.is_autodiff() {
+            x.autodiff()
+        } else {
+            x
+        }
+    };
+    let pred = online
+        .model
+        .forward(lift(x_t), lift1(t), lift1(dt_in), vis, None);
     objective.loss(pred, lift(target), draws.n_flow)
 }
 
@@ -184,9 +222,18 @@ impl TrainState {
         Self {
             online,
             ema,
-            opt: AdamW::new(AdamWConfig { betas: t.betas, eps: t.eps, weight_decay: t.weight_decay, decay_all: false }),
+            opt: AdamW::new(AdamWConfig {
+                betas: t.betas,
+                eps: t.eps,
+                weight_decay: t.weight_decay,
+                decay_all: false,
+            }),
             objective: ConsistencyFlowObjective::new(&cfg.objective),
-            ema_sched: EmaSchedule { inv_gamma: t.ema_inv_gamma, power: t.ema_power, max_decay: t.ema_max_decay },
+            ema_sched: EmaSchedule {
+                inv_gamma: t.ema_inv_gamma,
+                power: t.ema_power,
+                max_decay: t.ema_max_decay,
+            },
             cfg: cfg.clone(),
             ad,
         }
@@ -198,8 +245,20 @@ impl TrainState {
         let t = &self.cfg.train;
         self.ad.seed(mix(t.seed, step as u64, 2));
         let loss = {
-            let teacher = if t.use_ema { self.ema.model.clone() } else { self.online.valid().model };
-            batch_loss(&self.online, &teacher, &self.objective, batch, &self.cfg, mix(t.seed, step as u64, 1), &self.ad)
+            let teacher = if t.use_ema {
+                self.ema.model.clone()
+            } else {
+                self.online.valid().model
+            };
+            batch_loss(
+                &self.online,
+                &teacher,
+                &self.objective,
+                batch,
+                &self.cfg,
+                mix(t.seed, step as u64, 1),
+                &self.ad,
+            )
         };
         let grads = loss.total.backward();
         let online = std::mem::replace(&mut self.online, self.ema.clone());
@@ -209,11 +268,22 @@ impl TrainState {
         if t.use_ema {
             self.ema = ema::update(ema, &self.online, self.ema_sched.decay(step));
         }
-        StepOutcome { loss_flow: loss.flow, loss_ct: loss.ct, grad_norm }
+        StepOutcome {
+            loss_flow: loss.flow,
+            loss_ct: loss.ct,
+            grad_norm,
+        }
     }
 }
 
-fn validation_loss(online: &PolicyNet, teacher: &crate::nn::ditx::Ditx, objective: &ConsistencyFlowObjective, data: &TrainingData, cfg: &Config, device: &Device) -> Option<f64> {
+fn validation_loss(
+    online: &PolicyNet,
+    teacher: &crate::nn::ditx::Ditx,
+    objective: &ConsistencyFlowObjective,
+    data: &TrainingData,
+    cfg: &Config,
+    device: &Device,
+) -> Option<f64> {
     let batches = data.val_batches();
     if batches.is_empty() {
         return None;
@@ -222,7 +292,15 @@ fn validation_loss(online: &PolicyNet, teacher: &crate::nn::ditx::Ditx, objectiv
     let mut total = 0.0;
     let mut n = 0usize;
     for (i, b) in batches.iter().enumerate() {
-        let parts = batch_loss(&net, teacher, objective, b, cfg, mix(cfg.train.seed, 0x7a1, i as u64), device);
+        let parts = batch_loss(
+            &net,
+            teacher,
+            objective,
+            b,
+            cfg,
+            mix(cfg.train.seed, 0x7a1, i as u64),
+            device,
+        );
         total += (parts.flow + parts.ct) * b.size as f64;
         n += b.size;
     }
@@ -234,18 +312,34 @@ fn read_index(path: &Path) -> Result<Vec<IndexEntry>> {
         return Ok(Vec::new());
     }
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::Checkpoint { path: path.to_path_buf(), reason: e.to_string() })
+    serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })
 }
 
 /// Keeps the newest checkpoint plus the best `keep_best` by validation loss; deletes the rest.
-fn prune(ckpt_dir: &Path, index: &mut Vec<IndexEntry>, latest: &str, keep_best: usize) -> Result<()> {
+fn prune(
+    ckpt_dir: &Path,
+    index: &mut Vec<IndexEntry>,
+    latest: &str,
+    keep_best: usize,
+) -> Result<()> {
     let mut ranked: Vec<&IndexEntry> = index.iter().filter(|e| e.val_loss.is_some()).collect();
     ranked.sort_by(|a, b| a.val_loss.partial_cmp(&b.val_loss).unwrap());
-    let mut keep: Vec<String> = ranked.iter().take(keep_best).map(|e| e.name.clone()).collect();
+    let mut keep: Vec<String> = ranked
+        .iter()
+        .take(keep_best)
+        .map(|e| e.name.clone())
+        .collect();
     keep.push(latest.to_string());
-    let (kept, dropped): (Vec<IndexEntry>, Vec<IndexEntry>) = index.drain(..).partition(|e| keep.contains(&e.name));
+    let (kept, dropped): (Vec<IndexEntry>, Vec<IndexEntry>) =
+        index.drain(..).partition(|e| keep.contains(&e.name));
     *index = kept;
-    crate::weights::write_atomic(&ckpt_dir.join("index.json"), serde_json::to_string_pretty(index).unwrap().as_bytes())?;
+    crate::weights::write_atomic(
+        &ckpt_dir.join("index.json"),
+        serde_json::to_string_pretty(index).unwrap().as_bytes(),
+    )?;
     for e in dropped {
         let _ = std::fs::remove_dir_all(ckpt_dir.join(&e.name));
     }
@@ -264,7 +358,11 @@ fn same_section<T: PartialEq + Serialize>(a: &T, b: &T, name: &str, ckpt: &Path)
 }
 
 /// Trains a ManiFlow policy. Reports progress through `on_event`.
-pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEvent)) -> Result<TrainSummary> {
+pub fn train(
+    cfg: &Config,
+    opts: &TrainOptions,
+    on_event: &mut dyn FnMut(TrainEvent),
+) -> Result<TrainSummary> {
     cfg.validate()?;
     let data = Arc::new(TrainingData::load(&opts.data_path, cfg)?);
     let out = &opts.out_dir;
@@ -272,7 +370,11 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
     let device = opts.device.clone().inner();
     let t = &cfg.train;
 
-    let resume_from = if opts.resume { Some(checkpoint::load(&checkpoint::resolve(out)?)?) } else { None };
+    let resume_from = if opts.resume {
+        Some(checkpoint::load(&checkpoint::resolve(out)?)?)
+    } else {
+        None
+    };
     if !opts.resume && ckpt_dir.join("LATEST").exists() {
         return Err(Error::Checkpoint { path: ckpt_dir, reason: "the run folder already has checkpoints; pass --resume to continue it, or choose a new --out".into() });
     }
@@ -313,21 +415,38 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
 
     let started = Instant::now();
     let elapsed = || elapsed_before + started.elapsed().as_secs_f64();
-    let mut summary = TrainSummary { final_step: start_step, last_checkpoint: resume_from.as_ref().map(|c| c.path.clone()), best_val_loss: None, final_train_loss: f64::NAN, elapsed_s: elapsed_before };
+    let mut summary = TrainSummary {
+        final_step: start_step,
+        last_checkpoint: resume_from.as_ref().map(|c| c.path.clone()),
+        best_val_loss: None,
+        final_train_loss: f64::NAN,
+        elapsed_s: elapsed_before,
+    };
     let mut epoch_losses: Vec<f64> = Vec::new();
     let mut last_val: Option<f64> = None;
     let loader = BatchLoader::start(data.clone(), start_step, end_step);
     for step in start_step..end_step {
-        let (epoch, index_in_epoch, batch) = loader.next_batch().expect("loader covers the step range");
+        let (epoch, index_in_epoch, batch) =
+            loader.next_batch().expect("loader covers the step range");
         let lr = cosine_with_warmup(t.lr, step, t.warmup_steps, total);
         let outcome = state.step(&batch, step, lr);
-        let (loss_flow, loss_ct, grad_norm) = (outcome.loss_flow, outcome.loss_ct, outcome.grad_norm);
+        let (loss_flow, loss_ct, grad_norm) =
+            (outcome.loss_flow, outcome.loss_ct, outcome.grad_norm);
         let total_loss = loss_flow + loss_ct;
         if !total_loss.is_finite() {
             return Err(Error::config("train.lr", format!("the loss became {total_loss} at step {step}; lower the learning rate or enable train.grad_clip_norm")));
         }
         epoch_losses.push(total_loss);
-        let log = StepLog { step: step + 1, epoch, loss: total_loss, loss_flow, loss_ct, lr, grad_norm, elapsed_s: elapsed() };
+        let log = StepLog {
+            step: step + 1,
+            epoch,
+            loss: total_loss,
+            loss_flow,
+            loss_ct,
+            lr,
+            grad_norm,
+            elapsed_s: elapsed(),
+        };
         if (step + 1) % t.log_every == 0 || step + 1 == end_step {
             writer.write(&MetricsLine {
                 step: log.step,
@@ -354,22 +473,58 @@ pub fn train(cfg: &Config, opts: &TrainOptions, on_event: &mut dyn FnMut(TrainEv
         summary.final_train_loss = train_loss;
         epoch_losses.clear();
         if epoch_done && completed % t.val_every == 0 || stopping {
-            if let Some(v) = validation_loss(&state.online, &state.ema.model, &objective, &data, cfg, &device) {
+            if let Some(v) = validation_loss(
+                &state.online,
+                &state.ema.model,
+                &objective,
+                &data,
+                cfg,
+                &device,
+            ) {
                 last_val = Some(v);
                 summary.best_val_loss = Some(summary.best_val_loss.map_or(v, |b: f64| b.min(v)));
-                writer.write(&MetricsLine { step: step + 1, epoch, val_loss: Some(v), time: elapsed(), ..Default::default() })?;
-                on_event(TrainEvent::Validation { step: step + 1, val_loss: v });
+                writer.write(&MetricsLine {
+                    step: step + 1,
+                    epoch,
+                    val_loss: Some(v),
+                    time: elapsed(),
+                    ..Default::default()
+                })?;
+                on_event(TrainEvent::Validation {
+                    step: step + 1,
+                    val_loss: v,
+                });
             }
         }
         if epoch_done && completed % t.checkpoint_every == 0 || stopping {
             let name = format!("step_{:07}", step + 1);
             let dir = ckpt_dir.join(&name);
             if !dir.exists() {
-                let ck_state = CheckpointState { format_version: checkpoint::FORMAT_VERSION, step: step + 1, epoch: completed, val_loss: last_val, train_loss: Some(train_loss), elapsed_s: elapsed() };
-                checkpoint::save(&dir, cfg, &normalizer, &state.online.valid(), &state.ema, &state.opt.state_tensors(), &ck_state)?;
+                let ck_state = CheckpointState {
+                    format_version: checkpoint::FORMAT_VERSION,
+                    step: step + 1,
+                    epoch: completed,
+                    val_loss: last_val,
+                    train_loss: Some(train_loss),
+                    elapsed_s: elapsed(),
+                };
+                checkpoint::save(
+                    &dir,
+                    cfg,
+                    &normalizer,
+                    &state.online.valid(),
+                    &state.ema,
+                    &state.opt.state_tensors(),
+                    &ck_state,
+                )?;
                 checkpoint::set_latest(&ckpt_dir, &name)?;
                 index.retain(|e| e.name != name);
-                index.push(IndexEntry { name: name.clone(), step: step + 1, val_loss: last_val, train_loss: Some(train_loss) });
+                index.push(IndexEntry {
+                    name: name.clone(),
+                    step: step + 1,
+                    val_loss: last_val,
+                    train_loss: Some(train_loss),
+                });
                 prune(&ckpt_dir, &mut index, &name, t.keep_best)?;
                 on_event(TrainEvent::Checkpoint(&dir));
             }
