@@ -7,12 +7,16 @@ use std::process::{Command, Output};
 use maniflow::weights::{read_safetensors, to_safetensors_bytes, HostTensor};
 
 fn maniflow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_maniflow")).args(args).output().expect("run maniflow")
+    Command::new(env!("CARGO_BIN_EXE_maniflow"))
+        .args(args)
+        .output()
+        .expect("run maniflow")
 }
 
 fn ok(args: &[&str]) -> String {
     let out = maniflow(args);
-    let text = String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "maniflow {args:?} failed:\n{text}");
     text
 }
@@ -30,11 +34,16 @@ fn s(p: &Path) -> &str {
 }
 
 fn fixture(case: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../maniflow/tests/fixtures/parity").join(case)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../maniflow/tests/fixtures/parity")
+        .join(case)
 }
 
 fn write_tensors(path: &Path, tensors: &[(&str, HostTensor)]) {
-    let map = tensors.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+    let map = tensors
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect();
     std::fs::write(path, to_safetensors_bytes(&map, None)).unwrap();
 }
 
@@ -45,21 +54,63 @@ fn synth_train_predict_and_bad_inputs() {
     let run = dir.path().join("run");
     ok(&["data", "synth", "--out", s(&data), "--episodes", "6"]);
     let inspect = ok(&["data", "inspect", s(&data)]);
-    assert!(inspect.contains("episodes: 6") && inspect.contains("data/point_cloud: shape [180, 48, 3]"), "{inspect}");
-    ok(&["train", "--config", "tiny", "--set", "train.epochs=3", "--data", s(&data), "--out", s(&run)]);
+    assert!(
+        inspect.contains("episodes: 6") && inspect.contains("data/point_cloud: shape [180, 48, 3]"),
+        "{inspect}"
+    );
+    ok(&[
+        "train",
+        "--config",
+        "tiny",
+        "--set",
+        "train.epochs=3",
+        "--data",
+        s(&data),
+        "--out",
+        s(&run),
+    ]);
     assert!(run.join("metrics.jsonl").is_file() && run.join("loss.png").is_file());
     let latest = std::fs::read_to_string(run.join("checkpoints/LATEST")).unwrap();
 
     // Predict: deterministic with --noise, shapes as documented.
     let obs = dir.path().join("obs.safetensors");
     let noise = dir.path().join("noise.safetensors");
-    let pc: Vec<f32> = (0..2 * 2 * 48 * 3).map(|i| ((i * 37) % 100) as f32 / 200.0 - 0.25).collect();
-    write_tensors(&obs, &[("point_cloud", HostTensor::new(vec![2, 2, 48, 3], pc)), ("agent_pos", HostTensor::new(vec![2, 2, 3], vec![0.1; 12]))]);
-    write_tensors(&noise, &[("noise", HostTensor::new(vec![2, 4, 2], (0..16).map(|i| i as f32 / 8.0 - 1.0).collect()))]);
+    let pc: Vec<f32> = (0..2 * 2 * 48 * 3)
+        .map(|i| ((i * 37) % 100) as f32 / 200.0 - 0.25)
+        .collect();
+    write_tensors(
+        &obs,
+        &[
+            ("point_cloud", HostTensor::new(vec![2, 2, 48, 3], pc)),
+            ("agent_pos", HostTensor::new(vec![2, 2, 3], vec![0.1; 12])),
+        ],
+    );
+    write_tensors(
+        &noise,
+        &[(
+            "noise",
+            HostTensor::new(
+                vec![2, 4, 2],
+                (0..16).map(|i| i as f32 / 8.0 - 1.0).collect(),
+            ),
+        )],
+    );
     let out1 = dir.path().join("a1.safetensors");
     let out2 = dir.path().join("a2.safetensors");
     for out in [&out1, &out2] {
-        ok(&["predict", "--checkpoint", s(&run), "--obs", s(&obs), "--noise", s(&noise), "--steps", "2", "--out", s(out)]);
+        ok(&[
+            "predict",
+            "--checkpoint",
+            s(&run),
+            "--obs",
+            s(&obs),
+            "--noise",
+            s(&noise),
+            "--steps",
+            "2",
+            "--out",
+            s(out),
+        ]);
     }
     let (a1, _) = read_safetensors(&out1).unwrap();
     let (a2, _) = read_safetensors(&out2).unwrap();
@@ -68,22 +119,81 @@ fn synth_train_predict_and_bad_inputs() {
     assert_eq!(a1["action"].shape, vec![2, 3, 2]);
 
     // Bad inputs: each names what is wrong, and the run folder is untouched.
-    let e = fails(&["train", "--config", "tiny", "--set", "model.n_layers=2", "--data", s(&data), "--out", s(&run)]);
+    let e = fails(&[
+        "train",
+        "--config",
+        "tiny",
+        "--set",
+        "model.n_layers=2",
+        "--data",
+        s(&data),
+        "--out",
+        s(&run),
+    ]);
     assert!(e.contains("n_layers"), "{e}");
-    let e = fails(&["train", "--config", "tiny", "--data", s(&data), "--out", s(&run)]);
+    let e = fails(&[
+        "train",
+        "--config",
+        "tiny",
+        "--data",
+        s(&data),
+        "--out",
+        s(&run),
+    ]);
     assert!(e.contains("--resume"), "{e}");
-    let e = fails(&["train", "--config", "tiny", "--set", "policy.action_dim=5", "--data", s(&data), "--out", s(&dir.path().join("r2"))]);
-    assert!(e.contains("data/action") && e.contains("action_dim = 5"), "{e}");
+    let e = fails(&[
+        "train",
+        "--config",
+        "tiny",
+        "--set",
+        "policy.action_dim=5",
+        "--data",
+        s(&data),
+        "--out",
+        s(&dir.path().join("r2")),
+    ]);
+    assert!(
+        e.contains("data/action") && e.contains("action_dim = 5"),
+        "{e}"
+    );
     let no_ends = dir.path().join("broken.zarr");
     ok(&["data", "synth", "--out", s(&no_ends), "--episodes", "2"]);
     std::fs::remove_dir_all(no_ends.join("meta/episode_ends")).unwrap();
     let e = fails(&["data", "inspect", s(&no_ends)]);
     assert!(e.contains("meta/episode_ends"), "{e}");
     let bad_obs = dir.path().join("bad_obs.safetensors");
-    write_tensors(&bad_obs, &[("point_cloud", HostTensor::new(vec![2, 2, 48, 6], vec![0.0; 2 * 2 * 48 * 6])), ("agent_pos", HostTensor::new(vec![2, 2, 3], vec![0.0; 12]))]);
-    let e = fails(&["predict", "--checkpoint", s(&run), "--obs", s(&bad_obs), "--out", s(&dir.path().join("x.safetensors"))]);
-    assert!(e.contains("point_cloud") && e.contains("[2, 2, 48, 6]"), "{e}");
-    let e = fails(&["predict", "--checkpoint", s(&run), "--obs", s(&noise), "--out", s(&dir.path().join("x.safetensors"))]);
+    write_tensors(
+        &bad_obs,
+        &[
+            (
+                "point_cloud",
+                HostTensor::new(vec![2, 2, 48, 6], vec![0.0; 2 * 2 * 48 * 6]),
+            ),
+            ("agent_pos", HostTensor::new(vec![2, 2, 3], vec![0.0; 12])),
+        ],
+    );
+    let e = fails(&[
+        "predict",
+        "--checkpoint",
+        s(&run),
+        "--obs",
+        s(&bad_obs),
+        "--out",
+        s(&dir.path().join("x.safetensors")),
+    ]);
+    assert!(
+        e.contains("point_cloud") && e.contains("[2, 2, 48, 6]"),
+        "{e}"
+    );
+    let e = fails(&[
+        "predict",
+        "--checkpoint",
+        s(&run),
+        "--obs",
+        s(&noise),
+        "--out",
+        s(&dir.path().join("x.safetensors")),
+    ]);
     assert!(e.contains("missing tensor `point_cloud`"), "{e}");
     // A truncated weights file in a copy of the checkpoint.
     let copy = dir.path().join("ckpt_copy");
@@ -94,11 +204,30 @@ fn synth_train_predict_and_bad_inputs() {
     }
     let ema = std::fs::read(copy.join("ema.safetensors")).unwrap();
     std::fs::write(copy.join("ema.safetensors"), &ema[..ema.len() / 2]).unwrap();
-    let e = fails(&["predict", "--checkpoint", s(&copy), "--obs", s(&obs), "--out", s(&dir.path().join("x.safetensors"))]);
+    let e = fails(&[
+        "predict",
+        "--checkpoint",
+        s(&copy),
+        "--obs",
+        s(&obs),
+        "--out",
+        s(&dir.path().join("x.safetensors")),
+    ]);
     assert!(e.contains("ema.safetensors"), "{e}");
     assert!(!dir.path().join("x.safetensors").exists());
-    assert_eq!(std::fs::read_to_string(run.join("checkpoints/LATEST")).unwrap(), latest);
-    let e = fails(&["train", "--config", "no_such_preset", "--data", s(&data), "--out", s(&dir.path().join("r3"))]);
+    assert_eq!(
+        std::fs::read_to_string(run.join("checkpoints/LATEST")).unwrap(),
+        latest
+    );
+    let e = fails(&[
+        "train",
+        "--config",
+        "no_such_preset",
+        "--data",
+        s(&data),
+        "--out",
+        s(&dir.path().join("r3")),
+    ]);
     assert!(e.contains("presets"), "{e}");
 }
 
@@ -108,22 +237,59 @@ fn converted_reference_predicts_like_pytorch() {
     for case in ["xyz", "rgb"] {
         let fx = fixture(case);
         let ckpt = dir.path().join(format!("ref_{case}"));
-        ok(&["convert-reference", "--state-dict", s(&fx.join("state_dict.safetensors")), "--config", s(&fx.join("config.toml")), "--out", s(&ckpt)]);
+        ok(&[
+            "convert-reference",
+            "--state-dict",
+            s(&fx.join("state_dict.safetensors")),
+            "--config",
+            s(&fx.join("config.toml")),
+            "--out",
+            s(&ckpt),
+        ]);
         let (expected, _) = read_safetensors(&fx.join("expected.safetensors")).unwrap();
         for steps in ["1", "10"] {
             let out = dir.path().join(format!("{case}_{steps}.safetensors"));
-            ok(&["predict", "--checkpoint", s(&ckpt), "--obs", s(&fx.join("obs.safetensors")), "--noise", s(&fx.join("noise.safetensors")), "--steps", steps, "--out", s(&out)]);
+            ok(&[
+                "predict",
+                "--checkpoint",
+                s(&ckpt),
+                "--obs",
+                s(&fx.join("obs.safetensors")),
+                "--noise",
+                s(&fx.join("noise.safetensors")),
+                "--steps",
+                steps,
+                "--out",
+                s(&out),
+            ]);
             let (got, _) = read_safetensors(&out).unwrap();
             for key in ["action_pred", "action"] {
                 let want = &expected[&format!("{key}_steps{steps}")];
-                let err = got[key].data.iter().zip(&want.data).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                let err = got[key]
+                    .data
+                    .iter()
+                    .zip(&want.data)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
                 assert!(err < 1e-4, "{case} {key} steps {steps}: {err}");
             }
         }
     }
     // A config that does not match the weights is refused with the tensor named.
     let fx = fixture("xyz");
-    let e = fails(&["convert-reference", "--state-dict", s(&fx.join("state_dict.safetensors")), "--config", s(&fx.join("config.toml")), "--set", "model.n_emb=32", "--set", "model.n_head=4", "--out", s(&dir.path().join("bad"))]);
+    let e = fails(&[
+        "convert-reference",
+        "--state-dict",
+        s(&fx.join("state_dict.safetensors")),
+        "--config",
+        s(&fx.join("config.toml")),
+        "--set",
+        "model.n_emb=32",
+        "--set",
+        "model.n_head=4",
+        "--out",
+        s(&dir.path().join("bad")),
+    ]);
     assert!(e.contains("shape"), "{e}");
     assert!(!dir.path().join("bad").exists());
 }

@@ -214,6 +214,9 @@ pub enum DtMode {
 pub enum ObjectiveKind {
     /// Flow matching + continuous-time consistency (ManiFlow).
     Maniflow,
+    /// Baseline: the same network regresses the action chunk directly with MSE (input x = 0,
+    /// t = 0, dt = 0); a one-step deterministic policy that averages the modes of the data.
+    Regression,
 }
 
 /// Consistency flow training (SPEC section 2).

@@ -11,6 +11,7 @@
 //! - [`nn`]: DiT-X and its blocks, embeddings, the point-cloud encoder;
 //! - [`flow`]: time samplers, the consistency flow objective, Euler sampling;
 //! - [`policy`]: encoder + network + normaliser + config, `predict`;
+//! - [`rollout`]: the environment interface, observation history, closed-loop evaluation;
 //! - [`train`]: AdamW with decay groups, cosine warm-up schedule, EMA, checkpoints, metrics, the
 //!   training loop;
 //! - [`weights`] and [`reference`]: named tensors in safetensors, and the conversion of the
@@ -26,6 +27,7 @@ pub mod flow;
 pub mod nn;
 pub mod policy;
 pub mod reference;
+pub mod rollout;
 pub mod train;
 pub mod weights;
 

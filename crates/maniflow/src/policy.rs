@@ -6,11 +6,11 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::Config;
+use crate::config::{Config, ObjectiveKind};
 use crate::data::loader::preprocess_points;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
-use crate::flow::euler_sample;
+use crate::flow::{euler_sample, RegressionObjective};
 use crate::nn::ditx::Ditx;
 use crate::nn::pointnet::ObsEncoder;
 use crate::weights::HostTensor;
@@ -181,7 +181,8 @@ impl Policy {
     }
 
     /// Predicts action chunks with `steps` Euler steps. `noise` (`[batch, horizon, action_dim]`)
-    /// makes the result deterministic; without it, noise is drawn from `seed`.
+    /// makes the result deterministic; without it, noise is drawn from `seed`. A regression
+    /// baseline ignores noise and steps.
     pub fn predict(
         &self,
         obs: &Observation,
@@ -218,13 +219,18 @@ impl Policy {
         }
         let ctx_tokens = self.net.encode(points, agent_pos);
         let ctx = self.net.model.embed_context(ctx_tokens, None);
-        let x = euler_sample(
-            &self.net.model,
-            &ctx,
-            x0.to_tensor(device),
-            steps,
-            self.config.objective.dt_mode,
-        );
+        let x = match self.config.objective.kind {
+            ObjectiveKind::Maniflow => euler_sample(
+                &self.net.model,
+                &ctx,
+                x0.to_tensor(device),
+                steps,
+                self.config.objective.dt_mode,
+            ),
+            ObjectiveKind::Regression => {
+                RegressionObjective::predict(&self.net.model, &ctx, p.action_dim)
+            }
+        };
         let mut pred = HostTensor::from_tensor(&x);
         self.normalizer
             .get("action")?

@@ -92,42 +92,43 @@ fn read_array(store: &Arc<FilesystemStore>, root: &Path, key: &str) -> Result<Ar
     let subset = array.subset_all();
     let read_err =
         |e: zarrs::array::ArrayError| dataset_err(&apath, format!("cannot decode ({dtype}): {e}"));
-    let data: Vec<f32> =
-        match dtype.as_str() {
-            "float32" => array
-                .retrieve_array_subset::<Vec<f32>>(&subset)
-                .map_err(read_err)?,
-            "float64" => array
-                .retrieve_array_subset::<Vec<f64>>(&subset)
-                .map_err(read_err)?
-                .into_iter()
-                .map(|v| v as f32)
-                .collect(),
-            "int64" => array
-                .retrieve_array_subset::<Vec<i64>>(&subset)
-                .map_err(read_err)?
-                .into_iter()
-                .map(|v| v as f32)
-                .collect(),
-            "int32" => array
-                .retrieve_array_subset::<Vec<i32>>(&subset)
-                .map_err(read_err)?
-                .into_iter()
-                .map(|v| v as f32)
-                .collect(),
-            "uint8" => array
-                .retrieve_array_subset::<Vec<u8>>(&subset)
-                .map_err(read_err)?
-                .into_iter()
-                .map(|v| v as f32)
-                .collect(),
-            other => return Err(dataset_err(
+    let data: Vec<f32> = match dtype.as_str() {
+        "float32" => array
+            .retrieve_array_subset::<Vec<f32>>(&subset)
+            .map_err(read_err)?,
+        "float64" => array
+            .retrieve_array_subset::<Vec<f64>>(&subset)
+            .map_err(read_err)?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
+        "int64" => array
+            .retrieve_array_subset::<Vec<i64>>(&subset)
+            .map_err(read_err)?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
+        "int32" => array
+            .retrieve_array_subset::<Vec<i32>>(&subset)
+            .map_err(read_err)?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
+        "uint8" => array
+            .retrieve_array_subset::<Vec<u8>>(&subset)
+            .map_err(read_err)?
+            .into_iter()
+            .map(|v| v as f32)
+            .collect(),
+        other => {
+            return Err(dataset_err(
                 &apath,
                 format!(
                     "unsupported dtype {other} (expected float32, float64, int64, int32 or uint8)"
                 ),
-            )),
-        };
+            ))
+        }
+    };
     Ok(ArrayF32 {
         shape,
         data,

@@ -20,11 +20,11 @@ use super::ema::{self, EmaSchedule};
 use super::metrics::{self, MetricsLine, MetricsWriter};
 use super::plot::plot_losses;
 use super::schedule::cosine_with_warmup;
-use crate::config::Config;
+use crate::config::{Config, ObjectiveKind};
 use crate::data::loader::mix;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
-use crate::flow::ConsistencyFlowObjective;
+use crate::flow::{ConsistencyFlowObjective, RegressionObjective};
 use crate::policy::PolicyNet;
 use crate::weights::load_into;
 
@@ -153,6 +153,9 @@ fn batch_loss(
 ) -> crate::flow::LossParts {
     let plain = device.clone().inner();
     let (points, agent_pos, actions) = batch_tensors(batch, cfg, device);
+    if cfg.objective.kind == ObjectiveKind::Regression {
+        return RegressionObjective::loss(&online.model, online.encode(points, agent_pos), actions);
+    }
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let draws = objective.draw(
         &mut rng,

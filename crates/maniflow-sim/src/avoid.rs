@@ -1,0 +1,191 @@
+//! `avoid`: reach a goal behind an obstacle. Passing on the left and on the right are equally
+//! good; the expert picks a side at random, so the demonstrations are bimodal and their average
+//! runs straight into the obstacle (touching it ends the episode as a failure).
+
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rapier3d::prelude::*;
+
+use maniflow::rollout::{Env, EnvObs, EnvSpec, EnvStep};
+
+use crate::camera::{Camera, CameraConfig};
+use crate::scene::{dist2, Scene, COLOR_OBSTACLE, EE_RADIUS};
+use crate::{ObsOptions, SimEnv};
+
+/// Obstacle half extents in the table plane (x, y) and its height.
+pub const OBSTACLE_HALF: [f32; 2] = [0.08, 0.04];
+/// Obstacle height.
+pub const OBSTACLE_HEIGHT: f32 = 0.05;
+/// Goal (observation x, y).
+pub const GOAL: [f32; 2] = [0.0, 0.22];
+/// Success radius.
+pub const GOAL_RADIUS: f32 = 0.03;
+/// Episode length limit.
+pub const MAX_STEPS: usize = 60;
+/// Lateral offset of the expert's detour.
+const DETOUR_X: f32 = 0.16;
+
+/// The obstacle-avoidance task.
+pub struct AvoidTask {
+    opts: ObsOptions,
+    camera: Camera,
+    scene: Scene,
+    rng: StdRng,
+    side: f32,
+    waypoint: usize,
+}
+
+impl AvoidTask {
+    /// A task instance (call [`Env::reset`] before use).
+    pub fn new(opts: ObsOptions) -> Self {
+        Self {
+            opts,
+            camera: Camera::new(CameraConfig::default()),
+            scene: Self::build([0.0, -0.25]),
+            rng: StdRng::seed_from_u64(0),
+            side: 1.0,
+            waypoint: 0,
+        }
+    }
+
+    fn build(ee: [f32; 2]) -> Scene {
+        let mut scene = Scene::new(ee);
+        let body = scene
+            .world
+            .insert_body(RigidBodyBuilder::fixed().translation(Vector::new(
+                0.0,
+                OBSTACLE_HEIGHT / 2.0,
+                0.0,
+            )));
+        scene.world.insert_collider(
+            ColliderBuilder::cuboid(OBSTACLE_HALF[0], OBSTACLE_HEIGHT / 2.0, OBSTACLE_HALF[1])
+                .user_data(COLOR_OBSTACLE),
+            Some(body),
+        );
+        scene
+    }
+
+    /// Distance from the end-effector surface to the obstacle in the table plane.
+    pub fn obstacle_clearance(&self) -> f32 {
+        let p = self.scene.ee_xy();
+        let dx = (p[0].abs() - OBSTACLE_HALF[0]).max(0.0);
+        let dy = (p[1].abs() - OBSTACLE_HALF[1]).max(0.0);
+        (dx * dx + dy * dy).sqrt() - EE_RADIUS
+    }
+
+    /// The side the expert passes on in this episode (+1 right, -1 left).
+    pub fn expert_side(&self) -> f32 {
+        self.side
+    }
+
+    fn observe(&mut self) -> EnvObs {
+        EnvObs {
+            point_cloud: self.camera.capture(
+                &self.scene.world,
+                &mut self.rng,
+                self.opts.n_points,
+                self.opts.rgb,
+            ),
+            agent_pos: self.scene.ee_xy().to_vec(),
+        }
+    }
+}
+
+impl Env for AvoidTask {
+    fn spec(&self) -> EnvSpec {
+        EnvSpec {
+            name: "sim:avoid".into(),
+            n_points: self.opts.n_points,
+            point_channels: if self.opts.rgb { 6 } else { 3 },
+            agent_pos_dim: 2,
+            action_dim: 2,
+            max_steps: MAX_STEPS,
+        }
+    }
+
+    fn reset(&mut self, seed: u64) -> EnvObs {
+        self.rng = StdRng::seed_from_u64(seed);
+        let ee = [
+            self.rng.random_range(-0.04f32..0.04),
+            self.rng.random_range(-0.3f32..-0.22),
+        ];
+        self.side = if self.rng.random::<bool>() { 1.0 } else { -1.0 };
+        self.waypoint = 0;
+        self.scene = Self::build(ee);
+        self.observe()
+    }
+
+    fn step(&mut self, action: &[f32]) -> EnvStep {
+        let target = [
+            action.first().copied().unwrap_or(0.0),
+            action.get(1).copied().unwrap_or(0.0),
+        ];
+        self.scene.control_step(target);
+        let failed = self.obstacle_clearance() < 0.002;
+        let success = !failed && dist2(self.scene.ee_xy(), GOAL) < GOAL_RADIUS;
+        EnvStep {
+            obs: self.observe(),
+            success,
+            failed,
+        }
+    }
+}
+
+impl SimEnv for AvoidTask {
+    fn expert_action(&mut self) -> Vec<f32> {
+        let ee = self.scene.ee_xy();
+        let waypoints = [
+            [self.side * DETOUR_X, -0.09],
+            [self.side * DETOUR_X, 0.09],
+            GOAL,
+        ];
+        while self.waypoint < 2 && dist2(ee, waypoints[self.waypoint]) < 0.03 {
+            self.waypoint += 1;
+        }
+        let w = waypoints[self.waypoint];
+        // Move towards the waypoint at most 4 cm per control step.
+        let d = [w[0] - ee[0], w[1] - ee[1]];
+        let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
+        let k = if n > 0.04 { 0.04 / n } else { 1.0 };
+        vec![ee[0] + d[0] * k, ee[1] + d[1] * k]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record_expert;
+
+    #[test]
+    fn both_sides_are_demonstrated() {
+        let mut env = AvoidTask::new(ObsOptions::default());
+        let mut sides = [0usize; 2];
+        for seed in 0..20 {
+            env.reset(seed);
+            sides[(env.expert_side() > 0.0) as usize] += 1;
+        }
+        assert!(sides[0] >= 5 && sides[1] >= 5, "{sides:?}");
+    }
+
+    #[test]
+    fn straight_line_hits_the_obstacle() {
+        // The average of the two modes: head straight for the goal.
+        let mut env = AvoidTask::new(ObsOptions {
+            n_points: 32,
+            rgb: false,
+        });
+        env.reset(3);
+        let mut failed = false;
+        for _ in 0..MAX_STEPS {
+            let ee = env.scene.ee_xy();
+            let step = env.step(&[ee[0], ee[1] + 0.04]);
+            if step.failed {
+                failed = true;
+                break;
+            }
+            assert!(!step.success);
+        }
+        assert!(failed, "going straight must touch the obstacle");
+        let _ = record_expert;
+    }
+}

@@ -1,0 +1,133 @@
+//! # maniflow-sim
+//!
+//! Rust-native manipulation tasks for ManiFlow, simulated with the rapier3d physics engine and
+//! observed like the real benchmarks: a ray-cast depth camera gives points on the visible
+//! surfaces, with sensor noise, cropped to the workspace and reduced by farthest point sampling;
+//! proprioception is the end-effector position; actions are end-effector position targets.
+//!
+//! Tasks (see [`TASKS`]):
+//! - `push`: push a puck into a goal region with a spherical pusher;
+//! - `avoid`: reach a goal behind an obstacle, passing it on either side. The scripted expert
+//!   picks a side at random, so the demonstrations are bimodal and their average runs into the
+//!   obstacle.
+//!
+//! Every task is seeded and deterministic, and has a scripted expert
+//! ([`SimEnv::expert_action`]) that solves at least 95% of seeded episodes.
+//!
+//! World frame: rapier's y axis is up; observations and actions use (x, y, z) with z up, i.e.
+//! observation `(x, y, z)` = world `(x, z, y)`.
+
+mod avoid;
+mod camera;
+mod push;
+mod scene;
+
+use maniflow::rollout::{Env, EnvObs, EnvSpec, EnvStep};
+
+pub use avoid::AvoidTask;
+pub use camera::{Camera, CameraConfig};
+pub use push::PushTask;
+
+/// The tasks this crate provides, with a one-line description each.
+pub const TASKS: &[(&str, &str)] = &[
+    (
+        "push",
+        "push a puck into the goal region with a spherical pusher",
+    ),
+    (
+        "avoid",
+        "reach the goal behind an obstacle, passing it on the left or the right (bimodal demos)",
+    ),
+];
+
+/// Errors of this crate.
+#[derive(Debug, thiserror::Error)]
+pub enum SimError {
+    /// The task name is not one of [`TASKS`].
+    #[error("unknown task `{name}` (known tasks: {known})")]
+    UnknownTask {
+        /// The name asked for.
+        name: String,
+        /// The known names.
+        known: String,
+    },
+}
+
+/// A simulated task: an [`Env`] with a scripted expert.
+pub trait SimEnv: Env {
+    /// The expert's action for the current state (it may use privileged state, e.g. the puck
+    /// position); deterministic given the episode seed.
+    fn expert_action(&mut self) -> Vec<f32>;
+}
+
+/// Observation options shared by the tasks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObsOptions {
+    /// Points per cloud after farthest point sampling.
+    pub n_points: usize,
+    /// Append RGB (0-1) to every point (6 channels instead of 3).
+    pub rgb: bool,
+}
+
+impl Default for ObsOptions {
+    fn default() -> Self {
+        Self {
+            n_points: 256,
+            rgb: false,
+        }
+    }
+}
+
+/// Builds the task called `name`.
+pub fn make_env(name: &str, opts: ObsOptions) -> Result<Box<dyn SimEnv>, SimError> {
+    match name {
+        "push" => Ok(Box::new(PushTask::new(opts))),
+        "avoid" => Ok(Box::new(AvoidTask::new(opts))),
+        other => Err(SimError::UnknownTask {
+            name: other.to_string(),
+            known: TASKS.iter().map(|t| t.0).collect::<Vec<_>>().join(", "),
+        }),
+    }
+}
+
+/// A recorded expert episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Demo {
+    /// Observations, one per step (before the action).
+    pub obs: Vec<EnvObs>,
+    /// Expert actions.
+    pub actions: Vec<Vec<f32>>,
+    /// Whether the expert solved the episode.
+    pub success: bool,
+}
+
+/// Runs the scripted expert for one episode, recording observations and actions until success,
+/// failure or the length limit.
+pub fn record_expert(env: &mut dyn SimEnv, seed: u64) -> Demo {
+    let spec: EnvSpec = env.spec();
+    let mut obs = env.reset(seed);
+    let mut demo = Demo {
+        obs: Vec::new(),
+        actions: Vec::new(),
+        success: false,
+    };
+    for _ in 0..spec.max_steps {
+        let action = env.expert_action();
+        let EnvStep {
+            obs: next,
+            success,
+            failed,
+        } = env.step(&action);
+        demo.obs.push(obs);
+        demo.actions.push(action);
+        obs = next;
+        if success {
+            demo.success = true;
+            break;
+        }
+        if failed {
+            break;
+        }
+    }
+    demo
+}

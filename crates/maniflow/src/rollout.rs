@@ -1,0 +1,383 @@
+//! Closed-loop execution: the environment interface, the observation history, chunked action
+//! execution and evaluation statistics. Nothing outside this module knows whether an environment
+//! is simulated in-process, remote, or a real robot.
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::policy::{Observation, Policy};
+use crate::weights::HostTensor;
+
+/// Shapes and limits of an environment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvSpec {
+    /// Name, e.g. `sim:push`.
+    pub name: String,
+    /// Points per observed cloud.
+    pub n_points: usize,
+    /// Channels per point (3 xyz, 6 xyz + rgb).
+    pub point_channels: usize,
+    /// Proprioception dimension.
+    pub agent_pos_dim: usize,
+    /// Action dimension.
+    pub action_dim: usize,
+    /// Episode length limit in control steps.
+    pub max_steps: usize,
+}
+
+/// One observation of an environment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvObs {
+    /// `[n_points, point_channels]`, C order.
+    pub point_cloud: Vec<f32>,
+    /// `[agent_pos_dim]`.
+    pub agent_pos: Vec<f32>,
+}
+
+/// What one control step returns.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EnvStep {
+    /// Observation after the step.
+    pub obs: EnvObs,
+    /// Whether the task is solved now.
+    pub success: bool,
+    /// Whether the episode cannot continue (e.g. a forbidden contact).
+    pub failed: bool,
+}
+
+/// A seeded, episodic manipulation environment.
+pub trait Env {
+    /// Shapes and limits.
+    fn spec(&self) -> EnvSpec;
+    /// Starts an episode; the same seed gives the same episode.
+    fn reset(&mut self, seed: u64) -> EnvObs;
+    /// Applies one action (an end-effector target) and advances one control step.
+    fn step(&mut self, action: &[f32]) -> EnvStep;
+}
+
+/// The last `n_obs_steps` observations; at the start of an episode the first observation is
+/// repeated, as the training windows pad with the first frame.
+#[derive(Debug, Clone)]
+pub struct ObsHistory {
+    n: usize,
+    frames: VecDeque<EnvObs>,
+}
+
+impl ObsHistory {
+    /// An empty history of length `n`.
+    pub fn new(n: usize) -> Self {
+        Self {
+            n,
+            frames: VecDeque::with_capacity(n),
+        }
+    }
+
+    /// Clears the history and fills it with `obs`.
+    pub fn reset(&mut self, obs: EnvObs) {
+        self.frames.clear();
+        for _ in 0..self.n {
+            self.frames.push_back(obs.clone());
+        }
+    }
+
+    /// Appends the newest observation, dropping the oldest.
+    pub fn push(&mut self, obs: EnvObs) {
+        if self.frames.is_empty() {
+            return self.reset(obs);
+        }
+        if self.frames.len() == self.n {
+            self.frames.pop_front();
+        }
+        self.frames.push_back(obs);
+    }
+
+    /// Number of stored frames (equal to `n` once reset).
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Whether the history is empty.
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// The history as a batch-1 policy input: point_cloud `[1, n, points, channels]`,
+    /// agent_pos `[1, n, agent_pos_dim]`.
+    pub fn to_observation(&self, channels: usize) -> Observation {
+        let n_pts = self.frames[0].point_cloud.len() / channels;
+        let d = self.frames[0].agent_pos.len();
+        Observation {
+            point_cloud: HostTensor::new(
+                vec![1, self.n, n_pts, channels],
+                self.frames
+                    .iter()
+                    .flat_map(|f| f.point_cloud.iter().copied())
+                    .collect(),
+            ),
+            agent_pos: HostTensor::new(
+                vec![1, self.n, d],
+                self.frames
+                    .iter()
+                    .flat_map(|f| f.agent_pos.iter().copied())
+                    .collect(),
+            ),
+        }
+    }
+}
+
+/// Checks that an environment produces what a policy was trained on.
+pub fn check_compatible(spec: &EnvSpec, policy: &Policy) -> Result<()> {
+    let p = &policy.config.policy;
+    let pc = policy.normalizer.get("point_cloud")?.channels();
+    let mut problems = Vec::new();
+    if spec.point_channels != pc {
+        problems.push(format!(
+            "point channels: env {} vs checkpoint {pc}",
+            spec.point_channels
+        ));
+    }
+    if spec.agent_pos_dim != p.agent_pos_dim {
+        problems.push(format!(
+            "agent_pos: env {} vs checkpoint {}",
+            spec.agent_pos_dim, p.agent_pos_dim
+        ));
+    }
+    if spec.action_dim != p.action_dim {
+        problems.push(format!(
+            "action_dim: env {} vs checkpoint {}",
+            spec.action_dim, p.action_dim
+        ));
+    }
+    if problems.is_empty() {
+        Ok(())
+    } else {
+        Err(Error::Shape {
+            name: format!("observation of env `{}`", spec.name),
+            expected: format!("the checkpoint's shapes ({})", problems.join("; ")),
+            got: vec![
+                spec.n_points,
+                spec.point_channels,
+                spec.agent_pos_dim,
+                spec.action_dim,
+            ],
+        })
+    }
+}
+
+/// How to evaluate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EvalSettings {
+    /// Episodes.
+    pub episodes: usize,
+    /// Seed of the first episode; episode i uses `seed + i`.
+    pub seed: u64,
+    /// Euler steps per policy call.
+    pub steps: usize,
+    /// Episode length limit (default: the env's).
+    pub max_steps: Option<usize>,
+}
+
+/// Result of one episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    /// Episode seed.
+    pub seed: u64,
+    /// Solved within the limit.
+    pub success: bool,
+    /// Control steps taken.
+    pub length: usize,
+}
+
+/// Latency statistics of policy calls, in milliseconds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Latency {
+    /// Median.
+    pub median: f64,
+    /// 95th percentile.
+    pub p95: f64,
+    /// Mean.
+    pub mean: f64,
+}
+
+/// The evaluation report written as JSON (`maniflow eval --out`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Environment, e.g. `sim:push`.
+    pub env: String,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Episodes solved.
+    pub successes: usize,
+    /// `successes / episodes`.
+    pub success_rate: f64,
+    /// Wilson score 95% interval of the success rate.
+    pub success_ci95: [f64; 2],
+    /// Mean control steps per episode.
+    pub mean_episode_length: f64,
+    /// Latency of one policy call (preprocessing, encoding, sampling).
+    pub latency_ms: Latency,
+    /// Policy calls made.
+    pub policy_calls: usize,
+    /// Seed of the first episode.
+    pub seed: u64,
+    /// Euler steps per call.
+    pub steps: usize,
+    /// Per-episode results.
+    pub per_episode: Vec<EpisodeResult>,
+}
+
+/// Wilson score interval for `k` successes in `n` trials at 95% (z = 1.96).
+pub fn wilson_interval(k: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let z = 1.96f64;
+    let n_f = n as f64;
+    let p = k as f64 / n_f;
+    let denom = 1.0 + z * z / n_f;
+    let centre = (p + z * z / (2.0 * n_f)) / denom;
+    let half = z * (p * (1.0 - p) / n_f + z * z / (4.0 * n_f * n_f)).sqrt() / denom;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// Median, 95th percentile and mean of `xs`.
+pub fn latency_stats(xs: &[f64]) -> Latency {
+    if xs.is_empty() {
+        return Latency {
+            median: 0.0,
+            p95: 0.0,
+            mean: 0.0,
+        };
+    }
+    let mut v = xs.to_vec();
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let q = |f: f64| v[((v.len() - 1) as f64 * f).round() as usize];
+    Latency {
+        median: q(0.5),
+        p95: q(0.95),
+        mean: v.iter().sum::<f64>() / v.len() as f64,
+    }
+}
+
+/// Runs `settings.episodes` closed-loop episodes: keeps the observation history, executes the
+/// `n_action_steps` actions of each predicted chunk, re-plans, stops at success, failure or the
+/// length limit. `on_episode` sees each result as it finishes.
+pub fn evaluate(
+    env: &mut dyn Env,
+    policy: &Policy,
+    settings: &EvalSettings,
+    device: &Device,
+    on_episode: &mut dyn FnMut(usize, &EpisodeResult),
+) -> Result<EvalReport> {
+    let spec = env.spec();
+    check_compatible(&spec, policy)?;
+    if settings.episodes == 0 {
+        return Err(Error::config("episodes", "must be at least 1"));
+    }
+    let max_steps = settings.max_steps.unwrap_or(spec.max_steps);
+    let mut history = ObsHistory::new(policy.config.policy.n_obs_steps);
+    let mut latencies = Vec::new();
+    let mut results = Vec::with_capacity(settings.episodes);
+    for i in 0..settings.episodes {
+        let seed = settings.seed + i as u64;
+        history.reset(env.reset(seed));
+        let mut queue: VecDeque<Vec<f32>> = VecDeque::new();
+        let (mut success, mut length) = (false, 0);
+        while length < max_steps {
+            if queue.is_empty() {
+                let obs = history.to_observation(spec.point_channels);
+                let t0 = Instant::now();
+                let pred = policy.predict(
+                    &obs,
+                    None,
+                    settings.steps,
+                    seed.wrapping_mul(1_000_003).wrapping_add(length as u64),
+                    device,
+                )?;
+                latencies.push(t0.elapsed().as_secs_f64() * 1e3);
+                let a = spec.action_dim;
+                queue.extend(pred.action.data.chunks(a).map(|c| c.to_vec()));
+            }
+            let action = queue.pop_front().expect("non-empty chunk");
+            let step = env.step(&action);
+            length += 1;
+            history.push(step.obs);
+            if step.success {
+                success = true;
+                break;
+            }
+            if step.failed {
+                break;
+            }
+        }
+        let r = EpisodeResult {
+            seed,
+            success,
+            length,
+        };
+        on_episode(i, &r);
+        results.push(r);
+    }
+    let successes = results.iter().filter(|r| r.success).count();
+    let n = results.len();
+    Ok(EvalReport {
+        env: spec.name,
+        episodes: n,
+        successes,
+        success_rate: successes as f64 / n as f64,
+        success_ci95: wilson_interval(successes, n),
+        mean_episode_length: results.iter().map(|r| r.length as f64).sum::<f64>() / n as f64,
+        latency_ms: latency_stats(&latencies),
+        policy_calls: latencies.len(),
+        seed: settings.seed,
+        steps: settings.steps,
+        per_episode: results,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_matches_known_values() {
+        // 18 / 20: Wilson 95% interval is [0.699, 0.972].
+        let [lo, hi] = wilson_interval(18, 20);
+        assert!(
+            (lo - 0.6990).abs() < 1e-3 && (hi - 0.9721).abs() < 1e-3,
+            "{lo} {hi}"
+        );
+        let [lo, hi] = wilson_interval(0, 10);
+        assert_eq!(lo, 0.0);
+        assert!((hi - 0.2775).abs() < 1e-3);
+    }
+
+    #[test]
+    fn history_pads_with_first_frame_then_slides() {
+        let o = |v: f32| EnvObs {
+            point_cloud: vec![v; 3],
+            agent_pos: vec![v],
+        };
+        let mut h = ObsHistory::new(2);
+        h.reset(o(1.0));
+        assert_eq!(h.to_observation(3).agent_pos.data, vec![1.0, 1.0]);
+        h.push(o(2.0));
+        h.push(o(3.0));
+        let obs = h.to_observation(3);
+        assert_eq!(obs.agent_pos.data, vec![2.0, 3.0]);
+        assert_eq!(obs.point_cloud.shape, vec![1, 2, 1, 3]);
+    }
+
+    #[test]
+    fn latency_quantiles() {
+        let xs: Vec<f64> = (1..=100).map(|i| i as f64).collect();
+        let l = latency_stats(&xs);
+        assert_eq!(l.median, 51.0);
+        assert_eq!(l.p95, 95.0);
+        assert!((l.mean - 50.5).abs() < 1e-12);
+    }
+}

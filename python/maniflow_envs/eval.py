@@ -1,0 +1,237 @@
+"""Evaluate a policy server (openpi protocol, e.g. the Rust ``maniflow`` server) on MetaWorld.
+
+    python -m maniflow_envs.eval --task button-press --episodes 20 --seed 1000 \
+        --host 127.0.0.1 --port 8000 --out REPORT.json [--max-steps 200] [--rgb] [--api-key K]
+
+Per episode i (seed = --seed + i): open a NEW connection (the server keeps one observation
+history per connection, so a new connection is a fresh history), reset the environment with the
+episode seed, then loop
+
+    send    {"point_cloud": float32 [512, C], "agent_pos": float32 [9]}   (current step only)
+    receive {"actions": [n, 4], ...}                                      (any float dtype)
+    execute all n actions open-loop, stopping early on success or after --max-steps steps
+
+Success = ``info["success"]`` at any step. Latency is measured on the client around each
+``infer`` call (send + server work + receive), in ms.
+
+The JSON report (same field names as the Rust ``maniflow eval``)::
+
+    {"env": "metaworld:<task>", "episodes": N, "successes": k, "success_rate": k/N,
+     "success_ci95": [lo, hi], "mean_episode_length": float,
+     "latency_ms": {"median": .., "p95": .., "mean": ..}, "policy_calls": int, "seed": S,
+     "per_episode": [{"seed": int, "success": bool, "length": int}],
+     "server_metadata": {...}}
+
+``success_ci95`` is the Wilson score interval (z = 1.96); ``p95`` is numpy's linear-interpolated
+95th percentile. The server metadata's observation shapes (``observation.point_cloud``,
+``observation.agent_pos``, ``action_dim``) are checked against the environment when present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _log(msg: str) -> None:
+    print(f"[eval] {msg}", file=sys.stderr, flush=True)
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> list[float]:
+    if n <= 0:
+        return [0.0, 1.0]
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return [max(0.0, centre - half), min(1.0, centre + half)]
+
+
+def json_safe(x: Any) -> Any:
+    """Metadata may hold numpy values or bytes: make it JSON-serialisable."""
+    if isinstance(x, dict):
+        return {(k.decode("utf-8", "replace") if isinstance(k, bytes) else str(k)): json_safe(v)
+                for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return json_safe(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, bytes):
+        return x.decode("utf-8", "replace")
+    if isinstance(x, float) and not math.isfinite(x):
+        return str(x)
+    return x
+
+
+class MetadataMismatch(ValueError):
+    pass
+
+
+def check_metadata(md: dict, num_points: int, channels: int, agent_dim: int = 9,
+                   action_dim: int = 4) -> None:
+    """Fail clearly when the server expects other observation/action shapes (lenient if absent)."""
+    problems = []
+    obs = md.get("observation")
+    if isinstance(obs, dict):
+        want = {"point_cloud": [num_points, channels], "agent_pos": [agent_dim]}
+        for key, shape in want.items():
+            got = obs.get(key)
+            if got is None:
+                continue
+            try:
+                got_l = [int(v) for v in got]
+            except (TypeError, ValueError):
+                problems.append(f"observation.{key} = {got!r} is not a shape")
+                continue
+            if got_l != shape:
+                problems.append(f"server expects {key} {got_l}, the environment produces {shape}")
+    ad = md.get("action_dim")
+    if ad is not None and ad != action_dim:
+        problems.append(f"server action_dim = {ad}, MetaWorld needs {action_dim}")
+    if problems:
+        hint = " (use --rgb for 6-channel point clouds, --num-points to change the count)"
+        raise MetadataMismatch("; ".join(problems) + hint)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m maniflow_envs.eval",
+                                description="Evaluate an openpi-protocol policy server on MetaWorld v3.")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=1000, help="seed of episode 0 (episode i: seed+i)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--api-key", default=None)
+    p.add_argument("--out", required=True, help="JSON report path")
+    p.add_argument("--max-steps", type=int, default=200)
+    p.add_argument("--rgb", action="store_true", help="send xyz+rgb (6-channel) point clouds")
+    p.add_argument("--num-points", type=int, default=512)
+    return p.parse_args(argv)
+
+
+def evaluate(args: argparse.Namespace) -> dict:
+    from .client import PolicyClient, ServerError
+    from .metaworld_pc import MetaWorldPointCloudEnv, normalize_task
+
+    task = normalize_task(args.task)
+    if args.episodes <= 0:
+        raise ValueError(f"--episodes must be > 0 (got {args.episodes})")
+    if args.max_steps <= 0:
+        raise ValueError(f"--max-steps must be > 0 (got {args.max_steps})")
+    env = MetaWorldPointCloudEnv(task, num_points=args.num_points, use_rgb=args.rgb)
+    if args.max_steps > env.max_path_length:
+        env.close()
+        raise ValueError(f"--max-steps must be <= {env.max_path_length}")
+    latencies: list[float] = []
+    per_episode = []
+    server_metadata: dict = {}
+    t_start = time.perf_counter()
+    try:
+        for i in range(args.episodes):
+            seed = args.seed + i
+            t_ep = time.perf_counter()
+            with PolicyClient(args.host, args.port, api_key=args.api_key) as client:
+                if i == 0:
+                    server_metadata = client.metadata
+                    check_metadata(server_metadata, args.num_points, env.channels)
+                obs = env.reset(seed)
+                length, success, calls = 0, False, 0
+                while length < args.max_steps and not success:
+                    request = {"point_cloud": obs["point_cloud"], "agent_pos": obs["agent_pos"]}
+                    t0 = time.perf_counter()
+                    result = client.infer(request)
+                    latencies.append((time.perf_counter() - t0) * 1000.0)
+                    calls += 1
+                    if "actions" not in result:
+                        raise ServerError(f"server reply lacks 'actions' (keys: {sorted(map(str, result))})")
+                    actions = np.asarray(result["actions"], dtype=np.float64)
+                    if actions.ndim != 2 or actions.shape[1] != 4 or actions.shape[0] < 1:
+                        raise ServerError(f"server 'actions' has shape {list(actions.shape)}, expected [n>=1, 4]")
+                    if not np.all(np.isfinite(actions)):
+                        raise ServerError("server 'actions' contains NaN/inf")
+                    for a in actions:
+                        last = length + 1 >= args.max_steps
+                        obs, _r, _term, _trunc, info = env.step(a, render=not last)
+                        length += 1
+                        if info["success"]:
+                            success = True
+                        if success or last:
+                            break
+            per_episode.append({"seed": seed, "success": success, "length": length})
+            k = sum(e["success"] for e in per_episode)
+            _log(f"episode {i + 1}/{args.episodes} seed={seed}: "
+                 f"{'success' if success else 'failure'}, length {length}, {calls} calls, "
+                 f"{time.perf_counter() - t_ep:.1f} s (running {k}/{i + 1})")
+    finally:
+        env.close()
+
+    n = len(per_episode)
+    k = sum(e["success"] for e in per_episode)
+    lat = np.asarray(latencies, dtype=np.float64)
+    report = {
+        "env": f"metaworld:{task}",
+        "episodes": n,
+        "successes": k,
+        "success_rate": k / n,
+        "success_ci95": wilson_interval(k, n),
+        "mean_episode_length": float(np.mean([e["length"] for e in per_episode])),
+        "latency_ms": {
+            "median": float(np.median(lat)) if lat.size else 0.0,
+            "p95": float(np.percentile(lat, 95)) if lat.size else 0.0,
+            "mean": float(np.mean(lat)) if lat.size else 0.0,
+        },
+        "policy_calls": int(lat.size),
+        "seed": args.seed,
+        "per_episode": per_episode,
+        "server_metadata": json_safe(server_metadata),
+    }
+    _log(f"total {time.perf_counter() - t_start:.1f} s")
+    return report
+
+
+def write_json(path: str, obj: dict) -> None:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, out)
+
+
+def summary_line(r: dict) -> str:
+    lo, hi = r["success_ci95"]
+    lat = r["latency_ms"]
+    return (f"{r['env']}: {r['successes']}/{r['episodes']} success (rate {r['success_rate']:.3f}, "
+            f"95% CI [{lo:.3f}, {hi:.3f}]), mean length {r['mean_episode_length']:.1f}, "
+            f"{r['policy_calls']} calls, latency median {lat['median']:.1f} ms "
+            f"p95 {lat['p95']:.1f} ms mean {lat['mean']:.1f} ms")
+
+
+def main(argv=None) -> int:
+    from .client import ServerError
+
+    args = parse_args(argv)
+    try:
+        report = evaluate(args)
+    except (ValueError, ServerError, ConnectionError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    write_json(args.out, report)
+    print(summary_line(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
