@@ -17,6 +17,7 @@
 #
 # Usage: scripts/setup_python.sh [--force]     (--force reinstalls the pinned packages)
 # Env:   PYTHON=python3.11 to choose the interpreter (default: python3).
+#        MANIFLOW_MUJOCO_GL=egl|osmesa to force a backend instead of probing (egl first).
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -103,11 +104,17 @@ EOF
 }
 
 GL=""
-if probe_gl egl; then
+FORCED_GL="${MANIFLOW_MUJOCO_GL:-}"
+if [[ -n "$FORCED_GL" && "$FORCED_GL" != egl && "$FORCED_GL" != osmesa ]]; then
+  die "MANIFLOW_MUJOCO_GL must be egl or osmesa (got '$FORCED_GL')"
+fi
+if [[ "$FORCED_GL" != osmesa ]] && probe_gl egl; then
   GL=egl
   log "MuJoCo offscreen rendering: EGL works -> MUJOCO_GL=egl"
 else
-  log "EGL rendering does not work here; trying OSMesa"
+  [[ "$FORCED_GL" == egl ]] && die "MANIFLOW_MUJOCO_GL=egl but EGL rendering does not work"
+  [[ "$FORCED_GL" == osmesa ]] && log "MANIFLOW_MUJOCO_GL=osmesa: skipping the EGL probe" \
+    || log "EGL rendering does not work here; trying OSMesa"
   if ! probe_gl osmesa; then
     if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
       if [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null; then

@@ -343,3 +343,54 @@ class MetaWorldPointCloudEnv:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _bench(argv=None) -> int:
+    """``python -m maniflow_envs.metaworld_pc --task button-press --steps 100 [--rgb]``:
+    per-stage timing of one expert episode (physics, render, back-projection+crop, FPS)."""
+    import argparse
+    import time
+
+    p = argparse.ArgumentParser(prog="python -m maniflow_envs.metaworld_pc")
+    p.add_argument("--task", default="button-press")
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rgb", action="store_true")
+    a = p.parse_args(argv)
+    t = {"physics": [], "render_depth": [], "render_rgb": [], "backproject_crop": [], "fps": [],
+         "total": []}
+    n_crop = []
+    with MetaWorldPointCloudEnv(a.task, use_rgb=a.rgb) as env:
+        obs = env.reset(a.seed, render=False)
+        cam = env.camera
+        for _ in range(min(a.steps, env.max_path_length)):
+            t0 = time.perf_counter()
+            obs, *_ = env.step(env.expert_action(obs["full_state"]), render=False)
+            t1 = time.perf_counter()
+            depth = cam.render_depth(env.env.data)
+            t2 = time.perf_counter()
+            rgb = cam.render_rgb(env.env.data) if a.rgb else None
+            t3 = time.perf_counter()
+            cam.crop = True
+            d = depth.reshape(-1).astype(np.float64)
+            xyz = np.stack([cam._ray_x * d, cam._ray_y * d, d], 1) @ cam._A.T + cam._b
+            keep = np.all(xyz > CROP_MIN, 1) & np.all(xyz < CROP_MAX, 1)
+            pts = xyz[keep]
+            t4 = time.perf_counter()
+            sample_points(pts, cam.num_points)
+            t5 = time.perf_counter()
+            cam.cloud_from_depth(depth, rgb)  # the real path, for the total
+            t6 = time.perf_counter()
+            n_crop.append(int(keep.sum()))
+            for k, v in zip(t, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4,
+                                (t1 - t0) + (t2 - t1) + (t3 - t2) + (t6 - t5))):
+                t[k].append(v * 1000)
+    print(f"MUJOCO_GL={MUJOCO_GL} task={a.task} steps={len(t['total'])} rgb={a.rgb}")
+    for k, v in t.items():
+        print(f"  {k:17s} median {np.median(v):7.2f} ms   mean {np.mean(v):7.2f} ms")
+    print(f"  points after crop: min {min(n_crop)} median {int(np.median(n_crop))} max {max(n_crop)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_bench())

@@ -103,3 +103,14 @@ def test_demos_errors(tmp_path):
                    "--max-steps", 5, "--max-attempts", 2)
     assert p.returncode != 0 and "succeeded in only 0 of 2 attempts" in p.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_rgb_point_cloud():
+    with mpc.MetaWorldPointCloudEnv("reach", use_rgb=True) as env:
+        pc = env.reset(3)["point_cloud"]
+    assert pc.shape == (512, 6) and pc.dtype == np.float32
+    rgb = pc[:, 3:]
+    assert rgb.min() >= 0 and rgb.max() <= 255 and np.all(rgb == np.round(rgb)) and rgb.max() > 0
+    with mpc.MetaWorldPointCloudEnv("reach") as env:
+        xyz = env.reset(3)["point_cloud"]
+    np.testing.assert_array_equal(pc[:, :3], xyz)  # colour does not change the sampled xyz

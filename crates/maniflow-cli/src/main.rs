@@ -9,6 +9,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 mod cmd;
 mod device;
+mod envs;
 
 use clap::{Parser, Subcommand};
 
@@ -31,6 +32,11 @@ enum Command {
     /// Dataset tools.
     #[command(subcommand)]
     Data(cmd::data::Command),
+    /// Built-in simulator tools (scripted-expert demonstrations).
+    #[command(subcommand)]
+    Sim(cmd::sim::Command),
+    /// Closed-loop evaluation of a checkpoint in an environment.
+    Eval(cmd::eval::Args),
     /// Build a checkpoint from the authors' PyTorch state_dict.
     ConvertReference(cmd::convert::Args),
     /// Time one training step and batch-1 inference.
@@ -44,6 +50,8 @@ fn main() {
         Command::Train(a) => cmd::train::run(a),
         Command::Predict(a) => cmd::predict::run(a),
         Command::Data(c) => cmd::data::run(c),
+        Command::Sim(c) => cmd::sim::run(c),
+        Command::Eval(a) => cmd::eval::run(a),
         Command::ConvertReference(a) => cmd::convert::run(a),
         Command::Bench(a) => cmd::bench::run(a),
     };

@@ -356,6 +356,15 @@ pub struct TrainConfig {
     pub keep_best: usize,
     /// Write a metrics line every this many steps.
     pub log_every: usize,
+    /// Closed-loop evaluation of the EMA policy every this many epochs (0: never); needs
+    /// `eval_env`.
+    pub eval_every: usize,
+    /// Environment for periodic evaluation, e.g. `sim:push`.
+    pub eval_env: Option<String>,
+    /// Episodes per periodic evaluation.
+    pub eval_episodes: usize,
+    /// Euler steps per policy call in periodic evaluation.
+    pub eval_steps: usize,
     /// Seed of the weights, data order and every training random draw.
     pub seed: u64,
 }
@@ -380,6 +389,10 @@ impl Default for TrainConfig {
             checkpoint_every: 500,
             keep_best: 1,
             log_every: 1,
+            eval_every: 0,
+            eval_env: None,
+            eval_episodes: 20,
+            eval_steps: 1,
             seed: 42,
         }
     }
@@ -389,6 +402,7 @@ impl Default for TrainConfig {
 pub const PRESETS: &[(&str, &str)] = &[
     ("tiny", include_str!("../../../configs/tiny.toml")),
     ("small", include_str!("../../../configs/small.toml")),
+    ("sim", include_str!("../../../configs/sim.toml")),
     ("metaworld", include_str!("../../../configs/metaworld.toml")),
     ("adroit", include_str!("../../../configs/adroit.toml")),
     ("dexart", include_str!("../../../configs/dexart.toml")),
@@ -588,6 +602,11 @@ impl Config {
         positive("train.val_every", t.val_every)?;
         positive("train.checkpoint_every", t.checkpoint_every)?;
         positive("train.log_every", t.log_every)?;
+        positive("train.eval_episodes", t.eval_episodes)?;
+        positive("train.eval_steps", t.eval_steps)?;
+        if t.eval_every > 0 && t.eval_env.is_none() {
+            return Err(Error::config("train.eval_env", "train.eval_every > 0 needs an environment, e.g. \"sim:push\""));
+        }
         Ok(())
     }
 }

@@ -55,6 +55,14 @@ pub enum Error {
         /// Actual shape.
         got: Vec<usize>,
     },
+    /// A closed-loop evaluation could not run.
+    #[error("evaluation in `{env}` failed: {reason}")]
+    Evaluation {
+        /// Environment name.
+        env: String,
+        /// What went wrong.
+        reason: String,
+    },
     /// An I/O error on a named path.
     #[error("{path}: {source}")]
     Io {

@@ -46,7 +46,7 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     let out = dir.path().join("run");
     let cfg = Config::load("tiny", &["train.epochs=40".into()]).unwrap();
     let mut steps = 0;
-    let summary = train(&cfg, &options(&data, &out, false), &mut |e| {
+    let summary = train(&cfg, &mut options(&data, &out, false), &mut |e| {
         if let TrainEvent::Step(_) = e {
             steps += 1
         }
@@ -156,7 +156,7 @@ fn resume_continues_exactly() {
     )
     .unwrap();
     let full = dir.path().join("full");
-    train(&cfg, &options(&data, &full, false), &mut |_| {}).unwrap();
+    train(&cfg, &mut options(&data, &full, false), &mut |_| {}).unwrap();
     let reference = losses(&full);
 
     let part = dir.path().join("part");
@@ -170,10 +170,10 @@ fn resume_continues_exactly() {
         ],
     )
     .unwrap();
-    train(&cfg_stop, &options(&data, &part, false), &mut |_| {}).unwrap();
+    train(&cfg_stop, &mut options(&data, &part, false), &mut |_| {}).unwrap();
     // Without --resume an existing run is refused and left alone.
-    assert!(train(&cfg, &options(&data, &part, false), &mut |_| {}).is_err());
-    train(&cfg, &options(&data, &part, true), &mut |_| {}).unwrap();
+    assert!(train(&cfg, &mut options(&data, &part, false), &mut |_| {}).is_err());
+    train(&cfg, &mut options(&data, &part, true), &mut |_| {}).unwrap();
     let resumed = losses(&part);
     assert_eq!(resumed.len(), reference.len());
     for ((s1, a), (s2, b)) in reference.iter().zip(&resumed) {

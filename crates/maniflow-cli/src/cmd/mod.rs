@@ -3,8 +3,10 @@
 pub mod bench;
 pub mod convert;
 pub mod data;
+pub mod eval;
 pub mod predict;
 pub mod quickstart;
+pub mod sim;
 pub mod train;
 
 use maniflow::Error;
@@ -19,6 +21,7 @@ pub fn hint(err: &anyhow::Error) -> Option<String> {
         Error::Shape { .. } => "the checkpoint's config.toml gives the expected shapes (policy.* and encoder.*)".into(),
         Error::Checkpoint { .. } => "pass a checkpoint folder (with state.json) or a run folder (with checkpoints/LATEST)".into(),
         Error::TensorFile { .. } => "the file must be a complete safetensors file with the named tensors".into(),
+        Error::Evaluation { .. } => "check train.eval_env (e.g. sim:push) and that the environment matches the config's shapes".into(),
         Error::Io { .. } => return None,
     })
 }

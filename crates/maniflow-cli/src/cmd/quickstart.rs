@@ -1,23 +1,30 @@
-//! `maniflow quickstart`: the main job on an embedded default. Writes a small synthetic
-//! reaching dataset, trains the `tiny` ManiFlow policy on it with a progress bar, then predicts
-//! on held-out style observations at 1 and 10 Euler steps and compares with the demonstrations.
+//! `maniflow quickstart`: the main job on the embedded default, with no Python and no download.
+//! Records scripted-expert demonstrations in the built-in simulator, trains ManiFlow on the
+//! pushing task and evaluates it at 1 and 10 Euler steps, then trains ManiFlow and the regression
+//! baseline on the bimodal obstacle task and evaluates both; prints a table.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use anyhow::{Context, Result};
-use maniflow::data::loader::synthetic_buffer;
-use maniflow::data::ReplayBuffer;
+use maniflow::rollout::{EvalReport, EvalSettings};
 use maniflow::train::{checkpoint, TrainOptions};
-use maniflow::weights::HostTensor;
-use maniflow::{Config, Observation};
+use maniflow::weights::write_atomic;
+use maniflow::Config;
 
 /// Arguments of `maniflow quickstart`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Run folder (dataset, checkpoints, metrics, plot).
+    /// Output folder (demonstrations, runs, reports).
     #[arg(long, default_value = "runs/quickstart")]
     pub out: PathBuf,
-    /// Override a config key of the `tiny` preset (repeatable).
+    /// Demonstrations per task.
+    #[arg(long, default_value_t = 100)]
+    pub demos: usize,
+    /// Evaluation episodes per row of the table.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Override a key of the `sim` config for every run (repeatable), e.g. --set train.epochs=5.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// Device: cpu or cuda[:N].
@@ -25,136 +32,83 @@ pub struct Args {
     pub device: String,
 }
 
+struct Row {
+    task: &'static str,
+    method: &'static str,
+    steps: String,
+    report: EvalReport,
+}
+
+fn train_run(name: &str, task: &str, extra: &[&str], args: &Args, data: &Path, device: &burn::tensor::Device) -> Result<PathBuf> {
+    let mut overrides: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+    overrides.extend(args.set.iter().cloned());
+    overrides.push(format!("name=\"quickstart-{name}\""));
+    let cfg = Config::load("sim", &overrides)?;
+    let run = args.out.join(name);
+    let resume = run.join("checkpoints/LATEST").exists();
+    eprintln!("== training {name} on {task} ({} epochs){}", cfg.train.epochs, if resume { ", resuming" } else { "" });
+    let mut opts = TrainOptions { data_path: data.to_path_buf(), out_dir: run.clone(), resume, device: device.clone(), evaluator: None };
+    let summary = super::train::train_with_progress(&cfg, &mut opts).with_context(|| format!("training {name}"))?;
+    eprintln!("   {} steps, {:.0} s, final train loss {:.4}", summary.final_step, summary.elapsed_s, summary.final_train_loss);
+    Ok(run)
+}
+
 /// Runs `maniflow quickstart`.
 pub fn run(args: Args) -> Result<()> {
+    let started = Instant::now();
     let device = crate::device::parse(&args.device)?;
-    let mut overrides = vec!["train.epochs=40".to_string()];
-    overrides.extend(args.set.iter().cloned());
-    let cfg = Config::load("tiny", &overrides)?;
-    let (episodes, length, points) = (24, 30, 48);
-    let data = args.out.join("demos.zarr");
-    if !data.exists() {
-        let ends: Vec<usize> = (1..=episodes).map(|i| i * length).collect();
-        ReplayBuffer::write(
-            &data,
-            &ends,
-            &synthetic_buffer(
-                episodes,
-                length,
-                points,
-                cfg.policy.action_dim,
-                cfg.policy.agent_pos_dim,
-                0,
-            ),
-        )?;
-        eprintln!(
-            "1/3 wrote {episodes} synthetic reaching demonstrations to {}",
-            data.display()
-        );
-    } else {
-        eprintln!("1/3 reusing demonstrations in {}", data.display());
-    }
-    let run_dir = args.out.join("run");
-    let resume = run_dir.join("checkpoints/LATEST").exists();
-    eprintln!(
-        "2/3 training the `tiny` ManiFlow policy{}",
-        if resume { " (resuming)" } else { "" }
-    );
-    let summary = super::train::train_with_progress(
-        &cfg,
-        &TrainOptions {
-            data_path: data.clone(),
-            out_dir: run_dir.clone(),
-            resume,
-            device: device.clone(),
-        },
-    )?;
-    eprintln!("3/3 predicting with the EMA policy on fresh episodes");
-    let policy =
-        checkpoint::load_policy(&run_dir, &device).context("loading the trained policy")?;
-    // Fresh episodes (a different seed): the policy has never seen these goals.
-    let test = synthetic_buffer(
-        8,
-        length,
-        points,
-        cfg.policy.action_dim,
-        cfg.policy.agent_pos_dim,
-        99,
-    );
-    let (pc, st, ac) = (&test["point_cloud"], &test["state"], &test["action"]);
-    let mean: Vec<f32> = (0..cfg.policy.action_dim)
-        .map(|c| {
-            ac.data
-                .iter()
-                .skip(c)
-                .step_by(cfg.policy.action_dim)
-                .sum::<f32>()
-                / ac.shape[0] as f32
-        })
-        .collect();
-    println!();
-    println!(
-        "{:<8} {:>6} {:>22} {:>14}",
-        "method", "steps", "mean |action error|", "latency (ms)"
-    );
-    let mut baseline = 0f32;
-    let mut n = 0;
-    let mut rows = Vec::new();
-    for steps in [1usize, 10] {
-        let (mut err, mut ms) = (0f32, 0f64);
-        n = 0;
-        baseline = 0.0;
-        for ep in 0..8 {
-            for t in [1usize, 4, 8] {
-                let f = ep * length + t;
-                let frames = [f - 1, f];
-                let obs = Observation {
-                    point_cloud: HostTensor::new(
-                        vec![1, 2, points, 3],
-                        frames.iter().flat_map(|&f| pc.frame(f).to_vec()).collect(),
-                    ),
-                    agent_pos: HostTensor::new(
-                        vec![1, 2, cfg.policy.agent_pos_dim],
-                        frames.iter().flat_map(|&f| st.frame(f).to_vec()).collect(),
-                    ),
-                };
-                let t0 = std::time::Instant::now();
-                let pred = policy.predict(&obs, None, steps, f as u64, &device)?;
-                ms += t0.elapsed().as_secs_f64() * 1e3;
-                let demo = ac.frame(f);
-                err += pred.action.data[..demo.len()]
-                    .iter()
-                    .zip(demo)
-                    .map(|(a, b)| (a - b).abs())
-                    .sum::<f32>();
-                baseline += mean
-                    .iter()
-                    .zip(demo)
-                    .map(|(a, b)| (a - b).abs())
-                    .sum::<f32>();
-                n += 1;
-            }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut datasets = Vec::new();
+    for task in ["push", "avoid"] {
+        let path = args.out.join(format!("{task}_demos.zarr"));
+        if path.exists() {
+            eprintln!("== reusing demonstrations {}", path.display());
+        } else {
+            eprintln!("== recording {} expert demonstrations of sim:{task}", args.demos);
+            super::sim::write_demos(task, args.demos, 0, &path, false, true)?;
         }
-        rows.push((steps, err / n as f32, ms / n as f64));
+        datasets.push(path);
     }
-    for (steps, err, ms) in rows {
-        println!("{:<8} {:>6} {:>22.4} {:>14.2}", "ManiFlow", steps, err, ms);
+    let push_run = train_run("push-maniflow", "sim:push", &[], &args, &datasets[0], &device)?;
+    let avoid_run = train_run("avoid-maniflow", "sim:avoid", &[], &args, &datasets[1], &device)?;
+    let avoid_reg = train_run("avoid-regression", "sim:avoid", &["objective.kind=\"regression\""], &args, &datasets[1], &device)?;
+
+    let mut rows = Vec::new();
+    let evals: [(&'static str, &'static str, &PathBuf, &str, usize); 5] = [
+        ("push", "ManiFlow", &push_run, "sim:push", 1),
+        ("push", "ManiFlow", &push_run, "sim:push", 10),
+        ("avoid", "ManiFlow", &avoid_run, "sim:avoid", 1),
+        ("avoid", "ManiFlow", &avoid_run, "sim:avoid", 10),
+        ("avoid", "regression", &avoid_reg, "sim:avoid", 1),
+    ];
+    for (task, method, run, env, steps) in evals {
+        let policy = checkpoint::load_policy(run, &device)?;
+        eprintln!("== evaluating {method} on {env} ({} episodes, {steps} step{})", args.episodes, if steps == 1 { "" } else { "s" });
+        let settings = EvalSettings { episodes: args.episodes, seed: 100_000, steps, max_steps: None };
+        let report = super::eval::run_eval(&policy, env, &settings, &device, false)?;
+        let file = args.out.join(format!("eval_{task}_{}_{steps}.json", method.to_lowercase()));
+        write_atomic(&file, serde_json::to_string_pretty(&report)?.as_bytes())?;
+        let steps = if method == "regression" { "1 (direct)".to_string() } else { steps.to_string() };
+        rows.push(Row { task, method, steps, report });
     }
-    println!(
-        "{:<8} {:>6} {:>22.4} {:>14}",
-        "mean",
-        "-",
-        baseline / n as f32,
-        "-"
-    );
     println!();
-    println!(
-        "trained {} steps in {:.0} s (final train loss {:.4})",
-        summary.final_step, summary.elapsed_s, summary.final_train_loss
-    );
-    println!(
-        "run folder: {}  (metrics.jsonl, loss.png, checkpoints/)",
-        run_dir.display()
-    );
+    println!("{:<7} {:<11} {:>10} {:>9} {:>15} {:>13} {:>11}", "task", "method", "steps", "success", "95% CI", "latency p50", "latency p95");
+    for r in &rows {
+        println!(
+            "{:<7} {:<11} {:>10} {:>8.0}% {:>6.0}%-{:>4.0}% {:>10.2} ms {:>8.2} ms",
+            r.task,
+            r.method,
+            r.steps,
+            100.0 * r.report.success_rate,
+            100.0 * r.report.success_ci95[0],
+            100.0 * r.report.success_ci95[1],
+            r.report.latency_ms.median,
+            r.report.latency_ms.p95
+        );
+    }
+    println!();
+    println!("total wall time: {:.1} min", started.elapsed().as_secs_f64() / 60.0);
+    println!("runs (metrics.jsonl, loss.png, checkpoints/): {}, {}, {}", push_run.display(), avoid_run.display(), avoid_reg.display());
+    println!("evaluation reports: {}/eval_*.json", args.out.display());
     Ok(())
 }

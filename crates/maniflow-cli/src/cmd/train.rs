@@ -32,7 +32,7 @@ pub struct Args {
 }
 
 /// Trains with a progress bar; shared with `quickstart`.
-pub fn train_with_progress(cfg: &Config, opts: &TrainOptions) -> Result<TrainSummary> {
+pub fn train_with_progress(cfg: &Config, opts: &mut TrainOptions) -> Result<TrainSummary> {
     use std::io::IsTerminal;
     let bar = ProgressBar::hidden();
     // Without a terminal (logs, CI), print a plain line every 5% instead of drawing a bar.
@@ -86,6 +86,7 @@ pub fn train_with_progress(cfg: &Config, opts: &TrainOptions) -> Result<TrainSum
         TrainEvent::Validation { step, val_loss } => {
             report(&bar, plain, format!("step {step}: val_loss {val_loss:.4}"))
         }
+        TrainEvent::Evaluation { step, success_rate } => report(&bar, plain, format!("step {step}: success rate {:.1}%", 100.0 * success_rate)),
         TrainEvent::Checkpoint(path) => {
             report(&bar, plain, format!("checkpoint {}", path.display()))
         }
@@ -100,6 +101,19 @@ fn report(bar: &ProgressBar, plain: bool, line: String) {
     } else {
         bar.println(line);
     }
+}
+
+/// The closed-loop evaluation asked for by `train.eval_every` / `train.eval_env`.
+pub fn periodic_evaluator(cfg: &Config, device: &burn::tensor::Device) -> Result<Option<maniflow::train::trainer::Evaluator>> {
+    let (Some(env), true) = (cfg.train.eval_env.clone(), cfg.train.eval_every > 0) else { return Ok(None) };
+    crate::envs::make(&env, false)?;
+    let settings = maniflow::rollout::EvalSettings { episodes: cfg.train.eval_episodes, seed: 1_000_000, steps: cfg.train.eval_steps, max_steps: None };
+    let device = device.clone();
+    Ok(Some(Box::new(move |policy: &maniflow::Policy| {
+        crate::cmd::eval::run_eval(policy, &env, &settings, &device, false)
+            .map(|r| r.success_rate)
+            .map_err(|e| maniflow::Error::Evaluation { env: env.clone(), reason: format!("{e:#}") })
+    })))
 }
 
 /// Runs `maniflow train`.
@@ -121,13 +135,9 @@ pub fn run(args: Args) -> Result<()> {
         }
     };
     let device = crate::device::parse(&args.device)?;
-    let opts = TrainOptions {
-        data_path: data.clone(),
-        out_dir: args.out.clone(),
-        resume: args.resume,
-        device,
-    };
-    let summary = train_with_progress(&cfg, &opts)
+    let evaluator = periodic_evaluator(&cfg, &device)?;
+    let mut opts = TrainOptions { data_path: data.clone(), out_dir: args.out.clone(), resume: args.resume, device, evaluator };
+    let summary = train_with_progress(&cfg, &mut opts)
         .with_context(|| format!("training on {}", data.display()))?;
     println!(
         "trained {} steps in {:.1} s: final train loss {:.4}, best val loss {}",

@@ -1,5 +1,6 @@
 //! `metrics.jsonl`: one JSON object per logged step (step, epoch, loss, loss_flow, loss_ct, lr,
-//! time) and one per validation (step, epoch, val_loss, time), appended as training runs.
+//! time), one per validation (step, epoch, val_loss, time) and one per closed-loop evaluation
+//! (step, epoch, success_rate, time), appended as training runs.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -33,6 +34,9 @@ pub struct MetricsLine {
     /// Validation loss (validation lines only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub val_loss: Option<f64>,
+    /// Closed-loop success rate (evaluation lines only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub success_rate: Option<f64>,
     /// Seconds of training so far.
     pub time: f64,
 }

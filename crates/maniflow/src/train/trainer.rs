@@ -25,11 +25,13 @@ use crate::data::loader::mix;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
 use crate::flow::{ConsistencyFlowObjective, RegressionObjective};
-use crate::policy::PolicyNet;
+use crate::policy::{Policy, PolicyNet};
 use crate::weights::load_into;
 
+/// Closed-loop evaluation of a policy during training: returns its success rate.
+pub type Evaluator = Box<dyn FnMut(&Policy) -> Result<f64>>;
+
 /// Where and how to train.
-#[derive(Debug, Clone)]
 pub struct TrainOptions {
     /// Replay buffer to train on.
     pub data_path: PathBuf,
@@ -39,6 +41,20 @@ pub struct TrainOptions {
     pub resume: bool,
     /// Plain (non-autodiff) device; autodiff is enabled on top of it for training.
     pub device: Device,
+    /// Periodic closed-loop evaluation (`train.eval_every`), provided by the caller, who knows
+    /// the environments.
+    pub evaluator: Option<Evaluator>,
+}
+
+impl std::fmt::Debug for TrainOptions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TrainOptions")
+            .field("data_path", &self.data_path)
+            .field("out_dir", &self.out_dir)
+            .field("resume", &self.resume)
+            .field("evaluator", &self.evaluator.is_some())
+            .finish()
+    }
 }
 
 /// Values logged for one optimiser step.
@@ -88,6 +104,13 @@ pub enum TrainEvent<'a> {
         step: usize,
         /// Mean validation loss.
         val_loss: f64,
+    },
+    /// A closed-loop evaluation finished.
+    Evaluation {
+        /// Step.
+        step: usize,
+        /// Success rate of the EMA policy.
+        success_rate: f64,
     },
     /// A checkpoint was written.
     Checkpoint(&'a Path),
@@ -363,7 +386,7 @@ fn same_section<T: PartialEq + Serialize>(a: &T, b: &T, name: &str, ckpt: &Path)
 /// Trains a ManiFlow policy. Reports progress through `on_event`.
 pub fn train(
     cfg: &Config,
-    opts: &TrainOptions,
+    opts: &mut TrainOptions,
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<TrainSummary> {
     cfg.validate()?;
@@ -459,8 +482,8 @@ pub fn train(
                 loss_ct: Some(log.loss_ct),
                 lr: Some(lr),
                 grad_norm: Some(grad_norm),
-                val_loss: None,
                 time: log.elapsed_s,
+                ..Default::default()
             })?;
         }
         on_event(TrainEvent::Step(&log));
@@ -497,6 +520,14 @@ pub fn train(
                     step: step + 1,
                     val_loss: v,
                 });
+            }
+        }
+        if let Some(evaluate) = opts.evaluator.as_mut() {
+            if t.eval_every > 0 && (epoch_done && completed % t.eval_every == 0 || stopping) {
+                let policy = Policy { config: cfg.clone(), normalizer: normalizer.clone(), net: state.ema.clone() };
+                let rate = evaluate(&policy)?;
+                writer.write(&MetricsLine { step: step + 1, epoch, success_rate: Some(rate), time: elapsed(), ..Default::default() })?;
+                on_event(TrainEvent::Evaluation { step: step + 1, success_rate: rate });
             }
         }
         if epoch_done && completed % t.checkpoint_every == 0 || stopping {

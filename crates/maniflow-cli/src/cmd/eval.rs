@@ -1,0 +1,75 @@
+//! `maniflow eval`: closed-loop evaluation of a checkpoint in an environment, with a JSON report.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use maniflow::rollout::{evaluate, EvalReport, EvalSettings};
+use maniflow::train::checkpoint;
+use maniflow::weights::write_atomic;
+use maniflow::Policy;
+
+/// Arguments of `maniflow eval`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Checkpoint folder, or a run folder (uses its newest checkpoint).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Environment: `sim:<task>`.
+    #[arg(long)]
+    pub env: String,
+    /// Episodes.
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// Euler steps per policy call (default: the checkpoint's policy.num_inference_steps).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Seed of the first episode.
+    #[arg(long, default_value_t = 100_000)]
+    pub seed: u64,
+    /// JSON report.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Device: cpu or cuda[:N].
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+/// Evaluates `policy` in `env_name` and prints one line per episode when `verbose`.
+pub fn run_eval(policy: &Policy, env_name: &str, settings: &EvalSettings, device: &burn::tensor::Device, verbose: bool) -> Result<EvalReport> {
+    let rgb = policy.normalizer.get("point_cloud")?.channels() == 6;
+    let mut env = crate::envs::make(env_name, rgb)?;
+    let report = evaluate(env.as_mut(), policy, settings, device, &mut |i, r| {
+        if verbose {
+            eprintln!("  episode {:>3}/{}: seed {} {} after {} steps", i + 1, settings.episodes, r.seed, if r.success { "success" } else { "failure" }, r.length);
+        }
+    })?;
+    Ok(report)
+}
+
+/// Runs `maniflow eval`.
+pub fn run(args: Args) -> Result<()> {
+    let device = crate::device::parse(&args.device)?;
+    // Resolve the environment before loading anything, so a typo fails fast.
+    crate::envs::make(&args.env, false)?;
+    let dir = checkpoint::resolve(&args.checkpoint)?;
+    let policy = checkpoint::load(&dir)?.policy(&device).with_context(|| format!("loading {}", dir.display()))?;
+    let steps = args.steps.unwrap_or(policy.config.policy.num_inference_steps);
+    let settings = EvalSettings { episodes: args.episodes, seed: args.seed, steps, max_steps: None };
+    let report = run_eval(&policy, &args.env, &settings, &device, true).with_context(|| format!("evaluating {} in {}", dir.display(), args.env))?;
+    write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    println!(
+        "{}: success {}/{} = {:.1}% (95% CI {:.1}-{:.1}%), mean length {:.1}, latency median {:.2} ms p95 {:.2} ms ({} steps) -> {}",
+        report.env,
+        report.successes,
+        report.episodes,
+        100.0 * report.success_rate,
+        100.0 * report.success_ci95[0],
+        100.0 * report.success_ci95[1],
+        report.mean_episode_length,
+        report.latency_ms.median,
+        report.latency_ms.p95,
+        steps,
+        args.out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,98 @@
+//! `maniflow sim`: scripted-expert demonstrations from the built-in simulator.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Result};
+use maniflow::data::{ArrayF32, ReplayBuffer};
+use maniflow_sim::record_expert;
+
+/// Simulator subcommands.
+#[derive(clap::Subcommand, Debug)]
+pub enum Command {
+    /// Record successful scripted-expert episodes as a zarr replay buffer (DP3 layout).
+    Demos(DemosArgs),
+}
+
+/// Arguments of `maniflow sim demos`.
+#[derive(clap::Args, Debug)]
+pub struct DemosArgs {
+    /// Task name (see `maniflow sim demos --task list`).
+    #[arg(long)]
+    pub task: String,
+    /// Successful episodes to record.
+    #[arg(long)]
+    pub episodes: usize,
+    /// Seed of the first episode (episode seeds are consecutive).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output `.zarr` folder (must not exist).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Record xyz + rgb points.
+    #[arg(long)]
+    pub rgb: bool,
+}
+
+/// Runs a `maniflow sim` subcommand.
+pub fn run(cmd: Command) -> Result<()> {
+    match cmd {
+        Command::Demos(a) => {
+            let stats = write_demos(&a.task, a.episodes, a.seed, &a.out, a.rgb, true)?;
+            println!("wrote {} ({} episodes, {} frames; expert solved {}/{} attempts)", a.out.display(), a.episodes, stats.frames, a.episodes, stats.attempts);
+            Ok(())
+        }
+    }
+}
+
+/// What writing demonstrations took.
+pub struct DemoStats {
+    /// Frames written.
+    pub frames: usize,
+    /// Episodes attempted (failed ones are discarded).
+    pub attempts: usize,
+}
+
+/// Records `episodes` successful expert episodes of `task` into a new replay buffer at `out`.
+pub fn write_demos(task: &str, episodes: usize, seed: u64, out: &Path, rgb: bool, progress: bool) -> Result<DemoStats> {
+    if episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    if out.exists() {
+        bail!("{} already exists; refusing to overwrite", out.display());
+    }
+    let mut env = crate::envs::sim_task(&format!("sim:{task}"), rgb)?;
+    let spec = env.spec();
+    let (mut pc, mut st, mut ac, mut ends) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut attempts = 0usize;
+    let mut kept = 0usize;
+    while kept < episodes {
+        if attempts >= 3 * episodes + 10 {
+            bail!("the scripted expert of `{task}` solved only {kept} of {attempts} episodes");
+        }
+        let demo = record_expert(env.as_mut(), seed + attempts as u64);
+        attempts += 1;
+        if !demo.success {
+            continue;
+        }
+        for (o, a) in demo.obs.iter().zip(&demo.actions) {
+            pc.extend_from_slice(&o.point_cloud);
+            st.extend_from_slice(&o.agent_pos);
+            ac.extend_from_slice(a);
+        }
+        ends.push(ends.last().copied().unwrap_or(0) + demo.actions.len());
+        kept += 1;
+        if progress && (kept % 10 == 0 || kept == episodes) {
+            eprintln!("  {task}: {kept}/{episodes} demonstrations ({attempts} attempts)");
+        }
+    }
+    let t = *ends.last().unwrap();
+    let ch = spec.point_channels;
+    let mut arrays = BTreeMap::new();
+    let arr = |shape: Vec<usize>, data: Vec<f32>| ArrayF32 { shape, data, stored_dtype: "float32".into() };
+    arrays.insert("point_cloud".to_string(), arr(vec![t, spec.n_points, ch], pc));
+    arrays.insert("state".to_string(), arr(vec![t, spec.agent_pos_dim], st));
+    arrays.insert("action".to_string(), arr(vec![t, spec.action_dim], ac));
+    ReplayBuffer::write(out, &ends, &arrays)?;
+    Ok(DemoStats { frames: t, attempts })
+}
