@@ -94,7 +94,8 @@ def check_metadata(md: dict, num_points: int, channels: int, agent_dim: int = 9,
             except (TypeError, ValueError):
                 problems.append(f"observation.{key} = {got!r} is not a shape")
                 continue
-            if got_l != shape:
+            # A negative entry is a wildcard (e.g. a server that accepts any number of points).
+            if len(got_l) != len(shape) or any(g >= 0 and g != w for g, w in zip(got_l, shape)):
                 problems.append(f"server expects {key} {got_l}, the environment produces {shape}")
     ad = md.get("action_dim")
     if ad is not None and ad != action_dim:

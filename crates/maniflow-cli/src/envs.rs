@@ -10,9 +10,18 @@ pub const SIM_POINTS: usize = 256;
 /// The simulated task of `sim:<task>`, with RGB when `rgb`.
 pub fn sim_task(env: &str, rgb: bool) -> Result<Box<dyn SimEnv>> {
     let Some(task) = env.strip_prefix("sim:") else {
-        bail!("unknown environment `{env}`: expected sim:<task> (tasks: {})", task_names())
+        bail!(
+            "unknown environment `{env}`: expected sim:<task> (tasks: {})",
+            task_names()
+        )
     };
-    Ok(make_env(task, ObsOptions { n_points: SIM_POINTS, rgb })?)
+    Ok(make_env(
+        task,
+        ObsOptions {
+            n_points: SIM_POINTS,
+            rgb,
+        },
+    )?)
 }
 
 /// A closed-loop environment by name.
@@ -37,5 +46,9 @@ impl Env for EnvBox {
 
 /// Known simulated task names, comma-separated.
 pub fn task_names() -> String {
-    maniflow_sim::TASKS.iter().map(|t| t.0).collect::<Vec<_>>().join(", ")
+    maniflow_sim::TASKS
+        .iter()
+        .map(|t| t.0)
+        .collect::<Vec<_>>()
+        .join(", ")
 }

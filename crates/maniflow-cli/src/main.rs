@@ -10,6 +10,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 mod cmd;
 mod device;
 mod envs;
+mod python;
 
 use clap::{Parser, Subcommand};
 
@@ -32,11 +33,15 @@ enum Command {
     /// Dataset tools.
     #[command(subcommand)]
     Data(cmd::data::Command),
+    /// Expert demonstrations from `sim:<task>` or `metaworld:<task>` as a zarr replay buffer.
+    Demos(cmd::demos::Args),
     /// Built-in simulator tools (scripted-expert demonstrations).
     #[command(subcommand)]
     Sim(cmd::sim::Command),
     /// Closed-loop evaluation of a checkpoint in an environment.
     Eval(cmd::eval::Args),
+    /// Serve a checkpoint over the openpi WebSocket protocol.
+    Serve(cmd::serve::Args),
     /// Build a checkpoint from the authors' PyTorch state_dict.
     ConvertReference(cmd::convert::Args),
     /// Time one training step and batch-1 inference.
@@ -51,7 +56,9 @@ fn main() {
         Command::Predict(a) => cmd::predict::run(a),
         Command::Data(c) => cmd::data::run(c),
         Command::Sim(c) => cmd::sim::run(c),
+        Command::Demos(a) => cmd::demos::run(a),
         Command::Eval(a) => cmd::eval::run(a),
+        Command::Serve(a) => cmd::serve::run(a),
         Command::ConvertReference(a) => cmd::convert::run(a),
         Command::Bench(a) => cmd::bench::run(a),
     };

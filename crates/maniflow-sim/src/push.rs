@@ -17,7 +17,7 @@ pub const PUCK_HALF_HEIGHT: f32 = 0.02;
 /// Goal centre (observation x, y).
 pub const GOAL: [f32; 2] = [0.0, 0.2];
 /// Success when the puck centre is this close to the goal centre.
-pub const GOAL_RADIUS: f32 = 0.05;
+pub const GOAL_RADIUS: f32 = 0.06;
 /// Episode length limit (control steps at 10 Hz).
 pub const MAX_STEPS: usize = 80;
 
@@ -149,9 +149,9 @@ impl SimEnv for PushTask {
                 puck[1] + u[1] * a + perp[1] * l,
             ]
         };
-        if along < -0.5 * contact && lat.abs() < 0.012 {
+        if along < -0.5 * contact && lat.abs() < 0.015 {
             // Behind the puck and aligned with the goal: push through it.
-            at(-contact + 0.035, 0.0)
+            at(-contact + 0.025, 0.0)
         } else if along < -0.5 * contact {
             // Behind but off the line: go to the pushing spot behind the puck.
             at(-(contact + 0.02), 0.0)

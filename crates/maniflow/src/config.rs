@@ -404,6 +404,10 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("small", include_str!("../../../configs/small.toml")),
     ("sim", include_str!("../../../configs/sim.toml")),
     ("metaworld", include_str!("../../../configs/metaworld.toml")),
+    (
+        "metaworld_cpu",
+        include_str!("../../../configs/metaworld_cpu.toml"),
+    ),
     ("adroit", include_str!("../../../configs/adroit.toml")),
     ("dexart", include_str!("../../../configs/dexart.toml")),
     ("robotwin1", include_str!("../../../configs/robotwin1.toml")),
@@ -605,7 +609,10 @@ impl Config {
         positive("train.eval_episodes", t.eval_episodes)?;
         positive("train.eval_steps", t.eval_steps)?;
         if t.eval_every > 0 && t.eval_env.is_none() {
-            return Err(Error::config("train.eval_env", "train.eval_every > 0 needs an environment, e.g. \"sim:push\""));
+            return Err(Error::config(
+                "train.eval_env",
+                "train.eval_every > 0 needs an environment, e.g. \"sim:push\"",
+            ));
         }
         Ok(())
     }

@@ -14,7 +14,8 @@ pub struct Args {
     /// Checkpoint folder, or a run folder (uses its newest checkpoint).
     #[arg(long)]
     pub checkpoint: PathBuf,
-    /// Environment: `sim:<task>`.
+    /// Environment: `sim:<task>`, or `metaworld:<task>` (served over the openpi protocol to the
+    /// project's Python client; needs scripts/setup_python.sh).
     #[arg(long)]
     pub env: String,
     /// Episodes.
@@ -35,27 +36,103 @@ pub struct Args {
 }
 
 /// Evaluates `policy` in `env_name` and prints one line per episode when `verbose`.
-pub fn run_eval(policy: &Policy, env_name: &str, settings: &EvalSettings, device: &burn::tensor::Device, verbose: bool) -> Result<EvalReport> {
+pub fn run_eval(
+    policy: &Policy,
+    env_name: &str,
+    settings: &EvalSettings,
+    device: &burn::tensor::Device,
+    verbose: bool,
+) -> Result<EvalReport> {
     let rgb = policy.normalizer.get("point_cloud")?.channels() == 6;
     let mut env = crate::envs::make(env_name, rgb)?;
     let report = evaluate(env.as_mut(), policy, settings, device, &mut |i, r| {
         if verbose {
-            eprintln!("  episode {:>3}/{}: seed {} {} after {} steps", i + 1, settings.episodes, r.seed, if r.success { "success" } else { "failure" }, r.length);
+            eprintln!(
+                "  episode {:>3}/{}: seed {} {} after {} steps",
+                i + 1,
+                settings.episodes,
+                r.seed,
+                if r.success { "success" } else { "failure" },
+                r.length
+            );
         }
     })?;
     Ok(report)
 }
 
+/// `eval --env metaworld:<task>`: serves the checkpoint on a free loopback port and runs the
+/// project's MetaWorld client against it.
+fn run_metaworld(args: &Args, task: &str) -> Result<()> {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let serve_args = super::serve::Args {
+        checkpoint: args.checkpoint.clone(),
+        host: "127.0.0.1".into(),
+        port: 0,
+        steps: args.steps,
+        execution: "chunk".into(),
+        ensemble_k: 0.01,
+        points: 512,
+        max_message_mib: 64,
+        device: args.device.clone(),
+    };
+    let server = Arc::new(super::serve::build(&serve_args)?);
+    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+    let port = listener.local_addr()?.port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (s, st) = (server.clone(), stop.clone());
+    let handle = std::thread::spawn(move || s.serve(listener, st));
+    let result = crate::python::run_module(
+        "maniflow_envs.eval",
+        &[
+            "--task".into(),
+            task.into(),
+            "--episodes".into(),
+            args.episodes.to_string(),
+            "--seed".into(),
+            args.seed.to_string(),
+            "--port".into(),
+            port.to_string(),
+            "--out".into(),
+            args.out.display().to_string(),
+        ],
+    );
+    stop.store(true, Ordering::Relaxed);
+    let _ = handle.join();
+    result?;
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&args.out)?)?;
+    println!(
+        "metaworld:{task}: success rate {} over {} episodes -> {}",
+        report["success_rate"],
+        report["episodes"],
+        args.out.display()
+    );
+    Ok(())
+}
+
 /// Runs `maniflow eval`.
 pub fn run(args: Args) -> Result<()> {
+    if let Some(task) = args.env.strip_prefix("metaworld:") {
+        return run_metaworld(&args, task);
+    }
     let device = crate::device::parse(&args.device)?;
     // Resolve the environment before loading anything, so a typo fails fast.
     crate::envs::make(&args.env, false)?;
     let dir = checkpoint::resolve(&args.checkpoint)?;
-    let policy = checkpoint::load(&dir)?.policy(&device).with_context(|| format!("loading {}", dir.display()))?;
-    let steps = args.steps.unwrap_or(policy.config.policy.num_inference_steps);
-    let settings = EvalSettings { episodes: args.episodes, seed: args.seed, steps, max_steps: None };
-    let report = run_eval(&policy, &args.env, &settings, &device, true).with_context(|| format!("evaluating {} in {}", dir.display(), args.env))?;
+    let policy = checkpoint::load(&dir)?
+        .policy(&device)
+        .with_context(|| format!("loading {}", dir.display()))?;
+    let steps = args
+        .steps
+        .unwrap_or(policy.config.policy.num_inference_steps);
+    let settings = EvalSettings {
+        episodes: args.episodes,
+        seed: args.seed,
+        steps,
+        max_steps: None,
+    };
+    let report = run_eval(&policy, &args.env, &settings, &device, true)
+        .with_context(|| format!("evaluating {} in {}", dir.display(), args.env))?;
     write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
     println!(
         "{}: success {}/{} = {:.1}% (95% CI {:.1}-{:.1}%), mean length {:.1}, latency median {:.2} ms p95 {:.2} ms ({} steps) -> {}",

@@ -3,9 +3,11 @@
 pub mod bench;
 pub mod convert;
 pub mod data;
+pub mod demos;
 pub mod eval;
 pub mod predict;
 pub mod quickstart;
+pub mod serve;
 pub mod sim;
 pub mod train;
 

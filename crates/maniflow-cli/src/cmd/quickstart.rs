@@ -39,17 +39,38 @@ struct Row {
     report: EvalReport,
 }
 
-fn train_run(name: &str, task: &str, extra: &[&str], args: &Args, data: &Path, device: &burn::tensor::Device) -> Result<PathBuf> {
+fn train_run(
+    name: &str,
+    task: &str,
+    extra: &[&str],
+    args: &Args,
+    data: &Path,
+    device: &burn::tensor::Device,
+) -> Result<PathBuf> {
     let mut overrides: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
     overrides.extend(args.set.iter().cloned());
     overrides.push(format!("name=\"quickstart-{name}\""));
     let cfg = Config::load("sim", &overrides)?;
     let run = args.out.join(name);
     let resume = run.join("checkpoints/LATEST").exists();
-    eprintln!("== training {name} on {task} ({} epochs){}", cfg.train.epochs, if resume { ", resuming" } else { "" });
-    let mut opts = TrainOptions { data_path: data.to_path_buf(), out_dir: run.clone(), resume, device: device.clone(), evaluator: None };
-    let summary = super::train::train_with_progress(&cfg, &mut opts).with_context(|| format!("training {name}"))?;
-    eprintln!("   {} steps, {:.0} s, final train loss {:.4}", summary.final_step, summary.elapsed_s, summary.final_train_loss);
+    eprintln!(
+        "== training {name} on {task} ({} epochs){}",
+        cfg.train.epochs,
+        if resume { ", resuming" } else { "" }
+    );
+    let mut opts = TrainOptions {
+        data_path: data.to_path_buf(),
+        out_dir: run.clone(),
+        resume,
+        device: device.clone(),
+        evaluator: None,
+    };
+    let summary = super::train::train_with_progress(&cfg, &mut opts)
+        .with_context(|| format!("training {name}"))?;
+    eprintln!(
+        "   {} steps, {:.0} s, final train loss {:.4}",
+        summary.final_step, summary.elapsed_s, summary.final_train_loss
+    );
     Ok(run)
 }
 
@@ -57,21 +78,46 @@ fn train_run(name: &str, task: &str, extra: &[&str], args: &Args, data: &Path, d
 pub fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     let device = crate::device::parse(&args.device)?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let mut datasets = Vec::new();
     for task in ["push", "avoid"] {
         let path = args.out.join(format!("{task}_demos.zarr"));
         if path.exists() {
             eprintln!("== reusing demonstrations {}", path.display());
         } else {
-            eprintln!("== recording {} expert demonstrations of sim:{task}", args.demos);
+            eprintln!(
+                "== recording {} expert demonstrations of sim:{task}",
+                args.demos
+            );
             super::sim::write_demos(task, args.demos, 0, &path, false, true)?;
         }
         datasets.push(path);
     }
-    let push_run = train_run("push-maniflow", "sim:push", &[], &args, &datasets[0], &device)?;
-    let avoid_run = train_run("avoid-maniflow", "sim:avoid", &[], &args, &datasets[1], &device)?;
-    let avoid_reg = train_run("avoid-regression", "sim:avoid", &["objective.kind=\"regression\""], &args, &datasets[1], &device)?;
+    let push_run = train_run(
+        "push-maniflow",
+        "sim:push",
+        &[],
+        &args,
+        &datasets[0],
+        &device,
+    )?;
+    let avoid_run = train_run(
+        "avoid-maniflow",
+        "sim:avoid",
+        &[],
+        &args,
+        &datasets[1],
+        &device,
+    )?;
+    let avoid_reg = train_run(
+        "avoid-regression",
+        "sim:avoid",
+        &["objective.kind=\"regression\""],
+        &args,
+        &datasets[1],
+        &device,
+    )?;
 
     let mut rows = Vec::new();
     let evals: [(&'static str, &'static str, &PathBuf, &str, usize); 5] = [
@@ -83,16 +129,40 @@ pub fn run(args: Args) -> Result<()> {
     ];
     for (task, method, run, env, steps) in evals {
         let policy = checkpoint::load_policy(run, &device)?;
-        eprintln!("== evaluating {method} on {env} ({} episodes, {steps} step{})", args.episodes, if steps == 1 { "" } else { "s" });
-        let settings = EvalSettings { episodes: args.episodes, seed: 100_000, steps, max_steps: None };
+        eprintln!(
+            "== evaluating {method} on {env} ({} episodes, {steps} step{})",
+            args.episodes,
+            if steps == 1 { "" } else { "s" }
+        );
+        let settings = EvalSettings {
+            episodes: args.episodes,
+            seed: 100_000,
+            steps,
+            max_steps: None,
+        };
         let report = super::eval::run_eval(&policy, env, &settings, &device, false)?;
-        let file = args.out.join(format!("eval_{task}_{}_{steps}.json", method.to_lowercase()));
+        let file = args.out.join(format!(
+            "eval_{task}_{}_{steps}.json",
+            method.to_lowercase()
+        ));
         write_atomic(&file, serde_json::to_string_pretty(&report)?.as_bytes())?;
-        let steps = if method == "regression" { "1 (direct)".to_string() } else { steps.to_string() };
-        rows.push(Row { task, method, steps, report });
+        let steps = if method == "regression" {
+            "1 (direct)".to_string()
+        } else {
+            steps.to_string()
+        };
+        rows.push(Row {
+            task,
+            method,
+            steps,
+            report,
+        });
     }
     println!();
-    println!("{:<7} {:<11} {:>10} {:>9} {:>15} {:>13} {:>11}", "task", "method", "steps", "success", "95% CI", "latency p50", "latency p95");
+    println!(
+        "{:<7} {:<11} {:>10} {:>9} {:>15} {:>13} {:>11}",
+        "task", "method", "steps", "success", "95% CI", "latency p50", "latency p95"
+    );
     for r in &rows {
         println!(
             "{:<7} {:<11} {:>10} {:>8.0}% {:>6.0}%-{:>4.0}% {:>10.2} ms {:>8.2} ms",
@@ -107,8 +177,16 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     println!();
-    println!("total wall time: {:.1} min", started.elapsed().as_secs_f64() / 60.0);
-    println!("runs (metrics.jsonl, loss.png, checkpoints/): {}, {}, {}", push_run.display(), avoid_run.display(), avoid_reg.display());
+    println!(
+        "total wall time: {:.1} min",
+        started.elapsed().as_secs_f64() / 60.0
+    );
+    println!(
+        "runs (metrics.jsonl, loss.png, checkpoints/): {}, {}, {}",
+        push_run.display(),
+        avoid_run.display(),
+        avoid_reg.display()
+    );
     println!("evaluation reports: {}/eval_*.json", args.out.display());
     Ok(())
 }

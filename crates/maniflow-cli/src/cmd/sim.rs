@@ -39,7 +39,14 @@ pub fn run(cmd: Command) -> Result<()> {
     match cmd {
         Command::Demos(a) => {
             let stats = write_demos(&a.task, a.episodes, a.seed, &a.out, a.rgb, true)?;
-            println!("wrote {} ({} episodes, {} frames; expert solved {}/{} attempts)", a.out.display(), a.episodes, stats.frames, a.episodes, stats.attempts);
+            println!(
+                "wrote {} ({} episodes, {} frames; expert solved {}/{} attempts)",
+                a.out.display(),
+                a.episodes,
+                stats.frames,
+                a.episodes,
+                stats.attempts
+            );
             Ok(())
         }
     }
@@ -54,7 +61,14 @@ pub struct DemoStats {
 }
 
 /// Records `episodes` successful expert episodes of `task` into a new replay buffer at `out`.
-pub fn write_demos(task: &str, episodes: usize, seed: u64, out: &Path, rgb: bool, progress: bool) -> Result<DemoStats> {
+pub fn write_demos(
+    task: &str,
+    episodes: usize,
+    seed: u64,
+    out: &Path,
+    rgb: bool,
+    progress: bool,
+) -> Result<DemoStats> {
     if episodes == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -89,10 +103,20 @@ pub fn write_demos(task: &str, episodes: usize, seed: u64, out: &Path, rgb: bool
     let t = *ends.last().unwrap();
     let ch = spec.point_channels;
     let mut arrays = BTreeMap::new();
-    let arr = |shape: Vec<usize>, data: Vec<f32>| ArrayF32 { shape, data, stored_dtype: "float32".into() };
-    arrays.insert("point_cloud".to_string(), arr(vec![t, spec.n_points, ch], pc));
+    let arr = |shape: Vec<usize>, data: Vec<f32>| ArrayF32 {
+        shape,
+        data,
+        stored_dtype: "float32".into(),
+    };
+    arrays.insert(
+        "point_cloud".to_string(),
+        arr(vec![t, spec.n_points, ch], pc),
+    );
     arrays.insert("state".to_string(), arr(vec![t, spec.agent_pos_dim], st));
     arrays.insert("action".to_string(), arr(vec![t, spec.action_dim], ac));
     ReplayBuffer::write(out, &ends, &arrays)?;
-    Ok(DemoStats { frames: t, attempts })
+    Ok(DemoStats {
+        frames: t,
+        attempts,
+    })
 }

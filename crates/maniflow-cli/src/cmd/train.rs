@@ -86,7 +86,11 @@ pub fn train_with_progress(cfg: &Config, opts: &mut TrainOptions) -> Result<Trai
         TrainEvent::Validation { step, val_loss } => {
             report(&bar, plain, format!("step {step}: val_loss {val_loss:.4}"))
         }
-        TrainEvent::Evaluation { step, success_rate } => report(&bar, plain, format!("step {step}: success rate {:.1}%", 100.0 * success_rate)),
+        TrainEvent::Evaluation { step, success_rate } => report(
+            &bar,
+            plain,
+            format!("step {step}: success rate {:.1}%", 100.0 * success_rate),
+        ),
         TrainEvent::Checkpoint(path) => {
             report(&bar, plain, format!("checkpoint {}", path.display()))
         }
@@ -104,15 +108,28 @@ fn report(bar: &ProgressBar, plain: bool, line: String) {
 }
 
 /// The closed-loop evaluation asked for by `train.eval_every` / `train.eval_env`.
-pub fn periodic_evaluator(cfg: &Config, device: &burn::tensor::Device) -> Result<Option<maniflow::train::trainer::Evaluator>> {
-    let (Some(env), true) = (cfg.train.eval_env.clone(), cfg.train.eval_every > 0) else { return Ok(None) };
+pub fn periodic_evaluator(
+    cfg: &Config,
+    device: &burn::tensor::Device,
+) -> Result<Option<maniflow::train::trainer::Evaluator>> {
+    let (Some(env), true) = (cfg.train.eval_env.clone(), cfg.train.eval_every > 0) else {
+        return Ok(None);
+    };
     crate::envs::make(&env, false)?;
-    let settings = maniflow::rollout::EvalSettings { episodes: cfg.train.eval_episodes, seed: 1_000_000, steps: cfg.train.eval_steps, max_steps: None };
+    let settings = maniflow::rollout::EvalSettings {
+        episodes: cfg.train.eval_episodes,
+        seed: 1_000_000,
+        steps: cfg.train.eval_steps,
+        max_steps: None,
+    };
     let device = device.clone();
     Ok(Some(Box::new(move |policy: &maniflow::Policy| {
         crate::cmd::eval::run_eval(policy, &env, &settings, &device, false)
             .map(|r| r.success_rate)
-            .map_err(|e| maniflow::Error::Evaluation { env: env.clone(), reason: format!("{e:#}") })
+            .map_err(|e| maniflow::Error::Evaluation {
+                env: env.clone(),
+                reason: format!("{e:#}"),
+            })
     })))
 }
 
@@ -136,7 +153,13 @@ pub fn run(args: Args) -> Result<()> {
     };
     let device = crate::device::parse(&args.device)?;
     let evaluator = periodic_evaluator(&cfg, &device)?;
-    let mut opts = TrainOptions { data_path: data.clone(), out_dir: args.out.clone(), resume: args.resume, device, evaluator };
+    let mut opts = TrainOptions {
+        data_path: data.clone(),
+        out_dir: args.out.clone(),
+        resume: args.resume,
+        device,
+        evaluator,
+    };
     let summary = train_with_progress(&cfg, &mut opts)
         .with_context(|| format!("training on {}", data.display()))?;
     println!(

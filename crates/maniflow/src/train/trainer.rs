@@ -524,10 +524,23 @@ pub fn train(
         }
         if let Some(evaluate) = opts.evaluator.as_mut() {
             if t.eval_every > 0 && (epoch_done && completed % t.eval_every == 0 || stopping) {
-                let policy = Policy { config: cfg.clone(), normalizer: normalizer.clone(), net: state.ema.clone() };
+                let policy = Policy {
+                    config: cfg.clone(),
+                    normalizer: normalizer.clone(),
+                    net: state.ema.clone(),
+                };
                 let rate = evaluate(&policy)?;
-                writer.write(&MetricsLine { step: step + 1, epoch, success_rate: Some(rate), time: elapsed(), ..Default::default() })?;
-                on_event(TrainEvent::Evaluation { step: step + 1, success_rate: rate });
+                writer.write(&MetricsLine {
+                    step: step + 1,
+                    epoch,
+                    success_rate: Some(rate),
+                    time: elapsed(),
+                    ..Default::default()
+                })?;
+                on_event(TrainEvent::Evaluation {
+                    step: step + 1,
+                    success_rate: rate,
+                });
             }
         }
         if epoch_done && completed % t.checkpoint_every == 0 || stopping {

@@ -1,0 +1,64 @@
+//! `maniflow demos`: expert demonstrations from any supported environment, in the DP3 zarr
+//! layout (`sim:<task>` in-process, `metaworld:<task>` through the project's Python package).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+
+/// Arguments of `maniflow demos`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Environment: `sim:<task>` or `metaworld:<task>` (e.g. metaworld:button-press).
+    #[arg(long)]
+    pub env: String,
+    /// Successful episodes to record.
+    #[arg(long)]
+    pub episodes: usize,
+    /// Seed of the first episode.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output `.zarr` folder (must not exist).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Record xyz + rgb points.
+    #[arg(long)]
+    pub rgb: bool,
+}
+
+/// Runs `maniflow demos`.
+pub fn run(a: Args) -> Result<()> {
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    if let Some(task) = a.env.strip_prefix("sim:") {
+        let stats = super::sim::write_demos(task, a.episodes, a.seed, &a.out, a.rgb, true)?;
+        println!(
+            "wrote {} ({} episodes, {} frames)",
+            a.out.display(),
+            a.episodes,
+            stats.frames
+        );
+        Ok(())
+    } else if let Some(task) = a.env.strip_prefix("metaworld:") {
+        let mut args = vec![
+            "--task".into(),
+            task.into(),
+            "--episodes".into(),
+            a.episodes.to_string(),
+            "--seed".into(),
+            a.seed.to_string(),
+            "--out".into(),
+            a.out.display().to_string(),
+        ];
+        if a.rgb {
+            args.push("--rgb".into());
+        }
+        crate::python::run_module("maniflow_envs.demos", &args)
+    } else {
+        bail!(
+            "unknown environment `{}`: expected sim:<task> ({}) or metaworld:<task>",
+            a.env,
+            crate::envs::task_names()
+        )
+    }
+}

@@ -1,0 +1,42 @@
+//! The project's Python environment for MetaWorld (created by `scripts/setup_python.sh`).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::{bail, Context, Result};
+
+/// The Python interpreter of `.venv-metaworld`: `$MANIFLOW_PYTHON`, or the venv found in the
+/// current directory or one of its parents.
+pub fn interpreter() -> Result<PathBuf> {
+    if let Ok(p) = std::env::var("MANIFLOW_PYTHON") {
+        return Ok(PathBuf::from(p));
+    }
+    let mut dir: Option<&Path> = Some(Path::new("."));
+    let cwd = std::env::current_dir()?;
+    if dir.is_some() {
+        dir = Some(cwd.as_path());
+    }
+    while let Some(d) = dir {
+        let py = d.join(".venv-metaworld/bin/python");
+        if py.is_file() {
+            return Ok(py);
+        }
+        dir = d.parent();
+    }
+    bail!("no MetaWorld Python environment found (.venv-metaworld); run scripts/setup_python.sh from the repository root, or set MANIFLOW_PYTHON")
+}
+
+/// Runs `python -m <module> <args>` in that environment, streaming its output.
+pub fn run_module(module: &str, args: &[String]) -> Result<()> {
+    let py = interpreter()?;
+    let status = Command::new(&py)
+        .arg("-m")
+        .arg(module)
+        .args(args)
+        .status()
+        .with_context(|| format!("starting {}", py.display()))?;
+    if !status.success() {
+        bail!("`{} -m {module}` failed ({status})", py.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,362 @@
+//! The openpi wire format: msgpack maps whose numpy arrays are 4-entry maps with *bin* keys
+//! `{b"__ndarray__": true, b"data": <bytes>, b"dtype": "<f4", b"shape": [...]}` and numpy scalars
+//! `{b"__npgeneric__": true, b"data": v, b"dtype": "<f8"}`.
+
+use rmpv::Value;
+
+/// A wire-format problem, with the offending key.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WireError {
+    /// Not a msgpack document.
+    #[error("request is not valid msgpack: {0}")]
+    NotMsgpack(String),
+    /// The top level is not a map with string keys.
+    #[error("request must be a msgpack map with string keys")]
+    NotAMap,
+    /// A required key is missing.
+    #[error("missing key `{0}`")]
+    Missing(String),
+    /// An array is malformed or has an unsupported dtype.
+    #[error("`{key}`: {reason}")]
+    BadArray {
+        /// Key of the array.
+        key: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// A numpy array received on the wire.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NdArray {
+    /// numpy dtype string, e.g. `<f4`.
+    pub dtype: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Raw C-order bytes.
+    pub data: Vec<u8>,
+}
+
+fn key_is(k: &Value, name: &str) -> bool {
+    match k {
+        Value::Binary(b) => b.as_slice() == name.as_bytes(),
+        Value::String(s) => s.as_str() == Some(name),
+        _ => false,
+    }
+}
+
+fn field<'a>(map: &'a [(Value, Value)], name: &str) -> Option<&'a Value> {
+    map.iter().find(|(k, _)| key_is(k, name)).map(|(_, v)| v)
+}
+
+impl NdArray {
+    /// Reads an encoded array or numpy scalar (`key` is used in errors). Plain msgpack numbers
+    /// and lists of numbers are accepted too.
+    pub fn from_value(v: &Value, key: &str) -> Result<Self, WireError> {
+        let bad = |reason: String| WireError::BadArray {
+            key: key.to_string(),
+            reason,
+        };
+        match v {
+            Value::Map(m) if field(m, "__ndarray__").is_some() => {
+                let dtype = field(m, "dtype")
+                    .and_then(|d| d.as_str())
+                    .ok_or_else(|| bad("array without a string dtype".into()))?
+                    .to_string();
+                let data = match field(m, "data") {
+                    Some(Value::Binary(b)) => b.clone(),
+                    _ => return Err(bad("array without bin data".into())),
+                };
+                let shape = match field(m, "shape") {
+                    Some(Value::Array(a)) => a
+                        .iter()
+                        .map(|d| d.as_u64().map(|d| d as usize))
+                        .collect::<Option<Vec<_>>>()
+                        .ok_or_else(|| bad("shape must be non-negative integers".into()))?,
+                    _ => return Err(bad("array without a shape".into())),
+                };
+                let arr = Self { dtype, shape, data };
+                let itemsize = arr.itemsize()?;
+                let n: usize = arr.shape.iter().product();
+                if n.checked_mul(itemsize) != Some(arr.data.len()) {
+                    return Err(bad(format!(
+                        "{} bytes do not hold shape {:?} of {}",
+                        arr.data.len(),
+                        arr.shape,
+                        arr.dtype
+                    )));
+                }
+                Ok(arr)
+            }
+            Value::Map(m) if field(m, "__npgeneric__").is_some() => {
+                let x = field(m, "data")
+                    .and_then(|d| d.as_f64().or_else(|| d.as_i64().map(|i| i as f64)))
+                    .ok_or_else(|| bad("numpy scalar without numeric data".into()))?;
+                Ok(Self {
+                    dtype: "<f8".into(),
+                    shape: vec![],
+                    data: x.to_le_bytes().to_vec(),
+                })
+            }
+            Value::Array(items) => {
+                let vals: Vec<f64> = items
+                    .iter()
+                    .map(|x| x.as_f64().or_else(|| x.as_i64().map(|i| i as f64)))
+                    .collect::<Option<_>>()
+                    .ok_or_else(|| bad("list must hold numbers".into()))?;
+                Ok(Self {
+                    dtype: "<f8".into(),
+                    shape: vec![vals.len()],
+                    data: vals.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                })
+            }
+            other => Err(bad(format!("expected a numpy array, got {}", kind(other)))),
+        }
+    }
+
+    fn itemsize(&self) -> Result<usize, WireError> {
+        let bad = || WireError::BadArray {
+            key: String::new(),
+            reason: format!("unsupported dtype `{}`", self.dtype),
+        };
+        let code = self.dtype.trim_start_matches(['<', '>', '|', '=']);
+        let size: usize = code.get(1..).and_then(|s| s.parse().ok()).ok_or_else(bad)?;
+        match code.chars().next() {
+            Some('f') if matches!(size, 2 | 4 | 8) => Ok(size),
+            Some('i' | 'u') if matches!(size, 1 | 2 | 4 | 8) => Ok(size),
+            Some('b') if size == 1 => Ok(1),
+            _ => Err(bad()),
+        }
+    }
+
+    /// The values as f32 (every numeric dtype numpy clients send).
+    pub fn to_f32(&self, key: &str) -> Result<Vec<f32>, WireError> {
+        let size = self.itemsize().map_err(|_| WireError::BadArray {
+            key: key.to_string(),
+            reason: format!("unsupported dtype `{}`", self.dtype),
+        })?;
+        let big = self.dtype.starts_with('>');
+        let code = self
+            .dtype
+            .trim_start_matches(['<', '>', '|', '='])
+            .chars()
+            .next()
+            .unwrap_or('?');
+        let word = |c: &[u8]| -> u64 {
+            let mut b = [0u8; 8];
+            if big {
+                for (i, x) in c.iter().rev().enumerate() {
+                    b[i] = *x;
+                }
+            } else {
+                b[..c.len()].copy_from_slice(c);
+            }
+            u64::from_le_bytes(b)
+        };
+        Ok(self
+            .data
+            .chunks_exact(size)
+            .map(|c| {
+                let w = word(c);
+                match (code, size) {
+                    ('f', 4) => f32::from_bits(w as u32),
+                    ('f', 8) => f64::from_bits(w) as f32,
+                    ('f', 2) => half(w as u16),
+                    ('i', 1) => w as u8 as i8 as f32,
+                    ('i', 2) => w as u16 as i16 as f32,
+                    ('i', 4) => w as u32 as i32 as f32,
+                    ('i', 8) => w as i64 as f32,
+                    ('u' | 'b', _) => w as f32,
+                    _ => f32::NAN,
+                }
+            })
+            .collect())
+    }
+}
+
+fn half(h: u16) -> f32 {
+    let sign = if h >> 15 == 1 { -1.0 } else { 1.0 };
+    let exp = ((h >> 10) & 0x1f) as i32;
+    let mant = (h & 0x3ff) as f32;
+    sign * match exp {
+        0 => mant * 2f32.powi(-24),
+        31 => {
+            if mant == 0.0 {
+                f32::INFINITY
+            } else {
+                f32::NAN
+            }
+        }
+        e => (1.0 + mant / 1024.0) * 2f32.powi(e - 15),
+    }
+}
+
+fn kind(v: &Value) -> &'static str {
+    match v {
+        Value::Nil => "nil",
+        Value::Boolean(_) => "a boolean",
+        Value::Integer(_) | Value::F32(_) | Value::F64(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Binary(_) => "bytes",
+        Value::Array(_) => "a list",
+        Value::Map(_) => "a map",
+        Value::Ext(..) => "an extension",
+    }
+}
+
+/// Encodes a float32 array the way numpy clients decode it.
+pub fn f32_array(shape: &[usize], data: &[f32]) -> Value {
+    Value::Map(vec![
+        (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+        (
+            Value::Binary(b"data".to_vec()),
+            Value::Binary(data.iter().flat_map(|v| v.to_le_bytes()).collect()),
+        ),
+        (Value::Binary(b"dtype".to_vec()), Value::from("<f4")),
+        (
+            Value::Binary(b"shape".to_vec()),
+            Value::Array(shape.iter().map(|&d| Value::from(d as u64)).collect()),
+        ),
+    ])
+}
+
+/// Parses a request: a msgpack map with string keys.
+pub fn parse_request(bytes: &[u8]) -> Result<Vec<(String, Value)>, WireError> {
+    let mut rd = bytes;
+    let v = rmpv::decode::read_value(&mut rd).map_err(|e| WireError::NotMsgpack(e.to_string()))?;
+    if !rd.is_empty() {
+        return Err(WireError::NotMsgpack(format!(
+            "{} trailing bytes after the first value",
+            rd.len()
+        )));
+    }
+    match v {
+        Value::Map(m) => m
+            .into_iter()
+            .map(|(k, v)| {
+                k.as_str()
+                    .map(|s| (s.to_string(), v.clone()))
+                    .ok_or(WireError::NotAMap)
+            })
+            .collect(),
+        _ => Err(WireError::NotAMap),
+    }
+}
+
+/// The value of `key` in a parsed request.
+pub fn get<'a>(req: &'a [(String, Value)], key: &str) -> Option<&'a Value> {
+    req.iter().find(|(k, _)| k == key).map(|(_, v)| v)
+}
+
+/// Serialises a value to msgpack bytes.
+pub fn pack(v: &Value) -> Vec<u8> {
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, v).expect("writing to a Vec cannot fail");
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn nd(dtype: &str, shape: &[u64], data: Vec<u8>) -> Value {
+        Value::Map(vec![
+            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+            (Value::Binary(b"data".to_vec()), Value::Binary(data)),
+            (Value::Binary(b"dtype".to_vec()), Value::from(dtype)),
+            (
+                Value::Binary(b"shape".to_vec()),
+                Value::Array(shape.iter().map(|&d| Value::from(d)).collect()),
+            ),
+        ])
+    }
+
+    #[test]
+    fn every_client_dtype_decodes() {
+        let cases: Vec<(&str, Vec<u8>, Vec<f32>)> = vec![
+            (
+                "<f4",
+                [1.5f32, -2.0]
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+                vec![1.5, -2.0],
+            ),
+            (
+                "<f8",
+                [1.5f64, -2.0]
+                    .iter()
+                    .flat_map(|v| v.to_le_bytes())
+                    .collect(),
+                vec![1.5, -2.0],
+            ),
+            (
+                ">f8",
+                [1.5f64, -2.0]
+                    .iter()
+                    .flat_map(|v| v.to_be_bytes())
+                    .collect(),
+                vec![1.5, -2.0],
+            ),
+            ("<f2", vec![0x00, 0x3c, 0x00, 0xc0], vec![1.0, -2.0]),
+            ("|u1", vec![7, 255], vec![7.0, 255.0]),
+            ("|i1", vec![0xff, 3], vec![-1.0, 3.0]),
+            (
+                "<i4",
+                [-3i32, 9].iter().flat_map(|v| v.to_le_bytes()).collect(),
+                vec![-3.0, 9.0],
+            ),
+            (
+                "<i8",
+                [-3i64, 9].iter().flat_map(|v| v.to_le_bytes()).collect(),
+                vec![-3.0, 9.0],
+            ),
+            (
+                "<u2",
+                [3u16, 9].iter().flat_map(|v| v.to_le_bytes()).collect(),
+                vec![3.0, 9.0],
+            ),
+            ("|b1", vec![1, 0], vec![1.0, 0.0]),
+        ];
+        for (dtype, data, want) in cases {
+            let arr = NdArray::from_value(&nd(dtype, &[2], data), "x").unwrap();
+            assert_eq!(arr.to_f32("x").unwrap(), want, "{dtype}");
+        }
+    }
+
+    #[test]
+    fn bad_arrays_are_named() {
+        let e = NdArray::from_value(&nd("<f4", &[3], vec![0; 8]), "point_cloud")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("point_cloud") && e.contains("8 bytes"), "{e}");
+        let e = NdArray::from_value(&nd("<c8", &[1], vec![0; 8]), "agent_pos")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unsupported dtype"), "{e}");
+        assert!(matches!(
+            parse_request(b"\x82\xa1"),
+            Err(WireError::NotMsgpack(_))
+        ));
+        assert!(matches!(
+            parse_request(b"\x80\x01"),
+            Err(WireError::NotMsgpack(_))
+        ));
+        assert!(matches!(
+            parse_request(&pack(&Value::from(3))),
+            Err(WireError::NotAMap)
+        ));
+    }
+
+    #[test]
+    fn encoded_f32_round_trips() {
+        let v = f32_array(&[2, 1], &[0.25, -1.0]);
+        let back = NdArray::from_value(&v, "a").unwrap();
+        assert_eq!(back.shape, vec![2, 1]);
+        assert_eq!(back.to_f32("a").unwrap(), vec![0.25, -1.0]);
+        // Keys are msgpack bin, as numpy clients require.
+        let bytes = pack(&v);
+        assert!(bytes.windows(11).any(|w| w == b"__ndarray__"));
+        assert_eq!(bytes[1], 0xc4, "first key must be bin8");
+    }
+}

@@ -1,0 +1,197 @@
+//! The server end to end over loopback: metadata frame, request/response with `server_timing`,
+//! per-connection history, errors as a text frame + close 1011 without taking the server down,
+//! oversized requests, `GET /healthz`, several clients at once.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use burn::tensor::Device;
+use maniflow::data::{ChannelNormalizer, Normalizer};
+use maniflow::{Config, Policy, PolicyNet};
+use maniflow_serve::wire::{self, NdArray};
+use maniflow_serve::{Execution, PolicyServer, ServerConfig};
+use rmpv::Value;
+use tungstenite::Message;
+
+fn identity(c: usize) -> ChannelNormalizer {
+    ChannelNormalizer {
+        scale: vec![1.0; c],
+        offset: vec![0.0; c],
+        min: vec![-1.0; c],
+        max: vec![1.0; c],
+        mean: vec![0.0; c],
+        std: vec![1.0; c],
+    }
+}
+
+fn start(execution: Execution) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
+    let device = Device::flex();
+    let config = Config::load("tiny", &[]).unwrap();
+    let mut normalizer = Normalizer::default();
+    normalizer.keys.insert("point_cloud".into(), identity(3));
+    normalizer.keys.insert("agent_pos".into(), identity(3));
+    normalizer.keys.insert("action".into(), identity(2));
+    let policy = Policy {
+        net: PolicyNet::new(&config, &device),
+        config,
+        normalizer,
+    };
+    let server = Arc::new(PolicyServer::new(
+        policy,
+        device,
+        ServerConfig {
+            steps: 2,
+            execution,
+            max_message_bytes: 1 << 16,
+            n_points: 20,
+        },
+    ));
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (s, st) = (server.clone(), stop.clone());
+    std::thread::spawn(move || s.serve(listener, st));
+    (port, stop, server)
+}
+
+type Ws = tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>;
+
+fn connect(port: u16) -> (Ws, Value) {
+    let (mut ws, _) = tungstenite::connect(format!("ws://127.0.0.1:{port}/")).unwrap();
+    let meta = match ws.read().unwrap() {
+        Message::Binary(b) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
+        other => panic!("expected a binary metadata frame, got {other:?}"),
+    };
+    (ws, meta)
+}
+
+fn obs(points: usize, agent: usize) -> Vec<u8> {
+    let pc: Vec<f32> = (0..points * 3).map(|i| (i % 7) as f32 * 0.1).collect();
+    let ap: Vec<f32> = vec![0.2; agent];
+    wire::pack(&Value::Map(vec![
+        ("point_cloud".into(), wire::f32_array(&[points, 3], &pc)),
+        ("agent_pos".into(), wire::f32_array(&[agent], &ap)),
+        ("prompt".into(), "push".into()),
+    ]))
+}
+
+fn map_get<'a>(v: &'a Value, key: &str) -> &'a Value {
+    v.as_map()
+        .unwrap()
+        .iter()
+        .find(|(k, _)| k.as_str() == Some(key))
+        .map(|(_, v)| v)
+        .unwrap_or_else(|| panic!("no `{key}` in {v}"))
+}
+
+fn reply(ws: &mut Ws) -> Result<Value, String> {
+    match ws.read().unwrap() {
+        Message::Binary(b) => Ok(rmpv::decode::read_value(&mut &b[..]).unwrap()),
+        Message::Text(t) => Err(t.to_string()),
+        other => panic!("unexpected {other:?}"),
+    }
+}
+
+#[test]
+fn request_response_errors_and_health() {
+    let (port, stop, server) = start(Execution::Chunk);
+    let (mut ws, meta) = connect(port);
+    assert_eq!(map_get(&meta, "policy").as_str(), Some("maniflow"));
+    assert_eq!(map_get(&meta, "action_dim").as_i64(), Some(2));
+    assert_eq!(map_get(&meta, "horizon").as_i64(), Some(4));
+    let shape = map_get(map_get(&meta, "observation"), "point_cloud");
+    assert_eq!(
+        shape
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_i64().unwrap())
+            .collect::<Vec<_>>(),
+        vec![20, 3]
+    );
+
+    // Two valid requests: actions [n_action_steps, action_dim], timing on both, prev_total on the second.
+    ws.send(Message::Binary(obs(20, 3).into())).unwrap();
+    let r1 = reply(&mut ws).unwrap();
+    let actions = NdArray::from_value(map_get(&r1, "actions"), "actions").unwrap();
+    assert_eq!(
+        (actions.dtype.as_str(), actions.shape.clone()),
+        ("<f4", vec![3, 2])
+    );
+    assert!(
+        map_get(map_get(&r1, "server_timing"), "infer_ms")
+            .as_f64()
+            .unwrap()
+            > 0.0
+    );
+    ws.send(Message::Binary(obs(20, 3).into())).unwrap();
+    let r2 = reply(&mut ws).unwrap();
+    assert!(map_get(map_get(&r2, "server_timing"), "prev_total_ms")
+        .as_f64()
+        .is_some());
+
+    // A second client at the same time is served independently.
+    let (mut other, _) = connect(port);
+    other.send(Message::Binary(obs(20, 3).into())).unwrap();
+    assert!(reply(&mut other).is_ok());
+
+    // Malformed requests: text frame naming the problem, then close; the server keeps serving.
+    for (bad, needle) in [
+        (obs(20, 5), "agent_pos"),
+        (
+            wire::pack(&Value::Map(vec![(
+                "point_cloud".into(),
+                wire::f32_array(&[20, 3], &[0.0; 60]),
+            )])),
+            "missing key `agent_pos`",
+        ),
+        (b"\x82\xa1 definitely not msgpack".to_vec(), "msgpack"),
+        (vec![0x92, 0x01, 0x02], "map"),
+        (obs(20_000, 3), "too large"),
+    ] {
+        let (mut ws, _) = connect(port);
+        ws.send(Message::Binary(bad.into())).unwrap();
+        let err = reply(&mut ws).unwrap_err();
+        assert!(err.contains(needle), "{needle}: {err}");
+        match ws.read() {
+            Ok(Message::Close(Some(frame))) => assert_eq!(u16::from(frame.code), 1011),
+            other => panic!("expected close 1011, got {other:?}"),
+        }
+    }
+    // Changing the number of points within one connection is refused too.
+    ws.send(Message::Binary(obs(21, 3).into())).unwrap();
+    assert!(reply(&mut ws).unwrap_err().contains("earlier steps"));
+    other.send(Message::Binary(obs(20, 3).into())).unwrap();
+    assert!(reply(&mut other).is_ok(), "other clients are unaffected");
+
+    // Health check on the same port.
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    assert!(
+        text.starts_with("HTTP/1.1 200") && text.ends_with("OK\n"),
+        "{text}"
+    );
+
+    assert_eq!(server.stats.served.load(Ordering::Relaxed), 4);
+    assert_eq!(server.stats.refused.load(Ordering::Relaxed), 6);
+    stop.store(true, Ordering::Relaxed);
+}
+
+#[test]
+fn ensembling_replies_one_action_per_request() {
+    let (port, stop, _) = start(Execution::Ensemble { k: 0.01 });
+    let (mut ws, meta) = connect(port);
+    assert_eq!(map_get(&meta, "execution").as_str(), Some("ensemble"));
+    for _ in 0..4 {
+        ws.send(Message::Binary(obs(20, 3).into())).unwrap();
+        let r = reply(&mut ws).unwrap();
+        let a = NdArray::from_value(map_get(&r, "actions"), "actions").unwrap();
+        assert_eq!(a.shape, vec![1, 2]);
+    }
+    stop.store(true, Ordering::Relaxed);
+}

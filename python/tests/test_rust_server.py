@@ -1,0 +1,69 @@
+"""The Rust `maniflow serve` against the REAL openpi-client 0.1.2 (run from .venv-openpi).
+
+Builds a checkpoint from the committed parity fixture (agent_pos 9, action 4, xyz clouds) with
+`maniflow convert-reference`, serves it on a free port and drives it with openpi's
+WebsocketClientPolicy. Needs the `maniflow` binary: $MANIFLOW_BIN, or target/{release,debug}.
+"""
+
+import json
+import os
+import re
+import subprocess
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from test_openpi_compat import run_openpi
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def maniflow_bin() -> str:
+    if os.environ.get("MANIFLOW_BIN"):
+        p = Path(os.environ["MANIFLOW_BIN"])
+        return str(p if p.is_absolute() else ROOT / p)
+    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
+    for profile in ("release", "debug"):
+        p = target / profile / "maniflow"
+        if p.is_file():
+            return str(p)
+    pytest.fail("no maniflow binary: build it (cargo build -p maniflow-cli) or set MANIFLOW_BIN")
+
+
+@pytest.fixture
+def rust_server(tmp_path):
+    fx = ROOT / "crates/maniflow/tests/fixtures/parity/xyz"
+    ckpt = tmp_path / "ckpt"
+    subprocess.run([maniflow_bin(), "convert-reference", "--state-dict", str(fx / "state_dict.safetensors"),
+                    "--config", str(fx / "config.toml"), "--out", str(ckpt)], check=True, capture_output=True)
+    proc = subprocess.Popen([maniflow_bin(), "serve", "--checkpoint", str(ckpt), "--port", "0", "--points", "512",
+                             "--steps", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"ws://127\.0\.0\.1:(\d+)/", line)
+        assert m, f"unexpected server banner: {line!r} {proc.stderr.read() if proc.poll() is not None else ''}"
+        yield int(m.group(1))
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def test_real_openpi_client_against_rust_server(openpi_python, rust_server):
+    port = rust_server
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=10) as r:
+        assert r.status == 200 and r.read() == b"OK\n"
+    res = run_openpi(openpi_python, "client", "127.0.0.1", port, 3)
+    md = res["metadata"]
+    assert md["policy"] == "maniflow"
+    assert md["observation"] == {"point_cloud": [512, 3], "agent_pos": [9]}
+    assert md["action_dim"] == 4 and md["horizon"] == 4 and md["n_action_steps"] == 3
+    assert [r["actions_shape"] for r in res["replies"]] == [[3, 4]] * 3
+    assert all(r["actions_dtype"] == "<f4" for r in res["replies"])
+    assert res["replies"][0]["server_timing"] == ["infer_ms"]
+    assert res["replies"][1]["server_timing"] == ["infer_ms", "prev_total_ms"]
+    # The malformed request (no agent_pos) came back as a text frame naming the key.
+    assert res["error"] and "agent_pos" in res["error"], res["error"]
+    # ...and the server is still up for the next client.
+    again = run_openpi(openpi_python, "client", "127.0.0.1", port, 1)
+    assert again["replies"][0]["actions_shape"] == [3, 4]
