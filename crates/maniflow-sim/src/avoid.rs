@@ -62,6 +62,7 @@ impl AvoidTask {
                 .user_data(COLOR_OBSTACLE),
             Some(body),
         );
+        scene.settle();
         scene
     }
 

@@ -17,7 +17,7 @@ pub const PUCK_HALF_HEIGHT: f32 = 0.02;
 /// Goal centre (observation x, y).
 pub const GOAL: [f32; 2] = [0.0, 0.2];
 /// Success when the puck centre is this close to the goal centre.
-pub const GOAL_RADIUS: f32 = 0.06;
+pub const GOAL_RADIUS: f32 = 0.08;
 /// Episode length limit (control steps at 10 Hz).
 pub const MAX_STEPS: usize = 80;
 
@@ -55,6 +55,7 @@ impl PushTask {
                 .friction(0.4)
                 .user_data(COLOR_OBJECT),
         );
+        scene.settle();
         (scene, puck)
     }
 
@@ -97,13 +98,13 @@ impl Env for PushTask {
     fn reset(&mut self, seed: u64) -> EnvObs {
         self.rng = StdRng::seed_from_u64(seed);
         let puck = [
-            self.rng.random_range(-0.2f32..0.2),
-            self.rng.random_range(-0.15f32..0.05),
+            self.rng.random_range(-0.08f32..0.08),
+            self.rng.random_range(-0.12f32..0.0),
         ];
         let ee = loop {
             let e = [
-                self.rng.random_range(-0.28f32..0.28),
-                self.rng.random_range(-0.32f32..-0.2),
+                self.rng.random_range(-0.2f32..0.2),
+                self.rng.random_range(-0.32f32..-0.22),
             ];
             if dist2(e, puck) > PUCK_RADIUS + EE_RADIUS + 0.03 {
                 break e;

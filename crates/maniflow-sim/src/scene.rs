@@ -78,6 +78,12 @@ impl Scene {
         }
     }
 
+    /// One physics substep (10 ms, end effector at rest) after building the scene, so that the
+    /// query structures see every collider before the first observation.
+    pub fn settle(&mut self) {
+        self.world.step();
+    }
+
     /// End-effector position in observation coordinates (x, y).
     pub fn ee_xy(&self) -> [f32; 2] {
         let t = self.world.bodies[self.ee].translation();

@@ -27,6 +27,7 @@ fn options(data: &Path, out: &Path, resume: bool) -> TrainOptions {
         out_dir: out.to_path_buf(),
         resume,
         device: Device::flex(),
+        evaluator: None,
     }
 }
 

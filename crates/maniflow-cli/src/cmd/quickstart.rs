@@ -19,7 +19,7 @@ pub struct Args {
     #[arg(long, default_value = "runs/quickstart")]
     pub out: PathBuf,
     /// Demonstrations per task.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 150)]
     pub demos: usize,
     /// Evaluation episodes per row of the table.
     #[arg(long, default_value_t = 50)]

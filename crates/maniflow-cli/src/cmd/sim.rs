@@ -96,7 +96,7 @@ pub fn write_demos(
         }
         ends.push(ends.last().copied().unwrap_or(0) + demo.actions.len());
         kept += 1;
-        if progress && (kept % 10 == 0 || kept == episodes) {
+        if progress && (kept.is_multiple_of(10) || kept == episodes) {
             eprintln!("  {task}: {kept}/{episodes} demonstrations ({attempts} attempts)");
         }
     }
