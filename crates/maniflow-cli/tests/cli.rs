@@ -293,3 +293,129 @@ fn converted_reference_predicts_like_pytorch() {
     assert!(e.contains("shape"), "{e}");
     assert!(!dir.path().join("bad").exists());
 }
+
+#[test]
+fn sim_demos_train_eval_smoke() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("push.zarr");
+    let run = dir.path().join("run");
+    ok(&[
+        "demos",
+        "--env",
+        "sim:push",
+        "--episodes",
+        "12",
+        "--out",
+        s(&data),
+    ]);
+    // The demonstrations are a DP3-layout replay buffer that `train` reads unchanged.
+    let inspect = ok(&["data", "inspect", s(&data)]);
+    assert!(
+        inspect.contains("episodes: 12")
+            && inspect.contains("256, 3]")
+            && inspect.contains("data/state"),
+        "{inspect}"
+    );
+    ok(&[
+        "train",
+        "--config",
+        "sim",
+        "--set",
+        "train.epochs=4",
+        "--set",
+        "train.eval_every=2",
+        "--set",
+        "train.eval_env=\"sim:push\"",
+        "--set",
+        "train.eval_episodes=2",
+        "--data",
+        s(&data),
+        "--out",
+        s(&run),
+    ]);
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert!(
+        metrics.contains("success_rate"),
+        "periodic evaluation is logged with the losses"
+    );
+    let report = dir.path().join("report.json");
+    ok(&[
+        "eval",
+        "--checkpoint",
+        s(&run),
+        "--env",
+        "sim:push",
+        "--episodes",
+        "3",
+        "--steps",
+        "1",
+        "--out",
+        s(&report),
+    ]);
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(r["episodes"], 3);
+    assert_eq!(r["env"], "sim:push");
+    assert!(r["success_ci95"][0].as_f64().unwrap() <= r["success_rate"].as_f64().unwrap());
+    assert!(r["latency_ms"]["median"].as_f64().unwrap() > 0.0);
+    assert_eq!(r["per_episode"].as_array().unwrap().len(), 3);
+
+    // Bad input: unknown task (known ones listed), zero episodes, mismatched observation shapes.
+    let e = fails(&[
+        "demos",
+        "--env",
+        "sim:stack",
+        "--episodes",
+        "3",
+        "--out",
+        s(&dir.path().join("x.zarr")),
+    ]);
+    assert!(e.contains("push") && e.contains("avoid"), "{e}");
+    let e = fails(&[
+        "demos",
+        "--env",
+        "sim:push",
+        "--episodes",
+        "0",
+        "--out",
+        s(&dir.path().join("y.zarr")),
+    ]);
+    assert!(e.contains("at least 1"), "{e}");
+    assert!(!dir.path().join("x.zarr").exists() && !dir.path().join("y.zarr").exists());
+    let e = fails(&[
+        "eval",
+        "--checkpoint",
+        s(&run),
+        "--env",
+        "sim:nope",
+        "--episodes",
+        "1",
+        "--out",
+        s(&report),
+    ]);
+    assert!(e.contains("push"), "{e}");
+    let fx = fixture("xyz");
+    let other = dir.path().join("ref");
+    ok(&[
+        "convert-reference",
+        "--state-dict",
+        s(&fx.join("state_dict.safetensors")),
+        "--config",
+        s(&fx.join("config.toml")),
+        "--out",
+        s(&other),
+    ]);
+    let e = fails(&[
+        "eval",
+        "--checkpoint",
+        s(&other),
+        "--env",
+        "sim:push",
+        "--episodes",
+        "1",
+        "--out",
+        s(&dir.path().join("r2.json")),
+    ]);
+    assert!(e.contains("agent_pos") && e.contains("action_dim"), "{e}");
+    assert!(!dir.path().join("r2.json").exists());
+}

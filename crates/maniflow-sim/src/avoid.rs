@@ -1,6 +1,7 @@
 //! `avoid`: reach a goal behind an obstacle. Passing on the left and on the right are equally
-//! good; the expert picks a side at random, so the demonstrations are bimodal and their average
-//! runs straight into the obstacle (touching it ends the episode as a failure).
+//! good; the expert approaches the obstacle head-on, then passes it on a side picked at random, so
+//! the demonstrations split into two modes from the same states and their average runs straight
+//! into the obstacle (touching it ends the episode as a failure).
 
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -24,6 +25,10 @@ pub const GOAL_RADIUS: f32 = 0.03;
 pub const MAX_STEPS: usize = 60;
 /// Lateral offset of the expert's detour.
 const DETOUR_X: f32 = 0.16;
+/// End-effector start (observation x, y).
+pub const START: [f32; 2] = [0.0, -0.26];
+/// Where the expert's approach ends and its detour begins (just below the obstacle).
+const BRANCH_Y: f32 = -0.1;
 
 /// The obstacle-avoidance task.
 pub struct AvoidTask {
@@ -33,6 +38,7 @@ pub struct AvoidTask {
     rng: StdRng,
     side: f32,
     waypoint: usize,
+    start_x: f32,
 }
 
 impl AvoidTask {
@@ -45,6 +51,7 @@ impl AvoidTask {
             rng: StdRng::seed_from_u64(0),
             side: 1.0,
             waypoint: 0,
+            start_x: 0.0,
         }
     }
 
@@ -106,12 +113,12 @@ impl Env for AvoidTask {
 
     fn reset(&mut self, seed: u64) -> EnvObs {
         self.rng = StdRng::seed_from_u64(seed);
-        let ee = [
-            self.rng.random_range(-0.04f32..0.04),
-            self.rng.random_range(-0.3f32..-0.22),
-        ];
+        // Every episode starts at the same place: the two modes then leave from identical states
+        // (up to sensor noise), which a deterministic policy can only average.
+        let ee = START;
         self.side = if self.rng.random::<bool>() { 1.0 } else { -1.0 };
         self.waypoint = 0;
+        self.start_x = ee[0];
         self.scene = Self::build(ee);
         self.observe()
     }
@@ -135,12 +142,15 @@ impl Env for AvoidTask {
 impl SimEnv for AvoidTask {
     fn expert_action(&mut self) -> Vec<f32> {
         let ee = self.scene.ee_xy();
+        // Head-on towards the obstacle first, so that both modes pass through the same states;
+        // then around it on this episode's side.
         let waypoints = [
-            [self.side * DETOUR_X, -0.09],
+            [self.start_x, BRANCH_Y],
+            [self.side * DETOUR_X, BRANCH_Y + 0.005],
             [self.side * DETOUR_X, 0.09],
             GOAL,
         ];
-        while self.waypoint < 2 && dist2(ee, waypoints[self.waypoint]) < 0.03 {
+        while self.waypoint < 3 && dist2(ee, waypoints[self.waypoint]) < 0.02 {
             self.waypoint += 1;
         }
         let w = waypoints[self.waypoint];
