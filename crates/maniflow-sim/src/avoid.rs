@@ -24,7 +24,7 @@ pub const GOAL_RADIUS: f32 = 0.03;
 /// Episode length limit.
 pub const MAX_STEPS: usize = 60;
 /// Lateral offset of the expert's detour.
-const DETOUR_X: f32 = 0.16;
+const DETOUR_X: f32 = 0.17;
 /// End-effector start (observation x, y).
 pub const START: [f32; 2] = [0.0, -0.26];
 /// Where the expert's approach ends and its detour begins (just below the obstacle).
@@ -146,7 +146,7 @@ impl SimEnv for AvoidTask {
         // then around it on this episode's side.
         let waypoints = [
             [self.start_x, BRANCH_Y],
-            [self.side * DETOUR_X, BRANCH_Y + 0.005],
+            [self.side * DETOUR_X, -0.05],
             [self.side * DETOUR_X, 0.09],
             GOAL,
         ];
