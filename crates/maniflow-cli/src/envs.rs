@@ -26,22 +26,7 @@ pub fn sim_task(env: &str, rgb: bool) -> Result<Box<dyn SimEnv>> {
 
 /// A closed-loop environment by name.
 pub fn make(env: &str, rgb: bool) -> Result<Box<dyn Env>> {
-    let task = sim_task(env, rgb)?;
-    Ok(Box::new(EnvBox(task)))
-}
-
-struct EnvBox(Box<dyn SimEnv>);
-
-impl Env for EnvBox {
-    fn spec(&self) -> maniflow::rollout::EnvSpec {
-        self.0.spec()
-    }
-    fn reset(&mut self, seed: u64) -> maniflow::rollout::EnvObs {
-        self.0.reset(seed)
-    }
-    fn step(&mut self, action: &[f32]) -> maniflow::rollout::EnvStep {
-        self.0.step(action)
-    }
+    Ok(sim_task(env, rgb)?)
 }
 
 /// Known simulated task names, comma-separated.

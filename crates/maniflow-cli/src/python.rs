@@ -1,6 +1,6 @@
 //! The project's Python environment for MetaWorld (created by `scripts/setup_python.sh`).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 use anyhow::{bail, Context, Result};
@@ -11,17 +11,13 @@ pub fn interpreter() -> Result<PathBuf> {
     if let Ok(p) = std::env::var("MANIFLOW_PYTHON") {
         return Ok(PathBuf::from(p));
     }
-    let mut dir: Option<&Path> = Some(Path::new("."));
     let cwd = std::env::current_dir()?;
-    if dir.is_some() {
-        dir = Some(cwd.as_path());
-    }
-    while let Some(d) = dir {
-        let py = d.join(".venv-metaworld/bin/python");
-        if py.is_file() {
-            return Ok(py);
-        }
-        dir = d.parent();
+    if let Some(py) = cwd
+        .ancestors()
+        .map(|d| d.join(".venv-metaworld/bin/python"))
+        .find(|p| p.is_file())
+    {
+        return Ok(py);
     }
     bail!("no MetaWorld Python environment found (.venv-metaworld); run scripts/setup_python.sh from the repository root, or set MANIFLOW_PYTHON")
 }

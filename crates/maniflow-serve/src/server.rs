@@ -274,10 +274,8 @@ impl PolicyServer {
             point_cloud: pc.to_f32("point_cloud")?,
             agent_pos: ap.to_f32("agent_pos")?,
         };
-        if let Some(prev) =
-            (!session.history.is_empty()).then(|| session.history.to_observation(channels))
-        {
-            let n_prev = prev.point_cloud.shape[2];
+        if let Some(prev) = session.history.latest() {
+            let n_prev = prev.point_cloud.len() / channels;
             if n_prev != pc.shape[0] {
                 return Err(RequestError::Shape(format!(
                     "`point_cloud` has {} points, earlier steps of this connection had {n_prev}",
@@ -285,7 +283,7 @@ impl PolicyServer {
                 )));
             }
         }
-        session.observe(obs);
+        session.history.push(obs);
         let t0 = Instant::now();
         let input = session.history.to_observation(channels);
         let seed = session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17);

@@ -3,7 +3,7 @@
 
 use std::collections::VecDeque;
 
-use maniflow::rollout::{EnvObs, ObsHistory};
+use maniflow::rollout::ObsHistory;
 
 /// How a reply's actions are chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -79,15 +79,6 @@ impl Session {
             history: ObsHistory::new(n_obs_steps),
             step: 0,
             ensembler: Ensembler::default(),
-        }
-    }
-
-    /// Adds the observation of a request.
-    pub fn observe(&mut self, obs: EnvObs) {
-        if self.history.is_empty() {
-            self.history.reset(obs);
-        } else {
-            self.history.push(obs);
         }
     }
 }

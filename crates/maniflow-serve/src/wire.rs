@@ -161,7 +161,7 @@ impl NdArray {
                 match (code, size) {
                     ('f', 4) => f32::from_bits(w as u32),
                     ('f', 8) => f64::from_bits(w) as f32,
-                    ('f', 2) => half(w as u16),
+                    ('f', 2) => maniflow::weights::half_to_f32(w as u16),
                     ('i', 1) => w as u8 as i8 as f32,
                     ('i', 2) => w as u16 as i16 as f32,
                     ('i', 4) => w as u32 as i32 as f32,
@@ -171,23 +171,6 @@ impl NdArray {
                 }
             })
             .collect())
-    }
-}
-
-fn half(h: u16) -> f32 {
-    let sign = if h >> 15 == 1 { -1.0 } else { 1.0 };
-    let exp = ((h >> 10) & 0x1f) as i32;
-    let mant = (h & 0x3ff) as f32;
-    sign * match exp {
-        0 => mant * 2f32.powi(-24),
-        31 => {
-            if mant == 0.0 {
-                f32::INFINITY
-            } else {
-                f32::NAN
-            }
-        }
-        e => (1.0 + mant / 1024.0) * 2f32.powi(e - 15),
     }
 }
 

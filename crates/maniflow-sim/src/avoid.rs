@@ -10,7 +10,7 @@ use rapier3d::prelude::*;
 use maniflow::rollout::{Env, EnvObs, EnvSpec, EnvStep};
 
 use crate::camera::{Camera, CameraConfig};
-use crate::scene::{dist2, Scene, COLOR_OBSTACLE, EE_RADIUS};
+use crate::scene::{action_target, dist2, Scene, COLOR_OBSTACLE, EE_RADIUS};
 use crate::{ObsOptions, SimEnv};
 
 /// Obstacle half extents in the table plane (x, y) and its height.
@@ -87,28 +87,13 @@ impl AvoidTask {
     }
 
     fn observe(&mut self) -> EnvObs {
-        EnvObs {
-            point_cloud: self.camera.capture(
-                &self.scene.world,
-                &mut self.rng,
-                self.opts.n_points,
-                self.opts.rgb,
-            ),
-            agent_pos: self.scene.ee_xy().to_vec(),
-        }
+        self.camera.observe(&self.scene, &mut self.rng, self.opts)
     }
 }
 
 impl Env for AvoidTask {
     fn spec(&self) -> EnvSpec {
-        EnvSpec {
-            name: "sim:avoid".into(),
-            n_points: self.opts.n_points,
-            point_channels: if self.opts.rgb { 6 } else { 3 },
-            agent_pos_dim: 2,
-            action_dim: 2,
-            max_steps: MAX_STEPS,
-        }
+        self.opts.spec("sim:avoid", MAX_STEPS)
     }
 
     fn reset(&mut self, seed: u64) -> EnvObs {
@@ -124,10 +109,7 @@ impl Env for AvoidTask {
     }
 
     fn step(&mut self, action: &[f32]) -> EnvStep {
-        let target = [
-            action.first().copied().unwrap_or(0.0),
-            action.get(1).copied().unwrap_or(0.0),
-        ];
+        let target = action_target(action);
         self.scene.control_step(target);
         let failed = self.obstacle_clearance() < 0.002;
         let success = !failed && dist2(self.scene.ee_xy(), GOAL) < GOAL_RADIUS;

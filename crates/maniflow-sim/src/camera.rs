@@ -8,7 +8,10 @@ use rapier3d::prelude::*;
 
 use maniflow::data::pointcloud::{farthest_point_indices, gather};
 
-use crate::scene::rgb;
+use maniflow::rollout::EnvObs;
+
+use crate::scene::{rgb, Scene};
+use crate::ObsOptions;
 
 /// Camera placement and sensor model (world frame, y up).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -70,6 +73,14 @@ impl Camera {
             }
         }
         Self { cfg, dirs }
+    }
+
+    /// The observation of `scene`: its point cloud and the end-effector position.
+    pub(crate) fn observe<R: Rng>(&self, scene: &Scene, rng: &mut R, opts: ObsOptions) -> EnvObs {
+        EnvObs {
+            point_cloud: self.capture(&scene.world, rng, opts.n_points, opts.rgb),
+            agent_pos: scene.ee_xy().to_vec(),
+        }
     }
 
     /// Renders the visible surface points of `world`: `[n_points, 3 or 6]` in observation

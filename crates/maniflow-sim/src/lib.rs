@@ -69,6 +69,20 @@ pub struct ObsOptions {
     pub rgb: bool,
 }
 
+impl ObsOptions {
+    /// The spec of a task observed with these options (end-effector xy in and out).
+    pub(crate) fn spec(&self, name: &str, max_steps: usize) -> EnvSpec {
+        EnvSpec {
+            name: name.to_string(),
+            n_points: self.n_points,
+            point_channels: if self.rgb { 6 } else { 3 },
+            agent_pos_dim: 2,
+            action_dim: 2,
+            max_steps,
+        }
+    }
+}
+
 impl Default for ObsOptions {
     fn default() -> Self {
         Self {

@@ -7,7 +7,7 @@ use rapier3d::prelude::*;
 use maniflow::rollout::{Env, EnvObs, EnvSpec, EnvStep};
 
 use crate::camera::{Camera, CameraConfig};
-use crate::scene::{dist2, Scene, COLOR_OBJECT, EE_RADIUS};
+use crate::scene::{action_target, dist2, Scene, COLOR_OBJECT, EE_RADIUS};
 use crate::{ObsOptions, SimEnv};
 
 /// Puck radius.
@@ -71,28 +71,13 @@ impl PushTask {
     }
 
     fn observe(&mut self) -> EnvObs {
-        EnvObs {
-            point_cloud: self.camera.capture(
-                &self.scene.world,
-                &mut self.rng,
-                self.opts.n_points,
-                self.opts.rgb,
-            ),
-            agent_pos: self.scene.ee_xy().to_vec(),
-        }
+        self.camera.observe(&self.scene, &mut self.rng, self.opts)
     }
 }
 
 impl Env for PushTask {
     fn spec(&self) -> EnvSpec {
-        EnvSpec {
-            name: "sim:push".into(),
-            n_points: self.opts.n_points,
-            point_channels: if self.opts.rgb { 6 } else { 3 },
-            agent_pos_dim: 2,
-            action_dim: 2,
-            max_steps: MAX_STEPS,
-        }
+        self.opts.spec("sim:push", MAX_STEPS)
     }
 
     fn reset(&mut self, seed: u64) -> EnvObs {
@@ -117,10 +102,7 @@ impl Env for PushTask {
     }
 
     fn step(&mut self, action: &[f32]) -> EnvStep {
-        let target = [
-            action.first().copied().unwrap_or(0.0),
-            action.get(1).copied().unwrap_or(0.0),
-        ];
+        let target = action_target(action);
         self.scene.control_step(target);
         let success = dist2(self.puck_xy(), GOAL) < GOAL_RADIUS;
         EnvStep {

@@ -124,6 +124,14 @@ impl Scene {
     }
 }
 
+/// The end-effector target (x, y) of an action; missing entries count as 0.
+pub fn action_target(action: &[f32]) -> [f32; 2] {
+    [
+        action.first().copied().unwrap_or(0.0),
+        action.get(1).copied().unwrap_or(0.0),
+    ]
+}
+
 /// Euclidean distance in the plane.
 pub fn dist2(a: [f32; 2], b: [f32; 2]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()

@@ -95,6 +95,11 @@ impl ObsHistory {
         self.frames.push_back(obs);
     }
 
+    /// The newest observation, if any.
+    pub fn latest(&self) -> Option<&EnvObs> {
+        self.frames.back()
+    }
+
     /// Number of stored frames (equal to `n` once reset).
     pub fn len(&self) -> usize {
         self.frames.len()

@@ -269,7 +269,8 @@ pub fn parse_safetensors(
     Ok((out, metadata))
 }
 
-fn half_to_f32(h: u16) -> f32 {
+/// IEEE 754 half-precision bits to f32 (also used for f16 arrays on the wire).
+pub fn half_to_f32(h: u16) -> f32 {
     let sign = ((h >> 15) as u32) << 31;
     let exp = ((h >> 10) & 0x1f) as u32;
     let mant = (h & 0x3ff) as u32;

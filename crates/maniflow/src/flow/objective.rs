@@ -99,7 +99,8 @@ impl ConsistencyFlowObjective {
         }
     }
 
-    /// The step-size input the network sees for (t, dt).
+    /// The step-size input the teacher sees at (t1, dt): dt, or t1 + dt in absolute mode
+    /// (unclipped, as the reference's target_t_next).
     fn dt_input(&self, t: f32, dt: f32) -> f32 {
         match self.cfg.dt_mode {
             DtMode::Relative => dt,
@@ -129,8 +130,13 @@ impl ConsistencyFlowObjective {
         let t3 = t.clone().reshape([b, 1, 1]);
         let x_t = interpolate(x0.clone(), actions.clone(), t3.clone());
 
-        let mut dt_in: Vec<f32> = (0..b)
-            .map(|i| self.dt_input(draws.t[i], draws.dt[i]))
+        // The online network's step input: dt, or in absolute mode the clipped end time
+        // min(t + dt, 1) (the reference feeds its clipped t_next; for flow rows dt = 0, so t).
+        let dt_in: Vec<f32> = (0..b)
+            .map(|i| match self.cfg.dt_mode {
+                DtMode::Relative => draws.dt[i],
+                DtMode::Absolute => (draws.t[i] + draws.dt[i]).min(1.0),
+            })
             .collect();
         let mut targets = Vec::new();
         if nf > 0 {
@@ -166,13 +172,6 @@ impl ConsistencyFlowObjective {
             let x_tc = x_t.clone().narrow(0, nf, nc);
             let one_minus_t = t3.narrow(0, nf, nc).neg().add_scalar(1.0).clamp_min(1e-4);
             targets.push((x1_hat - x_tc) / one_minus_t);
-            // In absolute mode the online network sees t + dt = t1 (unclipped in the reference:
-            // it feeds t_next, which is clipped; use t1).
-            if self.cfg.dt_mode == DtMode::Absolute {
-                for (i, v) in t1.iter().enumerate() {
-                    dt_in[nf + i] = *v;
-                }
-            }
         }
         (x_t, t, column(&dt_in, &device), Tensor::cat(targets, 0))
     }

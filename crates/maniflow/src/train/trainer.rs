@@ -164,6 +164,15 @@ fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (Tensor<4>, Tensor
     )
 }
 
+/// Moves a plain tensor onto `device`'s autodiff context when it has one (as a constant).
+fn lift<const D: usize>(x: Tensor<D>, device: &Device) -> Tensor<D> {
+    if device.is_autodiff() {
+        x.autodiff()
+    } else {
+        x
+    }
+}
+
 /// Loss of one batch. `online` may be on the autodiff device (training) or plain (validation).
 fn batch_loss(
     online: &PolicyNet,
@@ -192,24 +201,14 @@ fn batch_loss(
         actions.inner().to_device(&plain),
         &draws,
     );
-    let lift = |x: Tensor<3>| {
-        if device.is_autodiff() {
-            x.autodiff()
-        } else {
-            x
-        }
-    };
-    let lift1 = |x: Tensor<1>| {
-        if device.is_autodiff() {
-            x.autodiff()
-        } else {
-            x
-        }
-    };
-    let pred = online
-        .model
-        .forward(lift(x_t), lift1(t), lift1(dt_in), vis, None);
-    objective.loss(pred, lift(target), draws.n_flow)
+    let pred = online.model.forward(
+        lift(x_t, device),
+        lift(t, device),
+        lift(dt_in, device),
+        vis,
+        None,
+    );
+    objective.loss(pred, lift(target, device), draws.n_flow)
 }
 
 /// Online network, EMA network and optimiser: everything one training step updates.
@@ -271,14 +270,16 @@ impl TrainState {
         let t = &self.cfg.train;
         self.ad.seed(mix(t.seed, step as u64, 2));
         let loss = {
+            let frozen;
             let teacher = if t.use_ema {
-                self.ema.model.clone()
+                &self.ema.model
             } else {
-                self.online.valid().model
+                frozen = self.online.valid();
+                &frozen.model
             };
             batch_loss(
                 &self.online,
-                &teacher,
+                teacher,
                 &self.objective,
                 batch,
                 &self.cfg,
