@@ -7,7 +7,9 @@ Per episode i (seed = --seed + i): open a NEW connection (the server keeps one o
 history per connection, so a new connection is a fresh history), reset the environment with the
 episode seed, then loop
 
-    send    {"point_cloud": float32 [512, C], "agent_pos": float32 [9]}   (current step only)
+    send    {"point_cloud": float32 [To, 512, C], "agent_pos": float32 [To, 9]}
+            (the last To = n_obs_steps control steps, oldest first, the first frame repeated
+            at the start; one frame when the server does not accept histories)
     receive {"actions": [n, 4], ...}                                      (any float dtype)
     execute all n actions open-loop, stopping early on success or after --max-steps steps
 
@@ -105,6 +107,43 @@ def check_metadata(md: dict, num_points: int, channels: int, agent_dim: int = 9,
         raise MetadataMismatch("; ".join(problems) + hint)
 
 
+def history_length(md: dict) -> int:
+    """Frames per request: the server's ``n_obs_steps`` if it accepts whole histories, else 1."""
+    if md.get("accepts_history") and isinstance(md.get("n_obs_steps"), int):
+        return max(1, int(md["n_obs_steps"]))
+    return 1
+
+
+class ObservationHistory:
+    """The last ``n`` observations of *every* control step (the first repeated at a reset), as
+    the training windows see them; DP3's ``MultiStepWrapper`` does the same.
+
+    The whole history goes into each request (``[n, points, C]``, ``[n, D]``): a client that plays
+    a chunk of actions open-loop calls the server only every ``n_action_steps`` steps, so a
+    history kept by the server from consecutive requests would pair frames that are
+    ``n_action_steps`` steps apart instead of the consecutive frames of training.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.frames: list[dict] = []
+
+    def reset(self, obs: dict) -> None:
+        self.frames = [obs] * self.n
+
+    def push(self, obs: dict) -> None:
+        self.frames = (self.frames + [obs])[-self.n:]
+
+    def request(self) -> dict:
+        if self.n == 1:
+            f = self.frames[-1]
+            return {"point_cloud": f["point_cloud"], "agent_pos": f["agent_pos"]}
+        return {
+            "point_cloud": np.stack([f["point_cloud"] for f in self.frames]),
+            "agent_pos": np.stack([f["agent_pos"] for f in self.frames]),
+        }
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m maniflow_envs.eval",
                                 description="Evaluate an openpi-protocol policy server on MetaWorld v3.")
@@ -118,6 +157,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-steps", type=int, default=200)
     p.add_argument("--rgb", action="store_true", help="send xyz+rgb (6-channel) point clouds")
     p.add_argument("--num-points", type=int, default=512)
+    p.add_argument("--quiet", action="store_true", help="no per-episode log lines")
+    p.add_argument("--one-frame", action="store_true",
+                   help="send only the newest frame and let the server pair it with the frame of "
+                        "the previous request (n_action_steps steps older when chunks are played "
+                        "open-loop: NOT what the policy was trained on; for comparison only)")
     return p.parse_args(argv)
 
 
@@ -147,9 +191,11 @@ def evaluate(args: argparse.Namespace) -> dict:
                     server_metadata = client.metadata
                     check_metadata(server_metadata, args.num_points, env.channels)
                 obs = env.reset(seed)
+                history = ObservationHistory(1 if args.one_frame else history_length(server_metadata))
+                history.reset(obs)
                 length, success, calls = 0, False, 0
                 while length < args.max_steps and not success:
-                    request = {"point_cloud": obs["point_cloud"], "agent_pos": obs["agent_pos"]}
+                    request = history.request()
                     t0 = time.perf_counter()
                     result = client.infer(request)
                     latencies.append((time.perf_counter() - t0) * 1000.0)
@@ -165,15 +211,18 @@ def evaluate(args: argparse.Namespace) -> dict:
                         last = length + 1 >= args.max_steps
                         obs, _r, _term, _trunc, info = env.step(a, render=not last)
                         length += 1
+                        if not last:
+                            history.push(obs)
                         if info["success"]:
                             success = True
                         if success or last:
                             break
             per_episode.append({"seed": seed, "success": success, "length": length})
             k = sum(e["success"] for e in per_episode)
-            _log(f"episode {i + 1}/{args.episodes} seed={seed}: "
-                 f"{'success' if success else 'failure'}, length {length}, {calls} calls, "
-                 f"{time.perf_counter() - t_ep:.1f} s (running {k}/{i + 1})")
+            if not args.quiet:
+                _log(f"episode {i + 1}/{args.episodes} seed={seed}: "
+                     f"{'success' if success else 'failure'}, length {length}, {calls} calls, "
+                     f"{time.perf_counter() - t_ep:.1f} s (running {k}/{i + 1})")
     finally:
         env.close()
 

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from maniflow_envs.eval import wilson_interval
@@ -61,3 +62,26 @@ def test_eval_metadata_mismatch(tmp_path, fake_server_factory):
     assert p.returncode != 0
     assert "server expects point_cloud [512, 6], the environment produces [512, 3]" in p.stderr
     assert not out.exists()
+
+
+def test_history_holds_every_control_step():
+    """The request carries the last n frames of *every* env step (the first one repeated at a
+    reset), oldest first: the consecutive frames the training windows pair."""
+    from maniflow_envs.eval import ObservationHistory, history_length
+
+    def frame(i):
+        return {"point_cloud": np.full((4, 3), i, np.float32), "agent_pos": np.full(9, i, np.float32)}
+
+    h = ObservationHistory(2)
+    h.reset(frame(0))
+    r = h.request()
+    assert r["point_cloud"].shape == (2, 4, 3) and r["agent_pos"].shape == (2, 9)
+    assert r["agent_pos"][:, 0].tolist() == [0, 0]
+    for i in (1, 2, 3):  # three actions of one chunk, played open-loop
+        h.push(frame(i))
+    assert h.request()["agent_pos"][:, 0].tolist() == [2, 3]
+    one = ObservationHistory(1)
+    one.reset(frame(5))
+    assert one.request()["point_cloud"].shape == (4, 3)
+    assert history_length({"n_obs_steps": 2, "accepts_history": True}) == 2
+    assert history_length({"n_obs_steps": 2}) == 1

@@ -49,6 +49,8 @@ pub struct PolicyServer {
     policy: Arc<Mutex<Policy>>,
     device: Device,
     cfg: ServerConfig,
+    /// Euler steps per inference (starts as `cfg.steps`; see [`PolicyServer::swap`]).
+    steps: AtomicUsize,
     /// Counters.
     pub stats: Arc<Stats>,
 }
@@ -70,9 +72,19 @@ impl PolicyServer {
         Self {
             policy: Arc::new(Mutex::new(policy)),
             device,
+            steps: AtomicUsize::new(cfg.steps),
             cfg,
             stats: Arc::new(Stats::default()),
         }
+    }
+
+    /// Serves `policy` with `steps` Euler steps from now on (connections opened later see them
+    /// in their metadata). Periodic evaluation during training swaps in each new EMA policy
+    /// instead of restarting the server.
+    pub fn swap(&self, policy: Policy, steps: usize) {
+        let mut p = self.policy.lock().unwrap_or_else(|e| e.into_inner());
+        *p = policy;
+        self.steps.store(steps, Ordering::Relaxed);
     }
 
     /// The metadata frame sent on connect.
@@ -108,8 +120,13 @@ impl PolicyServer {
             ("horizon".into(), (c.horizon as i64).into()),
             ("n_action_steps".into(), (c.n_action_steps as i64).into()),
             ("n_obs_steps".into(), (c.n_obs_steps as i64).into()),
+            // Requests may carry the whole history, `[n_obs_steps, ...]` per key, oldest first.
+            ("accepts_history".into(), true.into()),
             ("actions_per_reply".into(), (n_out as i64).into()),
-            ("inference_steps".into(), (self.cfg.steps as i64).into()),
+            (
+                "inference_steps".into(),
+                (self.steps.load(Ordering::Relaxed) as i64).into(),
+            ),
             (
                 "execution".into(),
                 match self.cfg.execution {
@@ -261,33 +278,64 @@ impl PolicyServer {
             wire::get(&req, "agent_pos").ok_or_else(|| WireError::Missing("agent_pos".into()))?,
             "agent_pos",
         )?;
-        if pc.shape.len() != 2 || pc.shape[1] != channels || pc.shape[0] == 0 {
-            return Err(RequestError::Shape(format!("`point_cloud` has shape {:?}, expected [points, {channels}] (one observation step)", pc.shape)));
-        }
-        if ap.shape != [c.agent_pos_dim] {
-            return Err(RequestError::Shape(format!(
-                "`agent_pos` has shape {:?}, expected [{}]",
-                ap.shape, c.agent_pos_dim
-            )));
-        }
-        let obs = EnvObs {
-            point_cloud: pc.to_f32("point_cloud")?,
-            agent_pos: ap.to_f32("agent_pos")?,
-        };
-        if let Some(prev) = session.history.latest() {
-            let n_prev = prev.point_cloud.len() / channels;
-            if n_prev != pc.shape[0] {
-                return Err(RequestError::Shape(format!(
-                    "`point_cloud` has {} points, earlier steps of this connection had {n_prev}",
-                    pc.shape[0]
-                )));
+        let n_obs = c.n_obs_steps;
+        let pc_data = pc.to_f32("point_cloud")?;
+        let ap_data = ap.to_f32("agent_pos")?;
+        // Two request forms: one frame (`[points, C]`, `[D]`), appended to this connection's
+        // history; or the whole history (`[n_obs_steps, points, C]`, `[n_obs_steps, D]`, oldest
+        // first), which replaces it. A client that plays a chunk open-loop must send the whole
+        // history: the frames the policy was trained on are consecutive control steps, and the
+        // one-frame form only sees the frames of consecutive requests.
+        let frames: Vec<EnvObs> = match (pc.shape.as_slice(), ap.shape.as_slice()) {
+            (&[n, ch], &[d]) if ch == channels && n > 0 && d == c.agent_pos_dim => vec![EnvObs {
+                point_cloud: pc_data,
+                agent_pos: ap_data,
+            }],
+            (&[h, n, ch], &[h2, d])
+                if h == n_obs && h2 == n_obs && ch == channels && n > 0 && d == c.agent_pos_dim =>
+            {
+                (0..n_obs)
+                    .map(|i| EnvObs {
+                        point_cloud: pc_data[i * n * ch..(i + 1) * n * ch].to_vec(),
+                        agent_pos: ap_data[i * d..(i + 1) * d].to_vec(),
+                    })
+                    .collect()
             }
+            _ => {
+                return Err(RequestError::Shape(format!(
+                    "`point_cloud` has shape {:?} and `agent_pos` {:?}; expected one frame \
+                     ([points, {channels}] and [{d}]) or the whole history \
+                     ([{n_obs}, points, {channels}] and [{n_obs}, {d}], oldest first)",
+                    pc.shape,
+                    ap.shape,
+                    d = c.agent_pos_dim
+                )))
+            }
+        };
+        let n_points = frames[0].point_cloud.len() / channels;
+        if frames.len() == 1 {
+            if let Some(prev) = session.history.latest() {
+                let n_prev = prev.point_cloud.len() / channels;
+                if n_prev != n_points {
+                    return Err(RequestError::Shape(format!(
+                        "`point_cloud` has {n_points} points, earlier steps of this connection had {n_prev}"
+                    )));
+                }
+            }
+            session.history.extend(frames);
+        } else {
+            session.history.replace(frames);
         }
-        session.history.push(obs);
         let t0 = Instant::now();
         let input = session.history.to_observation(channels);
         let seed = session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17);
-        let pred = policy.predict(&input, None, self.cfg.steps, seed, &self.device)?;
+        let pred = policy.predict(
+            &input,
+            None,
+            self.steps.load(Ordering::Relaxed),
+            seed,
+            &self.device,
+        )?;
         let infer_ms = t0.elapsed().as_secs_f64() * 1e3;
         let a = c.action_dim;
         let value = match self.cfg.execution {

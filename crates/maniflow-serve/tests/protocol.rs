@@ -195,3 +195,109 @@ fn ensembling_replies_one_action_per_request() {
     }
     stop.store(true, Ordering::Relaxed);
 }
+
+/// A server whose network has every weight perturbed, so that its actions depend on the
+/// observation history (a fresh network predicts exactly 0 whatever it sees).
+fn start_perturbed() -> (u16, Arc<AtomicBool>) {
+    let device = Device::flex();
+    let config = Config::load("tiny", &[]).unwrap();
+    let mut normalizer = Normalizer::default();
+    normalizer.keys.insert("point_cloud".into(), identity(3));
+    normalizer.keys.insert("agent_pos".into(), identity(3));
+    normalizer.keys.insert("action".into(), identity(2));
+    let net = PolicyNet::new(&config, &device);
+    let mut tensors = maniflow::weights::collect(&net);
+    for (k, t) in tensors.values_mut().enumerate() {
+        for (i, x) in t.data.iter_mut().enumerate() {
+            *x = (0.37 * i as f32 + k as f32).sin() * 0.3;
+        }
+    }
+    let net =
+        maniflow::weights::load_into(net, &tensors, std::path::Path::new("perturbed")).unwrap();
+    let policy = Policy {
+        net,
+        config,
+        normalizer,
+    };
+    let server = Arc::new(PolicyServer::new(
+        policy,
+        device,
+        ServerConfig {
+            steps: 2,
+            execution: Execution::Chunk,
+            max_message_bytes: 1 << 16,
+            n_points: 20,
+        },
+    ));
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let st = stop.clone();
+    std::thread::spawn(move || server.serve(listener, st));
+    (port, stop)
+}
+
+/// `frames` observations stacked as one request (`[frames, 20, 3]`, `[frames, 3]`), or one frame
+/// (`[20, 3]`, `[3]`) when `stacked` is false; frame `f` is filled with `0.1 * (f + 1)`-ish values.
+fn history_request(frames: &[usize], stacked: bool) -> Vec<u8> {
+    let frame_pc = |f: usize| -> Vec<f32> {
+        (0..60)
+            .map(|i| ((i * (f + 3)) % 11) as f32 * 0.1 - 0.5)
+            .collect()
+    };
+    let frame_ap = |f: usize| -> Vec<f32> { vec![0.3 * f as f32 - 0.4, 0.1, -0.2] };
+    let pc: Vec<f32> = frames.iter().flat_map(|&f| frame_pc(f)).collect();
+    let ap: Vec<f32> = frames.iter().flat_map(|&f| frame_ap(f)).collect();
+    let (pc_shape, ap_shape) = if stacked {
+        (vec![frames.len(), 20, 3], vec![frames.len(), 3])
+    } else {
+        (vec![20, 3], vec![3])
+    };
+    wire::pack(&Value::Map(vec![
+        ("point_cloud".into(), wire::f32_array(&pc_shape, &pc)),
+        ("agent_pos".into(), wire::f32_array(&ap_shape, &ap)),
+    ]))
+}
+
+fn actions_of(ws: &mut Ws, request: Vec<u8>) -> Vec<f32> {
+    ws.send(Message::Binary(request.into())).unwrap();
+    let r = reply(ws).unwrap();
+    NdArray::from_value(map_get(&r, "actions"), "actions")
+        .unwrap()
+        .to_f32("actions")
+        .unwrap()
+}
+
+#[test]
+fn whole_history_requests_replace_the_server_side_history() {
+    let (port, stop) = start_perturbed();
+    let (_, meta) = connect(port);
+    assert_eq!(map_get(&meta, "accepts_history").as_bool(), Some(true));
+    assert_eq!(map_get(&meta, "n_obs_steps").as_i64(), Some(2));
+
+    // One frame per request: the server pairs frame 2 with the frame of the previous request.
+    let (mut a, _) = connect(port);
+    let _ = actions_of(&mut a, history_request(&[1], false));
+    let one_by_one = actions_of(&mut a, history_request(&[2], false));
+    // The whole history in each request gives the same input (and the same noise seed).
+    let (mut b, _) = connect(port);
+    let _ = actions_of(&mut b, history_request(&[1, 1], true));
+    let stacked = actions_of(&mut b, history_request(&[1, 2], true));
+    assert_eq!(one_by_one, stacked);
+    // A history the client built from other frames is used as sent, not merged with the old one.
+    let (mut c, _) = connect(port);
+    let _ = actions_of(&mut c, history_request(&[1, 1], true));
+    let other = actions_of(&mut c, history_request(&[0, 2], true));
+    assert_ne!(other, stacked, "the sent history decides the action");
+
+    // A history of the wrong length is refused with both accepted forms named.
+    let (mut d, _) = connect(port);
+    d.send(Message::Binary(history_request(&[0, 1, 2], true).into()))
+        .unwrap();
+    let err = reply(&mut d).unwrap_err();
+    assert!(
+        err.contains("[2, points, 3]") && err.contains("one frame"),
+        "{err}"
+    );
+    stop.store(true, Ordering::Relaxed);
+}

@@ -95,6 +95,22 @@ impl ObsHistory {
         self.frames.push_back(obs);
     }
 
+    /// Appends several observations, oldest first.
+    pub fn extend(&mut self, frames: impl IntoIterator<Item = EnvObs>) {
+        for f in frames {
+            self.push(f);
+        }
+    }
+
+    /// Replaces the history by `frames` (oldest first; exactly `n` of them).
+    ///
+    /// # Panics
+    /// If `frames` does not hold exactly `n` observations.
+    pub fn replace(&mut self, frames: Vec<EnvObs>) {
+        assert_eq!(frames.len(), self.n, "a history holds n_obs_steps frames");
+        self.frames = frames.into();
+    }
+
     /// The newest observation, if any.
     pub fn latest(&self) -> Option<&EnvObs> {
         self.frames.back()
