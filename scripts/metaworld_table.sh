@@ -1,16 +1,26 @@
 #!/usr/bin/env bash
-# Reproduces the MetaWorld table of docs/BENCHMARKS.md: for each task, 10 scripted-expert
-# demonstrations, ManiFlow trained with configs/metaworld_cpu.toml, 20 evaluation episodes at
-# 1 and 10 Euler steps through the openpi server. Needs scripts/setup_python.sh first.
+# Reproduces the MetaWorld single-task table of docs/BENCHMARKS.md under the papers' protocol:
+# for each task, 10 scripted-expert demonstrations (seeds 0..), ManiFlow trained with
+# configs/metaworld_cpu.toml once per training seed, evaluated closed-loop every EVAL_EVERY
+# epochs through the in-process policy server and the Python MetaWorld client (20 episodes,
+# seeds 1000-1019, fixed and disjoint from the demo seeds) at 1 and 10 Euler steps; the score is
+# the mean of the top-5 evaluations, then mean +- std over training seeds.
+# Needs scripts/setup_python.sh first (it is run here if the venv is missing).
+#
 # Usage: scripts/metaworld_table.sh [OUT_DIR] [TASK...]
+# Env:   SEEDS=0,1,2 (training seeds; default 0)  EVAL_EVERY=6 (epochs)  MANIFLOW_BIN=...
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${1:-$ROOT/runs/metaworld}"
 shift || true
 TASKS=("$@")
-[[ ${#TASKS[@]} -gt 0 ]] || TASKS=(reach button-press drawer-open door-open push)
+[[ ${#TASKS[@]} -gt 0 ]] || TASKS=(reach button-press drawer-open door-open push hammer basketball assembly)
+SEEDS="${SEEDS:-0}"
+EVAL_EVERY="${EVAL_EVERY:-6}"
 BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
-[[ -x "$BIN" ]] || cargo build --release -p maniflow-cli
+[[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
+[[ -x "$ROOT/.venv-metaworld/bin/python" ]] || "$ROOT/scripts/setup_python.sh"
+cd "$ROOT"
 mkdir -p "$OUT"
 for task in "${TASKS[@]}"; do
   dir="$OUT/$task"
@@ -18,13 +28,30 @@ for task in "${TASKS[@]}"; do
   start=$(date +%s)
   [[ -d "$dir/demos.zarr" ]] || "$BIN" demos --env "metaworld:$task" --episodes 10 --seed 0 --out "$dir/demos.zarr"
   t_demo=$(( $(date +%s) - start ))
-  resume=(); [[ -f "$dir/run/checkpoints/LATEST" ]] && resume=(--resume)
-  "$BIN" train --config metaworld_cpu --data "$dir/demos.zarr" --out "$dir/run" "${resume[@]}"
-  t_train=$(( $(date +%s) - start - t_demo ))
-  for steps in 1 10; do
-    "$BIN" eval --checkpoint "$dir/run" --env "metaworld:$task" --episodes 20 --seed 1000 --steps "$steps" --out "$dir/eval_steps$steps.json"
-  done
+  resume=(); [[ -d "$dir/run" ]] && resume=(--resume)
+  "$BIN" train --config metaworld_cpu --data "$dir/demos.zarr" --out "$dir/run" --seeds "$SEEDS" "${resume[@]}" \
+    --set "train.eval_env=\"metaworld:$task\"" --set "train.eval_every=$EVAL_EVERY" \
+    --set "train.eval_steps=[1, 10]" --set train.eval_seed=1000 --set train.eval_episodes=20
   t_all=$(( $(date +%s) - start ))
-  echo "{\"task\": \"$task\", \"demo_s\": $t_demo, \"train_s\": $t_train, \"total_s\": $t_all}" > "$dir/timing.json"
-  echo "== $task: demos ${t_demo}s, training ${t_train}s, total ${t_all}s"
+  echo "{\"task\": \"$task\", \"demo_s\": $t_demo, \"train_and_eval_s\": $(( t_all - t_demo )), \"total_s\": $t_all}" > "$dir/timing.json"
+  echo "== $task: demos ${t_demo}s, training + periodic evaluation $(( t_all - t_demo ))s"
 done
+# One Markdown table from the runs' summary.json files.
+python3 - "$OUT" "${TASKS[@]}" <<'EOF'
+import json, sys
+from pathlib import Path
+out, tasks = Path(sys.argv[1]), sys.argv[2:]
+dp3 = {"reach": (24, 1), "button-press": (100, 0), "drawer-open": (100, 0), "door-open": (99, 1),
+       "push": (51, 3), "hammer": (76, 4), "basketball": (98, 2), "assembly": (99, 1)}
+print("| task | seeds | 1 step: top-5 mean | final | 10 steps: top-5 mean | final | DP3 | time per seed |")
+print("|---|---|---|---|---|---|---|---|")
+for t in tasks:
+    s = json.loads((out / t / "run" / "summary.json").read_text())
+    timing = json.loads((out / t / "timing.json").read_text())
+    by = {r["inference_steps"]: r for r in s["summary"]}
+    cell = lambda n, k: (f"{100 * by[n][k]['mean']:.0f} ± {100 * by[n][k]['std']:.0f}" if n in by else "n/a")
+    ref = dp3.get(t)
+    print(f"| {t} | {len(s['seeds'])} | {cell(1, 'top5_mean')} | {cell(1, 'final_rate')} | "
+          f"{cell(10, 'top5_mean')} | {cell(10, 'final_rate')} | "
+          f"{f'{ref[0]} ± {ref[1]}' if ref else 'n/a'} | {timing['train_and_eval_s'] / len(s['seeds']):.0f} s |")
+EOF

@@ -10,6 +10,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 mod cmd;
 mod device;
 mod envs;
+mod metaworld;
 mod python;
 
 use clap::{Parser, Subcommand};

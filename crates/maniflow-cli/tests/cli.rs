@@ -327,17 +327,51 @@ fn sim_demos_train_eval_smoke() {
         "--set",
         "train.eval_env=\"sim:push\"",
         "--set",
-        "train.eval_episodes=2",
+        "train.eval_episodes=3",
+        "--set",
+        "train.eval_steps=[1, 2]",
+        "--seeds",
+        "0,1",
         "--data",
         s(&data),
         "--out",
         s(&run),
     ]);
-    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    assert!(
-        metrics.contains("success_rate"),
-        "periodic evaluation is logged with the losses"
-    );
+    // The protocol: per seed, every evaluation is logged with its step count; the summary over
+    // seeds is the mean / population std of each seed's top-5 mean (here: of its 2 evaluations).
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("summary.json")).unwrap()).unwrap();
+    for (j, steps) in [1u64, 2].into_iter().enumerate() {
+        let mut top5 = Vec::new();
+        for seed in 0..2 {
+            let metrics =
+                std::fs::read_to_string(run.join(format!("seed_{seed}/metrics.jsonl"))).unwrap();
+            let rates: Vec<f64> = metrics
+                .lines()
+                .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+                .filter(|v| v["eval_steps"].as_u64() == Some(steps))
+                .map(|v| v["success_rate"].as_f64().unwrap())
+                .collect();
+            assert_eq!(rates.len(), 2, "evaluations after epochs 2 and 4");
+            let mean = rates.iter().sum::<f64>() / 2.0;
+            let per_run: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(run.join(format!("seed_{seed}/eval_summary.json")))
+                    .unwrap(),
+            )
+            .unwrap();
+            assert!((per_run[j]["top5_mean"].as_f64().unwrap() - mean).abs() < 1e-12);
+            assert_eq!(per_run[j]["final_rate"].as_f64().unwrap(), rates[1]);
+            top5.push(mean);
+        }
+        let row = &summary["summary"][j];
+        assert_eq!(row["inference_steps"].as_u64(), Some(steps));
+        let mean = (top5[0] + top5[1]) / 2.0;
+        let std = ((top5[0] - mean).powi(2) + (top5[1] - mean).powi(2)).sqrt() / 2f64.sqrt();
+        assert!((row["top5_mean"]["mean"].as_f64().unwrap() - mean).abs() < 1e-12);
+        assert!((row["top5_mean"]["std"].as_f64().unwrap() - std).abs() < 1e-12);
+    }
+    let run = run.join("seed_0");
+    assert!(run.join("loss.png").is_file());
     let report = dir.path().join("report.json");
     ok(&[
         "eval",

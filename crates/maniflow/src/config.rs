@@ -363,8 +363,13 @@ pub struct TrainConfig {
     pub eval_env: Option<String>,
     /// Episodes per periodic evaluation.
     pub eval_episodes: usize,
-    /// Euler steps per policy call in periodic evaluation.
-    pub eval_steps: usize,
+    /// Euler steps per policy call in periodic evaluation: one evaluation per entry, e.g.
+    /// `[1, 10]` (a single integer is accepted too).
+    #[serde(deserialize_with = "one_or_many")]
+    pub eval_steps: Vec<usize>,
+    /// Seed of the first periodic-evaluation episode (episode i uses `eval_seed + i`): fixed
+    /// across evaluations and disjoint from the demonstration seeds (which start at 0).
+    pub eval_seed: u64,
     /// Seed of the weights, data order and every training random draw.
     pub seed: u64,
 }
@@ -392,7 +397,8 @@ impl Default for TrainConfig {
             eval_every: 0,
             eval_env: None,
             eval_episodes: 20,
-            eval_steps: 1,
+            eval_steps: vec![1],
+            eval_seed: 1_000_000,
             seed: 42,
         }
     }
@@ -607,7 +613,15 @@ impl Config {
         positive("train.checkpoint_every", t.checkpoint_every)?;
         positive("train.log_every", t.log_every)?;
         positive("train.eval_episodes", t.eval_episodes)?;
-        positive("train.eval_steps", t.eval_steps)?;
+        if t.eval_steps.is_empty() {
+            return Err(Error::config(
+                "train.eval_steps",
+                "needs at least one step count, e.g. [1, 10]",
+            ));
+        }
+        for &n in &t.eval_steps {
+            positive("train.eval_steps", n)?;
+        }
         if t.eval_every > 0 && t.eval_env.is_none() {
             return Err(Error::config(
                 "train.eval_env",
@@ -616,6 +630,22 @@ impl Config {
         }
         Ok(())
     }
+}
+
+/// Accepts `n` or `[n, m, ...]` for a list of counts.
+fn one_or_many<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Vec<usize>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum OneOrMany {
+        One(usize),
+        Many(Vec<usize>),
+    }
+    Ok(match OneOrMany::deserialize(d)? {
+        OneOrMany::One(n) => vec![n],
+        OneOrMany::Many(v) => v,
+    })
 }
 
 /// True for zero, negative and NaN values.

@@ -211,8 +211,50 @@ pub fn to_safetensors_bytes(
 pub fn read_safetensors(
     path: &Path,
 ) -> Result<(BTreeMap<String, HostTensor>, HashMap<String, String>)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = read_bounded(path, MAX_TENSOR_FILE_BYTES)?;
     parse_safetensors(&bytes, path)
+}
+
+/// Largest tensor file read (64 GiB: well above the paper configs' 1.4 GB checkpoints).
+pub const MAX_TENSOR_FILE_BYTES: u64 = 64 << 30;
+
+/// Reads a regular file of at most `limit` bytes. A device, FIFO or directory (also through a
+/// symlink, e.g. to `/dev/zero`) or a longer file is an error naming the path, never an endless
+/// or unbounded read.
+pub fn read_bounded(path: &Path, limit: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        return Err(Error::io(path, std::io::Error::other("not a regular file")));
+    }
+    if meta.len() > limit {
+        return Err(Error::io(
+            path,
+            std::io::Error::other(format!(
+                "{} bytes, more than the limit of {limit}",
+                meta.len()
+            )),
+        ));
+    }
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    // `take` bounds the read even if the file grows while it is read.
+    f.take(limit + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 > limit {
+        return Err(Error::io(
+            path,
+            std::io::Error::other(format!("longer than the limit of {limit} bytes")),
+        ));
+    }
+    Ok(bytes)
+}
+
+/// [`read_bounded`] as UTF-8 text.
+pub fn read_text_bounded(path: &Path, limit: u64) -> Result<String> {
+    String::from_utf8(read_bounded(path, limit)?)
+        .map_err(|_| Error::io(path, std::io::Error::other("not UTF-8 text")))
 }
 
 /// As [`read_safetensors`], from bytes; `path` is only used in errors.

@@ -185,3 +185,119 @@ fn resume_continues_exactly() {
         );
     }
 }
+
+/// Issue 10, defects 1 and 4: a crafted run folder cannot make resume delete or read outside
+/// it, a checkpoint renamed into place but not yet published is published on resume (and
+/// pruned normally afterwards), and a run killed before its first checkpoint starts over.
+#[test]
+fn resume_trusts_only_checkpoint_names_and_recovers_interrupted_runs() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let victim = dir.path().join("victim");
+    std::fs::create_dir_all(&victim).unwrap();
+    std::fs::write(victim.join("keep.txt"), "important").unwrap();
+    let cfg = |epochs: usize| {
+        Config::load(
+            "tiny",
+            &[
+                format!("train.epochs={epochs}"),
+                "train.checkpoint_every=1".into(),
+                "train.keep_best=0".into(),
+            ],
+        )
+        .unwrap()
+    };
+    let run = dir.path().join("run");
+    train(&cfg(2), &mut options(&data, &run, false), &mut |_| {}).unwrap();
+    let ckpts = run.join("checkpoints");
+    let index_path = ckpts.join("index.json");
+    let good_index = std::fs::read_to_string(&index_path).unwrap();
+
+    // 1. An index entry naming a folder outside the run is refused before anything is deleted.
+    let evil: serde_json::Value = serde_json::json!([{"name": "../../victim", "step": 1,
+        "val_loss": 9.0, "train_loss": 9.0}]);
+    std::fs::write(&index_path, evil.to_string()).unwrap();
+    let err = train(&cfg(3), &mut options(&data, &run, true), &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("index.json") && err.contains("../../victim"),
+        "{err}"
+    );
+    assert!(
+        victim.join("keep.txt").is_file(),
+        "nothing outside the run is touched"
+    );
+    std::fs::write(&index_path, &good_index).unwrap();
+
+    // LATEST naming a path is refused; so is a LATEST that is a device (read without bound).
+    let latest = ckpts.join("LATEST");
+    let good_latest = std::fs::read_to_string(&latest).unwrap();
+    std::fs::write(&latest, "../../victim").unwrap();
+    let err = checkpoint::resolve(&run).unwrap_err().to_string();
+    assert!(
+        err.contains("step_0000930") || err.contains("expected a checkpoint"),
+        "{err}"
+    );
+    #[cfg(unix)]
+    {
+        std::fs::remove_file(&latest).unwrap();
+        std::os::unix::fs::symlink("/dev/zero", &latest).unwrap();
+        let err = checkpoint::resolve(&run).unwrap_err().to_string();
+        assert!(err.contains("not a regular file"), "{err}");
+        std::fs::remove_file(&latest).unwrap();
+    }
+
+    // 4. Killed after the rename of the newest checkpoint, before LATEST moved: LATEST names an
+    // older one (here: none of them) and a temporary file is left over.
+    let newest = checkpoint::complete_checkpoints(&ckpts)
+        .unwrap()
+        .last()
+        .unwrap()
+        .1
+        .clone();
+    std::fs::write(ckpts.join(".LATEST.tmp-999"), "x").unwrap();
+    let mut notes = Vec::new();
+    let summary = train(&cfg(2), &mut options(&data, &run, true), &mut |e| {
+        if let TrainEvent::Note(n) = e {
+            notes.push(n)
+        }
+    })
+    .unwrap();
+    assert_eq!(std::fs::read_to_string(&latest).unwrap().trim(), newest);
+    assert_eq!(good_latest.trim(), newest);
+    assert!(notes.iter().any(|n| n.contains("published")), "{notes:?}");
+    assert!(
+        !ckpts.join(".LATEST.tmp-999").exists(),
+        "temporary files are removed"
+    );
+    assert_eq!(
+        summary
+            .last_checkpoint
+            .unwrap()
+            .file_name()
+            .unwrap()
+            .to_string_lossy(),
+        newest
+    );
+    // Training on after the recovery prunes as usual: only the newest checkpoint stays.
+    train(&cfg(3), &mut options(&data, &run, true), &mut |_| {}).unwrap();
+    assert_eq!(checkpoint::complete_checkpoints(&ckpts).unwrap().len(), 1);
+
+    // Killed before the first checkpoint: --resume starts over and says so.
+    let early = dir.path().join("early");
+    std::fs::create_dir_all(early.join("checkpoints")).unwrap();
+    let mut notes = Vec::new();
+    train(&cfg(1), &mut options(&data, &early, true), &mut |e| {
+        if let TrainEvent::Note(n) = e {
+            notes.push(n)
+        }
+    })
+    .unwrap();
+    assert!(
+        notes.iter().any(|n| n.contains("starting over")),
+        "{notes:?}"
+    );
+    assert!(checkpoint::resolve(&early).is_ok());
+}

@@ -63,46 +63,18 @@ pub fn run_eval(
 /// `eval --env metaworld:<task>`: serves the checkpoint on a free loopback port and runs the
 /// project's MetaWorld client against it.
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::Arc;
-    let serve_args = super::serve::Args {
-        checkpoint: args.checkpoint.clone(),
-        host: "127.0.0.1".into(),
-        port: 0,
-        steps: args.steps,
-        execution: "chunk".into(),
-        ensemble_k: 0.01,
-        points: 512,
-        max_message_mib: 64,
-        device: args.device.clone(),
-    };
-    let server = Arc::new(super::serve::build(&serve_args)?);
-    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
-    let port = listener.local_addr()?.port();
-    let stop = Arc::new(AtomicBool::new(false));
-    let (s, st) = (server.clone(), stop.clone());
-    let handle = std::thread::spawn(move || s.serve(listener, st));
-    let result = crate::python::run_module(
-        "maniflow_envs.eval",
-        &[
-            "--task".into(),
-            task.into(),
-            "--episodes".into(),
-            args.episodes.to_string(),
-            "--seed".into(),
-            args.seed.to_string(),
-            "--port".into(),
-            port.to_string(),
-            "--out".into(),
-            args.out.display().to_string(),
-        ],
-    );
-    stop.store(true, Ordering::Relaxed);
-    let _ = handle.join();
-    result?;
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&args.out)?)?;
+    let device = crate::device::parse(&args.device)?;
+    let dir = checkpoint::resolve(&args.checkpoint)?;
+    let policy = checkpoint::load(&dir)?
+        .policy(&device)
+        .with_context(|| format!("loading {}", dir.display()))?;
+    let steps = args
+        .steps
+        .unwrap_or(policy.config.policy.num_inference_steps);
+    let evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
+    let report = evaluator.run(task, args.episodes, args.seed, &args.out, false)?;
     println!(
-        "metaworld:{task}: success rate {} over {} episodes -> {}",
+        "metaworld:{task}: success rate {} over {} episodes ({steps} steps) -> {}",
         report["success_rate"],
         report["episodes"],
         args.out.display()

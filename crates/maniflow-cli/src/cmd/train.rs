@@ -4,7 +4,9 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
+use maniflow::train::protocol::{score_run, summarize_seeds, RunScore};
 use maniflow::train::{train, TrainEvent, TrainOptions, TrainSummary};
+use maniflow::weights::write_atomic;
 use maniflow::Config;
 
 /// Arguments of `maniflow train`.
@@ -29,6 +31,10 @@ pub struct Args {
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Train one run per seed (`train.seed`), in `--out/seed_N`, then write `--out/summary.json`
+    /// with the protocol scores' mean and std over seeds, e.g. `--seeds 0,1,2`.
+    #[arg(long)]
+    pub seeds: Option<String>,
 }
 
 /// Trains with a progress bar; shared with `quickstart`.
@@ -86,14 +92,22 @@ pub fn train_with_progress(cfg: &Config, opts: &mut TrainOptions) -> Result<Trai
         TrainEvent::Validation { step, val_loss } => {
             report(&bar, plain, format!("step {step}: val_loss {val_loss:.4}"))
         }
-        TrainEvent::Evaluation { step, success_rate } => report(
+        TrainEvent::Evaluation {
+            step,
+            inference_steps,
+            success_rate,
+        } => report(
             &bar,
             plain,
-            format!("step {step}: success rate {:.1}%", 100.0 * success_rate),
+            format!(
+                "step {step}: success rate {:.1}% ({inference_steps} steps)",
+                100.0 * success_rate
+            ),
         ),
         TrainEvent::Checkpoint(path) => {
             report(&bar, plain, format!("checkpoint {}", path.display()))
         }
+        TrainEvent::Note(text) => report(&bar, plain, text),
     });
     bar.finish_and_clear();
     Ok(summary?)
@@ -107,29 +121,70 @@ fn report(bar: &ProgressBar, plain: bool, line: String) {
     }
 }
 
-/// The closed-loop evaluation asked for by `train.eval_every` / `train.eval_env`.
+/// The closed-loop evaluation asked for by `train.eval_every` / `train.eval_env`: the built-in
+/// simulator in-process, or MetaWorld through one policy server kept for the whole run (each
+/// evaluation's client report is kept under `<run>/evals/`).
 pub fn periodic_evaluator(
     cfg: &Config,
+    out_dir: &std::path::Path,
     device: &burn::tensor::Device,
 ) -> Result<Option<maniflow::train::trainer::Evaluator>> {
     let (Some(env), true) = (cfg.train.eval_env.clone(), cfg.train.eval_every > 0) else {
         return Ok(None);
     };
-    crate::envs::make(&env, false)?;
-    let settings = maniflow::rollout::EvalSettings {
-        episodes: cfg.train.eval_episodes,
-        seed: 1_000_000,
-        steps: cfg.train.eval_steps,
-        max_steps: None,
+    let episodes = cfg.train.eval_episodes;
+    let seed = cfg.train.eval_seed;
+    let to_error = {
+        let env = env.clone();
+        move |e: anyhow::Error| maniflow::Error::Evaluation {
+            env: env.clone(),
+            reason: format!("{e:#}"),
+        }
     };
+    if let Some(task) = env.strip_prefix("metaworld:") {
+        crate::python::interpreter().context("train.eval_env = metaworld:...")?;
+        let task = task.to_string();
+        let reports = out_dir.join("evals");
+        let device = device.clone();
+        let mut server: Option<crate::metaworld::MetaWorldEvaluator> = None;
+        let mut count = 0usize;
+        return Ok(Some(Box::new(move |policy: &maniflow::Policy, steps| {
+            let mut run = || -> Result<f64> {
+                match &server {
+                    Some(s) => s.swap(policy.clone(), steps),
+                    None => {
+                        server = Some(crate::metaworld::MetaWorldEvaluator::start(
+                            policy.clone(),
+                            steps,
+                            device.clone(),
+                        )?)
+                    }
+                }
+                count += 1;
+                let out = reports.join(format!("eval_{count:03}_steps{steps}.json"));
+                let report = server
+                    .as_ref()
+                    .expect("started above")
+                    .run(&task, episodes, seed, &out, true)?;
+                report["success_rate"]
+                    .as_f64()
+                    .context("the client report has no success_rate")
+            };
+            run().map_err(&to_error)
+        })));
+    }
+    crate::envs::make(&env, false)?;
     let device = device.clone();
-    Ok(Some(Box::new(move |policy: &maniflow::Policy| {
+    Ok(Some(Box::new(move |policy: &maniflow::Policy, steps| {
+        let settings = maniflow::rollout::EvalSettings {
+            episodes,
+            seed,
+            steps,
+            max_steps: None,
+        };
         crate::cmd::eval::run_eval(policy, &env, &settings, &device, false)
             .map(|r| r.success_rate)
-            .map_err(|e| maniflow::Error::Evaluation {
-                env: env.clone(),
-                reason: format!("{e:#}"),
-            })
+            .map_err(&to_error)
     })))
 }
 
@@ -152,15 +207,86 @@ pub fn run(args: Args) -> Result<()> {
         }
     };
     let device = crate::device::parse(&args.device)?;
-    let evaluator = periodic_evaluator(&cfg, &device)?;
+    let Some(seeds) = parse_seeds(args.seeds.as_deref())? else {
+        let scores = train_one(&cfg, &data, &args.out, args.resume, &device)?;
+        print_scores(&scores);
+        return Ok(());
+    };
+    // Several training seeds: one run folder each, then the summary over seeds.
+    let mut runs = Vec::new();
+    for &seed in &seeds {
+        let mut cfg = cfg.clone();
+        cfg.train.seed = seed;
+        let out = args.out.join(format!("seed_{seed}"));
+        eprintln!("== training seed {seed} -> {}", out.display());
+        let resume = args.resume && out.join("checkpoints").is_dir();
+        runs.push((seed, train_one(&cfg, &data, &out, resume, &device)?));
+    }
+    let summary = summarize_seeds(&runs);
+    let json = serde_json::json!({
+        "config": cfg.name,
+        "data": data.display().to_string(),
+        "seeds": seeds,
+        "per_seed": runs.iter().map(|(s, r)| serde_json::json!({"seed": s, "scores": r})).collect::<Vec<_>>(),
+        "summary": summary,
+    });
+    let path = args.out.join("summary.json");
+    write_atomic(&path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    for s in &summary {
+        println!(
+            "{} seeds, {} steps: top-5 mean {:.1} +- {:.1}%, final {:.1} +- {:.1}%, best {:.1} +- {:.1}%",
+            s.seeds.len(),
+            s.inference_steps,
+            100.0 * s.top5_mean.mean,
+            100.0 * s.top5_mean.std,
+            100.0 * s.final_rate.mean,
+            100.0 * s.final_rate.std,
+            100.0 * s.best.mean,
+            100.0 * s.best.std
+        );
+    }
+    println!("summary over seeds: {}", path.display());
+    Ok(())
+}
+
+/// `--seeds 0,1,2` -> `[0, 1, 2]`.
+fn parse_seeds(text: Option<&str>) -> Result<Option<Vec<u64>>> {
+    let Some(text) = text else { return Ok(None) };
+    let seeds = text
+        .split(',')
+        .map(|s| {
+            s.trim()
+                .parse::<u64>()
+                .with_context(|| format!("--seeds: `{s}` is not a seed (expected e.g. 0,1,2)"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut unique = seeds.clone();
+    unique.sort_unstable();
+    unique.dedup();
+    if unique.len() != seeds.len() {
+        anyhow::bail!("--seeds: `{text}` repeats a seed");
+    }
+    Ok(Some(seeds))
+}
+
+/// Trains one run and returns its protocol scores (empty without periodic evaluation), also
+/// written to `<out>/eval_summary.json`.
+fn train_one(
+    cfg: &Config,
+    data: &std::path::Path,
+    out: &std::path::Path,
+    resume: bool,
+    device: &burn::tensor::Device,
+) -> Result<Vec<RunScore>> {
+    let evaluator = periodic_evaluator(cfg, out, device)?;
     let mut opts = TrainOptions {
-        data_path: data.clone(),
-        out_dir: args.out.clone(),
-        resume: args.resume,
-        device,
+        data_path: data.to_path_buf(),
+        out_dir: out.to_path_buf(),
+        resume,
+        device: device.clone(),
         evaluator,
     };
-    let summary = train_with_progress(&cfg, &mut opts)
+    let summary = train_with_progress(cfg, &mut opts)
         .with_context(|| format!("training on {}", data.display()))?;
     println!(
         "trained {} steps in {:.1} s: final train loss {:.4}, best val loss {}",
@@ -171,13 +297,33 @@ pub fn run(args: Args) -> Result<()> {
             .best_val_loss
             .map_or("n/a".into(), |v| format!("{v:.4}"))
     );
-    if let Some(c) = summary.last_checkpoint {
+    if let Some(c) = &summary.last_checkpoint {
         println!("checkpoint: {}", c.display());
     }
     println!(
         "metrics: {}  plot: {}",
-        args.out.join("metrics.jsonl").display(),
-        args.out.join("loss.png").display()
+        out.join("metrics.jsonl").display(),
+        out.join("loss.png").display()
     );
-    Ok(())
+    let lines = maniflow::train::metrics::read(&out.join("metrics.jsonl"))?;
+    let default_steps = cfg.train.eval_steps[0];
+    let scores = score_run(&lines, default_steps);
+    if !scores.is_empty() {
+        let path = out.join("eval_summary.json");
+        write_atomic(&path, serde_json::to_string_pretty(&scores)?.as_bytes())?;
+    }
+    Ok(scores)
+}
+
+fn print_scores(scores: &[RunScore]) {
+    for s in scores {
+        println!(
+            "{} evaluations at {} steps: final {:.1}%, best {:.1}%, top-5 mean {:.1}%",
+            s.evaluations,
+            s.inference_steps,
+            100.0 * s.final_rate,
+            100.0 * s.best,
+            100.0 * s.top5_mean
+        );
+    }
 }

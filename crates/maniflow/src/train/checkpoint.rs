@@ -1,7 +1,7 @@
 //! Checkpoints: a folder holding everything needed to act or to resume training.
 //!
 //! ```text
-//! epoch_0010/
+//! step_0000930/
 //!   config.toml          the config that produced it
 //!   model.safetensors    online network
 //!   ema.safetensors      EMA network (the one that acts)
@@ -13,6 +13,10 @@
 //! A checkpoint is written into a temporary folder next to its final place and renamed into
 //! place, so a crash never leaves a half-written checkpoint under a valid name. The run folder's
 //! `checkpoints/LATEST` names the newest one and is itself replaced atomically.
+//!
+//! Names are trusted only in the form `step_NNNNNNN` (see [`checkpoint_name`]): `LATEST` and
+//! `index.json` entries of any other form are rejected, so a crafted run folder cannot make
+//! pruning or loading reach outside it. Every file is read with a size bound.
 
 use std::path::{Path, PathBuf};
 
@@ -24,7 +28,8 @@ use crate::data::Normalizer;
 use crate::error::{Error, Result};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{
-    collect, load_into, read_safetensors, to_safetensors_bytes, write_atomic, HostTensor,
+    collect, load_into, read_safetensors, read_text_bounded, to_safetensors_bytes, write_atomic,
+    HostTensor,
 };
 
 /// Version of the checkpoint layout.
@@ -65,6 +70,24 @@ pub struct Checkpoint {
     pub ema: std::collections::BTreeMap<String, HostTensor>,
     /// Optimiser moments.
     pub optimizer: std::collections::BTreeMap<String, HostTensor>,
+}
+
+/// Largest text file of a checkpoint read (config, normaliser, state, LATEST, index).
+const MAX_TEXT_BYTES: u64 = 16 << 20;
+
+/// The folder name of the checkpoint after `step` optimiser steps: `step_0000930`.
+pub fn checkpoint_name(step: usize) -> String {
+    format!("step_{step:07}")
+}
+
+/// The step of a valid checkpoint name (`step_` and at least 7 ASCII digits), `None` for
+/// anything else (`..`, paths, other folders).
+pub fn parse_checkpoint_name(name: &str) -> Option<usize> {
+    let digits = name.strip_prefix("step_")?;
+    if digits.len() < 7 || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
 }
 
 fn ckpt_err(path: &Path, reason: impl Into<String>) -> Error {
@@ -150,10 +173,8 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
     if !dir.join("state.json").is_file() {
         return Err(ckpt_err(dir, "not a checkpoint folder (no state.json)"));
     }
-    let read_text = |name: &str| -> Result<String> {
-        let p = dir.join(name);
-        std::fs::read_to_string(&p).map_err(|e| Error::io(&p, e))
-    };
+    let read_text =
+        |name: &str| -> Result<String> { read_text_bounded(&dir.join(name), MAX_TEXT_BYTES) };
     let config = Config::from_toml_str(
         &read_text("config.toml")?,
         &dir.join("config.toml").display().to_string(),
@@ -210,14 +231,14 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
     }
     for latest in [path.join("checkpoints/LATEST"), path.join("LATEST")] {
         if latest.is_file() {
-            let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
-            let dir = latest.parent().unwrap().join(name.trim());
+            let name = read_latest(&latest)?;
+            let dir = latest.parent().unwrap().join(&name);
             if dir.join("state.json").is_file() {
                 return Ok(dir);
             }
             return Err(ckpt_err(
                 &latest,
-                format!("names `{}`, which is not a checkpoint", name.trim()),
+                format!("names `{name}`, which is not a checkpoint"),
             ));
         }
     }
@@ -225,6 +246,42 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
         path,
         "neither a checkpoint folder (state.json) nor a run folder (checkpoints/LATEST)",
     ))
+}
+
+/// The checkpoint name in a `LATEST` file, which must be of the form `step_NNNNNNN` (a folder
+/// beside it, never a path).
+pub fn read_latest(latest: &Path) -> Result<String> {
+    let text = read_text_bounded(latest, 256)?;
+    let name = text.trim();
+    if parse_checkpoint_name(name).is_none() {
+        return Err(ckpt_err(
+            latest,
+            format!("names `{name}`; expected a checkpoint folder name like step_0000930"),
+        ));
+    }
+    Ok(name.to_string())
+}
+
+/// Complete checkpoint folders (valid name, `state.json` present) in `checkpoints`, by step.
+pub fn complete_checkpoints(checkpoints: &Path) -> Result<Vec<(usize, String)>> {
+    let mut found = Vec::new();
+    let entries = match std::fs::read_dir(checkpoints) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(found),
+        Err(e) => return Err(Error::io(checkpoints, e)),
+    };
+    for entry in entries {
+        let entry = entry.map_err(|e| Error::io(checkpoints, e))?;
+        let name = entry.file_name().to_string_lossy().to_string();
+        if let Some(step) = parse_checkpoint_name(&name) {
+            let dir = entry.path();
+            if dir.is_dir() && !dir.is_symlink() && dir.join("state.json").is_file() {
+                found.push((step, name));
+            }
+        }
+    }
+    found.sort();
+    Ok(found)
 }
 
 /// Points `<checkpoints>/LATEST` at `name`, atomically.

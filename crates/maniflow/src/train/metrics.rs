@@ -1,6 +1,6 @@
 //! `metrics.jsonl`: one JSON object per logged step (step, epoch, loss, loss_flow, loss_ct, lr,
 //! time), one per validation (step, epoch, val_loss, time) and one per closed-loop evaluation
-//! (step, epoch, success_rate, time), appended as training runs.
+//! (step, epoch, success_rate, eval_steps, time), appended as training runs.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -37,6 +37,9 @@ pub struct MetricsLine {
     /// Closed-loop success rate (evaluation lines only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub success_rate: Option<f64>,
+    /// Euler steps per policy call of that evaluation (evaluation lines only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_steps: Option<usize>,
     /// Seconds of training so far.
     pub time: f64,
 }

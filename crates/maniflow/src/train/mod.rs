@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod ema;
 pub mod metrics;
 pub mod plot;
+pub mod protocol;
 pub mod schedule;
 pub mod trainer;
 

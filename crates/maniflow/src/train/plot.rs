@@ -9,7 +9,7 @@ use crate::error::{Error, Result};
 const W: usize = 900;
 const H: usize = 520;
 const LEFT: usize = 90;
-const RIGHT: usize = 20;
+const RIGHT: usize = 50;
 const TOP: usize = 20;
 const BOTTOM: usize = 50;
 
@@ -98,11 +98,72 @@ fn glyph(c: char) -> [u8; 5] {
         'v' => [5, 5, 5, 5, 2],
         'p' => [7, 5, 7, 4, 4],
         'w' => [5, 5, 7, 7, 5],
+        'u' => [5, 5, 5, 5, 7],
+        'r' => [6, 5, 6, 5, 5],
+        '%' => [5, 1, 2, 4, 5],
         _ => [0; 5],
     }
 }
 
-/// Renders loss, loss_flow, loss_ct (lines) and val_loss (dots) against step on a log scale.
+/// Success-rate markers and their right-hand axis.
+fn draw_success(
+    canvas: &mut Canvas,
+    lines: &[MetricsLine],
+    px: &dyn Fn(f64) -> i64,
+    legend_row: usize,
+) {
+    const COLORS: [[u8; 3]; 3] = [[44, 160, 44], [148, 103, 189], [140, 86, 75]];
+    let mut steps: Vec<usize> = lines
+        .iter()
+        .filter(|l| l.success_rate.is_some())
+        .map(|l| l.eval_steps.unwrap_or(0))
+        .collect();
+    steps.sort_unstable();
+    steps.dedup();
+    if steps.is_empty() {
+        return;
+    }
+    let (x1, y0, y1) = ((W - RIGHT) as i64, TOP as i64, (H - BOTTOM) as i64);
+    let py = |r: f64| y1 - (r.clamp(0.0, 1.0) * (y1 - y0) as f64) as i64;
+    for k in 0..=4 {
+        let r = k as f64 / 4.0;
+        canvas.text(
+            x1 + 6,
+            py(r) - 5,
+            &format!("{}%", (100.0 * r) as i64),
+            [44, 120, 44],
+        );
+    }
+    for (j, &n) in steps.iter().enumerate() {
+        let color = COLORS[j % COLORS.len()];
+        let pts: Vec<(i64, i64)> = lines
+            .iter()
+            .filter(|l| l.eval_steps.unwrap_or(0) == n)
+            .filter_map(|l| l.success_rate.map(|r| (px(l.step as f64), py(r))))
+            .collect();
+        for w in pts.windows(2) {
+            canvas.line(w[0], w[1], color);
+        }
+        for &(x, y) in &pts {
+            for d in -3..=3 {
+                canvas.line((x - 3, y + d), (x + 3, y + d), color);
+            }
+        }
+        let ly = y0 + 10 + 16 * (legend_row + j) as i64;
+        canvas.line((x1 - 110, ly + 4), (x1 - 85, ly + 4), color);
+        canvas.line((x1 - 110, ly + 5), (x1 - 85, ly + 5), color);
+        let label = if n == 0 {
+            "success".to_string()
+        } else {
+            format!("success {n}")
+        };
+        canvas.text(x1 - 78, ly, &label, color);
+    }
+}
+
+/// Renders loss, loss_flow, loss_ct (lines) and val_loss (dots) against step on a log scale,
+/// and closed-loop success rates (squares, one colour per Euler step count) on a linear 0-100%
+/// scale labelled on the right.
 pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
     type Field = fn(&MetricsLine) -> Option<f64>;
     let series: [(&str, [u8; 3], Field); 4] = [
@@ -173,6 +234,7 @@ pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
             canvas.line((x1 - 110, ly + 5), (x1 - 85, ly + 5), *color);
             canvas.text(x1 - 78, ly, name, *color);
         }
+        draw_success(&mut canvas, lines, &px, series.len());
     }
     canvas.line((x0, y0), (x0, y1), [0, 0, 0]);
     canvas.line((x0, y1), (x1, y1), [0, 0, 0]);

@@ -28,8 +28,9 @@ use crate::flow::{ConsistencyFlowObjective, RegressionObjective};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::load_into;
 
-/// Closed-loop evaluation of a policy during training: returns its success rate.
-pub type Evaluator = Box<dyn FnMut(&Policy) -> Result<f64>>;
+/// Closed-loop evaluation of a policy during training with the given number of Euler steps:
+/// returns its success rate.
+pub type Evaluator = Box<dyn FnMut(&Policy, usize) -> Result<f64>>;
 
 /// Where and how to train.
 pub struct TrainOptions {
@@ -109,11 +110,15 @@ pub enum TrainEvent<'a> {
     Evaluation {
         /// Step.
         step: usize,
+        /// Euler steps per policy call.
+        inference_steps: usize,
         /// Success rate of the EMA policy.
         success_rate: f64,
     },
     /// A checkpoint was written.
     Checkpoint(&'a Path),
+    /// Something the user should know, e.g. how a resume recovered an interrupted run.
+    Note(String),
 }
 
 /// Result of a training run.
@@ -338,22 +343,46 @@ fn read_index(path: &Path) -> Result<Vec<IndexEntry>> {
     if !path.is_file() {
         return Ok(Vec::new());
     }
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
+    let text = crate::weights::read_text_bounded(path, 16 << 20)?;
+    let bad = |reason: String| Error::Checkpoint {
         path: path.to_path_buf(),
-        reason: e.to_string(),
-    })
+        reason,
+    };
+    let index: Vec<IndexEntry> = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    for e in &index {
+        if checkpoint::parse_checkpoint_name(&e.name).is_none() {
+            return Err(bad(format!(
+                "entry `{}` is not a checkpoint folder name (expected e.g. step_0000930)",
+                e.name
+            )));
+        }
+    }
+    Ok(index)
+}
+
+fn write_index(ckpt_dir: &Path, index: &[IndexEntry]) -> Result<()> {
+    crate::weights::write_atomic(
+        &ckpt_dir.join("index.json"),
+        serde_json::to_string_pretty(index)
+            .expect("index json")
+            .as_bytes(),
+    )
 }
 
 /// Keeps the newest checkpoint plus the best `keep_best` by validation loss; deletes the rest.
+/// Only validated `step_NNNNNNN` names inside `ckpt_dir` are ever deleted; a NaN validation loss
+/// ranks last.
 fn prune(
     ckpt_dir: &Path,
     index: &mut Vec<IndexEntry>,
     latest: &str,
     keep_best: usize,
 ) -> Result<()> {
-    let mut ranked: Vec<&IndexEntry> = index.iter().filter(|e| e.val_loss.is_some()).collect();
-    ranked.sort_by(|a, b| a.val_loss.partial_cmp(&b.val_loss).unwrap());
+    let mut ranked: Vec<&IndexEntry> = index
+        .iter()
+        .filter(|e| e.val_loss.is_some_and(|v| !v.is_nan()))
+        .collect();
+    ranked.sort_by(|a, b| a.val_loss.unwrap().total_cmp(&b.val_loss.unwrap()));
     let mut keep: Vec<String> = ranked
         .iter()
         .take(keep_best)
@@ -363,14 +392,75 @@ fn prune(
     let (kept, dropped): (Vec<IndexEntry>, Vec<IndexEntry>) =
         index.drain(..).partition(|e| keep.contains(&e.name));
     *index = kept;
-    crate::weights::write_atomic(
-        &ckpt_dir.join("index.json"),
-        serde_json::to_string_pretty(index).unwrap().as_bytes(),
-    )?;
+    write_index(ckpt_dir, index)?;
     for e in dropped {
-        let _ = std::fs::remove_dir_all(ckpt_dir.join(&e.name));
+        if checkpoint::parse_checkpoint_name(&e.name).is_some() {
+            let _ = std::fs::remove_dir_all(ckpt_dir.join(&e.name));
+        }
     }
     Ok(())
+}
+
+/// The checkpoint a resumed run continues from, after repairing what a kill can leave behind:
+/// a complete `step_N` folder that LATEST does not name yet (killed between the rename and the
+/// LATEST update) is published; folders missing from `index.json` are indexed (so pruning sees
+/// them); temporary files and partial folders are removed. `None` (with a note) when the run
+/// was killed before its first checkpoint: training starts over.
+fn recover_resume_point(
+    ckpt_dir: &Path,
+    on_event: &mut dyn FnMut(TrainEvent),
+) -> Result<Option<checkpoint::Checkpoint>> {
+    let complete = checkpoint::complete_checkpoints(ckpt_dir)?;
+    let latest_file = ckpt_dir.join("LATEST");
+    let named = if latest_file.is_file() {
+        Some(checkpoint::read_latest(&latest_file)?)
+    } else {
+        None
+    };
+    if let Ok(entries) = std::fs::read_dir(ckpt_dir) {
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().to_string();
+            let p = entry.path();
+            if name.starts_with('.') && (name.ends_with(".partial") || name.contains(".tmp-")) {
+                let _ = if p.is_dir() {
+                    std::fs::remove_dir_all(&p)
+                } else {
+                    std::fs::remove_file(&p)
+                };
+            }
+        }
+    }
+    let Some((_, newest)) = complete.last().cloned() else {
+        on_event(TrainEvent::Note(format!(
+            "--resume: no complete checkpoint in {}; starting over",
+            ckpt_dir.display()
+        )));
+        return Ok(None);
+    };
+    if named.as_deref() != Some(newest.as_str()) {
+        on_event(TrainEvent::Note(format!(
+            "--resume: LATEST named {}, but {newest} is newer and complete; published it",
+            named.as_deref().unwrap_or("nothing")
+        )));
+        checkpoint::set_latest(ckpt_dir, &newest)?;
+    }
+    let ck = checkpoint::load(&ckpt_dir.join(&newest))?;
+    let mut index = read_index(&ckpt_dir.join("index.json"))?;
+    index.retain(|e| complete.iter().any(|(_, n)| *n == e.name));
+    for (step, name) in &complete {
+        if !index.iter().any(|e| e.name == *name) {
+            let state = checkpoint::load(&ckpt_dir.join(name)).map(|c| c.state).ok();
+            index.push(IndexEntry {
+                name: name.clone(),
+                step: *step,
+                val_loss: state.as_ref().and_then(|s| s.val_loss),
+                train_loss: state.as_ref().and_then(|s| s.train_loss),
+            });
+        }
+    }
+    index.sort_by_key(|e| e.step);
+    write_index(ckpt_dir, &index)?;
+    Ok(Some(ck))
 }
 
 fn same_section<T: PartialEq + Serialize>(a: &T, b: &T, name: &str, ckpt: &Path) -> Result<()> {
@@ -398,11 +488,14 @@ pub fn train(
     let t = &cfg.train;
 
     let resume_from = if opts.resume {
-        Some(checkpoint::load(&checkpoint::resolve(out)?)?)
+        recover_resume_point(&ckpt_dir, on_event)?
     } else {
         None
     };
-    if !opts.resume && ckpt_dir.join("LATEST").exists() {
+    if !opts.resume
+        && (ckpt_dir.join("LATEST").exists()
+            || !checkpoint::complete_checkpoints(&ckpt_dir)?.is_empty())
+    {
         return Err(Error::Checkpoint { path: ckpt_dir, reason: "the run folder already has checkpoints; pass --resume to continue it, or choose a new --out".into() });
     }
     std::fs::create_dir_all(&ckpt_dir).map_err(|e| Error::io(&ckpt_dir, e))?;
@@ -530,24 +623,30 @@ pub fn train(
                     normalizer: normalizer.clone(),
                     net: state.ema.clone(),
                 };
-                let rate = evaluate(&policy)?;
-                writer.write(&MetricsLine {
-                    step: step + 1,
-                    epoch,
-                    success_rate: Some(rate),
-                    time: elapsed(),
-                    ..Default::default()
-                })?;
-                on_event(TrainEvent::Evaluation {
-                    step: step + 1,
-                    success_rate: rate,
-                });
+                for &n in &t.eval_steps {
+                    let rate = evaluate(&policy, n)?;
+                    writer.write(&MetricsLine {
+                        step: step + 1,
+                        epoch,
+                        success_rate: Some(rate),
+                        eval_steps: Some(n),
+                        time: elapsed(),
+                        ..Default::default()
+                    })?;
+                    on_event(TrainEvent::Evaluation {
+                        step: step + 1,
+                        inference_steps: n,
+                        success_rate: rate,
+                    });
+                }
             }
         }
         if epoch_done && completed % t.checkpoint_every == 0 || stopping {
-            let name = format!("step_{:07}", step + 1);
+            let name = checkpoint::checkpoint_name(step + 1);
             let dir = ckpt_dir.join(&name);
-            if !dir.exists() {
+            // A folder already in place was written before an interruption: it is published
+            // (LATEST, index) below all the same.
+            if !dir.join("state.json").is_file() {
                 let ck_state = CheckpointState {
                     format_version: checkpoint::FORMAT_VERSION,
                     step: step + 1,
@@ -565,17 +664,17 @@ pub fn train(
                     &state.opt.state_tensors(),
                     &ck_state,
                 )?;
-                checkpoint::set_latest(&ckpt_dir, &name)?;
-                index.retain(|e| e.name != name);
-                index.push(IndexEntry {
-                    name: name.clone(),
-                    step: step + 1,
-                    val_loss: last_val,
-                    train_loss: Some(train_loss),
-                });
-                prune(&ckpt_dir, &mut index, &name, t.keep_best)?;
-                on_event(TrainEvent::Checkpoint(&dir));
             }
+            checkpoint::set_latest(&ckpt_dir, &name)?;
+            index.retain(|e| e.name != name);
+            index.push(IndexEntry {
+                name: name.clone(),
+                step: step + 1,
+                val_loss: last_val,
+                train_loss: Some(train_loss),
+            });
+            prune(&ckpt_dir, &mut index, &name, t.keep_best)?;
+            on_event(TrainEvent::Checkpoint(&dir));
             summary.last_checkpoint = Some(dir);
             plot_losses(&metrics::read(&metrics_path)?, &out.join("loss.png"))?;
         }

@@ -1,0 +1,95 @@
+//! MetaWorld evaluation: the policy is served in-process over the openpi protocol on a loopback
+//! port, and the project's Python client (`python -m maniflow_envs.eval`) runs the episodes.
+//! One server lives for as long as this value: periodic evaluation during training swaps each
+//! new EMA policy into it instead of restarting it.
+
+use std::net::TcpListener;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+use anyhow::{Context, Result};
+use burn::tensor::Device;
+use maniflow::Policy;
+use maniflow_serve::{Execution, PolicyServer, ServerConfig};
+
+/// Points per MetaWorld cloud (the DP3 pipeline of `maniflow_envs.metaworld_pc`).
+pub const POINTS: i64 = 512;
+
+/// An in-process policy server on a free loopback port, stopped when dropped.
+pub struct MetaWorldEvaluator {
+    server: Arc<PolicyServer>,
+    port: u16,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl MetaWorldEvaluator {
+    /// Starts serving `policy` with `steps` Euler steps.
+    pub fn start(policy: Policy, steps: usize, device: Device) -> Result<Self> {
+        let cfg = ServerConfig {
+            steps,
+            execution: Execution::Chunk,
+            max_message_bytes: 64 << 20,
+            n_points: POINTS,
+        };
+        let server = Arc::new(PolicyServer::new(policy, device, cfg));
+        let listener = TcpListener::bind("127.0.0.1:0").context("binding a loopback port")?;
+        let port = listener.local_addr()?.port();
+        let stop = Arc::new(AtomicBool::new(false));
+        let (s, st) = (server.clone(), stop.clone());
+        let thread = Some(std::thread::spawn(move || s.serve(listener, st)));
+        Ok(Self {
+            server,
+            port,
+            stop,
+            thread,
+        })
+    }
+
+    /// Serves `policy` (if given) with `steps` Euler steps from now on.
+    pub fn swap(&self, policy: Policy, steps: usize) {
+        self.server.swap(policy, steps);
+    }
+
+    /// Runs `episodes` episodes of `task` (episode i: seed `seed + i`) with the served policy;
+    /// writes the client's JSON report to `out` and returns it.
+    pub fn run(
+        &self,
+        task: &str,
+        episodes: usize,
+        seed: u64,
+        out: &Path,
+        quiet: bool,
+    ) -> Result<serde_json::Value> {
+        let mut args: Vec<String> = vec![
+            "--task".into(),
+            task.into(),
+            "--episodes".into(),
+            episodes.to_string(),
+            "--seed".into(),
+            seed.to_string(),
+            "--port".into(),
+            self.port.to_string(),
+            "--out".into(),
+            out.display().to_string(),
+        ];
+        if quiet {
+            args.push("--quiet".into());
+        }
+        crate::python::run_module("maniflow_envs.eval", &args)?;
+        let text = std::fs::read_to_string(out)
+            .with_context(|| format!("reading the evaluation report {}", out.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", out.display()))
+    }
+}
+
+impl Drop for MetaWorldEvaluator {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
