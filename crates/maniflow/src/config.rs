@@ -113,6 +113,11 @@ pub struct EncoderConfig {
     pub crop_min: Option<[f32; 3]>,
     /// Upper corner of the workspace crop box (raw xyz).
     pub crop_max: Option<[f32; 3]>,
+    /// Append one permutation-invariant token per observation step: the max over the step's
+    /// point features (DP3's global feature), with the proprioception feature. Point tokens
+    /// chosen by FPS change order and position from frame to frame; the pooled token does not.
+    /// Off in the paper configs (see docs/BENCHMARKS.md, MetaWorld diagnosis).
+    pub global_token: bool,
 }
 
 impl Default for EncoderConfig {
@@ -126,11 +131,17 @@ impl Default for EncoderConfig {
             proprio_mask_prob: 0.0,
             crop_min: None,
             crop_max: None,
+            global_token: false,
         }
     }
 }
 
 impl EncoderConfig {
+    /// Context tokens per observation step: the point tokens, plus the pooled one if enabled.
+    pub fn tokens_per_step(&self) -> usize {
+        self.context_points + usize::from(self.global_token)
+    }
+
     /// Width of one context token: point feature + proprioception feature.
     pub fn token_dim(&self) -> usize {
         self.output_dim + self.state_mlp.last().copied().unwrap_or(0)
@@ -161,6 +172,22 @@ pub struct DitxConfig {
     pub pre_norm_modality: bool,
     /// Width of language token features appended to the context (`None`: no language).
     pub lang_feature_dim: Option<usize>,
+    /// Initialisation of the observation-token embedding `vis_cond_obs_emb`: `normal` is the
+    /// reference's N(0, 0.02); `xavier` starts with unit-scale context tokens, so that the
+    /// cross-attention can tell tokens apart from the first step (an option, see
+    /// docs/BENCHMARKS.md, MetaWorld diagnosis).
+    pub context_init: ContextInit,
+}
+
+/// Initialisation of the observation-token embedding (`model.context_init`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ContextInit {
+    /// N(0, 0.02) weights, zero bias (the reference).
+    #[default]
+    Normal,
+    /// Xavier-uniform weights, zero bias.
+    Xavier,
 }
 
 impl Default for DitxConfig {
@@ -176,6 +203,7 @@ impl Default for DitxConfig {
             qk_norm: false,
             pre_norm_modality: false,
             lang_feature_dim: None,
+            context_init: ContextInit::Normal,
         }
     }
 }
@@ -471,6 +499,8 @@ impl Config {
 
     /// Checks every value that serde cannot check, naming the key on failure.
     pub fn validate(&self) -> Result<()> {
+        self.check_finite()?;
+        self.check_sizes()?;
         let p = &self.policy;
         positive("policy.horizon", p.horizon)?;
         positive("policy.n_obs_steps", p.n_obs_steps)?;
@@ -632,6 +662,112 @@ impl Config {
     }
 }
 
+impl Config {
+    /// Every float of the config is finite (NaN and infinities are named by key, never blamed
+    /// on another key later).
+    fn check_finite(&self) -> Result<()> {
+        let (e, m, o, t, d) = (
+            &self.encoder,
+            &self.model,
+            &self.objective,
+            &self.train,
+            &self.data,
+        );
+        let mut floats: Vec<(String, f64)> = vec![
+            ("encoder.proprio_mask_prob".into(), e.proprio_mask_prob),
+            ("model.mlp_ratio".into(), m.mlp_ratio),
+            ("model.p_drop_attn".into(), m.p_drop_attn),
+            ("objective.flow_batch_ratio".into(), o.flow_batch_ratio),
+            (
+                "objective.consistency_batch_ratio".into(),
+                o.consistency_batch_ratio,
+            ),
+            ("objective.beta_alpha".into(), o.beta_alpha),
+            ("objective.beta_beta".into(), o.beta_beta),
+            ("objective.beta_scale".into(), o.beta_scale),
+            ("objective.lognorm_m".into(), o.lognorm_m),
+            ("objective.lognorm_s".into(), o.lognorm_s),
+            ("objective.mode_s".into(), o.mode_s),
+            ("data.val_ratio".into(), d.val_ratio),
+            ("train.lr".into(), t.lr),
+            ("train.betas[0]".into(), t.betas[0]),
+            ("train.betas[1]".into(), t.betas[1]),
+            ("train.eps".into(), t.eps),
+            ("train.weight_decay".into(), t.weight_decay),
+            ("train.ema_inv_gamma".into(), t.ema_inv_gamma),
+            ("train.ema_power".into(), t.ema_power),
+            ("train.ema_max_decay".into(), t.ema_max_decay),
+        ];
+        if let Some(c) = t.grad_clip_norm {
+            floats.push(("train.grad_clip_norm".into(), c));
+        }
+        for (name, corner) in [
+            ("encoder.crop_min", e.crop_min),
+            ("encoder.crop_max", e.crop_max),
+        ] {
+            for (i, v) in corner.iter().flatten().enumerate() {
+                floats.push((format!("{name}[{i}]"), *v as f64));
+            }
+        }
+        for (key, v) in floats {
+            if !v.is_finite() {
+                return Err(Error::config(
+                    key,
+                    format!("must be a finite number, got {v}"),
+                ));
+            }
+        }
+        if t.ema_power <= 0.0 {
+            return Err(Error::config("train.ema_power", "must be positive"));
+        }
+        Ok(())
+    }
+
+    /// Sizes are bounded before anything is allocated, with the limit named.
+    fn check_sizes(&self) -> Result<()> {
+        let (p, e, m) = (&self.policy, &self.encoder, &self.model);
+        let bounded = |key: &str, v: usize, max: usize| -> Result<()> {
+            if v > max {
+                Err(Error::config(
+                    key,
+                    format!("{v} exceeds the limit of {max}"),
+                ))
+            } else {
+                Ok(())
+            }
+        };
+        bounded("policy.horizon", p.horizon, 4096)?;
+        bounded("policy.n_obs_steps", p.n_obs_steps, 64)?;
+        bounded("policy.action_dim", p.action_dim, 4096)?;
+        bounded("policy.agent_pos_dim", p.agent_pos_dim, 4096)?;
+        bounded("policy.num_inference_steps", p.num_inference_steps, 10_000)?;
+        bounded("encoder.context_points", e.context_points, 65_536)?;
+        bounded("encoder.output_dim", e.output_dim, 8192)?;
+        for &w in &e.state_mlp {
+            bounded("encoder.state_mlp", w, 8192)?;
+        }
+        bounded("model.n_layer", m.n_layer, 256)?;
+        bounded("model.n_emb", m.n_emb, 16_384)?;
+        bounded("model.n_head", m.n_head, 1024)?;
+        bounded("model.time_embed_dim", m.time_embed_dim, 8192)?;
+        if let Some(l) = m.lang_feature_dim {
+            bounded("model.lang_feature_dim", l, 16_384)?;
+        }
+        let hidden = m.n_emb as f64 * m.mlp_ratio;
+        if m.mlp_ratio.is_finite() && !(1.0..=262_144.0).contains(&hidden) {
+            return Err(Error::config(
+                "model.mlp_ratio",
+                format!(
+                    "gives an MLP width of {hidden} (n_emb {} x {}); it must be in [1, 262144]",
+                    m.n_emb, m.mlp_ratio
+                ),
+            ));
+        }
+        bounded("train.batch_size", self.train.batch_size, 1 << 20)?;
+        Ok(())
+    }
+}
+
 /// Accepts `n` or `[n, m, ...]` for a list of counts.
 fn one_or_many<'de, D: serde::Deserializer<'de>>(
     d: D,
@@ -648,9 +784,9 @@ fn one_or_many<'de, D: serde::Deserializer<'de>>(
     })
 }
 
-/// True for zero, negative and NaN values.
+/// True for zero, negative, NaN and infinite values.
 fn not_positive(x: f64) -> bool {
-    x.is_nan() || x <= 0.0
+    !(x.is_finite() && x > 0.0)
 }
 
 fn positive(key: &str, v: usize) -> Result<()> {
@@ -762,6 +898,40 @@ mod tests {
         assert!(err.to_string().contains("train.lr"), "{err}");
         let err = Config::from_toml_str("", "x", &["train.nope=1".into()]).unwrap_err();
         assert!(err.to_string().contains("nope"), "{err}");
+    }
+
+    /// Issue 10, class 7 and the size aborts of class 3: each bad float or size is refused with
+    /// its own key, before anything is allocated.
+    #[test]
+    fn non_finite_floats_and_huge_sizes_name_their_key() {
+        for (set, key) in [
+            ("objective.beta_alpha=inf", "objective.beta_alpha"),
+            ("train.weight_decay=inf", "train.weight_decay"),
+            ("objective.mode_s=nan", "objective.mode_s"),
+            ("train.ema_power=nan", "train.ema_power"),
+            ("encoder.crop_min=[nan, 0.0, 0.0]", "encoder.crop_min[0]"),
+            ("model.mlp_ratio=inf", "model.mlp_ratio"),
+            ("model.mlp_ratio=1e-9", "model.mlp_ratio"),
+            ("model.n_emb=1099511627776", "model.n_emb"),
+            (
+                "encoder.context_points=1000000000",
+                "encoder.context_points",
+            ),
+        ] {
+            let msg = Config::load("tiny", &[set.to_string()])
+                .unwrap_err()
+                .to_string();
+            assert!(msg.contains(key), "{set}: {msg}");
+            assert!(
+                !msg.contains("train.lr"),
+                "{set} must not be blamed on train.lr: {msg}"
+            );
+        }
+        let cfg = Config::load("tiny", &["train.eval_steps=[1, 10]".into()]).unwrap();
+        assert_eq!(cfg.train.eval_steps, vec![1, 10]);
+        let cfg = Config::load("tiny", &["train.eval_steps=4".into()]).unwrap();
+        assert_eq!(cfg.train.eval_steps, vec![4]);
+        assert!(Config::load("tiny", &["train.eval_steps=[]".into()]).is_err());
     }
 
     #[test]

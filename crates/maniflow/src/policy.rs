@@ -30,7 +30,7 @@ impl PolicyNet {
     pub fn new(cfg: &Config, device: &Device) -> Self {
         let p = &cfg.policy;
         let token_dim = cfg.encoder.token_dim();
-        let context_len = cfg.encoder.context_points * p.n_obs_steps;
+        let context_len = cfg.encoder.tokens_per_step() * p.n_obs_steps;
         Self {
             obs_encoder: ObsEncoder::new(p.point_channels, p.agent_pos_dim, &cfg.encoder, device),
             model: Ditx::new(
@@ -49,7 +49,7 @@ impl PolicyNet {
     /// # Shapes
     /// - points: `[batch, n_obs_steps, context_points, point_channels]`
     /// - agent_pos: `[batch, n_obs_steps, agent_pos_dim]`
-    /// - output: `[batch, n_obs_steps * context_points, token_dim]`
+    /// - output: `[batch, n_obs_steps * tokens_per_step, token_dim]`
     pub fn encode(&self, points: Tensor<4>, agent_pos: Tensor<3>) -> Tensor<3> {
         self.obs_encoder.forward(points, agent_pos)
     }

@@ -18,7 +18,7 @@ use burn::tensor::{Device, Tensor};
 use super::attention::{CrossAttention, CrossKv, SelfAttention};
 use super::embedding::TimestepEncoder;
 use super::{layer_norm_plain, linear, modulate, Init, Mlp};
-use crate::config::DitxConfig;
+use crate::config::{ContextInit, DitxConfig};
 
 /// AdaLN-Zero modulation vectors of one block, in the reference's chunk order.
 #[derive(Debug, Clone)]
@@ -214,7 +214,16 @@ impl Ditx {
                 burn::tensor::Distribution::Normal(0.0, 0.02),
                 device,
             )),
-            vis_cond_obs_emb: linear(token_dim, w, true, Init::Normal002, device),
+            vis_cond_obs_emb: linear(
+                token_dim,
+                w,
+                true,
+                match cfg.context_init {
+                    ContextInit::Normal => Init::Normal002,
+                    ContextInit::Xavier => Init::Xavier,
+                },
+                device,
+            ),
             vis_cond_pos_embed: Param::from_tensor(Tensor::zeros([1, context_len, w], device)),
             vis_norm: prenorm(cfg.pre_norm_modality),
             lang_norm: prenorm(cfg.pre_norm_modality && cfg.lang_feature_dim.is_some()),

@@ -95,6 +95,9 @@ pub struct ObsEncoder {
     pub extractor: PointNet,
     /// Proprioception MLP (ReLU between layers, none after the last).
     pub state_mlp: Vec<Linear>,
+    /// Append the max-pooled point feature of each step as one more token.
+    #[module(skip)]
+    pub global_token: bool,
 }
 
 impl ObsEncoder {
@@ -114,6 +117,7 @@ impl ObsEncoder {
         Self {
             extractor: PointNet::new(point_channels, cfg, device),
             state_mlp,
+            global_token: cfg.global_token,
         }
     }
 
@@ -122,10 +126,17 @@ impl ObsEncoder {
     /// # Shapes
     /// - points: `[batch, n_obs_steps, points, channels]` (normalised)
     /// - agent_pos: `[batch, n_obs_steps, agent_pos_dim]` (normalised)
-    /// - output: `[batch, n_obs_steps * points, output_dim + state_width]`
+    /// - output: `[batch, n_obs_steps * tokens, output_dim + state_width]` with `tokens =
+    ///   points` (+ 1 pooled token, last in each step, with `global_token`)
     pub fn forward(&self, points: Tensor<4>, agent_pos: Tensor<3>) -> Tensor<3> {
         let [b, to, n, ch] = points.dims();
-        let pn = self.extractor.forward(points.reshape([b * to, n, ch])); // [b*to, n, f]
+        let mut pn = self.extractor.forward(points.reshape([b * to, n, ch])); // [b*to, n, f]
+        let mut n = n;
+        if self.global_token {
+            let pooled = pn.clone().max_dim(1); // [b*to, 1, f]
+            pn = Tensor::cat(vec![pn, pooled], 1);
+            n += 1;
+        }
         let d = agent_pos.dims()[2];
         let mut s = agent_pos.reshape([b * to, d]);
         let last = self.state_mlp.len() - 1;
@@ -165,6 +176,38 @@ mod tests {
         let state = out.narrow(2, 8, 4).narrow(1, 0, 7);
         let first = state.clone().narrow(1, 0, 1).repeat_dim(1, 7);
         assert!((state - first).abs().max().into_scalar::<f32>() < 1e-7);
+    }
+
+    #[test]
+    fn global_token_is_the_max_over_each_steps_points() {
+        let device = Device::flex();
+        let cfg = EncoderConfig {
+            output_dim: 8,
+            state_mlp: vec![4, 4],
+            global_token: true,
+            ..EncoderConfig::default()
+        };
+        let enc = ObsEncoder::new(3, 5, &cfg, &device);
+        let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
+        let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);
+        let out = enc.forward(pts.clone(), pos);
+        assert_eq!(
+            out.dims(),
+            [2, 16, 12],
+            "7 point tokens + 1 pooled token per step"
+        );
+        let feats = enc.extractor.forward(pts.clone().reshape([4, 7, 3])); // [b*to, 7, 8]
+        let want = feats.clone().max_dim(1).reshape([2, 2, 8]);
+        let got = out
+            .reshape([2, 2, 8, 12])
+            .narrow(2, 7, 1)
+            .narrow(3, 0, 8)
+            .reshape([2, 2, 8]);
+        assert!((got - want).abs().max().into_scalar::<f32>() < 1e-6);
+        // The pooled token does not depend on the order of the points.
+        let perm = Tensor::<4>::cat(vec![pts.clone().narrow(2, 3, 4), pts.narrow(2, 0, 3)], 2);
+        let a = enc.extractor.forward(perm.reshape([4, 7, 3])).max_dim(1);
+        assert!((a - feats.max_dim(1)).abs().max().into_scalar::<f32>() < 1e-6);
     }
 
     #[test]

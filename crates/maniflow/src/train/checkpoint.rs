@@ -230,7 +230,8 @@ pub fn resolve(path: &Path) -> Result<PathBuf> {
         return Ok(path.to_path_buf());
     }
     for latest in [path.join("checkpoints/LATEST"), path.join("LATEST")] {
-        if latest.is_file() {
+        // Anything named LATEST (also a symlink to a device) is read, with its bound.
+        if latest.symlink_metadata().is_ok() {
             let name = read_latest(&latest)?;
             let dir = latest.parent().unwrap().join(&name);
             if dir.join("state.json").is_file() {

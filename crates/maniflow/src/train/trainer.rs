@@ -412,7 +412,7 @@ fn recover_resume_point(
 ) -> Result<Option<checkpoint::Checkpoint>> {
     let complete = checkpoint::complete_checkpoints(ckpt_dir)?;
     let latest_file = ckpt_dir.join("LATEST");
-    let named = if latest_file.is_file() {
+    let named = if latest_file.symlink_metadata().is_ok() {
         Some(checkpoint::read_latest(&latest_file)?)
     } else {
         None
@@ -518,7 +518,15 @@ pub fn train(
         normalizer = ck.normalizer.clone();
     }
     let spe = data.steps_per_epoch();
-    let total = spe * t.epochs;
+    let total = spe.checked_mul(t.epochs).ok_or_else(|| {
+        Error::config(
+            "train.epochs",
+            format!(
+                "{} epochs x {spe} steps per epoch overflows the step counter",
+                t.epochs
+            ),
+        )
+    })?;
     let end_step = t.max_steps.map_or(total, |m| m.min(total));
     let objective = ConsistencyFlowObjective::new(&cfg.objective);
     let metrics_path = out.join("metrics.jsonl");
