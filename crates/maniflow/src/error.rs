@@ -63,6 +63,15 @@ pub enum Error {
         /// What went wrong.
         reason: String,
     },
+    /// A value that must be finite is not (NaN noise or weights, a degenerate normaliser): the
+    /// result is refused rather than sent to a robot.
+    #[error("non-finite `{name}`: {reason}")]
+    NonFinite {
+        /// What holds the value, e.g. `action` or `noise`.
+        name: String,
+        /// Where, and the likely cause.
+        reason: String,
+    },
     /// An I/O error on a named path.
     #[error("{path}: {source}")]
     Io {

@@ -203,6 +203,12 @@ impl Policy {
                     &n.shape,
                 ))
             }
+            Some(n) if n.data.iter().any(|v| !v.is_finite()) => {
+                return Err(Error::NonFinite {
+                    name: "noise".into(),
+                    reason: "the given noise holds NaN or infinite values".into(),
+                })
+            }
             Some(n) => n.clone(),
             None => {
                 let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
@@ -235,6 +241,18 @@ impl Policy {
         self.normalizer
             .get("action")?
             .unnormalize_in_place(&mut pred.data);
+        if let Some(i) = pred.data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                name: "action".into(),
+                reason: format!(
+                    "predicted action {} of {} is {} (check the checkpoint's weights and \
+                     normalizer.json, and the observation's values)",
+                    i,
+                    pred.data.len(),
+                    pred.data[i]
+                ),
+            });
+        }
         let start = p.n_obs_steps - 1;
         let n_act = p.executed_actions();
         let a = p.action_dim;

@@ -97,6 +97,38 @@ fn tiny_policy_learns_saves_loads_and_acts() {
         .unwrap();
     assert_eq!(a, again);
     assert_eq!(a.action.shape, vec![1, 3, 2]);
+    // Issue 10, class 5: NaN noise, NaN weights or a degenerate normaliser never yield an action.
+    let mut nan_noise = noise.clone();
+    nan_noise.data[3] = f32::NAN;
+    let e = policy
+        .predict(&obs, Some(&nan_noise), 1, 0, &device)
+        .unwrap_err();
+    assert!(e.to_string().contains("noise"), "{e}");
+    let mut broken = policy.clone();
+    let mut w = maniflow::weights::collect(&broken.net);
+    for t in w.values_mut() {
+        t.data.iter_mut().for_each(|x| *x = f32::NAN);
+    }
+    broken.net = maniflow::weights::load_into(broken.net, &w, Path::new("nan")).unwrap();
+    let e = broken
+        .predict(&obs, Some(&noise), 1, 0, &device)
+        .unwrap_err();
+    assert!(e.to_string().contains("non-finite `action`"), "{e}");
+    let norm_path = ckpt.join("normalizer.json");
+    let good = std::fs::read_to_string(&norm_path).unwrap();
+    let mut n: serde_json::Value = serde_json::from_str(&good).unwrap();
+    n["keys"]["action"]["scale"][0] = serde_json::json!(0.0);
+    std::fs::write(&norm_path, n.to_string()).unwrap();
+    let e = checkpoint::load(&ckpt).unwrap_err().to_string();
+    assert!(
+        e.contains("action.scale[0]") && e.contains("normalizer.json"),
+        "{e}"
+    );
+    n["keys"]["action"]["scale"] = serde_json::json!([1.0, 1.0, 1.0]);
+    std::fs::write(&norm_path, n.to_string()).unwrap();
+    let e = checkpoint::load(&ckpt).unwrap_err().to_string();
+    assert!(e.contains("3 channels"), "{e}");
+    std::fs::write(&norm_path, good).unwrap();
     // Across many observations, the executed action must be much closer to the demonstrated one
     // than the best constant guess (the mean action) is.
     let actions = buf.get("action").unwrap();

@@ -24,6 +24,7 @@ pub fn hint(err: &anyhow::Error) -> Option<String> {
         Error::Checkpoint { .. } => "pass a checkpoint folder (with state.json) or a run folder (with checkpoints/LATEST)".into(),
         Error::TensorFile { .. } => "the file must be a complete safetensors file with the named tensors".into(),
         Error::Evaluation { .. } => "check train.eval_env (e.g. sim:push) and that the environment matches the config's shapes".into(),
+        Error::NonFinite { .. } => "nothing was sent: a NaN or infinite action never leaves maniflow".into(),
         Error::Io { .. } => return None,
     })
 }

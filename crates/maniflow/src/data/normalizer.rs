@@ -124,11 +124,90 @@ impl Normalizer {
             ),
         })
     }
+
+    /// Checks a loaded normaliser against the shapes it must serve: `channels` per key (e.g.
+    /// `[("point_cloud", &[3, 6]), ("agent_pos", &[9]), ("action", &[4])]`), every vector of a key
+    /// as long as its channel count, scales finite and non-zero, offsets finite. A normaliser that
+    /// fails would map actions wrongly or to NaN; `source` names the file in the error.
+    pub fn validate(&self, channels: &[(&str, &[usize])], source: &std::path::Path) -> Result<()> {
+        let bad = |reason: String| Error::Checkpoint {
+            path: source.to_path_buf(),
+            reason,
+        };
+        for &(key, allowed) in channels {
+            let n = self
+                .get(key)
+                .map_err(|_| bad(format!("no normaliser for `{key}`")))?;
+            let c = n.scale.len();
+            if !allowed.contains(&c) {
+                return Err(bad(format!(
+                    "`{key}` has {c} channels, the config needs {allowed:?}"
+                )));
+            }
+            for (field, v) in [
+                ("offset", &n.offset),
+                ("min", &n.min),
+                ("max", &n.max),
+                ("mean", &n.mean),
+                ("std", &n.std),
+            ] {
+                if v.len() != c {
+                    return Err(bad(format!(
+                        "`{key}.{field}` has {} entries, `{key}.scale` has {c}",
+                        v.len()
+                    )));
+                }
+            }
+            if let Some(i) = n.scale.iter().position(|s| !s.is_finite() || *s == 0.0) {
+                return Err(bad(format!(
+                    "`{key}.scale[{i}]` is {}; it must be finite and non-zero",
+                    n.scale[i]
+                )));
+            }
+            if let Some(i) = n.offset.iter().position(|s| !s.is_finite()) {
+                return Err(bad(format!("`{key}.offset[{i}]` is {}", n.offset[i])));
+            }
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn validate_names_the_bad_vector() {
+        let ok = ChannelNormalizer::fit(&[0.0, 1.0, 2.0, 4.0], 2, NormalizerMode::Limits);
+        let mut n = Normalizer::default();
+        n.keys.insert("action".into(), ok.clone());
+        let src = std::path::Path::new("normalizer.json");
+        assert!(n.validate(&[("action", &[2])], src).is_ok());
+        let e = n
+            .validate(&[("action", &[3])], src)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("2 channels") && e.contains("normalizer.json"),
+            "{e}"
+        );
+        let mut zero = ok.clone();
+        zero.scale[1] = 0.0;
+        n.keys.insert("action".into(), zero);
+        let e = n
+            .validate(&[("action", &[2])], src)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("action.scale[1]"), "{e}");
+        let mut short = ok;
+        short.offset.pop();
+        n.keys.insert("action".into(), short);
+        let e = n
+            .validate(&[("action", &[2])], src)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("action.offset"), "{e}");
+    }
 
     #[test]
     fn limits_round_trip_and_constant_channel() {

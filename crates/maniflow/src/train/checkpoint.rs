@@ -182,6 +182,15 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
     )?;
     let normalizer: Normalizer = serde_json::from_str(&read_text("normalizer.json")?)
         .map_err(|e| ckpt_err(&dir.join("normalizer.json"), e.to_string()))?;
+    let p = &config.policy;
+    normalizer.validate(
+        &[
+            ("point_cloud", &[p.point_channels, 6][..]),
+            ("agent_pos", &[p.agent_pos_dim]),
+            ("action", &[p.action_dim]),
+        ],
+        &dir.join("normalizer.json"),
+    )?;
     let state: CheckpointState = serde_json::from_str(&read_text("state.json")?)
         .map_err(|e| ckpt_err(&dir.join("state.json"), e.to_string()))?;
     if state.format_version != FORMAT_VERSION {
