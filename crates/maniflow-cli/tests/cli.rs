@@ -393,6 +393,48 @@ fn sim_demos_train_eval_smoke() {
     assert!(r["success_ci95"][0].as_f64().unwrap() <= r["success_rate"].as_f64().unwrap());
     assert!(r["latency_ms"]["median"].as_f64().unwrap() > 0.0);
     assert_eq!(r["per_episode"].as_array().unwrap().len(), 3);
+    // Flags out of range are named as flags (not as config keys to --set).
+    for (args, flag) in [
+        (
+            vec![
+                "eval",
+                "--checkpoint",
+                s(&run),
+                "--env",
+                "sim:push",
+                "--episodes",
+                "0",
+                "--out",
+                s(&report),
+            ],
+            "--episodes",
+        ),
+        (
+            vec![
+                "eval",
+                "--checkpoint",
+                s(&run),
+                "--env",
+                "sim:push",
+                "--steps",
+                "0",
+                "--out",
+                s(&report),
+            ],
+            "--steps",
+        ),
+        (
+            vec!["serve", "--checkpoint", s(&run), "--steps", "0"],
+            "--steps",
+        ),
+        (
+            vec!["bench", "--configs", "tiny", "--train-iters", "0"],
+            "--train-iters",
+        ),
+    ] {
+        let e = fails(&args);
+        assert!(e.contains(flag) && !e.contains("--set"), "{args:?}: {e}");
+    }
 
     // Bad input: unknown task (known ones listed), zero episodes, mismatched observation shapes.
     let e = fails(&[

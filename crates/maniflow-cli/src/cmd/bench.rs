@@ -58,6 +58,12 @@ fn identity_normalizer(channels: usize) -> ChannelNormalizer {
 
 /// Runs `maniflow bench`.
 pub fn run(args: Args) -> Result<()> {
+    anyhow::ensure!(args.train_iters >= 1, "--train-iters must be at least 1");
+    anyhow::ensure!(args.infer_iters >= 1, "--infer-iters must be at least 1");
+    anyhow::ensure!(
+        !args.steps.is_empty() && !args.steps.contains(&0),
+        "--steps must list Euler step counts of at least 1, e.g. 1,2,10"
+    );
     let device = crate::device::parse(&args.device)?;
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())

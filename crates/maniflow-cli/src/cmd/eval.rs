@@ -84,6 +84,8 @@ fn run_metaworld(args: &Args, task: &str) -> Result<()> {
 
 /// Runs `maniflow eval`.
 pub fn run(args: Args) -> Result<()> {
+    anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
+    anyhow::ensure!(args.episodes >= 1, "--episodes must be at least 1");
     if let Some(task) = args.env.strip_prefix("metaworld:") {
         return run_metaworld(&args, task);
     }

@@ -54,6 +54,7 @@ fn take(
 
 /// Runs `maniflow predict`.
 pub fn run(args: Args) -> Result<()> {
+    anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
     let device = crate::device::parse(&args.device)?;
     let dir = checkpoint::resolve(&args.checkpoint)?;
     let policy = checkpoint::load(&dir)?

@@ -44,6 +44,7 @@ pub struct Args {
 
 /// Builds the server for `args` (shared with `eval --env metaworld:...`).
 pub fn build(args: &Args) -> Result<PolicyServer> {
+    anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
     let device = crate::device::parse(&args.device)?;
     let execution = match args.execution.as_str() {
         "chunk" => Execution::Chunk,
