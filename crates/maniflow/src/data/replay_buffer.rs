@@ -77,12 +77,133 @@ fn open_store(path: &Path) -> Result<Arc<FilesystemStore>> {
     ))
 }
 
-/// Reads one whole array as f32, whatever its numeric dtype.
-fn read_array(store: &Arc<FilesystemStore>, root: &Path, key: &str) -> Result<ArrayF32> {
+/// Most elements one array may declare (16 GiB as f32), checked before anything is allocated.
+const MAX_ELEMENTS: u64 = 1 << 32;
+/// Most frames (and episodes) a buffer may declare.
+const MAX_FRAMES: u64 = 1 << 30;
+
+/// Opens an array and checks what its metadata declares before any data is read: the number of
+/// frames (`expect_frames`, from `meta/episode_ends`), a bounded element count, and that every
+/// chunk exists (a missing chunk would silently read as the fill value).
+fn open_checked(
+    store: &Arc<FilesystemStore>,
+    root: &Path,
+    key: &str,
+    expect_frames: Option<usize>,
+) -> Result<(Array<FilesystemStore>, Vec<usize>)> {
     let apath = root.join(key.trim_start_matches('/'));
     let array = Array::open(store.clone(), key)
         .map_err(|e| dataset_err(&apath, format!("cannot open array: {e}")))?;
-    let shape: Vec<usize> = array.shape().iter().map(|&d| d as usize).collect();
+    let dims = array.shape().to_vec();
+    let elements = dims.iter().try_fold(1u64, |acc, &d| acc.checked_mul(d));
+    match elements {
+        Some(n) if n <= MAX_ELEMENTS && dims.first().is_none_or(|&f| f <= MAX_FRAMES) => {}
+        _ => {
+            return Err(dataset_err(
+                &apath,
+                format!(
+                    "declares shape {dims:?}, more than the limit of {MAX_ELEMENTS} elements \
+                     ({MAX_FRAMES} frames)"
+                ),
+            ))
+        }
+    }
+    let shape: Vec<usize> = dims.iter().map(|&d| d as usize).collect();
+    if let Some(total) = expect_frames {
+        if shape.first() != Some(&total) {
+            return Err(dataset_err(
+                &apath,
+                format!(
+                    "has {} frames (shape {shape:?}) but meta/episode_ends ends at {total}",
+                    shape.first().unwrap_or(&0)
+                ),
+            ));
+        }
+    }
+    let grid = array.chunk_grid_shape().to_vec();
+    let mut index = vec![0u64; grid.len()];
+    if grid.iter().all(|&g| g > 0) {
+        loop {
+            let chunk = array.chunk_key(&index);
+            if !root.join(chunk.as_str()).is_file() {
+                return Err(dataset_err(
+                    &apath,
+                    format!(
+                        "chunk `{}` is missing: every chunk of a replay-buffer array must exist \
+                         (a missing one would read as the fill value)",
+                        chunk.as_str()
+                    ),
+                ));
+            }
+            // Next chunk index, last dimension fastest.
+            let mut d = grid.len();
+            loop {
+                if d == 0 {
+                    break;
+                }
+                d -= 1;
+                index[d] += 1;
+                if index[d] < grid[d] {
+                    break;
+                }
+                index[d] = 0;
+            }
+            if index.iter().all(|&i| i == 0) {
+                break;
+            }
+        }
+    }
+    Ok((array, shape))
+}
+
+/// Reads `meta/episode_ends` as integers (an f32 round trip is wrong above 2^24 frames).
+fn read_episode_ends(store: &Arc<FilesystemStore>, root: &Path) -> Result<Vec<i64>> {
+    let key = "/meta/episode_ends";
+    let apath = root.join("meta/episode_ends");
+    let (array, shape) = open_checked(store, root, key, None)?;
+    if shape.len() != 1 {
+        return Err(dataset_err(
+            &apath,
+            format!("expected a 1-D array, got shape {shape:?}"),
+        ));
+    }
+    let dtype = array.data_type().to_string();
+    let subset = array.subset_all();
+    let read_err = |e: zarrs::array::ArrayError| dataset_err(&apath, format!("cannot decode: {e}"));
+    match dtype.split_whitespace().next().unwrap_or("") {
+        "int64" => array
+            .retrieve_array_subset::<Vec<i64>>(&subset)
+            .map_err(read_err),
+        "int32" => Ok(array
+            .retrieve_array_subset::<Vec<i32>>(&subset)
+            .map_err(read_err)?
+            .into_iter()
+            .map(i64::from)
+            .collect()),
+        "uint64" => array
+            .retrieve_array_subset::<Vec<u64>>(&subset)
+            .map_err(read_err)?
+            .into_iter()
+            .map(|v| {
+                i64::try_from(v).map_err(|_| dataset_err(&apath, format!("entry {v} is too large")))
+            })
+            .collect(),
+        other => Err(dataset_err(
+            &apath,
+            format!("dtype {other}: episode ends must be integers (int64, int32 or uint64)"),
+        )),
+    }
+}
+
+/// Reads one whole array as f32, whatever its numeric dtype.
+fn read_array(
+    store: &Arc<FilesystemStore>,
+    root: &Path,
+    key: &str,
+    expect_frames: Option<usize>,
+) -> Result<ArrayF32> {
+    let apath = root.join(key.trim_start_matches('/'));
+    let (array, shape) = open_checked(store, root, key, expect_frames)?;
     let dtype_full = array.data_type().to_string();
     let dtype = dtype_full
         .split_whitespace()
@@ -162,27 +283,17 @@ impl ReplayBuffer {
                 "missing `meta/episode_ends` (not a DP3 / Diffusion Policy replay buffer?)",
             ));
         }
-        let ends = read_array(&store, path, "/meta/episode_ends")?;
-        if ends.shape.len() != 1 {
-            return Err(dataset_err(
-                &path.join("meta/episode_ends"),
-                format!("expected a 1-D array, got shape {:?}", ends.shape),
-            ));
-        }
-        let mut episode_ends = Vec::with_capacity(ends.data.len());
+        let ends = read_episode_ends(&store, path)?;
+        let mut episode_ends = Vec::with_capacity(ends.len());
         let mut prev = 0usize;
-        for (i, v) in ends.data.iter().enumerate() {
-            if *v < 0.0
-                || v.fract() != 0.0
-                || (*v as usize) <= prev && i > 0
-                || (i == 0 && *v <= 0.0)
-            {
+        for (i, &v) in ends.iter().enumerate() {
+            if v <= 0 || (v as usize) <= prev && i > 0 || v as u64 > MAX_FRAMES {
                 return Err(dataset_err(
                     &path.join("meta/episode_ends"),
                     format!("entry {i} = {v} is not a strictly increasing positive index"),
                 ));
             }
-            prev = *v as usize;
+            prev = v as usize;
             episode_ends.push(prev);
         }
         if episode_ends.is_empty() {
@@ -206,17 +317,7 @@ impl ReplayBuffer {
                     ),
                 ));
             }
-            let arr = read_array(&store, path, &format!("/data/{key}"))?;
-            if arr.shape.first() != Some(&total) {
-                return Err(dataset_err(
-                    &path.join("data").join(&key),
-                    format!(
-                        "has {} frames (shape {:?}) but meta/episode_ends ends at {total}",
-                        arr.shape.first().unwrap_or(&0),
-                        arr.shape
-                    ),
-                ));
-            }
+            let arr = read_array(&store, path, &format!("/data/{key}"), Some(total))?;
             if let Some(i) = arr.data.iter().position(|v| !v.is_finite()) {
                 let frame = i / arr.frame_len().max(1);
                 return Err(dataset_err(
@@ -421,6 +522,38 @@ mod tests {
         std::fs::remove_dir_all(path.join("meta/episode_ends")).unwrap();
         let err = ReplayBuffer::open(&path, &[]).unwrap_err().to_string();
         assert!(err.contains("meta/episode_ends"), "{err}");
+    }
+
+    /// Issue 10, classes 3 and 6: a missing chunk is an error naming it (not zeros), and a
+    /// declared shape is checked before anything is allocated.
+    #[test]
+    fn missing_chunks_and_huge_declared_shapes_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("b.zarr");
+        let mut arrays = BTreeMap::new();
+        arrays.insert("action".to_string(), arr(vec![250, 4], |i| i as f32));
+        ReplayBuffer::write(&path, &[100, 250], &arrays).unwrap();
+        assert!(ReplayBuffer::open(&path, &[]).is_ok());
+        let chunk = path.join("data/action/1.0");
+        let saved = std::fs::read(&chunk).unwrap();
+        std::fs::remove_file(&chunk).unwrap();
+        let err = ReplayBuffer::open(&path, &[]).unwrap_err().to_string();
+        assert!(err.contains("chunk `data/action/1.0` is missing"), "{err}");
+        std::fs::write(&chunk, saved).unwrap();
+        let meta = path.join("data/action/.zarray");
+        let text = std::fs::read_to_string(&meta).unwrap();
+        let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+        v["shape"] = serde_json::json!([1u64 << 40, 4]);
+        std::fs::write(&meta, v.to_string()).unwrap();
+        let err = ReplayBuffer::open(&path, &[]).unwrap_err().to_string();
+        assert!(err.contains("declares shape"), "{err}");
+        v["shape"] = serde_json::json!([260, 4]);
+        std::fs::write(&meta, v.to_string()).unwrap();
+        let err = ReplayBuffer::open(&path, &[]).unwrap_err().to_string();
+        assert!(
+            err.contains("260 frames") && err.contains("ends at 250"),
+            "{err}"
+        );
     }
 
     #[test]
