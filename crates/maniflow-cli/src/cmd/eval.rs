@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use maniflow::rollout::{evaluate, EvalReport, EvalSettings};
-use maniflow::train::checkpoint;
 use maniflow::weights::write_atomic;
 use maniflow::Policy;
 
@@ -64,13 +63,7 @@ pub fn run_eval(
 /// project's MetaWorld client against it.
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
     let device = crate::device::parse(&args.device)?;
-    let dir = checkpoint::resolve(&args.checkpoint)?;
-    let policy = checkpoint::load(&dir)?
-        .policy(&device)
-        .with_context(|| format!("loading {}", dir.display()))?;
-    let steps = args
-        .steps
-        .unwrap_or(policy.config.policy.num_inference_steps);
+    let (policy, steps) = super::load_acting_policy(&args.checkpoint, args.steps, &device)?;
     let evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
     let report = evaluator.run(task, args.episodes, args.seed, &args.out, false)?;
     println!(
@@ -92,13 +85,7 @@ pub fn run(args: Args) -> Result<()> {
     let device = crate::device::parse(&args.device)?;
     // Resolve the environment before loading anything, so a typo fails fast.
     crate::envs::make(&args.env, false)?;
-    let dir = checkpoint::resolve(&args.checkpoint)?;
-    let policy = checkpoint::load(&dir)?
-        .policy(&device)
-        .with_context(|| format!("loading {}", dir.display()))?;
-    let steps = args
-        .steps
-        .unwrap_or(policy.config.policy.num_inference_steps);
+    let (policy, steps) = super::load_acting_policy(&args.checkpoint, args.steps, &device)?;
     let settings = EvalSettings {
         episodes: args.episodes,
         seed: args.seed,
@@ -106,7 +93,7 @@ pub fn run(args: Args) -> Result<()> {
         max_steps: None,
     };
     let report = run_eval(&policy, &args.env, &settings, &device, true)
-        .with_context(|| format!("evaluating {} in {}", dir.display(), args.env))?;
+        .with_context(|| format!("evaluating {} in {}", args.checkpoint.display(), args.env))?;
     write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
     println!(
         "{}: success {}/{} = {:.1}% (95% CI {:.1}-{:.1}%), mean length {:.1}, latency median {:.2} ms p95 {:.2} ms ({} steps) -> {}",

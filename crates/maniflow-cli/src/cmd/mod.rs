@@ -11,7 +11,24 @@ pub mod serve;
 pub mod sim;
 pub mod train;
 
-use maniflow::Error;
+use anyhow::Context;
+use maniflow::train::checkpoint;
+use maniflow::{Error, Policy};
+
+/// The acting (EMA) policy of a checkpoint or run folder, and the Euler step count to use:
+/// `steps`, or the checkpoint's `policy.num_inference_steps`.
+pub fn load_acting_policy(
+    path: &std::path::Path,
+    steps: Option<usize>,
+    device: &burn::tensor::Device,
+) -> anyhow::Result<(Policy, usize)> {
+    let dir = checkpoint::resolve(path)?;
+    let policy = checkpoint::load(&dir)?
+        .policy(device)
+        .with_context(|| format!("loading {}", dir.display()))?;
+    let steps = steps.unwrap_or(policy.config.policy.num_inference_steps);
+    Ok((policy, steps))
+}
 
 /// A one-line fix for the errors users commonly hit.
 pub fn hint(err: &anyhow::Error) -> Option<String> {

@@ -6,7 +6,6 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use maniflow::train::checkpoint;
 use maniflow_serve::{Execution, PolicyServer, ServerConfig};
 
 /// Arguments of `maniflow serve`.
@@ -51,13 +50,7 @@ pub fn build(args: &Args) -> Result<PolicyServer> {
         "ensemble" => Execution::Ensemble { k: args.ensemble_k },
         other => bail!("unknown --execution `{other}` (expected chunk or ensemble)"),
     };
-    let dir = checkpoint::resolve(&args.checkpoint)?;
-    let policy = checkpoint::load(&dir)?
-        .policy(&device)
-        .with_context(|| format!("loading {}", dir.display()))?;
-    let steps = args
-        .steps
-        .unwrap_or(policy.config.policy.num_inference_steps);
+    let (policy, steps) = super::load_acting_policy(&args.checkpoint, args.steps, &device)?;
     let cfg = ServerConfig {
         steps,
         execution,
