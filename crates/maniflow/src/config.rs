@@ -113,11 +113,14 @@ pub struct EncoderConfig {
     pub crop_min: Option<[f32; 3]>,
     /// Upper corner of the workspace crop box (raw xyz).
     pub crop_max: Option<[f32; 3]>,
-    /// Append one permutation-invariant token per observation step: the max over the step's
-    /// point features (DP3's global feature), with the proprioception feature. Point tokens
-    /// chosen by FPS change order and position from frame to frame; the pooled token does not.
-    /// Off in the paper configs (see docs/BENCHMARKS.md, MetaWorld diagnosis).
-    pub global_token: bool,
+    /// Points of each step pooled into one extra, permutation-invariant token (0: none, the
+    /// paper's setting): FPS keeps `max(context_points, global_points)` points, the first
+    /// `context_points` of them are the point tokens (FPS is greedy, so they are exactly the
+    /// FPS-`context_points` selection), and the max over all their PointNet features, with the
+    /// proprioception feature, is appended as one token (DP3's global feature). Point tokens
+    /// chosen by FPS change order and position from frame to frame; the pooled token does not
+    /// (see docs/BENCHMARKS.md, MetaWorld diagnosis).
+    pub global_points: usize,
 }
 
 impl Default for EncoderConfig {
@@ -131,7 +134,7 @@ impl Default for EncoderConfig {
             proprio_mask_prob: 0.0,
             crop_min: None,
             crop_max: None,
-            global_token: false,
+            global_points: 0,
         }
     }
 }
@@ -139,7 +142,12 @@ impl Default for EncoderConfig {
 impl EncoderConfig {
     /// Context tokens per observation step: the point tokens, plus the pooled one if enabled.
     pub fn tokens_per_step(&self) -> usize {
-        self.context_points + usize::from(self.global_token)
+        self.context_points + usize::from(self.global_points > 0)
+    }
+
+    /// Points FPS keeps per step: the point tokens, or more for the pooled token.
+    pub fn fps_points(&self) -> usize {
+        self.context_points.max(self.global_points)
     }
 
     /// Width of one context token: point feature + proprioception feature.
@@ -742,6 +750,7 @@ impl Config {
         bounded("policy.agent_pos_dim", p.agent_pos_dim, 4096)?;
         bounded("policy.num_inference_steps", p.num_inference_steps, 10_000)?;
         bounded("encoder.context_points", e.context_points, 65_536)?;
+        bounded("encoder.global_points", e.global_points, 65_536)?;
         bounded("encoder.output_dim", e.output_dim, 8192)?;
         for &w in &e.state_mlp {
             bounded("encoder.state_mlp", w, 8192)?;

@@ -72,6 +72,12 @@ pub enum Error {
         /// Where, and the likely cause.
         reason: String,
     },
+    /// The background data thread could not produce a batch.
+    #[error("data loader thread failed: {reason}")]
+    Loader {
+        /// Its panic message or why it stopped.
+        reason: String,
+    },
     /// An I/O error on a named path.
     #[error("{path}: {source}")]
     Io {

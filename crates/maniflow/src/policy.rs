@@ -47,7 +47,7 @@ impl PolicyNet {
     /// Context tokens of a batch of (normalised) observation histories.
     ///
     /// # Shapes
-    /// - points: `[batch, n_obs_steps, context_points, point_channels]`
+    /// - points: `[batch, n_obs_steps, fps_points, point_channels]`
     /// - agent_pos: `[batch, n_obs_steps, agent_pos_dim]`
     /// - output: `[batch, n_obs_steps * tokens_per_step, token_dim]`
     pub fn encode(&self, points: Tensor<4>, agent_pos: Tensor<3>) -> Tensor<3> {
@@ -138,12 +138,12 @@ impl Policy {
     /// steps are used, as in the reference).
     ///
     /// # Shapes
-    /// - returns points `[batch, n_obs_steps, context_points, point_channels]` and agent_pos
+    /// - returns points `[batch, n_obs_steps, fps_points, point_channels]` and agent_pos
     ///   `[batch, n_obs_steps, agent_pos_dim]`
     pub fn preprocess(&self, obs: &Observation, device: &Device) -> Result<(Tensor<4>, Tensor<3>)> {
         let (b, n, c_in) = self.check_observation(obs)?;
         let p = &self.config.policy;
-        let k = self.config.encoder.context_points;
+        let k = self.config.encoder.fps_points();
         let pc_norm = self.normalizer.get("point_cloud")?;
         let steps_pc = obs.point_cloud.shape[1];
         let steps_ap = obs.agent_pos.shape[1];

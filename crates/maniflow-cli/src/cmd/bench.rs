@@ -84,7 +84,7 @@ pub fn run(args: Args) -> Result<()> {
                 .unwrap_or_default(),
         )?;
         let p = &cfg.policy;
-        let k = cfg.encoder.context_points;
+        let k = cfg.encoder.fps_points();
         let b = cfg.train.batch_size;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let mut rand_vec =

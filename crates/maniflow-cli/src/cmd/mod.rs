@@ -42,6 +42,7 @@ pub fn hint(err: &anyhow::Error) -> Option<String> {
         Error::TensorFile { .. } => "the file must be a complete safetensors file with the named tensors".into(),
         Error::Evaluation { .. } => "check train.eval_env (e.g. sim:push) and that the environment matches the config's shapes".into(),
         Error::NonFinite { .. } => "nothing was sent: a NaN or infinite action never leaves maniflow".into(),
+        Error::Loader { .. } => "the data thread stopped; the message above says why".into(),
         Error::Io { .. } => return None,
     })
 }

@@ -25,7 +25,7 @@ use crate::error::{Error, Result};
 pub struct Batch {
     /// Number of samples.
     pub size: usize,
-    /// `[size, n_obs_steps, context_points, point_channels]`.
+    /// `[size, n_obs_steps, fps_points, point_channels]` (`EncoderConfig::fps_points`).
     pub points: Vec<f32>,
     /// `[size, n_obs_steps, agent_pos_dim]`.
     pub agent_pos: Vec<f32>,
@@ -72,7 +72,7 @@ pub fn preprocess_points(
 pub struct TrainingData {
     /// Normaliser fitted on the whole buffer.
     pub normalizer: Normalizer,
-    /// `[T, context_points, point_channels]`, normalised.
+    /// `[T, fps_points, point_channels]`, normalised.
     pub points: Vec<f32>,
     /// `[T, agent_pos_dim]`, normalised.
     pub agent_pos: Vec<f32>,
@@ -126,6 +126,12 @@ impl TrainingData {
         let st = buf.get(&d.state_key)?;
         let ac = buf.get(&d.action_key)?;
         let c_in = *pc.shape.last().unwrap_or(&0);
+        if pc.shape.len() == 3 && pc.shape[1] == 0 {
+            return Err(Error::Dataset {
+                path: buf.path.join("data").join(&d.point_cloud_key),
+                reason: format!("shape {:?}: the clouds have 0 points", pc.shape),
+            });
+        }
         if pc.shape.len() != 3 || c_in < p.point_channels || (c_in != 3 && c_in != 6) {
             return Err(Error::Dataset {
                 path: buf.path.join("data").join(&d.point_cloud_key),
@@ -152,7 +158,7 @@ impl TrainingData {
         let st_norm = ChannelNormalizer::fit(&st.data, p.agent_pos_dim, mode);
         let ac_norm = ChannelNormalizer::fit(&ac.data, p.action_dim, mode);
         let t_total = pc.shape[0];
-        let k = cfg.encoder.context_points;
+        let k = cfg.encoder.fps_points();
         let mut points = Vec::with_capacity(t_total * k * p.point_channels);
         for t in 0..t_total {
             points.extend(preprocess_points(
@@ -204,7 +210,7 @@ impl TrainingData {
         mask_rng: Option<&mut rand::rngs::StdRng>,
     ) -> Batch {
         let p = &self.cfg.policy;
-        let k = self.cfg.encoder.context_points;
+        let k = self.cfg.encoder.fps_points();
         let pf = k * p.point_channels;
         let (da, ds) = (p.action_dim, p.agent_pos_dim);
         let mut batch = Batch {
@@ -286,7 +292,7 @@ pub struct BatchLoader {
 
 impl BatchLoader {
     /// Starts producing batches for global steps `start_step..end_step`.
-    pub fn start(data: Arc<TrainingData>, start_step: usize, end_step: usize) -> Self {
+    pub fn start(data: Arc<TrainingData>, start_step: usize, end_step: usize) -> Result<Self> {
         let (tx, rx) = bounded(4);
         let spe = data.steps_per_epoch();
         let handle = std::thread::Builder::new()
@@ -302,16 +308,32 @@ impl BatchLoader {
                     }
                 }
             })
-            .expect("spawn data thread");
-        Self {
+            .map_err(|e| Error::Loader {
+                reason: format!("cannot start the data thread: {e}"),
+            })?;
+        Ok(Self {
             rx,
             handle: Some(handle),
-        }
+        })
     }
 
-    /// The next batch with its (epoch, index in epoch), or `None` when the range is exhausted.
-    pub fn next_batch(&self) -> Option<(usize, usize, Batch)> {
-        self.rx.recv().ok()
+    /// The next batch with its (epoch, index in epoch). If the data thread stopped (it panicked,
+    /// or the step range is exhausted) the error carries its panic message.
+    pub fn next_batch(&mut self) -> Result<(usize, usize, Batch)> {
+        match self.rx.recv() {
+            Ok(b) => Ok(b),
+            Err(_) => {
+                let reason = match self.handle.take().map(|h| h.join()) {
+                    Some(Err(panic)) => panic
+                        .downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                        .unwrap_or_else(|| "it panicked".into()),
+                    _ => "no more batches in the step range".into(),
+                };
+                Err(Error::Loader { reason })
+            }
+        }
     }
 }
 
@@ -421,11 +443,44 @@ mod tests {
     fn loader_thread_serves_steps_in_order() {
         let data = Arc::new(tiny_data());
         let spe = data.steps_per_epoch();
-        let loader = BatchLoader::start(data.clone(), 2, 2 + spe + 1);
+        let mut loader = BatchLoader::start(data.clone(), 2, 2 + spe + 1).unwrap();
         let (e, i, b) = loader.next_batch().unwrap();
         assert_eq!((e, i), (2 / spe, 2 % spe));
         assert_eq!(b, data.train_batch(e, i));
         drop(loader);
+    }
+
+    /// Issue 10, class 2: a failing data thread surfaces its own message as an error (not a
+    /// second panic in the trainer), and clouds of 0 points are refused at load.
+    #[test]
+    fn loader_failure_and_empty_clouds_are_errors() {
+        let mut broken = tiny_data();
+        broken.points.truncate(3);
+        let mut loader = BatchLoader::start(Arc::new(broken), 0, 1).unwrap();
+        let e = loader.next_batch().unwrap_err().to_string();
+        assert!(
+            e.contains("data loader thread failed") && e.contains("out of range"),
+            "{e}"
+        );
+        let cfg = Config::load("tiny", &[]).unwrap();
+        let mut arrays = synthetic_buffer(2, 10, 8, 2, 3, 0);
+        arrays.insert(
+            "point_cloud".into(),
+            crate::data::ArrayF32 {
+                shape: vec![20, 0, 3],
+                data: vec![],
+                stored_dtype: "float32".into(),
+            },
+        );
+        let buf = ReplayBuffer {
+            path: "mem".into(),
+            episode_ends: vec![10, 20],
+            arrays,
+        };
+        let e = TrainingData::from_buffer(&buf, &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("point_cloud") && e.contains("0 points"), "{e}");
     }
 
     #[test]

@@ -95,7 +95,10 @@ pub struct ObsEncoder {
     pub extractor: PointNet,
     /// Proprioception MLP (ReLU between layers, none after the last).
     pub state_mlp: Vec<Linear>,
-    /// Append the max-pooled point feature of each step as one more token.
+    /// Point tokens per step (the first this many of the given points).
+    #[module(skip)]
+    pub context_points: usize,
+    /// Append the max over all given points' features of each step as one more token.
     #[module(skip)]
     pub global_token: bool,
 }
@@ -117,7 +120,8 @@ impl ObsEncoder {
         Self {
             extractor: PointNet::new(point_channels, cfg, device),
             state_mlp,
-            global_token: cfg.global_token,
+            context_points: cfg.context_points,
+            global_token: cfg.global_points > 0,
         }
     }
 
@@ -127,13 +131,19 @@ impl ObsEncoder {
     /// - points: `[batch, n_obs_steps, points, channels]` (normalised)
     /// - agent_pos: `[batch, n_obs_steps, agent_pos_dim]` (normalised)
     /// - output: `[batch, n_obs_steps * tokens, output_dim + state_width]` with `tokens =
-    ///   points` (+ 1 pooled token, last in each step, with `global_token`)
+    ///   min(points, context_points)` (+ 1 token pooled over all points, last in each step, with
+    ///   `global_token`)
     pub fn forward(&self, points: Tensor<4>, agent_pos: Tensor<3>) -> Tensor<3> {
-        let [b, to, n, ch] = points.dims();
-        let mut pn = self.extractor.forward(points.reshape([b * to, n, ch])); // [b*to, n, f]
-        let mut n = n;
+        let [b, to, n_in, ch] = points.dims();
+        let all = self.extractor.forward(points.reshape([b * to, n_in, ch])); // [b*to, n_in, f]
+        let mut n = n_in.min(self.context_points);
+        let mut pn = if n < n_in {
+            all.clone().narrow(1, 0, n)
+        } else {
+            all.clone()
+        };
         if self.global_token {
-            let pooled = pn.clone().max_dim(1); // [b*to, 1, f]
+            let pooled = all.max_dim(1); // [b*to, 1, f]
             pn = Tensor::cat(vec![pn, pooled], 1);
             n += 1;
         }
@@ -184,7 +194,8 @@ mod tests {
         let cfg = EncoderConfig {
             output_dim: 8,
             state_mlp: vec![4, 4],
-            global_token: true,
+            context_points: 7,
+            global_points: 7,
             ..EncoderConfig::default()
         };
         let enc = ObsEncoder::new(3, 5, &cfg, &device);
@@ -205,9 +216,35 @@ mod tests {
             .reshape([2, 2, 8]);
         assert!((got - want).abs().max().into_scalar::<f32>() < 1e-6);
         // The pooled token does not depend on the order of the points.
-        let perm = Tensor::<4>::cat(vec![pts.clone().narrow(2, 3, 4), pts.narrow(2, 0, 3)], 2);
+        let perm = Tensor::<4>::cat(
+            vec![pts.clone().narrow(2, 3, 4), pts.clone().narrow(2, 0, 3)],
+            2,
+        );
         let a = enc.extractor.forward(perm.reshape([4, 7, 3])).max_dim(1);
-        assert!((a - feats.max_dim(1)).abs().max().into_scalar::<f32>() < 1e-6);
+        assert!(
+            (a - feats.clone().max_dim(1))
+                .abs()
+                .max()
+                .into_scalar::<f32>()
+                < 1e-6
+        );
+        // Pooling over more points than there are point tokens: the first 3 points are the
+        // tokens, the pooled token covers all 7.
+        let mut few = enc.clone();
+        few.context_points = 3;
+        let out = few.forward(pts, Tensor::<3>::zeros([2, 2, 5], &device));
+        assert_eq!(out.dims(), [2, 8, 12]);
+        let out = out.reshape([2, 2, 4, 12]).narrow(3, 0, 8);
+        let tokens = out.clone().narrow(2, 0, 3).reshape([4, 3, 8]);
+        assert!(
+            (tokens - feats.clone().narrow(1, 0, 3))
+                .abs()
+                .max()
+                .into_scalar::<f32>()
+                < 1e-6
+        );
+        let pooled = out.narrow(2, 3, 1).reshape([4, 1, 8]);
+        assert!((pooled - feats.max_dim(1)).abs().max().into_scalar::<f32>() < 1e-6);
     }
 
     #[test]

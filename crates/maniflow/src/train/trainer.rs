@@ -146,7 +146,7 @@ struct IndexEntry {
 
 fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (Tensor<4>, Tensor<3>, Tensor<3>) {
     let p = &cfg.policy;
-    let k = cfg.encoder.context_points;
+    let k = cfg.encoder.fps_points();
     (
         Tensor::from_data(
             TensorData::new(
@@ -552,10 +552,9 @@ pub fn train(
     };
     let mut epoch_losses: Vec<f64> = Vec::new();
     let mut last_val: Option<f64> = None;
-    let loader = BatchLoader::start(data.clone(), start_step, end_step);
+    let mut loader = BatchLoader::start(data.clone(), start_step, end_step)?;
     for step in start_step..end_step {
-        let (epoch, index_in_epoch, batch) =
-            loader.next_batch().expect("loader covers the step range");
+        let (epoch, index_in_epoch, batch) = loader.next_batch()?;
         let lr = cosine_with_warmup(t.lr, step, t.warmup_steps, total);
         let outcome = state.step(&batch, step, lr);
         let (loss_flow, loss_ct, grad_norm) =
