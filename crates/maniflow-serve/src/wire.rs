@@ -76,9 +76,18 @@ impl NdArray {
                     _ => return Err(bad("array without a shape".into())),
                 };
                 let arr = Self { dtype, shape, data };
-                let itemsize = arr.itemsize()?;
-                let n: usize = arr.shape.iter().product();
-                if n.checked_mul(itemsize) != Some(arr.data.len()) {
+                let itemsize = arr.itemsize().map_err(|_| {
+                    bad(format!(
+                        "unsupported dtype `{}` (expected a float, int, uint or bool dtype)",
+                        arr.dtype
+                    ))
+                })?;
+                // Checked: a shape whose product overflows must not pass the byte check.
+                let bytes = arr
+                    .shape
+                    .iter()
+                    .try_fold(itemsize, |acc, &d| acc.checked_mul(d));
+                if bytes != Some(arr.data.len()) {
                     return Err(bad(format!(
                         "{} bytes do not hold shape {:?} of {}",
                         arr.data.len(),
@@ -305,6 +314,22 @@ mod tests {
             let arr = NdArray::from_value(&nd(dtype, &[2], data), "x").unwrap();
             assert_eq!(arr.to_f32("x").unwrap(), want, "{dtype}");
         }
+    }
+
+    #[test]
+    fn overflowing_shapes_and_bad_dtypes_are_refused_with_the_key() {
+        // 2^33 x 2^31 x 4 bytes wraps to 0 in usize arithmetic: it must not pass as an empty array.
+        let e = NdArray::from_value(&nd("<f4", &[1 << 33, 1 << 31], vec![]), "point_cloud")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("point_cloud") && e.contains("do not hold"),
+            "{e}"
+        );
+        let e = NdArray::from_value(&nd("<c8", &[1], vec![0; 8]), "agent_pos")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`agent_pos`") && e.contains("<c8"), "{e}");
     }
 
     #[test]
