@@ -147,7 +147,15 @@ impl PolicyServer {
             match listener.accept() {
                 Ok((stream, _)) => {
                     let me = self.clone();
-                    std::thread::spawn(move || me.handle(stream));
+                    // A thread that cannot be created (resource limits) drops this connection;
+                    // the server keeps accepting.
+                    if std::thread::Builder::new()
+                        .name("maniflow-conn".into())
+                        .spawn(move || me.handle(stream))
+                        .is_err()
+                    {
+                        std::thread::sleep(Duration::from_millis(20));
+                    }
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
                     std::thread::sleep(Duration::from_millis(5))

@@ -150,6 +150,25 @@ impl ObsHistory {
     }
 }
 
+/// An environment's observation must keep the shapes of its spec (and of the episode's earlier
+/// frames) for the whole episode.
+fn check_frame(obs: &EnvObs, previous: Option<&EnvObs>, spec: &EnvSpec) -> Result<()> {
+    let points = obs.point_cloud.len();
+    let expected = previous.map_or(spec.n_points * spec.point_channels, |p| p.point_cloud.len());
+    if points != expected || obs.agent_pos.len() != spec.agent_pos_dim {
+        return Err(Error::Evaluation {
+            env: spec.name.clone(),
+            reason: format!(
+                "an observation changed shape mid-episode: {points} point values (expected \
+                 {expected}), {} agent_pos values (expected {})",
+                obs.agent_pos.len(),
+                spec.agent_pos_dim
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Checks that an environment produces what a policy was trained on.
 pub fn check_compatible(spec: &EnvSpec, policy: &Policy) -> Result<()> {
     let p = &policy.config.policy;
@@ -326,6 +345,7 @@ pub fn evaluate(
             let action = queue.pop_front().expect("non-empty chunk");
             let step = env.step(&action);
             length += 1;
+            check_frame(&step.obs, history.latest(), &spec)?;
             history.push(step.obs);
             if step.success {
                 success = true;
@@ -391,6 +411,28 @@ mod tests {
         let obs = h.to_observation(3);
         assert_eq!(obs.agent_pos.data, vec![2.0, 3.0]);
         assert_eq!(obs.point_cloud.shape, vec![1, 2, 1, 3]);
+    }
+
+    /// Issue 10, class 2: an env whose cloud changes size mid-episode is an error, not a panic.
+    #[test]
+    fn a_frame_that_changes_shape_is_an_error() {
+        let spec = EnvSpec {
+            name: "sim:test".into(),
+            n_points: 2,
+            point_channels: 3,
+            agent_pos_dim: 1,
+            action_dim: 1,
+            max_steps: 5,
+        };
+        let frame = |n: usize| EnvObs {
+            point_cloud: vec![0.0; n * 3],
+            agent_pos: vec![0.0],
+        };
+        assert!(check_frame(&frame(2), Some(&frame(2)), &spec).is_ok());
+        let e = check_frame(&frame(3), Some(&frame(2)), &spec)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sim:test") && e.contains("mid-episode"), "{e}");
     }
 
     #[test]

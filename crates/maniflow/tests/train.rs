@@ -281,6 +281,38 @@ fn resume_trusts_only_checkpoint_names_and_recovers_interrupted_runs() {
         std::fs::remove_file(&latest).unwrap();
     }
 
+    // 2. Optimizer moments of the wrong shape are refused on resume, naming the file and key.
+    let newest_dir = ckpts.join(
+        &checkpoint::complete_checkpoints(&ckpts)
+            .unwrap()
+            .last()
+            .unwrap()
+            .1,
+    );
+    let opt_path = newest_dir.join("optimizer.safetensors");
+    let good_opt = std::fs::read(&opt_path).unwrap();
+    let (mut moments, _) = maniflow::weights::read_safetensors(&opt_path).unwrap();
+    let (key, t) = moments.iter_mut().next().unwrap();
+    let key = key.clone();
+    // Moments are stored flat; one with a wrong length is refused.
+    t.data.pop();
+    t.shape = vec![t.data.len()];
+    std::fs::write(
+        &opt_path,
+        maniflow::weights::to_safetensors_bytes(&moments, None),
+    )
+    .unwrap();
+    let err = train(&cfg(3), &mut options(&data, &run, true), &mut |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("optimizer.safetensors") && err.contains(&key),
+        "{err}"
+    );
+    std::fs::write(&opt_path, good_opt).unwrap();
+    // (That resume already repaired LATEST; take it away again for the next case.)
+    let _ = std::fs::remove_file(&latest);
+
     // 4. Killed after the rename of the newest checkpoint, before LATEST moved: LATEST names an
     // older one (here: none of them) and a temporary file is left over.
     let newest = checkpoint::complete_checkpoints(&ckpts)

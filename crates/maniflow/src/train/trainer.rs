@@ -463,6 +463,46 @@ fn recover_resume_point(
     Ok(Some(ck))
 }
 
+/// Every AdamW moment (`m.<path>` / `v.<path>`) must belong to a parameter and hold as many
+/// values (stored flat).
+fn check_moments(
+    moments: &std::collections::BTreeMap<String, crate::weights::HostTensor>,
+    net: &PolicyNet,
+    source: &Path,
+) -> Result<()> {
+    let params: std::collections::BTreeMap<String, Vec<usize>> = crate::weights::collect(net)
+        .into_iter()
+        .map(|(k, t)| (k, t.shape))
+        .collect();
+    let bad = |reason: String| Error::Checkpoint {
+        path: source.to_path_buf(),
+        reason,
+    };
+    for (key, t) in moments {
+        let name = key
+            .strip_prefix("m.")
+            .or_else(|| key.strip_prefix("v."))
+            .ok_or_else(|| {
+                bad(format!(
+                    "`{key}` is not an AdamW moment (m.<param> or v.<param>)"
+                ))
+            })?;
+        // Moments are stored flat: `[numel]` of their parameter.
+        match params.get(name) {
+            Some(shape) if t.shape == [shape.iter().product::<usize>()] => {}
+            Some(shape) => {
+                return Err(bad(format!(
+                    "`{key}` has shape {:?}, expected [{}] (the parameter's {shape:?}, flat)",
+                    t.shape,
+                    shape.iter().product::<usize>()
+                )))
+            }
+            None => return Err(bad(format!("`{key}` names no parameter of the network"))),
+        }
+    }
+    Ok(())
+}
+
 fn same_section<T: PartialEq + Serialize>(a: &T, b: &T, name: &str, ckpt: &Path) -> Result<()> {
     if a == b {
         Ok(())
@@ -512,6 +552,11 @@ pub fn train(
         same_section(&ck.config.objective, &cfg.objective, "objective", &ck.path)?;
         state.online = load_into(state.online, &ck.model, &ck.path.join("model.safetensors"))?;
         state.ema = load_into(state.ema, &ck.ema, &ck.path.join("ema.safetensors"))?;
+        check_moments(
+            &ck.optimizer,
+            &state.online,
+            &ck.path.join("optimizer.safetensors"),
+        )?;
         state.opt.load_state(ck.state.step, &ck.optimizer, &device);
         start_step = ck.state.step;
         elapsed_before = ck.state.elapsed_s;
