@@ -185,6 +185,10 @@ pub struct DitxConfig {
     /// cross-attention can tell tokens apart from the first step (an option, see
     /// docs/BENCHMARKS.md, MetaWorld diagnosis).
     pub context_init: ContextInit,
+    /// Also feed the pooled observation token of each step (`encoder.global_points`) into the
+    /// condition c of every block, FiLM-style as DP3 conditions its U-Net, instead of only as
+    /// one context token among many (an option, see docs/BENCHMARKS.md, MetaWorld diagnosis).
+    pub global_cond: bool,
 }
 
 /// Initialisation of the observation-token embedding (`model.context_init`).
@@ -212,6 +216,7 @@ impl Default for DitxConfig {
             pre_norm_modality: false,
             lang_feature_dim: None,
             context_init: ContextInit::Normal,
+            global_cond: false,
         }
     }
 }
@@ -580,6 +585,12 @@ impl Config {
             return Err(Error::config("model.mlp_ratio", "must be positive"));
         }
         unit_interval("model.p_drop_attn", m.p_drop_attn, false)?;
+        if m.global_cond && e.global_points == 0 {
+            return Err(Error::config(
+                "model.global_cond",
+                "needs a pooled token: set encoder.global_points (e.g. 512)",
+            ));
+        }
         let o = &self.objective;
         unit_interval("objective.flow_batch_ratio", o.flow_batch_ratio, true)?;
         unit_interval(

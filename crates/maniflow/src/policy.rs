@@ -33,14 +33,26 @@ impl PolicyNet {
         let context_len = cfg.encoder.tokens_per_step() * p.n_obs_steps;
         Self {
             obs_encoder: ObsEncoder::new(p.point_channels, p.agent_pos_dim, &cfg.encoder, device),
-            model: Ditx::new(
-                &cfg.model,
-                p.action_dim,
-                p.horizon,
-                token_dim,
-                context_len,
-                device,
-            ),
+            model: {
+                let net = Ditx::new(
+                    &cfg.model,
+                    p.action_dim,
+                    p.horizon,
+                    token_dim,
+                    context_len,
+                    device,
+                );
+                if cfg.model.global_cond {
+                    net.with_global_cond(
+                        p.n_obs_steps,
+                        cfg.encoder.tokens_per_step(),
+                        token_dim,
+                        device,
+                    )
+                } else {
+                    net
+                }
+            },
         }
     }
 

@@ -20,7 +20,7 @@ impl RegressionObjective {
         let b = ctx.vis.dims()[0];
         let device = ctx.vis.device();
         let zeros = Tensor::<1>::zeros([b], &device);
-        let c = net.time_condition(zeros.clone(), zeros);
+        let c = net.condition(zeros.clone(), zeros, ctx);
         let kv = net.context_kv(ctx, &c);
         net.forward_cached(Tensor::zeros([b, net.horizon, action_dim], &device), c, &kv)
     }

@@ -28,9 +28,10 @@ pub fn euler_sample(
             DtMode::Relative => dt,
             DtMode::Absolute => t_i + dt,
         };
-        let c = net.time_condition(
+        let c = net.condition(
             Tensor::full([b], t_i, &device),
             Tensor::full([b], dt_in, &device),
+            ctx,
         );
         let v = if net.context_depends_on_time() {
             let kv = net.context_kv(ctx, &c);

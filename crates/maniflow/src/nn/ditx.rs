@@ -152,6 +152,8 @@ pub struct EmbeddedContext {
     pub vis: Tensor<3>,
     /// Language tokens, `[batch, lang_len, width]`.
     pub lang: Option<Tensor<3>>,
+    /// Observation part of the condition c (`model.global_cond`), `[batch, width]`.
+    pub global: Option<Tensor<2>>,
 }
 
 /// The DiT-X velocity network `v(x_t, t, dt | context)`.
@@ -181,6 +183,13 @@ pub struct Ditx {
     pub blocks: Vec<DitxBlock>,
     /// Output head.
     pub final_layer: FinalLayer,
+    /// `Linear(n_obs_steps x token_dim -> width)` from the pooled token of each step into c
+    /// (`model.global_cond`, FiLM-style as DP3 conditions its U-Net), if enabled.
+    pub global_cond: Option<Linear>,
+    /// (observation steps, tokens per step) of the context, for `global_cond`: the pooled
+    /// token is the last of each step.
+    #[module(skip)]
+    pub global_layout: Option<(usize, usize)>,
     /// Horizon (number of action tokens).
     #[module(skip)]
     pub horizon: usize,
@@ -238,7 +247,38 @@ impl Ditx {
                 norm_final: RmsNormConfig::new(w).with_epsilon(1e-6).init(device),
                 ffn_final: Mlp::new(w, w, action_dim, Init::Xavier, Init::Zeros, device),
             },
+            global_cond: None,
+            global_layout: None,
             horizon,
+        }
+    }
+
+    /// Adds the observation path into c: the pooled token (last of each of `steps` groups of
+    /// `tokens_per_step` context tokens, `token_dim` wide) goes through a Xavier-initialised
+    /// linear layer and is added to the time condition.
+    pub fn with_global_cond(
+        mut self,
+        steps: usize,
+        tokens_per_step: usize,
+        token_dim: usize,
+        device: &Device,
+    ) -> Self {
+        let w = self.timestep_target_t_adaptor.weight.dims()[1];
+        self.global_cond = Some(linear(steps * token_dim, w, true, Init::Xavier, device));
+        self.global_layout = Some((steps, tokens_per_step));
+        self
+    }
+
+    /// The condition c of every block: the time condition, plus the observation part when
+    /// `global_cond` is on.
+    ///
+    /// # Shapes
+    /// - t / dt: `[batch]` -> `[batch, width]`
+    pub fn condition(&self, t: Tensor<1>, dt: Tensor<1>, ctx: &EmbeddedContext) -> Tensor<2> {
+        let c = self.time_condition(t, dt);
+        match &ctx.global {
+            Some(g) => c + g.clone(),
+            None => c,
         }
     }
 
@@ -258,14 +298,25 @@ impl Ditx {
     /// # Shapes
     /// - vis_cond: `[batch, context_len, token_dim]`, lang: `[batch, lang_len, lang_feature_dim]`
     pub fn embed_context(&self, vis_cond: Tensor<3>, lang: Option<Tensor<3>>) -> EmbeddedContext {
-        let len = vis_cond.dims()[1];
+        let [b, len, token_dim] = vis_cond.dims();
+        let global = match (&self.global_cond, self.global_layout) {
+            (Some(layer), Some((steps, per_step))) => {
+                let pooled = vis_cond
+                    .clone()
+                    .reshape([b, steps, per_step, token_dim])
+                    .narrow(2, per_step - 1, 1)
+                    .reshape([b, steps * token_dim]);
+                Some(layer.forward(pooled))
+            }
+            _ => None,
+        };
         let vis = self.vis_cond_obs_emb.forward(vis_cond)
             + self.vis_cond_pos_embed.val().narrow(1, 0, len);
         let lang = match (lang, &self.lang_adaptor) {
             (Some(l), Some(adaptor)) => Some(adaptor.forward(l)),
             _ => None,
         };
-        EmbeddedContext { vis, lang }
+        EmbeddedContext { vis, lang, global }
     }
 
     /// Whether the cross-attention keys/values depend on the time condition (pre-norm modality),
@@ -326,8 +377,8 @@ impl Ditx {
         vis_cond: Tensor<3>,
         lang: Option<Tensor<3>>,
     ) -> Tensor<3> {
-        let c = self.time_condition(t, dt);
         let ctx = self.embed_context(vis_cond, lang);
+        let c = self.condition(t, dt, &ctx);
         let kv = self.context_kv(&ctx, &c);
         self.forward_cached(x, c, &kv)
     }
@@ -403,6 +454,34 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn global_cond_reads_the_last_token_of_each_step_into_c() {
+        let device = Device::flex();
+        // 2 steps x 6 tokens, the pooled token last in each step.
+        let net = Ditx::new(&cfg(), 3, 4, 10, 12, &device).with_global_cond(2, 6, 10, &device);
+        let net = net.map(&mut crate::weights::tests_support::Perturb { std: 0.3, seed: 5 });
+        let x = Tensor::<3>::random([1, 4, 3], Distribution::Normal(0.0, 1.0), &device);
+        let t = Tensor::<1>::from_floats([0.3], &device);
+        let dt = Tensor::<1>::from_floats([0.5], &device);
+        let vis = Tensor::<3>::random([1, 12, 10], Distribution::Normal(0.0, 1.0), &device);
+        let ctx = net.embed_context(vis.clone(), None);
+        let c = net.condition(t.clone(), dt.clone(), &ctx);
+        let want = net.time_condition(t.clone(), dt.clone())
+            + net.global_cond.as_ref().unwrap().forward(
+                Tensor::cat(
+                    vec![vis.clone().narrow(1, 5, 1), vis.clone().narrow(1, 11, 1)],
+                    2,
+                )
+                .reshape([1, 20]),
+            );
+        assert!((c.clone() - want).abs().max().into_scalar::<f32>() < 1e-5);
+        // The cached path (used by the sampler) equals the full forward pass.
+        let kv = net.context_kv(&ctx, &c);
+        let cached = net.forward_cached(x.clone(), c, &kv);
+        let full = net.forward(x, t, dt, vis, None);
+        assert!((full - cached).abs().max().into_scalar::<f32>() < 1e-6);
     }
 
     #[test]
