@@ -431,6 +431,17 @@ fn sim_demos_train_eval_smoke() {
             vec!["bench", "--configs", "tiny", "--train-iters", "0"],
             "--train-iters",
         ),
+        (
+            vec![
+                "data",
+                "synth",
+                "--points",
+                "1000000000000",
+                "--out",
+                s(&report),
+            ],
+            "--points",
+        ),
     ] {
         let e = fails(&args);
         assert!(e.contains(flag) && !e.contains("--set"), "{args:?}: {e}");

@@ -48,6 +48,18 @@ pub fn run(cmd: Command) -> Result<()> {
             if episodes == 0 || length == 0 || points == 0 {
                 anyhow::bail!("--episodes, --length and --points must be at least 1");
             }
+            // Bounded before allocating: frames x points x 3 floats.
+            const MAX_VALUES: usize = 1 << 30;
+            let values = episodes
+                .checked_mul(length)
+                .and_then(|f| f.checked_mul(points))
+                .and_then(|v| v.checked_mul(3));
+            if values.is_none_or(|v| v > MAX_VALUES) {
+                anyhow::bail!(
+                    "--episodes x --length x --points x 3 = {episodes} x {length} x {points} x 3 \
+                     exceeds the limit of {MAX_VALUES} point values"
+                );
+            }
             let ends: Vec<usize> = (1..=episodes).map(|i| i * length).collect();
             ReplayBuffer::write(
                 &out,
