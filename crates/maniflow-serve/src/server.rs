@@ -258,7 +258,22 @@ impl PolicyServer {
     fn answer_health(&self, stream: &TcpStream) -> bool {
         let mut buf = [0u8; 1024];
         let _ = stream.set_read_timeout(Some(Duration::from_secs(10)));
-        let n = stream.peek(&mut buf).unwrap_or(0);
+        // The request line may arrive in several TCP segments: peek until the end of the
+        // headers (or a full buffer, or 2 s) before deciding what the request is.
+        let started = Instant::now();
+        let mut n = 0;
+        loop {
+            match stream.peek(&mut buf) {
+                Ok(0) | Err(_) => break,
+                Ok(k) => n = k,
+            }
+            let head = &buf[..n];
+            let complete = head.windows(4).any(|w| w == b"\r\n\r\n");
+            if complete || n == buf.len() || started.elapsed() > Duration::from_secs(2) {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
         let _ = stream.set_read_timeout(None);
         let head = String::from_utf8_lossy(&buf[..n]).to_ascii_lowercase();
         if head.starts_with("get /healthz") && !head.contains("upgrade: websocket") {

@@ -177,6 +177,17 @@ fn request_response_errors_and_health() {
         "{text}"
     );
 
+    // The same request split over two TCP segments (issue 10, class 8).
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.set_nodelay(true).unwrap();
+    s.write_all(b"GET /hea").unwrap();
+    s.flush().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(100));
+    s.write_all(b"lthz HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+
     assert_eq!(server.stats.served.load(Ordering::Relaxed), 4);
     assert_eq!(server.stats.refused.load(Ordering::Relaxed), 6);
     stop.store(true, Ordering::Relaxed);
