@@ -39,7 +39,12 @@ impl MetaWorldEvaluator {
         let port = listener.local_addr()?.port();
         let stop = Arc::new(AtomicBool::new(false));
         let (s, st) = (server.clone(), stop.clone());
-        let thread = Some(std::thread::spawn(move || s.serve(listener, st)));
+        let thread = Some(
+            std::thread::Builder::new()
+                .name("maniflow-eval-server".into())
+                .spawn(move || s.serve(listener, st))
+                .context("starting the evaluation server thread")?,
+        );
         Ok(Self {
             server,
             port,
@@ -48,7 +53,7 @@ impl MetaWorldEvaluator {
         })
     }
 
-    /// Serves `policy` (if given) with `steps` Euler steps from now on.
+    /// Serves `policy` with `steps` Euler steps from now on.
     pub fn swap(&self, policy: Policy, steps: usize) {
         self.server.swap(policy, steps);
     }

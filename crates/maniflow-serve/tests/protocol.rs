@@ -27,14 +27,32 @@ fn identity(c: usize) -> ChannelNormalizer {
 }
 
 fn start(execution: Execution) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
+    start_with(execution, false)
+}
+
+/// The tiny config behind a server; with `perturbed`, every weight is set to a non-trivial
+/// value so that actions depend on the observation history (a fresh network predicts exactly 0
+/// whatever it sees).
+fn start_with(execution: Execution, perturbed: bool) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
     let device = Device::flex();
     let config = Config::load("tiny", &[]).unwrap();
     let mut normalizer = Normalizer::default();
     normalizer.keys.insert("point_cloud".into(), identity(3));
     normalizer.keys.insert("agent_pos".into(), identity(3));
     normalizer.keys.insert("action".into(), identity(2));
+    let mut net = PolicyNet::new(&config, &device);
+    if perturbed {
+        let mut tensors = maniflow::weights::collect(&net);
+        for (k, t) in tensors.values_mut().enumerate() {
+            for (i, x) in t.data.iter_mut().enumerate() {
+                *x = (0.37 * i as f32 + k as f32).sin() * 0.3;
+            }
+        }
+        net =
+            maniflow::weights::load_into(net, &tensors, std::path::Path::new("perturbed")).unwrap();
+    }
     let policy = Policy {
-        net: PolicyNet::new(&config, &device),
+        net,
         config,
         normalizer,
     };
@@ -207,47 +225,6 @@ fn ensembling_replies_one_action_per_request() {
     stop.store(true, Ordering::Relaxed);
 }
 
-/// A server whose network has every weight perturbed, so that its actions depend on the
-/// observation history (a fresh network predicts exactly 0 whatever it sees).
-fn start_perturbed() -> (u16, Arc<AtomicBool>) {
-    let device = Device::flex();
-    let config = Config::load("tiny", &[]).unwrap();
-    let mut normalizer = Normalizer::default();
-    normalizer.keys.insert("point_cloud".into(), identity(3));
-    normalizer.keys.insert("agent_pos".into(), identity(3));
-    normalizer.keys.insert("action".into(), identity(2));
-    let net = PolicyNet::new(&config, &device);
-    let mut tensors = maniflow::weights::collect(&net);
-    for (k, t) in tensors.values_mut().enumerate() {
-        for (i, x) in t.data.iter_mut().enumerate() {
-            *x = (0.37 * i as f32 + k as f32).sin() * 0.3;
-        }
-    }
-    let net =
-        maniflow::weights::load_into(net, &tensors, std::path::Path::new("perturbed")).unwrap();
-    let policy = Policy {
-        net,
-        config,
-        normalizer,
-    };
-    let server = Arc::new(PolicyServer::new(
-        policy,
-        device,
-        ServerConfig {
-            steps: 2,
-            execution: Execution::Chunk,
-            max_message_bytes: 1 << 16,
-            n_points: 20,
-        },
-    ));
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let port = listener.local_addr().unwrap().port();
-    let stop = Arc::new(AtomicBool::new(false));
-    let st = stop.clone();
-    std::thread::spawn(move || server.serve(listener, st));
-    (port, stop)
-}
-
 /// `frames` observations stacked as one request (`[frames, 20, 3]`, `[frames, 3]`), or one frame
 /// (`[20, 3]`, `[3]`) when `stacked` is false; frame `f` is filled with `0.1 * (f + 1)`-ish values.
 fn history_request(frames: &[usize], stacked: bool) -> Vec<u8> {
@@ -281,7 +258,7 @@ fn actions_of(ws: &mut Ws, request: Vec<u8>) -> Vec<f32> {
 
 #[test]
 fn whole_history_requests_replace_the_server_side_history() {
-    let (port, stop) = start_perturbed();
+    let (port, stop, _) = start_with(Execution::Chunk, true);
     let (_, meta) = connect(port);
     assert_eq!(map_get(&meta, "accepts_history").as_bool(), Some(true));
     assert_eq!(map_get(&meta, "n_obs_steps").as_i64(), Some(2));

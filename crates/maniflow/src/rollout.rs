@@ -102,13 +102,11 @@ impl ObsHistory {
         }
     }
 
-    /// Replaces the history by `frames` (oldest first; exactly `n` of them).
-    ///
-    /// # Panics
-    /// If `frames` does not hold exactly `n` observations.
+    /// Replaces the history by `frames` (oldest first): as a reset with the first, then a push
+    /// of each of the others, so it keeps the newest `n` (an empty `frames` clears it).
     pub fn replace(&mut self, frames: Vec<EnvObs>) {
-        assert_eq!(frames.len(), self.n, "a history holds n_obs_steps frames");
-        self.frames = frames.into();
+        self.frames.clear();
+        self.extend(frames);
     }
 
     /// The newest observation, if any.

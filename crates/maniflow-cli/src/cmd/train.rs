@@ -150,22 +150,21 @@ pub fn periodic_evaluator(
         let mut count = 0usize;
         return Ok(Some(Box::new(move |policy: &maniflow::Policy, steps| {
             let mut run = || -> Result<f64> {
-                match &server {
-                    Some(s) => s.swap(policy.clone(), steps),
-                    None => {
-                        server = Some(crate::metaworld::MetaWorldEvaluator::start(
-                            policy.clone(),
-                            steps,
-                            device.clone(),
-                        )?)
+                let s = match server.take() {
+                    Some(s) => {
+                        s.swap(policy.clone(), steps);
+                        s
                     }
-                }
+                    None => crate::metaworld::MetaWorldEvaluator::start(
+                        policy.clone(),
+                        steps,
+                        device.clone(),
+                    )?,
+                };
+                let s = server.insert(s);
                 count += 1;
                 let out = reports.join(format!("eval_{count:03}_steps{steps}.json"));
-                let report = server
-                    .as_ref()
-                    .expect("started above")
-                    .run(&task, episodes, seed, &out, true)?;
+                let report = s.run(&task, episodes, seed, &out, true)?;
                 report["success_rate"]
                     .as_f64()
                     .context("the client report has no success_rate")

@@ -191,17 +191,7 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
         ],
         &dir.join("normalizer.json"),
     )?;
-    let state: CheckpointState = serde_json::from_str(&read_text("state.json")?)
-        .map_err(|e| ckpt_err(&dir.join("state.json"), e.to_string()))?;
-    if state.format_version != FORMAT_VERSION {
-        return Err(ckpt_err(
-            &dir.join("state.json"),
-            format!(
-                "format_version {} is not supported (expected {FORMAT_VERSION})",
-                state.format_version
-            ),
-        ));
-    }
+    let state = read_state(dir)?;
     let (model, _) = read_safetensors(&dir.join("model.safetensors"))?;
     let (ema, _) = read_safetensors(&dir.join("ema.safetensors"))?;
     let (optimizer, _) = read_safetensors(&dir.join("optimizer.safetensors"))?;
@@ -214,6 +204,23 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
         ema,
         optimizer,
     })
+}
+
+/// Reads only a checkpoint's `state.json` (step, losses), checking its format version.
+pub fn read_state(dir: &Path) -> Result<CheckpointState> {
+    let path = dir.join("state.json");
+    let state: CheckpointState = serde_json::from_str(&read_text_bounded(&path, MAX_TEXT_BYTES)?)
+        .map_err(|e| ckpt_err(&path, e.to_string()))?;
+    if state.format_version != FORMAT_VERSION {
+        return Err(ckpt_err(
+            &path,
+            format!(
+                "format_version {} is not supported (expected {FORMAT_VERSION})",
+                state.format_version
+            ),
+        ));
+    }
+    Ok(state)
 }
 
 impl Checkpoint {

@@ -449,7 +449,7 @@ fn recover_resume_point(
     index.retain(|e| complete.iter().any(|(_, n)| *n == e.name));
     for (step, name) in &complete {
         if !index.iter().any(|e| e.name == *name) {
-            let state = checkpoint::load(&ckpt_dir.join(name)).map(|c| c.state).ok();
+            let state = checkpoint::read_state(&ckpt_dir.join(name)).ok();
             index.push(IndexEntry {
                 name: name.clone(),
                 step: *step,
