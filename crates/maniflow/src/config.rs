@@ -6,6 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+pub use crate::flow::{DtMode, ObjectiveConfig, TimeSamplerKind};
 
 /// The whole configuration of a run; serialised into every checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -19,7 +20,8 @@ pub struct Config {
     pub encoder: EncoderConfig,
     /// DiT-X velocity network.
     pub model: DitxConfig,
-    /// Training objective.
+    /// Training objective: `kind` (one of [`ObjectiveConfig::KINDS`], default `maniflow`) and
+    /// that kind's settings.
     pub objective: ObjectiveConfig,
     /// Demonstration data.
     pub data: DataConfig,
@@ -221,97 +223,6 @@ impl Default for DitxConfig {
     }
 }
 
-/// Distribution of the flow time t (ablation Table "Time Scheduler").
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum TimeSamplerKind {
-    /// `scale * Beta(alpha, beta)` (flow-matching default).
-    Beta,
-    /// U[0, 1].
-    Uniform,
-    /// sigmoid(N(m, s)).
-    Lognorm,
-    /// The "mode" sampler of SD3 with scale `mode_s`.
-    Mode,
-    /// The cosine-map sampler of SD3.
-    Cosmap,
-    /// Uniform on {0, 1/T, ..., (T-1)/T} (consistency default).
-    Discrete,
-}
-
-/// How the step size dt is shown to the network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum DtMode {
-    /// The network sees dt (paper default).
-    Relative,
-    /// The network sees t + dt (ablation).
-    Absolute,
-}
-
-/// Which training objective drives the velocity network.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ObjectiveKind {
-    /// Flow matching + continuous-time consistency (ManiFlow).
-    Maniflow,
-    /// Baseline: the same network regresses the action chunk directly with MSE (input x = 0,
-    /// t = 0, dt = 0); a one-step deterministic policy that averages the modes of the data.
-    Regression,
-}
-
-/// Consistency flow training (SPEC section 2).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ObjectiveConfig {
-    /// Objective.
-    pub kind: ObjectiveKind,
-    /// Fraction of each batch used for flow matching (the first rows).
-    pub flow_batch_ratio: f64,
-    /// Fraction used for consistency training (the last rows).
-    pub consistency_batch_ratio: f64,
-    /// T of the discrete consistency time grid.
-    pub denoise_timesteps: usize,
-    /// Time sampler of the flow-matching part.
-    pub t_sampler_flow: TimeSamplerKind,
-    /// Time sampler of the consistency part.
-    pub t_sampler_consistency: TimeSamplerKind,
-    /// How dt is fed to the network.
-    pub dt_mode: DtMode,
-    /// Beta sampler alpha.
-    pub beta_alpha: f64,
-    /// Beta sampler beta.
-    pub beta_beta: f64,
-    /// Beta sampler scale (cut-off below 1).
-    pub beta_scale: f64,
-    /// Logit-normal location.
-    pub lognorm_m: f64,
-    /// Logit-normal scale.
-    pub lognorm_s: f64,
-    /// Mode sampler scale.
-    pub mode_s: f64,
-}
-
-impl Default for ObjectiveConfig {
-    fn default() -> Self {
-        Self {
-            kind: ObjectiveKind::Maniflow,
-            flow_batch_ratio: 0.75,
-            consistency_batch_ratio: 0.25,
-            denoise_timesteps: 10,
-            t_sampler_flow: TimeSamplerKind::Beta,
-            t_sampler_consistency: TimeSamplerKind::Discrete,
-            dt_mode: DtMode::Relative,
-            beta_alpha: 1.0,
-            beta_beta: 1.5,
-            beta_scale: 0.999,
-            lognorm_m: 0.0,
-            lognorm_s: 1.0,
-            mode_s: 1.29,
-        }
-    }
-}
-
 /// Normaliser fitted on the replay buffer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -469,6 +380,7 @@ impl Config {
             source_name: source_name.to_string(),
             message: e.message().to_string() + &span_hint(text, e.span()),
         })?;
+        default_objective_kind(&mut value);
         for expr in overrides {
             apply_override(&mut value, expr)?;
         }
@@ -591,35 +503,6 @@ impl Config {
                 "needs a pooled token: set encoder.global_points (e.g. 512)",
             ));
         }
-        let o = &self.objective;
-        unit_interval("objective.flow_batch_ratio", o.flow_batch_ratio, true)?;
-        unit_interval(
-            "objective.consistency_batch_ratio",
-            o.consistency_batch_ratio,
-            true,
-        )?;
-        if (o.flow_batch_ratio + o.consistency_batch_ratio - 1.0).abs() > 1e-9 {
-            return Err(Error::config(
-                "objective.consistency_batch_ratio",
-                format!(
-                    "flow_batch_ratio + consistency_batch_ratio must be 1, got {}",
-                    o.flow_batch_ratio + o.consistency_batch_ratio
-                ),
-            ));
-        }
-        positive("objective.denoise_timesteps", o.denoise_timesteps)?;
-        if not_positive(o.beta_alpha) || not_positive(o.beta_beta) {
-            return Err(Error::config(
-                "objective.beta_alpha",
-                "beta_alpha and beta_beta must be positive",
-            ));
-        }
-        if not_positive(o.beta_scale) || o.beta_scale > 1.0 {
-            return Err(Error::config("objective.beta_scale", "must be in (0, 1]"));
-        }
-        if not_positive(o.lognorm_s) {
-            return Err(Error::config("objective.lognorm_s", "must be positive"));
-        }
         let d = &self.data;
         if !(0.0..1.0).contains(&d.val_ratio) {
             return Err(Error::config(
@@ -685,28 +568,11 @@ impl Config {
     /// Every float of the config is finite (NaN and infinities are named by key, never blamed
     /// on another key later).
     fn check_finite(&self) -> Result<()> {
-        let (e, m, o, t, d) = (
-            &self.encoder,
-            &self.model,
-            &self.objective,
-            &self.train,
-            &self.data,
-        );
+        let (e, m, t, d) = (&self.encoder, &self.model, &self.train, &self.data);
         let mut floats: Vec<(String, f64)> = vec![
             ("encoder.proprio_mask_prob".into(), e.proprio_mask_prob),
             ("model.mlp_ratio".into(), m.mlp_ratio),
             ("model.p_drop_attn".into(), m.p_drop_attn),
-            ("objective.flow_batch_ratio".into(), o.flow_batch_ratio),
-            (
-                "objective.consistency_batch_ratio".into(),
-                o.consistency_batch_ratio,
-            ),
-            ("objective.beta_alpha".into(), o.beta_alpha),
-            ("objective.beta_beta".into(), o.beta_beta),
-            ("objective.beta_scale".into(), o.beta_scale),
-            ("objective.lognorm_m".into(), o.lognorm_m),
-            ("objective.lognorm_s".into(), o.lognorm_s),
-            ("objective.mode_s".into(), o.mode_s),
             ("data.val_ratio".into(), d.val_ratio),
             ("train.lr".into(), t.lr),
             ("train.betas[0]".into(), t.betas[0]),
@@ -739,7 +605,7 @@ impl Config {
         if t.ema_power <= 0.0 {
             return Err(Error::config("train.ema_power", "must be positive"));
         }
-        Ok(())
+        self.objective.validate()
     }
 
     /// Sizes are bounded before anything is allocated, with the limit named.
@@ -805,11 +671,24 @@ fn one_or_many<'de, D: serde::Deserializer<'de>>(
 }
 
 /// True for zero, negative, NaN and infinite values.
-fn not_positive(x: f64) -> bool {
+pub(crate) fn not_positive(x: f64) -> bool {
     !(x.is_finite() && x > 0.0)
 }
 
-fn positive(key: &str, v: usize) -> Result<()> {
+/// `key` must be a finite number.
+pub(crate) fn finite(key: &str, v: f64) -> Result<()> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(Error::config(
+            key,
+            format!("must be a finite number, got {v}"),
+        ))
+    }
+}
+
+/// `key` must be at least 1.
+pub(crate) fn positive(key: &str, v: usize) -> Result<()> {
     if v == 0 {
         Err(Error::config(key, "must be at least 1"))
     } else {
@@ -817,7 +696,8 @@ fn positive(key: &str, v: usize) -> Result<()> {
     }
 }
 
-fn unit_interval(key: &str, v: f64, inclusive_one: bool) -> Result<()> {
+/// `key` must lie in [0, 1] (or [0, 1)).
+pub(crate) fn unit_interval(key: &str, v: f64, inclusive_one: bool) -> Result<()> {
     let ok = v >= 0.0 && if inclusive_one { v <= 1.0 } else { v < 1.0 };
     if ok {
         Ok(())
@@ -842,6 +722,18 @@ fn span_hint(text: &str, span: Option<std::ops::Range<usize>>) -> String {
     }
 }
 
+/// A config without `objective.kind` means the ManiFlow objective (configs written before the
+/// objective registry have no `kind`).
+fn default_objective_kind(table: &mut toml::Table) {
+    let objective = table
+        .entry("objective")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    if let Some(o) = objective.as_table_mut() {
+        o.entry("kind")
+            .or_insert_with(|| toml::Value::String("maniflow".into()));
+    }
+}
+
 /// Applies one `a.b.c=value` override to a parsed TOML table. The key must already exist in the
 /// table or be a known config key (checked later by deserialisation, which rejects unknown keys).
 fn apply_override(table: &mut toml::Table, expr: &str) -> Result<()> {
@@ -862,6 +754,14 @@ fn apply_override(table: &mut toml::Table, expr: &str) -> Result<()> {
         Ok(mut t) => t.remove("v").expect("parsed key"),
         Err(_) => toml::Value::String(raw.to_string()),
     };
+    if parts == ["objective", "kind"] {
+        // A different kind starts its table from that kind's defaults: the old kind's settings
+        // mean nothing to it (and would be rejected as unknown keys).
+        let current = table.get("objective").and_then(|o| o.get("kind")).cloned();
+        if current.as_ref() != Some(&value) {
+            table.insert("objective".into(), toml::Value::Table(toml::Table::new()));
+        }
+    }
     let mut cur = table;
     for part in &parts[..parts.len() - 1] {
         let entry = cur
@@ -952,6 +852,45 @@ mod tests {
         let cfg = Config::load("tiny", &["train.eval_steps=4".into()]).unwrap();
         assert_eq!(cfg.train.eval_steps, vec![4]);
         assert!(Config::load("tiny", &["train.eval_steps=[]".into()]).is_err());
+    }
+
+    /// Issue 7: `[objective]` picks an objective by `kind`; each kind's table rejects the other
+    /// kinds' keys; a table without `kind` is ManiFlow (older configs and checkpoints); switching
+    /// the kind on the command line starts from that kind's defaults.
+    #[test]
+    fn objective_tables_follow_their_kind() {
+        let old = Config::from_toml_str(
+            "[objective]\nflow_batch_ratio = 0.5\nconsistency_batch_ratio = 0.5\n",
+            "old.toml",
+            &[],
+        )
+        .unwrap();
+        assert_eq!(old.objective.kind(), "maniflow");
+        assert_eq!(old.objective.maniflow().unwrap().flow_batch_ratio, 0.5);
+        let err = Config::from_toml_str(
+            "[objective]\nkind = \"regression\"\nflow_batch_ratio = 0.5\n",
+            "r.toml",
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("flow_batch_ratio") && err.contains("r.toml"),
+            "{err}"
+        );
+        let err = Config::from_toml_str("[objective]\nkind = \"nope\"\n", "k.toml", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("nope") && err.contains("maniflow"), "{err}");
+        let reg = Config::load("sim", &["objective.kind=\"regression\"".into()]).unwrap();
+        assert_eq!(
+            reg.objective,
+            ObjectiveConfig::Regression(Default::default())
+        );
+        let same = Config::load("sim", &["objective.kind=\"maniflow\"".into()]).unwrap();
+        assert_eq!(same, Config::load("sim", &[]).unwrap());
+        let back = Config::from_toml_str(&reg.to_toml_string(), "rt", &[]).unwrap();
+        assert_eq!(back, reg);
     }
 
     #[test]

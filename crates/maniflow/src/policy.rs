@@ -6,11 +6,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::{Config, ObjectiveKind};
+use crate::config::Config;
 use crate::data::loader::preprocess_points;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
-use crate::flow::{euler_sample, RegressionObjective};
 use crate::nn::ditx::Ditx;
 use crate::nn::pointnet::ObsEncoder;
 use crate::weights::HostTensor;
@@ -192,9 +191,10 @@ impl Policy {
         ))
     }
 
-    /// Predicts action chunks with `steps` Euler steps. `noise` (`[batch, horizon, action_dim]`)
-    /// makes the result deterministic; without it, noise is drawn from `seed`. A regression
-    /// baseline ignores noise and steps.
+    /// Predicts action chunks with `steps` integration steps of the config's objective.
+    /// `noise` (`[batch, horizon, action_dim]`) makes the result deterministic; without it,
+    /// noise is drawn from `seed`. A non-generative objective (regression) ignores noise and
+    /// steps.
     pub fn predict(
         &self,
         obs: &Observation,
@@ -237,18 +237,12 @@ impl Policy {
         }
         let ctx_tokens = self.net.encode(points, agent_pos);
         let ctx = self.net.model.embed_context(ctx_tokens, None);
-        let x = match self.config.objective.kind {
-            ObjectiveKind::Maniflow => euler_sample(
-                &self.net.model,
-                &ctx,
-                x0.to_tensor(device),
-                steps,
-                self.config.objective.dt_mode,
-            ),
-            ObjectiveKind::Regression => {
-                RegressionObjective::predict(&self.net.model, &ctx, p.action_dim)
-            }
-        };
+        let x = self.config.objective.build().sample(
+            &self.net.model,
+            &ctx,
+            x0.to_tensor(device),
+            steps,
+        );
         let mut pred = HostTensor::from_tensor(&x);
         self.normalizer
             .get("action")?

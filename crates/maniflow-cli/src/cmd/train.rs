@@ -79,14 +79,23 @@ pub fn train_with_progress(cfg: &Config, opts: &mut TrainOptions) -> Result<Trai
                 let eta =
                     started.elapsed().as_secs_f64() / done.max(1.0) * (range.1 - log.step) as f64;
                 eprintln!(
-                    "step {}/{} epoch {} loss {:.4} (flow {:.4}, ct {:.4}) lr {:.2e} eta {:.0} s",
-                    log.step, range.1, log.epoch, log.loss, log.loss_flow, log.loss_ct, log.lr, eta
+                    "step {}/{} epoch {} loss {:.4} ({}) lr {:.2e} eta {:.0} s",
+                    log.step,
+                    range.1,
+                    log.epoch,
+                    log.loss,
+                    parts_text(&log.losses),
+                    log.lr,
+                    eta
                 );
             }
             bar.set_position(log.step as u64);
             bar.set_message(format!(
-                "epoch {} loss {:.4} (flow {:.4}, ct {:.4}) lr {:.2e}",
-                log.epoch, log.loss, log.loss_flow, log.loss_ct, log.lr
+                "epoch {} loss {:.4} ({}) lr {:.2e}",
+                log.epoch,
+                log.loss,
+                parts_text(&log.losses),
+                log.lr
             ));
         }
         TrainEvent::Validation { step, val_loss } => {
@@ -325,4 +334,13 @@ fn print_scores(scores: &[RunScore]) {
             100.0 * s.top5_mean
         );
     }
+}
+
+/// `flow 0.1234, ct 0.0123`: the objective's loss parts for the progress line.
+fn parts_text(parts: &[(&str, f64)]) -> String {
+    parts
+        .iter()
+        .map(|(name, v)| format!("{name} {v:.4}"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }

@@ -1,13 +1,163 @@
-//! Generative side of the policy: time samplers, the ManiFlow consistency flow objective and the
-//! Euler ODE sampler (SPEC section 2). Independent of the observation encoder: objectives see
-//! only context tokens and a velocity network.
+//! Generative side of the policy (SPEC section 2): the [`Objective`] trait, its implementations
+//! (ManiFlow's consistency flow training, the regression baseline), time samplers and the Euler
+//! ODE sampler. Independent of the observation encoder: an objective sees only a velocity network,
+//! context tokens and normalised action chunks.
+//!
+//! To add an objective: write one module with its config struct (implementing
+//! [`ObjectiveSettings`]) and its objective (implementing [`Objective`] and [`ObjectiveSpec`]),
+//! then add one line to the `objectives!` list in [`registry`].
 
-pub mod objective;
+pub mod consistency_flow;
+pub mod registry;
 pub mod regression;
 pub mod sampling;
 pub mod time_sampler;
 
-pub use objective::{ConsistencyFlowObjective, LossParts};
-pub use regression::RegressionObjective;
-pub use sampling::euler_sample;
-pub use time_sampler::TimeSampler;
+use burn::tensor::{Device, Tensor};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+pub use consistency_flow::{ConsistencyFlowConfig, ConsistencyFlowObjective};
+pub use registry::ObjectiveConfig;
+pub use regression::{RegressionConfig, RegressionObjective};
+pub use sampling::{euler_sample, DtMode};
+pub use time_sampler::{TimeSampler, TimeSamplerKind};
+
+use crate::error::Result;
+use crate::nn::ditx::{Ditx, EmbeddedContext};
+
+/// One named part of a training loss: the mean over `count` elements.
+#[derive(Debug, Clone)]
+pub struct LossPart {
+    /// Name shown in metrics (`loss_<name>`), the progress bar and the plot.
+    pub name: &'static str,
+    /// Mean over this device's elements, a scalar tensor (zero when `count` is 0).
+    pub mean: Tensor<1>,
+    /// Number of elements averaged on this device.
+    pub count: usize,
+}
+
+/// The loss of one batch, as named parts. The total is the sum of the parts' means; with data
+/// parallelism each device weights its part by `count / global_count` (see
+/// [`LossParts::total_over`]), so 1 and N devices give the same loss and gradients.
+#[derive(Debug, Clone)]
+pub struct LossParts {
+    /// The parts, in the objective's [`Objective::loss_names`] order.
+    pub parts: Vec<LossPart>,
+}
+
+impl LossParts {
+    /// The differentiable total over this device alone: the sum of the parts' means.
+    pub fn total(&self) -> Tensor<1> {
+        let counts: Vec<usize> = self.parts.iter().map(|p| p.count).collect();
+        self.total_over(&counts)
+    }
+
+    /// The differentiable total when the batch is split across devices and `global_counts[i]`
+    /// elements of part `i` exist over all of them: `sum_i mean_i * count_i / global_i`.
+    pub fn total_over(&self, global_counts: &[usize]) -> Tensor<1> {
+        let mut total: Option<Tensor<1>> = None;
+        for (p, &global) in self.parts.iter().zip(global_counts) {
+            if p.count == 0 || global == 0 {
+                continue;
+            }
+            let term = if p.count == global {
+                p.mean.clone()
+            } else {
+                p.mean.clone() * (p.count as f64 / global as f64)
+            };
+            total = Some(match total {
+                Some(acc) => acc + term,
+                None => term,
+            });
+        }
+        total.unwrap_or_else(|| match self.parts.first() {
+            Some(p) => p.mean.clone() * 0.0,
+            None => Tensor::zeros([1], &Device::flex()),
+        })
+    }
+
+    /// `(name, mean)` of every part, read back to the host (0 for empty parts).
+    pub fn values(&self) -> Vec<(&'static str, f64)> {
+        self.parts
+            .iter()
+            .map(|p| {
+                let v = if p.count == 0 {
+                    0.0
+                } else {
+                    p.mean.clone().inner().into_scalar::<f32>() as f64
+                };
+                (p.name, v)
+            })
+            .collect()
+    }
+}
+
+/// What an objective needs to compute the training loss of one batch.
+#[derive(Debug)]
+pub struct LossInputs<'a> {
+    /// The online velocity network, on the training device (autodiff while training).
+    pub online: &'a Ditx,
+    /// A frozen network for targets (the EMA network), on the plain device.
+    pub teacher: &'a Ditx,
+    /// Context tokens from the online encoder, `[batch, context_len, token_dim]`, on the
+    /// training device (gradients flow into the encoder through them).
+    pub context: Tensor<3>,
+    /// Normalised action chunks, `[batch, horizon, action_dim]`, on the training device.
+    pub actions: Tensor<3>,
+    /// Seed of every random draw of this loss (noise, t, dt).
+    pub seed: u64,
+}
+
+/// A training objective and its sampler: how the velocity network is trained, and how action
+/// chunks are drawn from it at inference. Built once from the config
+/// ([`ObjectiveConfig::build`]).
+pub trait Objective: std::fmt::Debug + Send + Sync {
+    /// The config `kind` of this objective (e.g. `maniflow`).
+    fn kind(&self) -> &'static str;
+
+    /// Names of the loss parts [`Objective::loss`] returns, in order.
+    fn loss_names(&self) -> &'static [&'static str];
+
+    /// The loss of one batch.
+    fn loss(&self, inputs: LossInputs<'_>) -> LossParts;
+
+    /// Action chunks from noise `x0` with `steps` integration steps.
+    ///
+    /// # Shapes
+    /// - ctx: embedded context of batch `b`, x0: `[b, horizon, action_dim]` ->
+    ///   `[b, horizon, action_dim]` (normalised actions)
+    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3>;
+
+    /// Whether [`Objective::sample`] reads the noise and the step count (a regression baseline
+    /// does not).
+    fn is_generative(&self) -> bool {
+        true
+    }
+}
+
+/// The settings table of one objective kind: parsed from `[objective]` (unknown keys rejected)
+/// and validated with errors that name the key.
+pub trait ObjectiveSettings:
+    Default + Clone + PartialEq + std::fmt::Debug + Serialize + DeserializeOwned
+{
+    /// Checks the values serde cannot (ranges, finiteness), naming `objective.<key>`.
+    fn validate(&self) -> Result<()>;
+}
+
+/// How the registry builds an objective from its settings.
+pub trait ObjectiveSpec: Objective + Sized + 'static {
+    /// The settings table of this kind.
+    type Settings: ObjectiveSettings;
+    /// Builds the objective.
+    fn new(settings: &Self::Settings) -> Self;
+}
+
+/// Moves a plain tensor onto `device`'s autodiff graph when it has one (as a constant leaf).
+pub(crate) fn lift<const D: usize>(x: Tensor<D>, device: &Device) -> Tensor<D> {
+    if device.is_autodiff() {
+        x.autodiff()
+    } else {
+        x
+    }
+}

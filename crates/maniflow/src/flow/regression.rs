@@ -3,9 +3,22 @@
 //! deterministic policy, so on multimodal demonstrations it predicts the mean of the modes.
 
 use burn::tensor::Tensor;
+use serde::{Deserialize, Serialize};
 
-use super::objective::LossParts;
+use super::{LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use crate::error::Result;
 use crate::nn::ditx::{Ditx, EmbeddedContext};
+
+/// Settings of the regression baseline (`[objective]` with `kind = "regression"`): none.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegressionConfig {}
+
+impl ObjectiveSettings for RegressionConfig {
+    fn validate(&self) -> Result<()> {
+        Ok(())
+    }
+}
 
 /// The direct-regression objective.
 #[derive(Debug, Clone, Copy, Default)]
@@ -24,21 +37,45 @@ impl RegressionObjective {
         let kv = net.context_kv(ctx, &c);
         net.forward_cached(Tensor::zeros([b, net.horizon, action_dim], &device), c, &kv)
     }
+}
 
-    /// MSE of the predicted chunk to `actions`; reported as the `flow` part (ct is 0).
-    ///
-    /// # Shapes
-    /// - vis_cond: `[batch, context_len, token_dim]`, actions: `[batch, horizon, action_dim]`
-    pub fn loss(net: &Ditx, vis_cond: Tensor<3>, actions: Tensor<3>) -> LossParts {
-        let a = actions.dims()[2];
-        let ctx = net.embed_context(vis_cond, None);
-        let pred = Self::predict(net, &ctx, a);
-        let total = (pred - actions).square().mean();
-        let flow = total.clone().inner().into_scalar::<f32>() as f64;
+impl Objective for RegressionObjective {
+    fn kind(&self) -> &'static str {
+        "regression"
+    }
+
+    fn loss_names(&self) -> &'static [&'static str] {
+        &["mse"]
+    }
+
+    /// MSE of the predicted chunk to the actions (no random draws, no teacher).
+    fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
+        let [b, h, a] = inputs.actions.dims();
+        let ctx = inputs.online.embed_context(inputs.context, None);
+        let pred = Self::predict(inputs.online, &ctx, a);
         LossParts {
-            total,
-            flow,
-            ct: 0.0,
+            parts: vec![LossPart {
+                name: "mse",
+                mean: (pred - inputs.actions).square().mean(),
+                count: b * h * a,
+            }],
         }
+    }
+
+    /// The regressed chunk; `x0` only gives the shape, `steps` is ignored.
+    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, _steps: usize) -> Tensor<3> {
+        Self::predict(net, ctx, x0.dims()[2])
+    }
+
+    fn is_generative(&self) -> bool {
+        false
+    }
+}
+
+impl ObjectiveSpec for RegressionObjective {
+    type Settings = RegressionConfig;
+
+    fn new(_settings: &RegressionConfig) -> Self {
+        RegressionObjective
     }
 }

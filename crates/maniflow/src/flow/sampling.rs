@@ -1,9 +1,19 @@
 //! Euler integration of the learned velocity field from noise (t = 0) to actions (t = 1).
 
 use burn::tensor::Tensor;
+use serde::{Deserialize, Serialize};
 
-use crate::config::DtMode;
 use crate::nn::ditx::{Ditx, EmbeddedContext};
+
+/// How the step size dt is shown to the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DtMode {
+    /// The network sees dt (paper default).
+    Relative,
+    /// The network sees t + dt (ablation).
+    Absolute,
+}
 
 /// Integrates `x <- x + dt v(x, t_i, dt)` for `t_i = i / steps`, starting from `x0`.
 /// Cross-attention keys/values are computed once unless the context depends on t.

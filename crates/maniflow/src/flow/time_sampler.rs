@@ -3,8 +3,27 @@
 
 use rand::Rng;
 use rand_distr::{Beta, Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
 
-use crate::config::{ObjectiveConfig, TimeSamplerKind};
+use super::ConsistencyFlowConfig;
+
+/// Distribution of the flow time t (ablation Table "Time Scheduler").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TimeSamplerKind {
+    /// `scale * Beta(alpha, beta)` (flow-matching default).
+    Beta,
+    /// U[0, 1].
+    Uniform,
+    /// sigmoid(N(m, s)).
+    Lognorm,
+    /// The "mode" sampler of SD3 with scale `mode_s`.
+    Mode,
+    /// The cosine-map sampler of SD3.
+    Cosmap,
+    /// Uniform on {0, 1/T, ..., (T-1)/T} (consistency default).
+    Discrete,
+}
 
 /// A distribution over t in [0, 1].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,7 +62,7 @@ pub enum TimeSampler {
 
 impl TimeSampler {
     /// The sampler of `kind` with the parameters of `cfg`.
-    pub fn from_config(kind: TimeSamplerKind, cfg: &ObjectiveConfig) -> Self {
+    pub fn from_config(kind: TimeSamplerKind, cfg: &ConsistencyFlowConfig) -> Self {
         match kind {
             TimeSamplerKind::Beta => TimeSampler::Beta {
                 alpha: cfg.beta_alpha,

@@ -161,8 +161,8 @@ impl AdamW {
             .sqrt()
     }
 
-    /// One AdamW step with learning rate `lr`; `clip_norm` rescales the gradients so that their
-    /// global norm is at most that value. Returns the updated module and the gradient norm.
+    /// One AdamW step with learning rate `lr` from a backward pass's gradients; see
+    /// [`AdamW::apply`].
     pub fn step<M: Module>(
         &mut self,
         module: M,
@@ -171,14 +171,28 @@ impl AdamW {
         clip_norm: Option<f64>,
     ) -> (M, f64) {
         let g = Self::gradients(&module, grads);
-        let norm = Self::global_norm(&g);
+        self.apply(module, &g, lr, clip_norm)
+    }
+
+    /// One AdamW step with learning rate `lr` from gradients by parameter path (as
+    /// [`AdamW::gradients`] returns them, possibly summed over devices first); `clip_norm`
+    /// rescales them so that their global norm is at most that value. Returns the updated
+    /// module and the gradient norm before clipping.
+    pub fn apply<M: Module>(
+        &mut self,
+        module: M,
+        grads: &BTreeMap<String, Tensor<1>>,
+        lr: f64,
+        clip_norm: Option<f64>,
+    ) -> (M, f64) {
+        let norm = Self::global_norm(grads);
         let grad_scale = match clip_norm {
             Some(max) if norm > max => max / (norm + 1e-6),
             _ => 1.0,
         };
         let module = module.map(&mut Step {
             path: Vec::new(),
-            grads: &g,
+            grads,
             opt: self,
             lr,
             grad_scale,

@@ -1,7 +1,8 @@
-//! `metrics.jsonl`: one JSON object per logged step (step, epoch, loss, loss_flow, loss_ct, lr,
-//! time), one per validation (step, epoch, val_loss, time) and one per closed-loop evaluation
+//! `metrics.jsonl`: one JSON object per logged step (step, epoch, loss, one `loss_<part>` per
+//! loss part the objective names, e.g. `loss_flow` and `loss_ct` for ManiFlow, lr, time), one per validation (step, epoch, val_loss, time) and one per closed-loop evaluation
 //! (step, epoch, success_rate, eval_steps, time), appended as training runs.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -19,12 +20,9 @@ pub struct MetricsLine {
     /// Total training loss.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub loss: Option<f64>,
-    /// Flow-matching part.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub loss_flow: Option<f64>,
-    /// Consistency part.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub loss_ct: Option<f64>,
+    /// The objective's loss parts by metric name (`loss_<part>`, e.g. `loss_flow`, `loss_ct`).
+    #[serde(flatten)]
+    pub parts: BTreeMap<String, f64>,
     /// Learning rate of the step.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lr: Option<f64>,
@@ -42,6 +40,14 @@ pub struct MetricsLine {
     pub eval_steps: Option<usize>,
     /// Seconds of training so far.
     pub time: f64,
+}
+
+/// The metrics columns of an objective's loss parts: `(flow, 0.1)` becomes `loss_flow: 0.1`.
+pub fn loss_parts(parts: &[(&str, f64)]) -> BTreeMap<String, f64> {
+    parts
+        .iter()
+        .map(|(name, v)| (format!("loss_{name}"), *v))
+        .collect()
 }
 
 /// Appends metrics lines to a file.
@@ -97,4 +103,30 @@ pub fn read(path: &Path) -> Result<Vec<MetricsLine>> {
             })
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Issue 7: metrics carry whatever loss parts the objective names, and lines written before
+    /// the objective registry (fixed `loss_flow` / `loss_ct` fields) read back the same.
+    #[test]
+    fn loss_parts_are_named_columns_and_old_lines_still_parse() {
+        let line = MetricsLine {
+            step: 3,
+            parts: loss_parts(&[("mse", 0.25)]),
+            ..Default::default()
+        };
+        let text = serde_json::to_string(&line).unwrap();
+        assert!(text.contains("\"loss_mse\":0.25"), "{text}");
+        assert_eq!(serde_json::from_str::<MetricsLine>(&text).unwrap(), line);
+        let old: MetricsLine = serde_json::from_str(
+            r#"{"step":1,"epoch":0,"loss":2.0,"loss_flow":1.5,"loss_ct":0.5,"lr":0.0,"time":0.1}"#,
+        )
+        .unwrap();
+        assert_eq!(old.parts.get("loss_flow"), Some(&1.5));
+        assert_eq!(old.parts.get("loss_ct"), Some(&0.5));
+        assert_eq!(old.loss, Some(2.0));
+    }
 }

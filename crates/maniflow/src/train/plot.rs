@@ -161,17 +161,36 @@ fn draw_success(
     }
 }
 
-/// Renders loss, loss_flow, loss_ct (lines) and val_loss (dots) against step on a log scale,
-/// and closed-loop success rates (squares, one colour per Euler step count) on a linear 0-100%
-/// scale labelled on the right.
+/// Renders the total loss and each loss part the objective names (`loss_<part>`, lines) and
+/// val_loss (dots) against step on a log scale, and closed-loop success rates (squares, one
+/// colour per Euler step count) on a linear 0-100% scale labelled on the right.
 pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
-    type Field = fn(&MetricsLine) -> Option<f64>;
-    let series: [(&str, [u8; 3], Field); 4] = [
-        ("loss", [20, 20, 20], |l| l.loss),
-        ("flow", [31, 119, 180], |l| l.loss_flow),
-        ("ct", [255, 127, 14], |l| l.loss_ct),
-        ("val", [214, 39, 40], |l| l.val_loss),
+    const PART_COLORS: [[u8; 3]; 5] = [
+        [31, 119, 180],
+        [255, 127, 14],
+        [148, 103, 189],
+        [140, 86, 75],
+        [23, 190, 207],
     ];
+    let mut part_names: Vec<&str> = Vec::new();
+    for l in lines {
+        for k in l.parts.keys() {
+            if !part_names.contains(&k.as_str()) {
+                part_names.push(k);
+            }
+        }
+    }
+    type Series = (String, [u8; 3], Box<dyn Fn(&MetricsLine) -> Option<f64>>);
+    let mut series: Vec<Series> = vec![("loss".into(), [20, 20, 20], Box::new(|l| l.loss))];
+    for (i, name) in part_names.iter().enumerate() {
+        let key = name.to_string();
+        series.push((
+            name.trim_start_matches("loss_").to_string(),
+            PART_COLORS[i % PART_COLORS.len()],
+            Box::new(move |l| l.parts.get(&key).copied()),
+        ));
+    }
+    series.push(("val".into(), [214, 39, 40], Box::new(|l| l.val_loss)));
     let points: Vec<Vec<(f64, f64)>> = series
         .iter()
         .map(|(_, _, f)| {
@@ -218,7 +237,7 @@ pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
         }
         canvas.text((x0 + x1) / 2 - 16, y1 + 30, "step", [60, 60, 60]);
         for (i, ((name, color, _), pts)) in series.iter().zip(&points).enumerate() {
-            if *name == "val" {
+            if name == "val" {
                 for &(x, y) in pts {
                     for d in -2..=2 {
                         canvas.line((px(x) - 2, py(y) + d), (px(x) + 2, py(y) + d), *color);

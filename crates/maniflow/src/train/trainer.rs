@@ -11,7 +11,6 @@ use std::time::Instant;
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
-use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
 use super::adamw::{AdamW, AdamWConfig};
@@ -20,11 +19,11 @@ use super::ema::{self, EmaSchedule};
 use super::metrics::{self, MetricsLine, MetricsWriter};
 use super::plot::plot_losses;
 use super::schedule::cosine_with_warmup;
-use crate::config::{Config, ObjectiveKind};
+use crate::config::Config;
 use crate::data::loader::mix;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
-use crate::flow::{ConsistencyFlowObjective, RegressionObjective};
+use crate::flow::{LossInputs, LossParts, Objective};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::load_into;
 
@@ -67,10 +66,8 @@ pub struct StepLog {
     pub epoch: usize,
     /// Total loss.
     pub loss: f64,
-    /// Flow-matching part.
-    pub loss_flow: f64,
-    /// Consistency part.
-    pub loss_ct: f64,
+    /// The objective's named loss parts (e.g. `flow`, `ct`), in its order.
+    pub losses: Vec<(&'static str, f64)>,
     /// Learning rate used.
     pub lr: f64,
     /// Gradient norm before clipping.
@@ -169,51 +166,24 @@ fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (Tensor<4>, Tensor
     )
 }
 
-/// Moves a plain tensor onto `device`'s autodiff context when it has one (as a constant).
-fn lift<const D: usize>(x: Tensor<D>, device: &Device) -> Tensor<D> {
-    if device.is_autodiff() {
-        x.autodiff()
-    } else {
-        x
-    }
-}
-
 /// Loss of one batch. `online` may be on the autodiff device (training) or plain (validation).
 fn batch_loss(
     online: &PolicyNet,
     teacher: &crate::nn::ditx::Ditx,
-    objective: &ConsistencyFlowObjective,
+    objective: &dyn Objective,
     batch: &Batch,
     cfg: &Config,
     seed: u64,
     device: &Device,
-) -> crate::flow::LossParts {
-    let plain = device.clone().inner();
+) -> LossParts {
     let (points, agent_pos, actions) = batch_tensors(batch, cfg, device);
-    if cfg.objective.kind == ObjectiveKind::Regression {
-        return RegressionObjective::loss(&online.model, online.encode(points, agent_pos), actions);
-    }
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let draws = objective.draw(
-        &mut rng,
-        batch.size,
-        cfg.policy.horizon * cfg.policy.action_dim,
-    );
-    let vis = online.encode(points, agent_pos);
-    let (x_t, t, dt_in, target) = objective.inputs_and_targets(
+    objective.loss(LossInputs {
+        online: &online.model,
         teacher,
-        vis.clone().detach().inner(),
-        actions.inner().to_device(&plain),
-        &draws,
-    );
-    let pred = online.model.forward(
-        lift(x_t, device),
-        lift(t, device),
-        lift(dt_in, device),
-        vis,
-        None,
-    );
-    objective.loss(pred, lift(target, device), draws.n_flow)
+        context: online.encode(points, agent_pos),
+        actions,
+        seed,
+    })
 }
 
 /// Online network, EMA network and optimiser: everything one training step updates.
@@ -224,21 +194,31 @@ pub struct TrainState {
     pub ema: PolicyNet,
     /// Optimiser state.
     pub opt: AdamW,
-    objective: ConsistencyFlowObjective,
+    objective: Box<dyn Objective>,
     ema_sched: EmaSchedule,
     cfg: Config,
     ad: Device,
 }
 
 /// Losses and gradient norm of one step.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct StepOutcome {
-    /// Flow-matching loss.
-    pub loss_flow: f64,
-    /// Consistency loss.
-    pub loss_ct: f64,
+    /// The objective's named loss parts.
+    pub losses: Vec<(&'static str, f64)>,
     /// Gradient norm before clipping.
     pub grad_norm: f64,
+}
+
+/// The first phase of a training step: gradients of every parameter by path (on the plain
+/// device) and the loss parts. A data-parallel run sums `grads` over devices here, before
+/// [`TrainState::apply`]; the loss parts carry their element counts for the global weighting
+/// ([`LossParts::total_over`]).
+#[derive(Debug)]
+pub struct StepGradients {
+    /// Gradient of each parameter, flat, by parameter path.
+    pub grads: std::collections::BTreeMap<String, Tensor<1>>,
+    /// The objective's named loss parts on this batch.
+    pub losses: Vec<(&'static str, f64)>,
 }
 
 impl TrainState {
@@ -258,7 +238,7 @@ impl TrainState {
                 weight_decay: t.weight_decay,
                 decay_all: false,
             }),
-            objective: ConsistencyFlowObjective::new(&cfg.objective),
+            objective: cfg.objective.build(),
             ema_sched: EmaSchedule {
                 inv_gamma: t.ema_inv_gamma,
                 power: t.ema_power,
@@ -270,39 +250,53 @@ impl TrainState {
     }
 
     /// One optimiser step on `batch` as global step `step` with learning rate `lr`: encode the
-    /// batch once, build targets with the EMA teacher, backward, AdamW, EMA update.
+    /// batch once, build targets with the EMA teacher, backward, AdamW, EMA update
+    /// ([`TrainState::gradients`] then [`TrainState::apply`]).
     pub fn step(&mut self, batch: &Batch, step: usize, lr: f64) -> StepOutcome {
+        let g = self.gradients(batch, step);
+        self.apply(g, step, lr)
+    }
+
+    /// Phase 1: the loss of `batch` as global step `step` and its gradients.
+    pub fn gradients(&self, batch: &Batch, step: usize) -> StepGradients {
         let t = &self.cfg.train;
         self.ad.seed(mix(t.seed, step as u64, 2));
-        let loss = {
-            let frozen;
-            let teacher = if t.use_ema {
-                &self.ema.model
-            } else {
-                frozen = self.online.valid();
-                &frozen.model
-            };
-            batch_loss(
-                &self.online,
-                teacher,
-                &self.objective,
-                batch,
-                &self.cfg,
-                mix(t.seed, step as u64, 1),
-                &self.ad,
-            )
+        let frozen;
+        let teacher = if t.use_ema {
+            &self.ema.model
+        } else {
+            frozen = self.online.valid();
+            &frozen.model
         };
-        let grads = loss.total.backward();
+        let loss = batch_loss(
+            &self.online,
+            teacher,
+            self.objective.as_ref(),
+            batch,
+            &self.cfg,
+            mix(t.seed, step as u64, 1),
+            &self.ad,
+        );
+        let backward = loss.total().backward();
+        StepGradients {
+            grads: AdamW::gradients(&self.online, &backward),
+            losses: loss.values(),
+        }
+    }
+
+    /// Phase 2: AdamW with learning rate `lr` on (possibly all-reduced) gradients, then the EMA
+    /// update for global step `step`.
+    pub fn apply(&mut self, g: StepGradients, step: usize, lr: f64) -> StepOutcome {
+        let t = &self.cfg.train;
         let online = std::mem::replace(&mut self.online, self.ema.clone());
-        let (next, grad_norm) = self.opt.step(online, &grads, lr, t.grad_clip_norm);
+        let (next, grad_norm) = self.opt.apply(online, &g.grads, lr, t.grad_clip_norm);
         self.online = next;
         let ema = std::mem::replace(&mut self.ema, self.online.valid());
         if t.use_ema {
             self.ema = ema::update(ema, &self.online, self.ema_sched.decay(step));
         }
         StepOutcome {
-            loss_flow: loss.flow,
-            loss_ct: loss.ct,
+            losses: g.losses,
             grad_norm,
         }
     }
@@ -311,7 +305,7 @@ impl TrainState {
 fn validation_loss(
     online: &PolicyNet,
     teacher: &crate::nn::ditx::Ditx,
-    objective: &ConsistencyFlowObjective,
+    objective: &dyn Objective,
     data: &TrainingData,
     cfg: &Config,
     device: &Device,
@@ -333,7 +327,7 @@ fn validation_loss(
             mix(cfg.train.seed, 0x7a1, i as u64),
             device,
         );
-        total += (parts.flow + parts.ct) * b.size as f64;
+        total += parts.values().iter().map(|(_, v)| v).sum::<f64>() * b.size as f64;
         n += b.size;
     }
     Some(total / n as f64)
@@ -573,7 +567,7 @@ pub fn train(
         )
     })?;
     let end_step = t.max_steps.map_or(total, |m| m.min(total));
-    let objective = ConsistencyFlowObjective::new(&cfg.objective);
+    let objective = cfg.objective.build();
     let metrics_path = out.join("metrics.jsonl");
     let mut writer = MetricsWriter::open(&metrics_path, Some(start_step))?;
     let mut index = read_index(&ckpt_dir.join("index.json"))?;
@@ -601,10 +595,8 @@ pub fn train(
     for step in start_step..end_step {
         let (epoch, index_in_epoch, batch) = loader.next_batch()?;
         let lr = cosine_with_warmup(t.lr, step, t.warmup_steps, total);
-        let outcome = state.step(&batch, step, lr);
-        let (loss_flow, loss_ct, grad_norm) =
-            (outcome.loss_flow, outcome.loss_ct, outcome.grad_norm);
-        let total_loss = loss_flow + loss_ct;
+        let StepOutcome { losses, grad_norm } = state.step(&batch, step, lr);
+        let total_loss = losses.iter().map(|(_, v)| v).sum::<f64>();
         if !total_loss.is_finite() {
             return Err(Error::config("train.lr", format!("the loss became {total_loss} at step {step}; lower the learning rate or enable train.grad_clip_norm")));
         }
@@ -613,8 +605,7 @@ pub fn train(
             step: step + 1,
             epoch,
             loss: total_loss,
-            loss_flow,
-            loss_ct,
+            losses,
             lr,
             grad_norm,
             elapsed_s: elapsed(),
@@ -624,8 +615,7 @@ pub fn train(
                 step: log.step,
                 epoch,
                 loss: Some(log.loss),
-                loss_flow: Some(log.loss_flow),
-                loss_ct: Some(log.loss_ct),
+                parts: metrics::loss_parts(&log.losses),
                 lr: Some(lr),
                 grad_norm: Some(grad_norm),
                 time: log.elapsed_s,
@@ -648,7 +638,7 @@ pub fn train(
             if let Some(v) = validation_loss(
                 &state.online,
                 &state.ema.model,
-                &objective,
+                objective.as_ref(),
                 &data,
                 cfg,
                 &device,

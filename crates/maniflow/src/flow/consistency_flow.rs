@@ -7,22 +7,114 @@
 //! and the online network at (x_t, t, dt) regresses (x1_hat - x_t) / (1 - t).
 
 use burn::tensor::{Device, Tensor, TensorData};
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
-use super::time_sampler::TimeSampler;
-use crate::config::{DtMode, ObjectiveConfig};
-use crate::nn::ditx::Ditx;
+use serde::{Deserialize, Serialize};
 
-/// Loss of one batch: the differentiable total and the two parts for logging.
-#[derive(Debug, Clone)]
-pub struct LossParts {
-    /// `loss_flow + loss_ct`, a scalar tensor to back-propagate.
-    pub total: Tensor<1>,
-    /// Mean flow-matching loss.
-    pub flow: f64,
-    /// Mean consistency loss.
-    pub ct: f64,
+use super::sampling::{euler_sample, DtMode};
+use super::time_sampler::{TimeSampler, TimeSamplerKind};
+use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use crate::config::{finite, not_positive, positive, unit_interval};
+use crate::error::{Error, Result};
+use crate::nn::ditx::{Ditx, EmbeddedContext};
+
+/// Settings of the ManiFlow objective (`[objective]` with `kind = "maniflow"`, SPEC section 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsistencyFlowConfig {
+    /// Fraction of each batch used for flow matching (the first rows).
+    pub flow_batch_ratio: f64,
+    /// Fraction used for consistency training (the last rows).
+    pub consistency_batch_ratio: f64,
+    /// T of the discrete consistency time grid.
+    pub denoise_timesteps: usize,
+    /// Time sampler of the flow-matching part.
+    pub t_sampler_flow: TimeSamplerKind,
+    /// Time sampler of the consistency part.
+    pub t_sampler_consistency: TimeSamplerKind,
+    /// How dt is fed to the network.
+    pub dt_mode: DtMode,
+    /// Beta sampler alpha.
+    pub beta_alpha: f64,
+    /// Beta sampler beta.
+    pub beta_beta: f64,
+    /// Beta sampler scale (cut-off below 1).
+    pub beta_scale: f64,
+    /// Logit-normal location.
+    pub lognorm_m: f64,
+    /// Logit-normal scale.
+    pub lognorm_s: f64,
+    /// Mode sampler scale.
+    pub mode_s: f64,
+}
+
+impl Default for ConsistencyFlowConfig {
+    fn default() -> Self {
+        Self {
+            flow_batch_ratio: 0.75,
+            consistency_batch_ratio: 0.25,
+            denoise_timesteps: 10,
+            t_sampler_flow: TimeSamplerKind::Beta,
+            t_sampler_consistency: TimeSamplerKind::Discrete,
+            dt_mode: DtMode::Relative,
+            beta_alpha: 1.0,
+            beta_beta: 1.5,
+            beta_scale: 0.999,
+            lognorm_m: 0.0,
+            lognorm_s: 1.0,
+            mode_s: 1.29,
+        }
+    }
+}
+
+impl ObjectiveSettings for ConsistencyFlowConfig {
+    fn validate(&self) -> Result<()> {
+        for (key, v) in [
+            ("objective.flow_batch_ratio", self.flow_batch_ratio),
+            (
+                "objective.consistency_batch_ratio",
+                self.consistency_batch_ratio,
+            ),
+            ("objective.beta_alpha", self.beta_alpha),
+            ("objective.beta_beta", self.beta_beta),
+            ("objective.beta_scale", self.beta_scale),
+            ("objective.lognorm_m", self.lognorm_m),
+            ("objective.lognorm_s", self.lognorm_s),
+            ("objective.mode_s", self.mode_s),
+        ] {
+            finite(key, v)?;
+        }
+        unit_interval("objective.flow_batch_ratio", self.flow_batch_ratio, true)?;
+        unit_interval(
+            "objective.consistency_batch_ratio",
+            self.consistency_batch_ratio,
+            true,
+        )?;
+        if (self.flow_batch_ratio + self.consistency_batch_ratio - 1.0).abs() > 1e-9 {
+            return Err(Error::config(
+                "objective.consistency_batch_ratio",
+                format!(
+                    "flow_batch_ratio + consistency_batch_ratio must be 1, got {}",
+                    self.flow_batch_ratio + self.consistency_batch_ratio
+                ),
+            ));
+        }
+        positive("objective.denoise_timesteps", self.denoise_timesteps)?;
+        if not_positive(self.beta_alpha) || not_positive(self.beta_beta) {
+            return Err(Error::config(
+                "objective.beta_alpha",
+                "beta_alpha and beta_beta must be positive",
+            ));
+        }
+        if not_positive(self.beta_scale) || self.beta_scale > 1.0 {
+            return Err(Error::config("objective.beta_scale", "must be in (0, 1]"));
+        }
+        if not_positive(self.lognorm_s) {
+            return Err(Error::config("objective.lognorm_s", "must be positive"));
+        }
+        Ok(())
+    }
 }
 
 /// Random draws of one training step, made on the CPU from a seeded RNG.
@@ -42,7 +134,7 @@ pub struct ObjectiveDraws {
 #[derive(Debug, Clone)]
 pub struct ConsistencyFlowObjective {
     /// Objective settings.
-    pub cfg: ObjectiveConfig,
+    pub cfg: ConsistencyFlowConfig,
     flow_t: TimeSampler,
     ct_t: TimeSampler,
 }
@@ -57,8 +149,8 @@ fn column(values: &[f32], device: &Device) -> Tensor<1> {
 }
 
 impl ConsistencyFlowObjective {
-    /// Builds the objective from its config.
-    pub fn new(cfg: &ObjectiveConfig) -> Self {
+    /// Builds the objective from its settings.
+    pub fn new(cfg: &ConsistencyFlowConfig) -> Self {
         Self {
             cfg: cfg.clone(),
             flow_t: TimeSampler::from_config(cfg.t_sampler_flow, cfg),
@@ -176,32 +268,74 @@ impl ConsistencyFlowObjective {
         (x_t, t, column(&dt_in, &device), Tensor::cat(targets, 0))
     }
 
-    /// Splits the per-element squared error of `pred` vs `target` into the flow and consistency
-    /// means and returns the total loss.
+    /// The flow and consistency parts: the mean squared error of `pred` vs `target` over the
+    /// first `n_flow` rows and over the rest.
     ///
     /// # Shapes
     /// - pred, target: `[batch, horizon, action_dim]`
-    pub fn loss(&self, pred: Tensor<3>, target: Tensor<3>, n_flow: usize) -> LossParts {
-        let b = pred.dims()[0];
+    pub fn loss_parts(&self, pred: Tensor<3>, target: Tensor<3>, n_flow: usize) -> LossParts {
+        let [b, h, a] = pred.dims();
         let sq = (pred - target).square();
-        let mut total: Option<Tensor<1>> = None;
-        let mut parts = [0.0f64; 2];
-        for (k, (start, len)) in [(0, n_flow), (n_flow, b - n_flow)].into_iter().enumerate() {
-            if len == 0 {
-                continue;
-            }
-            let m = sq.clone().narrow(0, start, len).mean();
-            parts[k] = m.clone().inner().into_scalar::<f32>() as f64;
-            total = Some(match total {
-                Some(acc) => acc + m,
-                None => m,
-            });
-        }
-        LossParts {
-            total: total.expect("non-empty batch"),
-            flow: parts[0],
-            ct: parts[1],
-        }
+        let parts = ["flow", "ct"]
+            .into_iter()
+            .zip([(0, n_flow), (n_flow, b - n_flow)])
+            .map(|(name, (start, len))| LossPart {
+                name,
+                mean: if len == 0 {
+                    sq.clone().sum() * 0.0
+                } else {
+                    sq.clone().narrow(0, start, len).mean()
+                },
+                count: len * h * a,
+            })
+            .collect();
+        LossParts { parts }
+    }
+}
+
+impl Objective for ConsistencyFlowObjective {
+    fn kind(&self) -> &'static str {
+        "maniflow"
+    }
+
+    fn loss_names(&self) -> &'static [&'static str] {
+        &["flow", "ct"]
+    }
+
+    /// Draws noise, t and dt from `seed`, builds the targets with the teacher (no gradient),
+    /// and regresses the online network's velocity onto them.
+    fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
+        let device = inputs.actions.device();
+        let plain = device.clone().inner();
+        let [b, h, a] = inputs.actions.dims();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(inputs.seed);
+        let draws = self.draw(&mut rng, b, h * a);
+        let (x_t, t, dt_in, target) = self.inputs_and_targets(
+            inputs.teacher,
+            inputs.context.clone().detach().inner(),
+            inputs.actions.inner().to_device(&plain),
+            &draws,
+        );
+        let pred = inputs.online.forward(
+            lift(x_t, &device),
+            lift(t, &device),
+            lift(dt_in, &device),
+            inputs.context,
+            None,
+        );
+        self.loss_parts(pred, lift(target, &device), draws.n_flow)
+    }
+
+    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
+        euler_sample(net, ctx, x0, steps, self.cfg.dt_mode)
+    }
+}
+
+impl ObjectiveSpec for ConsistencyFlowObjective {
+    type Settings = ConsistencyFlowConfig;
+
+    fn new(settings: &ConsistencyFlowConfig) -> Self {
+        ConsistencyFlowObjective::new(settings)
     }
 }
 
@@ -232,10 +366,10 @@ mod tests {
         let device = Device::flex();
         let v = [0.5f32, -1.0];
         let teacher = constant_velocity_net(v, &device);
-        let obj = ConsistencyFlowObjective::new(&ObjectiveConfig {
+        let obj = ConsistencyFlowObjective::new(&ConsistencyFlowConfig {
             flow_batch_ratio: 0.5,
             consistency_batch_ratio: 0.5,
-            ..ObjectiveConfig::default()
+            ..ConsistencyFlowConfig::default()
         });
         // Row 0: flow. Row 1: consistency with t = 0.2, dt = 0.5 -> t1 = 0.7.
         let draws = ObjectiveDraws {
@@ -274,21 +408,28 @@ mod tests {
     #[test]
     fn loss_parts_are_means_of_each_half() {
         let device = Device::flex();
-        let obj = ConsistencyFlowObjective::new(&ObjectiveConfig::default());
+        let obj = ConsistencyFlowObjective::new(&ConsistencyFlowConfig::default());
         let pred = Tensor::<3>::from_data(
             TensorData::new(vec![1.0f32, 1.0, 3.0, 3.0], [2, 1, 2]),
             &device,
         );
         let target = Tensor::<3>::zeros([2, 1, 2], &device);
-        let parts = obj.loss(pred, target, 1);
-        assert!((parts.flow - 1.0).abs() < 1e-9 && (parts.ct - 9.0).abs() < 1e-9);
-        assert!((parts.total.into_scalar::<f32>() - 10.0).abs() < 1e-6);
+        let parts = obj.loss_parts(pred, target, 1);
+        assert_eq!(parts.values(), vec![("flow", 1.0), ("ct", 9.0)]);
+        assert_eq!(
+            parts.parts.iter().map(|p| p.count).collect::<Vec<_>>(),
+            vec![2, 2]
+        );
+        assert!((parts.total().into_scalar::<f32>() - 10.0).abs() < 1e-6);
+        // Split over two devices with 4 flow and 4 consistency elements in all, this device's
+        // share is half of each mean.
+        assert!((parts.total_over(&[4, 4]).into_scalar::<f32>() - 5.0).abs() < 1e-6);
     }
 
     #[test]
     fn draws_follow_the_split() {
         use rand::SeedableRng;
-        let obj = ConsistencyFlowObjective::new(&ObjectiveConfig::default());
+        let obj = ConsistencyFlowObjective::new(&ConsistencyFlowConfig::default());
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let d = obj.draw(&mut rng, 8, 6);
         assert_eq!(d.n_flow, 6);

@@ -1,0 +1,63 @@
+//! The objective registry: one line per objective kind. The `[objective]` table's `kind` picks
+//! the variant; the rest of the table is that kind's settings struct, which rejects unknown keys.
+//! Switching `kind` with `--set objective.kind=...` starts the table from that kind's defaults.
+
+use serde::{Deserialize, Serialize};
+
+use super::{Objective, ObjectiveSettings, ObjectiveSpec};
+use crate::error::Result;
+
+macro_rules! objectives {
+    ($( $(#[$doc:meta])* $variant:ident = $name:literal => $objective:ty, )*) => {
+        /// The objective of a run and its settings (`[objective]`, selected by `kind`).
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        #[serde(tag = "kind")]
+        pub enum ObjectiveConfig {
+            $( $(#[$doc])* #[serde(rename = $name)]
+               $variant(<$objective as ObjectiveSpec>::Settings), )*
+        }
+
+        impl ObjectiveConfig {
+            /// Every registered `kind`, in registry order.
+            pub const KINDS: &'static [&'static str] = &[$($name),*];
+
+            /// This config's `kind`.
+            pub fn kind(&self) -> &'static str {
+                match self { $(Self::$variant(_) => $name,)* }
+            }
+
+            /// Builds the objective.
+            pub fn build(&self) -> Box<dyn Objective> {
+                match self { $(Self::$variant(s) => Box::new(<$objective>::new(s)),)* }
+            }
+
+            /// Validates the settings, naming `objective.<key>` on failure.
+            pub fn validate(&self) -> Result<()> {
+                match self { $(Self::$variant(s) => s.validate(),)* }
+            }
+        }
+    };
+}
+
+objectives! {
+    /// ManiFlow: flow matching + continuous-time consistency training (the paper).
+    Maniflow = "maniflow" => super::ConsistencyFlowObjective,
+    /// Baseline: the same network regresses the action chunk directly with MSE.
+    Regression = "regression" => super::RegressionObjective,
+}
+
+impl Default for ObjectiveConfig {
+    fn default() -> Self {
+        Self::Maniflow(Default::default())
+    }
+}
+
+impl ObjectiveConfig {
+    /// The ManiFlow settings, if this is the ManiFlow objective.
+    pub fn maniflow(&self) -> Option<&super::ConsistencyFlowConfig> {
+        match self {
+            Self::Maniflow(s) => Some(s),
+            _ => None,
+        }
+    }
+}
