@@ -14,7 +14,9 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::Message;
 
+use maniflow::features::{Feature, FeatureKind};
 use maniflow::rollout::EnvObs;
+use maniflow::weights::HostTensor;
 use maniflow::Policy;
 
 use crate::session::{Execution, Session};
@@ -91,31 +93,31 @@ impl PolicyServer {
     pub fn metadata(&self) -> Value {
         let p = self.policy.lock().unwrap_or_else(|e| e.into_inner());
         let c = &p.config.policy;
-        let channels = p
-            .normalizer
-            .get("point_cloud")
-            .map(|n| n.channels())
-            .unwrap_or(c.point_channels);
         let n_out = match self.cfg.execution {
             Execution::Chunk => c.executed_actions(),
             Execution::Ensemble { .. } => 1,
         };
+        // Every declared feature with the frame shape a request must send (point clouds with
+        // the advertised point count; the policy takes any).
+        let observation = p
+            .features()
+            .iter()
+            .map(|f| {
+                let mut shape: Vec<Value> = p
+                    .input_frame_shape(f)
+                    .iter()
+                    .map(|&d| (d as i64).into())
+                    .collect();
+                if f.kind == FeatureKind::PointCloud && f.shape[0] == 0 {
+                    shape[0] = self.cfg.n_points.into();
+                }
+                (Value::from(f.name.as_str()), Value::Array(shape))
+            })
+            .collect();
         Value::Map(vec![
             ("policy".into(), "maniflow".into()),
             ("name".into(), p.config.name.clone().into()),
-            (
-                "observation".into(),
-                Value::Map(vec![
-                    (
-                        "point_cloud".into(),
-                        Value::Array(vec![self.cfg.n_points.into(), (channels as i64).into()]),
-                    ),
-                    (
-                        "agent_pos".into(),
-                        Value::Array(vec![(c.agent_pos_dim as i64).into()]),
-                    ),
-                ]),
-            ),
+            ("observation".into(), Value::Map(observation)),
             ("action_dim".into(), (c.action_dim as i64).into()),
             ("horizon".into(), (c.horizon as i64).into()),
             ("n_action_steps".into(), (c.n_action_steps as i64).into()),
@@ -291,58 +293,73 @@ impl PolicyServer {
         let req = wire::parse_request(bytes)?;
         let policy = self.policy.lock().unwrap_or_else(|e| e.into_inner());
         let c = &policy.config.policy;
-        let channels = policy.normalizer.get("point_cloud")?.channels();
-        let pc = NdArray::from_value(
-            wire::get(&req, "point_cloud")
-                .ok_or_else(|| WireError::Missing("point_cloud".into()))?,
-            "point_cloud",
-        )?;
-        let ap = NdArray::from_value(
-            wire::get(&req, "agent_pos").ok_or_else(|| WireError::Missing("agent_pos".into()))?,
-            "agent_pos",
-        )?;
         let n_obs = c.n_obs_steps;
-        let pc_data = pc.to_f32("point_cloud")?;
-        let ap_data = ap.to_f32("agent_pos")?;
-        // Two request forms: one frame (`[points, C]`, `[D]`), appended to this connection's
-        // history; or the whole history (`[n_obs_steps, points, C]`, `[n_obs_steps, D]`, oldest
-        // first), which replaces it. A client that plays a chunk open-loop must send the whole
-        // history: the frames the policy was trained on are consecutive control steps, and the
-        // one-frame form only sees the frames of consecutive requests.
-        let frames: Vec<EnvObs> = match (pc.shape.as_slice(), ap.shape.as_slice()) {
-            (&[n, ch], &[d]) if ch == channels && n > 0 && d == c.agent_pos_dim => vec![EnvObs {
-                point_cloud: pc_data,
-                agent_pos: ap_data,
-            }],
-            (&[h, n, ch], &[h2, d])
-                if h == n_obs && h2 == n_obs && ch == channels && n > 0 && d == c.agent_pos_dim =>
+        // Two request forms: one frame per feature (e.g. `[points, C]`, `[D]`), appended to
+        // this connection's history; or the whole history (`[n_obs_steps, ...]` per feature,
+        // oldest first), which replaces it. A client that plays a chunk open-loop must send the
+        // whole history: the frames the policy was trained on are consecutive control steps,
+        // and the one-frame form only sees the frames of consecutive requests.
+        let mut frames: Vec<EnvObs> = Vec::new();
+        let mut form: Option<(usize, String)> = None;
+        for f in policy.features().iter() {
+            let want = Feature {
+                shape: policy.input_frame_shape(f),
+                ..f.clone()
+            };
+            let arr = NdArray::from_value(
+                wire::get(&req, &f.name).ok_or_else(|| WireError::Missing(f.name.clone()))?,
+                &f.name,
+            )?;
+            let data = arr.to_f32(&f.name)?;
+            let (n, frame) = if want.check_frame_shape(&arr.shape).is_ok() {
+                (1, arr.shape.clone())
+            } else if arr.shape.len() == want.shape.len() + 1
+                && arr.shape[0] == n_obs
+                && want.check_frame_shape(&arr.shape[1..]).is_ok()
             {
-                (0..n_obs)
-                    .map(|i| EnvObs {
-                        point_cloud: pc_data[i * n * ch..(i + 1) * n * ch].to_vec(),
-                        agent_pos: ap_data[i * d..(i + 1) * d].to_vec(),
-                    })
-                    .collect()
-            }
-            _ => {
+                (n_obs, arr.shape[1..].to_vec())
+            } else {
+                let mut history = want.shape_text();
+                history.insert_str(1, &format!("{n_obs}, "));
                 return Err(RequestError::Shape(format!(
-                    "`point_cloud` has shape {:?} and `agent_pos` {:?}; expected one frame \
-                     ([points, {channels}] and [{d}]) or the whole history \
-                     ([{n_obs}, points, {channels}] and [{n_obs}, {d}], oldest first)",
-                    pc.shape,
-                    ap.shape,
-                    d = c.agent_pos_dim
-                )))
+                    "`{}` has shape {:?}; expected one frame {} or the whole history {history} \
+                     (oldest first)",
+                    f.name,
+                    arr.shape,
+                    want.shape_text()
+                )));
+            };
+            match &form {
+                Some((m, other)) if *m != n => {
+                    return Err(RequestError::Shape(format!(
+                        "`{}` sends {n} frame(s) but `{other}` {m}; send one frame of every \
+                         feature or the whole history of every feature",
+                        f.name
+                    )))
+                }
+                Some(_) => {}
+                None => {
+                    form = Some((n, f.name.clone()));
+                    frames = vec![EnvObs::default(); n];
+                }
             }
-        };
-        let n_points = frames[0].point_cloud.len() / channels;
+            let len: usize = frame.iter().product();
+            for (i, obs) in frames.iter_mut().enumerate() {
+                obs.features.insert(
+                    f.name.clone(),
+                    HostTensor::new(frame.clone(), data[i * len..(i + 1) * len].to_vec()),
+                );
+            }
+        }
         if frames.len() == 1 {
             if let Some(prev) = session.history.latest() {
-                let n_prev = prev.point_cloud.len() / channels;
-                if n_prev != n_points {
-                    return Err(RequestError::Shape(format!(
-                        "`point_cloud` has {n_points} points, earlier steps of this connection had {n_prev}"
-                    )));
+                for (name, t) in &frames[0].features {
+                    if let Some(p) = prev.get(name).filter(|p| p.shape != t.shape) {
+                        return Err(RequestError::Shape(format!(
+                            "`{name}` has shape {:?}, earlier steps of this connection had {:?}",
+                            t.shape, p.shape
+                        )));
+                    }
                 }
             }
             session.history.extend(frames);
@@ -350,7 +367,7 @@ impl PolicyServer {
             session.history.replace(frames);
         }
         let t0 = Instant::now();
-        let input = session.history.to_observation(channels);
+        let input = session.history.to_observation();
         let seed = session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17);
         let pred = policy.predict(
             &input,

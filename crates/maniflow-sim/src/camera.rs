@@ -8,7 +8,9 @@ use rapier3d::prelude::*;
 
 use maniflow::data::pointcloud::{farthest_point_indices, gather};
 
+use maniflow::features::keys;
 use maniflow::rollout::EnvObs;
+use maniflow::weights::HostTensor;
 
 use crate::scene::{rgb, Scene};
 use crate::ObsOptions;
@@ -77,10 +79,19 @@ impl Camera {
 
     /// The observation of `scene`: its point cloud and the end-effector position.
     pub(crate) fn observe<R: Rng>(&self, scene: &Scene, rng: &mut R, opts: ObsOptions) -> EnvObs {
-        EnvObs {
-            point_cloud: self.capture(&scene.world, rng, opts.n_points, opts.rgb),
-            agent_pos: scene.ee_xy().to_vec(),
-        }
+        EnvObs::from_features([
+            (
+                keys::POINT_CLOUD,
+                HostTensor::new(
+                    vec![opts.n_points, opts.point_channels()],
+                    self.capture(&scene.world, rng, opts.n_points, opts.rgb),
+                ),
+            ),
+            (
+                keys::AGENT_POS,
+                HostTensor::new(vec![2], scene.ee_xy().to_vec()),
+            ),
+        ])
     }
 
     /// Renders the visible surface points of `world`: `[n_points, 3 or 6]` in observation

@@ -22,7 +22,8 @@ mod camera;
 mod push;
 mod scene;
 
-use maniflow::rollout::{Env, EnvObs, EnvSpec, EnvStep};
+use maniflow::features::{keys, FeatureKind};
+use maniflow::rollout::{Env, EnvFeature, EnvObs, EnvSpec, EnvStep};
 
 pub use avoid::AvoidTask;
 pub use camera::{Camera, CameraConfig};
@@ -74,11 +75,25 @@ impl ObsOptions {
     pub(crate) fn spec(&self, name: &str, max_steps: usize) -> EnvSpec {
         EnvSpec {
             name: name.to_string(),
-            n_points: self.n_points,
-            point_channels: if self.rgb { 6 } else { 3 },
-            agent_pos_dim: 2,
+            features: vec![
+                EnvFeature::new(
+                    keys::POINT_CLOUD,
+                    FeatureKind::PointCloud,
+                    vec![self.n_points, self.point_channels()],
+                ),
+                EnvFeature::new(keys::AGENT_POS, FeatureKind::LowDim, vec![2]),
+            ],
             action_dim: 2,
             max_steps,
+        }
+    }
+
+    /// Channels per point: 3 (xyz) or 6 (xyz + rgb).
+    pub fn point_channels(&self) -> usize {
+        if self.rgb {
+            6
+        } else {
+            3
         }
     }
 }

@@ -15,7 +15,7 @@ fn same_seed_same_trajectory() {
             da.obs[0], dc.obs[0],
             "{name}: another seed must give another episode"
         );
-        assert_eq!(da.obs[0].point_cloud.len(), 256 * 3);
+        assert_eq!(da.obs[0].get("point_cloud").unwrap().shape, vec![256, 3]);
     }
 }
 

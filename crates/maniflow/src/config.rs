@@ -3,9 +3,12 @@
 //! and are embedded in the binary. Unknown keys are rejected when the TOML is parsed, and
 //! [`Config::validate`] names the offending key of any inconsistent value.
 
+use std::collections::BTreeMap;
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::features::{keys, FeatureSpec, Features};
 pub use crate::flow::{DtMode, ObjectiveConfig, TimeSamplerKind};
 
 /// The whole configuration of a run; serialised into every checkpoint.
@@ -16,6 +19,11 @@ pub struct Config {
     pub name: String,
     /// Observation / action shapes and the control loop.
     pub policy: PolicyConfig,
+    /// Observation features by name (`[features.<name>]`, see [`crate::features`]); empty
+    /// means a point cloud and a proprioception vector shaped by `policy.point_channels` and
+    /// `policy.agent_pos_dim`.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub features: BTreeMap<String, FeatureSpec>,
     /// Point-cloud + proprioception encoder.
     pub encoder: EncoderConfig,
     /// DiT-X velocity network.
@@ -34,6 +42,7 @@ impl Default for Config {
         Self {
             name: "custom".into(),
             policy: PolicyConfig::default(),
+            features: BTreeMap::new(),
             encoder: EncoderConfig::default(),
             model: DitxConfig::default(),
             objective: ObjectiveConfig::default(),
@@ -56,10 +65,14 @@ pub struct PolicyConfig {
     pub n_action_steps: usize,
     /// Action dimension.
     pub action_dim: usize,
-    /// Proprioception (`agent_pos`) dimension.
-    pub agent_pos_dim: usize,
-    /// Channels per point: 3 (xyz) or 6 (xyz + rgb).
-    pub point_channels: usize,
+    /// Proprioception (`agent_pos`) dimension when the config has no `[features]` table
+    /// (default 9); with the table, the low_dim feature's shape says it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub agent_pos_dim: Option<usize>,
+    /// Channels per point, 3 (xyz) or 6 (xyz + rgb), when the config has no `[features]` table
+    /// (default 3); with the table, the point_cloud feature's shape says it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub point_channels: Option<usize>,
     /// Default number of Euler steps at inference.
     pub num_inference_steps: usize,
 }
@@ -71,8 +84,8 @@ impl Default for PolicyConfig {
             n_obs_steps: 2,
             n_action_steps: 3,
             action_dim: 4,
-            agent_pos_dim: 9,
-            point_channels: 3,
+            agent_pos_dim: None,
+            point_channels: None,
             num_inference_steps: 10,
         }
     }
@@ -239,9 +252,10 @@ pub enum NormalizerMode {
 pub struct DataConfig {
     /// Path of the zarr replay buffer (may be given on the CLI instead).
     pub path: Option<String>,
-    /// Array under `data/` holding the point clouds.
+    /// Array under `data/` holding the point clouds (without a `[features]` table; with it,
+    /// `features.<name>.key`).
     pub point_cloud_key: String,
-    /// Array under `data/` holding the proprioception.
+    /// Array under `data/` holding the proprioception (without a `[features]` table).
     pub state_key: String,
     /// Array under `data/` holding the actions.
     pub action_key: String,
@@ -259,9 +273,9 @@ impl Default for DataConfig {
     fn default() -> Self {
         Self {
             path: None,
-            point_cloud_key: "point_cloud".into(),
-            state_key: "state".into(),
-            action_key: "action".into(),
+            point_cloud_key: keys::DATA_POINT_CLOUD.into(),
+            state_key: keys::DATA_STATE.into(),
+            action_key: keys::DATA_ACTION.into(),
             val_ratio: 0.02,
             max_train_episodes: None,
             normalizer: NormalizerMode::Limits,
@@ -441,12 +455,38 @@ impl Config {
                 ),
             ));
         }
-        if p.point_channels != 3 && p.point_channels != 6 {
+        if let Some(c) = p.point_channels.filter(|c| *c != 3 && *c != 6) {
             return Err(Error::config(
                 "policy.point_channels",
-                format!("must be 3 (xyz) or 6 (xyz+rgb), got {}", p.point_channels),
+                format!("must be 3 (xyz) or 6 (xyz+rgb), got {c}"),
             ));
         }
+        if p.agent_pos_dim == Some(0) {
+            return Err(Error::config("policy.agent_pos_dim", "must be at least 1"));
+        }
+        if !self.features.is_empty() {
+            let twice = |key: &str| {
+                Error::config(
+                    key,
+                    "the [features] table declares the observation; remove this key (or the \
+                     table)",
+                )
+            };
+            if p.point_channels.is_some() {
+                return Err(twice("policy.point_channels"));
+            }
+            if p.agent_pos_dim.is_some() {
+                return Err(twice("policy.agent_pos_dim"));
+            }
+            let d = DataConfig::default();
+            if self.data.point_cloud_key != d.point_cloud_key {
+                return Err(twice("data.point_cloud_key"));
+            }
+            if self.data.state_key != d.state_key {
+                return Err(twice("data.state_key"));
+            }
+        }
+        Features::from_config(self).validate()?;
         let e = &self.encoder;
         positive("encoder.context_points", e.context_points)?;
         positive("encoder.output_dim", e.output_dim)?;
@@ -624,7 +664,7 @@ impl Config {
         bounded("policy.horizon", p.horizon, 4096)?;
         bounded("policy.n_obs_steps", p.n_obs_steps, 64)?;
         bounded("policy.action_dim", p.action_dim, 4096)?;
-        bounded("policy.agent_pos_dim", p.agent_pos_dim, 4096)?;
+        bounded("policy.agent_pos_dim", p.agent_pos_dim.unwrap_or(0), 4096)?;
         bounded("policy.num_inference_steps", p.num_inference_steps, 10_000)?;
         bounded("encoder.context_points", e.context_points, 65_536)?;
         bounded("encoder.global_points", e.global_points, 65_536)?;

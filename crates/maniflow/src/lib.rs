@@ -6,6 +6,7 @@
 //! action chunks.
 //!
 //! Modules, in the order data flows through them:
+//! - [`features`]: the observation features a config declares (name, kind, shape, dataset key);
 //! - [`data`]: zarr replay buffers, sequence windows, normaliser, point-cloud preprocessing,
 //!   background batches;
 //! - [`nn`]: DiT-X and its blocks, embeddings, the point-cloud encoder;
@@ -23,6 +24,7 @@
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod features;
 pub mod flow;
 pub mod nn;
 pub mod policy;

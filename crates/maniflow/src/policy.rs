@@ -1,6 +1,8 @@
 //! The policy: observation encoder + DiT-X velocity network + normaliser + config. A checkpoint
 //! holds all four, so a checkpoint alone is enough to act.
 
+use std::collections::BTreeMap;
+
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
@@ -10,15 +12,26 @@ use crate::config::Config;
 use crate::data::loader::preprocess_points;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
+use crate::features::{keys, Feature, FeatureKind, Features};
 use crate::nn::ditx::Ditx;
 use crate::nn::pointnet::ObsEncoder;
 use crate::weights::HostTensor;
 
+/// Network inputs: every observation feature, normalised and preprocessed, as
+/// `[batch, n_obs_steps, frame_len]` by feature name (point clouds: `frame_len = fps_points *
+/// point_channels`; vectors: their width).
+pub type FeatureTensors = BTreeMap<String, Tensor<3>>;
+
 /// The trainable part of the policy. Parameter paths start with `obs_encoder.` and `model.`,
 /// like the reference's state_dict.
+///
+/// Encoders are parts: each yields context tokens from its features, and [`PolicyNet::encode`]
+/// concatenates them along the token axis (DiT-X's learned positional embedding then gives every
+/// token of every part its own position). A new encoder part is one more `Option` field here,
+/// so that the checkpoint paths of the existing parts stay as they are.
 #[derive(Module, Debug)]
 pub struct PolicyNet {
-    /// Point cloud + proprioception encoder.
+    /// Point cloud + proprioception encoder (DP3's, pointwise).
     pub obs_encoder: ObsEncoder,
     /// DiT-X velocity network.
     pub model: Ditx,
@@ -28,10 +41,16 @@ impl PolicyNet {
     /// Builds a freshly initialised network for `cfg` on `device`.
     pub fn new(cfg: &Config, device: &Device) -> Self {
         let p = &cfg.policy;
+        let features = Features::from_config(cfg);
         let token_dim = cfg.encoder.token_dim();
         let context_len = cfg.encoder.tokens_per_step() * p.n_obs_steps;
         Self {
-            obs_encoder: ObsEncoder::new(p.point_channels, p.agent_pos_dim, &cfg.encoder, device),
+            obs_encoder: ObsEncoder::new(
+                features.point_cloud(),
+                features.low_dim(),
+                &cfg.encoder,
+                device,
+            ),
             model: {
                 let net = Ditx::new(
                     &cfg.model,
@@ -55,24 +74,41 @@ impl PolicyNet {
         }
     }
 
-    /// Context tokens of a batch of (normalised) observation histories.
+    /// Context tokens of a batch of (normalised, preprocessed) observation histories: the
+    /// tokens of every encoder part, concatenated.
     ///
     /// # Shapes
-    /// - points: `[batch, n_obs_steps, fps_points, point_channels]`
-    /// - agent_pos: `[batch, n_obs_steps, agent_pos_dim]`
-    /// - output: `[batch, n_obs_steps * tokens_per_step, token_dim]`
-    pub fn encode(&self, points: Tensor<4>, agent_pos: Tensor<3>) -> Tensor<3> {
-        self.obs_encoder.forward(points, agent_pos)
+    /// - inputs: see [`FeatureTensors`]
+    /// - output: `[batch, context_len, token_dim]` (`context_len = n_obs_steps *
+    ///   tokens_per_step`)
+    pub fn encode(&self, inputs: &FeatureTensors) -> Tensor<3> {
+        self.obs_encoder.tokens(inputs)
     }
 }
 
-/// A batch of raw (unnormalised) observation histories.
-#[derive(Debug, Clone, PartialEq)]
+/// A batch of raw (unnormalised) observation histories: one tensor per feature, each
+/// `[batch, steps, ...frame shape]` (point clouds `[batch, steps, points, 3 or 6]`, vectors
+/// `[batch, steps, dim]`), with `steps >= n_obs_steps` (the first `n_obs_steps` are used).
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Observation {
-    /// `[batch, steps, points, 3 or 6]`.
-    pub point_cloud: HostTensor,
-    /// `[batch, steps, agent_pos_dim]`.
-    pub agent_pos: HostTensor,
+    /// Tensors by feature name.
+    pub features: BTreeMap<String, HostTensor>,
+}
+
+impl Observation {
+    /// An observation of the given `(feature name, tensor)` pairs.
+    pub fn from_features<S: Into<String>>(
+        pairs: impl IntoIterator<Item = (S, HostTensor)>,
+    ) -> Self {
+        Self {
+            features: pairs.into_iter().map(|(k, v)| (k.into(), v)).collect(),
+        }
+    }
+
+    /// The tensor of feature `name`.
+    pub fn get(&self, name: &str) -> Option<&HostTensor> {
+        self.features.get(name)
+    }
 }
 
 /// What the policy predicts for a batch of observations.
@@ -105,90 +141,116 @@ fn shape_err(name: &str, expected: String, got: &[usize]) -> Error {
 }
 
 impl Policy {
-    /// Checks an observation batch against the config and normaliser; returns (batch, points per
-    /// step, stored channels).
-    pub fn check_observation(&self, obs: &Observation) -> Result<(usize, usize, usize)> {
+    /// The observation features this policy reads.
+    pub fn features(&self) -> Features {
+        Features::from_config(&self.config)
+    }
+
+    /// The frame shape a request or environment must send for `feature`: point clouds with the
+    /// channel count of the training data (the normaliser's), which may exceed the model's.
+    pub fn input_frame_shape(&self, feature: &Feature) -> Vec<usize> {
+        let mut shape = feature.shape.clone();
+        if feature.kind == FeatureKind::PointCloud {
+            if let Ok(n) = self.normalizer.get(&feature.name) {
+                *shape
+                    .last_mut()
+                    .expect("point cloud frames are [points, channels]") = n.channels();
+            }
+        }
+        shape
+    }
+
+    /// Checks an observation batch against the declared features and the normaliser: every
+    /// feature present, `[batch, >= n_obs_steps, ...frame]` with one batch size, finite values.
+    /// Returns the batch size.
+    pub fn check_observation(&self, obs: &Observation) -> Result<usize> {
         let p = &self.config.policy;
-        let pc = &obs.point_cloud.shape;
-        let c_norm = self.normalizer.get("point_cloud")?.channels();
-        if pc.len() != 4 || pc[1] < p.n_obs_steps || pc[3] != c_norm || pc[2] == 0 || pc[0] == 0 {
-            return Err(shape_err(
-                "point_cloud",
-                format!("[batch, >= n_obs_steps = {}, points, {c_norm}] (channels of the training data)", p.n_obs_steps),
-                pc,
-            ));
+        let mut batch: Option<usize> = None;
+        for f in self.features().iter() {
+            let frame = self.input_frame_shape(f);
+            let expected = || {
+                let mut want = Feature {
+                    shape: frame.clone(),
+                    ..f.clone()
+                }
+                .shape_text();
+                want.insert_str(1, &format!("batch, >= n_obs_steps = {}, ", p.n_obs_steps));
+                want
+            };
+            let t = obs.get(&f.name).ok_or_else(|| Error::Shape {
+                name: f.name.clone(),
+                expected: format!("feature `{}` {} (missing)", f.name, expected()),
+                got: vec![],
+            })?;
+            let sh = &t.shape;
+            let ok_frame = sh.len() == frame.len() + 2
+                && Feature {
+                    shape: frame.clone(),
+                    ..f.clone()
+                }
+                .check_frame_shape(&sh[2..])
+                .is_ok();
+            if !ok_frame || sh[1] < p.n_obs_steps || sh[0] == 0 || batch.is_some_and(|b| b != sh[0])
+            {
+                return Err(shape_err(&f.name, expected(), sh));
+            }
+            batch = Some(sh[0]);
+            if let Some(v) = t.data.iter().find(|v| !v.is_finite()) {
+                return Err(Error::Shape {
+                    name: f.name.clone(),
+                    expected: format!("finite values, found {v}"),
+                    got: sh.clone(),
+                });
+            }
         }
-        let ap = &obs.agent_pos.shape;
-        if ap.len() != 3 || ap[0] != pc[0] || ap[1] < p.n_obs_steps || ap[2] != p.agent_pos_dim {
-            return Err(shape_err(
-                "agent_pos",
-                format!(
-                    "[batch = {}, >= n_obs_steps = {}, agent_pos_dim = {}]",
-                    pc[0], p.n_obs_steps, p.agent_pos_dim
-                ),
-                ap,
-            ));
-        }
-        if let Some(v) = obs
-            .point_cloud
-            .data
-            .iter()
-            .chain(&obs.agent_pos.data)
-            .find(|v| !v.is_finite())
-        {
-            return Err(Error::Shape {
-                name: "observation".into(),
-                expected: format!("finite values, found {v}"),
-                got: pc.clone(),
-            });
-        }
-        Ok((pc[0], pc[2], pc[3]))
+        batch.ok_or_else(|| Error::config("features", "the policy declares no features"))
     }
 
     /// Normalises and reduces raw observations to network inputs (the first `n_obs_steps`
     /// steps are used, as in the reference).
     ///
     /// # Shapes
-    /// - returns points `[batch, n_obs_steps, fps_points, point_channels]` and agent_pos
-    ///   `[batch, n_obs_steps, agent_pos_dim]`
-    pub fn preprocess(&self, obs: &Observation, device: &Device) -> Result<(Tensor<4>, Tensor<3>)> {
-        let (b, n, c_in) = self.check_observation(obs)?;
-        let p = &self.config.policy;
+    /// - returns [`FeatureTensors`]: point clouds `[batch, n_obs_steps, fps_points *
+    ///   point_channels]`, vectors `[batch, n_obs_steps, dim]`
+    pub fn preprocess(&self, obs: &Observation, device: &Device) -> Result<FeatureTensors> {
+        let b = self.check_observation(obs)?;
+        let n_obs = self.config.policy.n_obs_steps;
         let k = self.config.encoder.fps_points();
-        let pc_norm = self.normalizer.get("point_cloud")?;
-        let steps_pc = obs.point_cloud.shape[1];
-        let steps_ap = obs.agent_pos.shape[1];
-        let mut points = Vec::with_capacity(b * p.n_obs_steps * k * p.point_channels);
-        let mut agent_pos = Vec::with_capacity(b * p.n_obs_steps * p.agent_pos_dim);
-        let frame = n * c_in;
-        let ap_norm = self.normalizer.get("agent_pos")?;
-        for i in 0..b {
-            for s in 0..p.n_obs_steps {
-                let off = (i * steps_pc + s) * frame;
-                points.extend(preprocess_points(
-                    &obs.point_cloud.data[off..off + frame],
-                    c_in,
-                    p.point_channels,
-                    k,
-                    &self.config,
-                    pc_norm,
-                ));
-                let off = (i * steps_ap + s) * p.agent_pos_dim;
-                let mut ap = obs.agent_pos.data[off..off + p.agent_pos_dim].to_vec();
-                ap_norm.normalize_in_place(&mut ap, p.agent_pos_dim);
-                agent_pos.extend(ap);
+        let mut out = FeatureTensors::new();
+        for f in self.features().iter() {
+            let t = &obs.features[&f.name];
+            let norm = self.normalizer.get(&f.name)?;
+            let steps = t.shape[1];
+            let frame: usize = t.shape[2..].iter().product();
+            let mut values = Vec::new();
+            for i in 0..b {
+                for s in 0..n_obs {
+                    let off = (i * steps + s) * frame;
+                    let raw = &t.data[off..off + frame];
+                    match f.kind {
+                        FeatureKind::PointCloud => values.extend(preprocess_points(
+                            raw,
+                            t.shape[3],
+                            f.channels(),
+                            k,
+                            &self.config,
+                            norm,
+                        )),
+                        _ => {
+                            let mut v = raw.to_vec();
+                            norm.normalize_in_place(&mut v, f.channels());
+                            values.extend(v);
+                        }
+                    }
+                }
             }
+            let len = values.len() / (b * n_obs);
+            out.insert(
+                f.name.clone(),
+                Tensor::from_data(TensorData::new(values, [b, n_obs, len]), device),
+            );
         }
-        Ok((
-            Tensor::from_data(
-                TensorData::new(points, [b, p.n_obs_steps, k, p.point_channels]),
-                device,
-            ),
-            Tensor::from_data(
-                TensorData::new(agent_pos, [b, p.n_obs_steps, p.agent_pos_dim]),
-                device,
-            ),
-        ))
+        Ok(out)
     }
 
     /// Predicts action chunks with `steps` integration steps of the config's objective.
@@ -204,8 +266,8 @@ impl Policy {
         device: &Device,
     ) -> Result<Prediction> {
         let p = &self.config.policy;
-        let (points, agent_pos) = self.preprocess(obs, device)?;
-        let b = points.dims()[0];
+        let inputs = self.preprocess(obs, device)?;
+        let b = self.check_observation(obs)?;
         let expected = vec![b, p.horizon, p.action_dim];
         let x0 = match noise {
             Some(n) if n.shape != expected => {
@@ -235,7 +297,7 @@ impl Policy {
         if steps == 0 {
             return Err(Error::config("steps", "must be at least 1"));
         }
-        let ctx_tokens = self.net.encode(points, agent_pos);
+        let ctx_tokens = self.net.encode(&inputs);
         let ctx = self.net.model.embed_context(ctx_tokens, None);
         let x = self.config.objective.build().sample(
             &self.net.model,
@@ -245,7 +307,7 @@ impl Policy {
         );
         let mut pred = HostTensor::from_tensor(&x);
         self.normalizer
-            .get("action")?
+            .get(keys::ACTION)?
             .unnormalize_in_place(&mut pred.data);
         if let Some(i) = pred.data.iter().position(|v| !v.is_finite()) {
             return Err(Error::NonFinite {

@@ -31,6 +31,7 @@ use burn::tensor::Device;
 use crate::config::Config;
 use crate::data::{ChannelNormalizer, Normalizer};
 use crate::error::{Error, Result};
+use crate::features::{keys, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{load_into, HostTensor};
 
@@ -119,7 +120,7 @@ fn normalizer_from_state_dict(
     source: &Path,
 ) -> Result<Normalizer> {
     let mut norm = Normalizer::default();
-    for key in ["point_cloud", "agent_pos", "action"] {
+    for key in [keys::POINT_CLOUD, keys::AGENT_POS, keys::ACTION] {
         let get = |field: &str| -> Result<Vec<f32>> {
             let name = format!("normalizer.params_dict.{key}.{field}");
             sd.get(&name)
@@ -175,14 +176,12 @@ pub fn policy_from_state_dict(
     }
     let net = load_into(PolicyNet::new(config, device), &mapped, source)?;
     let normalizer = normalizer_from_state_dict(sd, source)?;
-    let pc = normalizer.get("point_cloud")?.channels();
-    if pc < config.policy.point_channels {
+    let want = Features::from_config(config).point_cloud().channels();
+    let pc = normalizer.get(keys::POINT_CLOUD)?.channels();
+    if pc < want {
         return Err(Error::TensorFile {
             path: source.to_path_buf(),
-            reason: format!(
-                "point-cloud normaliser has {pc} channels, config needs {}",
-                config.policy.point_channels
-            ),
+            reason: format!("point-cloud normaliser has {pc} channels, config needs {want}"),
         });
     }
     Ok(Policy {

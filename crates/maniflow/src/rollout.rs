@@ -2,40 +2,80 @@
 //! execution and evaluation statistics. Nothing outside this module knows whether an environment
 //! is simulated in-process, remote, or a real robot.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::time::Instant;
 
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::features::{Feature, FeatureKind};
 use crate::policy::{Observation, Policy};
 use crate::weights::HostTensor;
+
+/// One observation feature an environment produces (see [`crate::features`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnvFeature {
+    /// Feature name, e.g. `point_cloud`.
+    pub name: String,
+    /// Kind.
+    pub kind: FeatureKind,
+    /// Shape of one frame, e.g. `[512, 3]`.
+    pub shape: Vec<usize>,
+}
+
+impl EnvFeature {
+    /// A feature of `kind` called `name` with frames of `shape`.
+    pub fn new(name: &str, kind: FeatureKind, shape: Vec<usize>) -> Self {
+        Self {
+            name: name.into(),
+            kind,
+            shape,
+        }
+    }
+}
 
 /// Shapes and limits of an environment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EnvSpec {
     /// Name, e.g. `sim:push`.
     pub name: String,
-    /// Points per observed cloud.
-    pub n_points: usize,
-    /// Channels per point (3 xyz, 6 xyz + rgb).
-    pub point_channels: usize,
-    /// Proprioception dimension.
-    pub agent_pos_dim: usize,
+    /// The observation features of every frame.
+    pub features: Vec<EnvFeature>,
     /// Action dimension.
     pub action_dim: usize,
     /// Episode length limit in control steps.
     pub max_steps: usize,
 }
 
-/// One observation of an environment.
-#[derive(Debug, Clone, PartialEq)]
+impl EnvSpec {
+    /// The feature called `name`.
+    pub fn feature(&self, name: &str) -> Option<&EnvFeature> {
+        self.features.iter().find(|f| f.name == name)
+    }
+}
+
+/// One observation of an environment: one frame of each feature, by name.
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct EnvObs {
-    /// `[n_points, point_channels]`, C order.
-    pub point_cloud: Vec<f32>,
-    /// `[agent_pos_dim]`.
-    pub agent_pos: Vec<f32>,
+    /// Frames by feature name (point clouds `[points, channels]`, vectors `[dim]`).
+    pub features: BTreeMap<String, HostTensor>,
+}
+
+impl EnvObs {
+    /// An observation of the given `(feature name, frame)` pairs.
+    pub fn from_features<S: Into<String>>(
+        pairs: impl IntoIterator<Item = (S, HostTensor)>,
+    ) -> Self {
+        Self {
+            features: pairs.into_iter().map(|(k, v)| (k.into(), v)).collect(),
+        }
+    }
+
+    /// The frame of feature `name`.
+    pub fn get(&self, name: &str) -> Option<&HostTensor> {
+        self.features.get(name)
+    }
 }
 
 /// What one control step returns.
@@ -124,65 +164,84 @@ impl ObsHistory {
         self.frames.is_empty()
     }
 
-    /// The history as a batch-1 policy input: point_cloud `[1, n, points, channels]`,
-    /// agent_pos `[1, n, agent_pos_dim]`.
-    pub fn to_observation(&self, channels: usize) -> Observation {
-        let n_pts = self.frames[0].point_cloud.len() / channels;
-        let d = self.frames[0].agent_pos.len();
-        Observation {
-            point_cloud: HostTensor::new(
-                vec![1, self.n, n_pts, channels],
-                self.frames
-                    .iter()
-                    .flat_map(|f| f.point_cloud.iter().copied())
-                    .collect(),
-            ),
-            agent_pos: HostTensor::new(
-                vec![1, self.n, d],
-                self.frames
-                    .iter()
-                    .flat_map(|f| f.agent_pos.iter().copied())
-                    .collect(),
-            ),
-        }
+    /// The history as a batch-1 policy input: each feature `[1, n, ...frame shape]`, oldest
+    /// frame first (the frames of one history share their shapes; see [`check_frame`]).
+    pub fn to_observation(&self) -> Observation {
+        let Some(first) = self.frames.front() else {
+            return Observation::default();
+        };
+        Observation::from_features(first.features.iter().map(|(name, frame)| {
+            let mut shape = vec![1, self.n];
+            shape.extend(&frame.shape);
+            let data = self
+                .frames
+                .iter()
+                .flat_map(|f| {
+                    f.features
+                        .get(name)
+                        .map_or(&[][..], |t| &t.data[..])
+                        .iter()
+                        .copied()
+                })
+                .collect();
+            (name.clone(), HostTensor::new(shape, data))
+        }))
     }
 }
 
-/// An environment's observation must keep the shapes of its spec (and of the episode's earlier
-/// frames) for the whole episode.
-fn check_frame(obs: &EnvObs, previous: Option<&EnvObs>, spec: &EnvSpec) -> Result<()> {
-    let points = obs.point_cloud.len();
-    let expected = previous.map_or(spec.n_points * spec.point_channels, |p| p.point_cloud.len());
-    if points != expected || obs.agent_pos.len() != spec.agent_pos_dim {
-        return Err(Error::Evaluation {
-            env: spec.name.clone(),
-            reason: format!(
-                "an observation changed shape mid-episode: {points} point values (expected \
-                 {expected}), {} agent_pos values (expected {})",
-                obs.agent_pos.len(),
-                spec.agent_pos_dim
-            ),
-        });
+/// An environment's observation must hold every feature of its spec, in the spec's shape, and
+/// keep the shapes of the episode's earlier frames for the whole episode.
+pub fn check_frame(obs: &EnvObs, previous: Option<&EnvObs>, spec: &EnvSpec) -> Result<()> {
+    for f in &spec.features {
+        let expected = previous
+            .and_then(|p| p.get(&f.name))
+            .map_or(&f.shape, |t| &t.shape);
+        let problem = match obs.get(&f.name) {
+            None => Some("it is missing".to_string()),
+            Some(t)
+                if t.shape != *expected || t.data.len() != t.shape.iter().product::<usize>() =>
+            {
+                Some(format!("shape {:?} with {} values", t.shape, t.data.len()))
+            }
+            Some(_) => None,
+        };
+        if let Some(problem) = problem {
+            return Err(Error::Evaluation {
+                env: spec.name.clone(),
+                reason: format!(
+                    "observation feature `{}` must be {expected:?} for the whole episode, but \
+                     {problem}",
+                    f.name
+                ),
+            });
+        }
     }
     Ok(())
 }
 
-/// Checks that an environment produces what a policy was trained on.
+/// Checks that an environment produces what a policy was trained on: every feature the policy
+/// reads, of its kind and frame shape, and the action dimension.
 pub fn check_compatible(spec: &EnvSpec, policy: &Policy) -> Result<()> {
     let p = &policy.config.policy;
-    let pc = policy.normalizer.get("point_cloud")?.channels();
     let mut problems = Vec::new();
-    if spec.point_channels != pc {
-        problems.push(format!(
-            "point channels: env {} vs checkpoint {pc}",
-            spec.point_channels
-        ));
-    }
-    if spec.agent_pos_dim != p.agent_pos_dim {
-        problems.push(format!(
-            "agent_pos: env {} vs checkpoint {}",
-            spec.agent_pos_dim, p.agent_pos_dim
-        ));
+    for f in policy.features().iter() {
+        let want = Feature {
+            shape: policy.input_frame_shape(f),
+            ..f.clone()
+        };
+        match spec.feature(&f.name) {
+            None => problems.push(format!("`{}`: the env does not produce it", f.name)),
+            Some(e) if e.kind != f.kind || want.check_frame_shape(&e.shape).is_err() => problems
+                .push(format!(
+                    "`{}`: env {} {:?} vs checkpoint {} {}",
+                    f.name,
+                    e.kind.as_str(),
+                    e.shape,
+                    f.kind.as_str(),
+                    want.shape_text()
+                )),
+            Some(_) => {}
+        }
     }
     if spec.action_dim != p.action_dim {
         problems.push(format!(
@@ -196,12 +255,7 @@ pub fn check_compatible(spec: &EnvSpec, policy: &Policy) -> Result<()> {
         Err(Error::Shape {
             name: format!("observation of env `{}`", spec.name),
             expected: format!("the checkpoint's shapes ({})", problems.join("; ")),
-            got: vec![
-                spec.n_points,
-                spec.point_channels,
-                spec.agent_pos_dim,
-                spec.action_dim,
-            ],
+            got: vec![spec.action_dim],
         })
     }
 }
@@ -322,12 +376,14 @@ pub fn evaluate(
     let mut results = Vec::with_capacity(settings.episodes);
     for i in 0..settings.episodes {
         let seed = settings.seed + i as u64;
-        history.reset(env.reset(seed));
+        let first = env.reset(seed);
+        check_frame(&first, None, &spec)?;
+        history.reset(first);
         let mut queue: VecDeque<Vec<f32>> = VecDeque::new();
         let (mut success, mut length) = (false, 0);
         while length < max_steps {
             if queue.is_empty() {
-                let obs = history.to_observation(spec.point_channels);
+                let obs = history.to_observation();
                 let t0 = Instant::now();
                 let pred = policy.predict(
                     &obs,
@@ -395,42 +451,58 @@ mod tests {
         assert!((hi - 0.2775).abs() < 1e-3);
     }
 
-    #[test]
-    fn history_pads_with_first_frame_then_slides() {
-        let o = |v: f32| EnvObs {
-            point_cloud: vec![v; 3],
-            agent_pos: vec![v],
-        };
-        let mut h = ObsHistory::new(2);
-        h.reset(o(1.0));
-        assert_eq!(h.to_observation(3).agent_pos.data, vec![1.0, 1.0]);
-        h.push(o(2.0));
-        h.push(o(3.0));
-        let obs = h.to_observation(3);
-        assert_eq!(obs.agent_pos.data, vec![2.0, 3.0]);
-        assert_eq!(obs.point_cloud.shape, vec![1, 2, 1, 3]);
+    fn frame(points: usize, v: f32) -> EnvObs {
+        EnvObs::from_features([
+            (
+                "point_cloud",
+                HostTensor::new(vec![points, 3], vec![v; points * 3]),
+            ),
+            ("agent_pos", HostTensor::new(vec![1], vec![v])),
+        ])
     }
 
-    /// Issue 10, class 2: an env whose cloud changes size mid-episode is an error, not a panic.
+    #[test]
+    fn history_pads_with_first_frame_then_slides() {
+        let mut h = ObsHistory::new(2);
+        h.reset(frame(1, 1.0));
+        assert_eq!(
+            h.to_observation().get("agent_pos").unwrap().data,
+            vec![1.0, 1.0]
+        );
+        h.push(frame(1, 2.0));
+        h.push(frame(1, 3.0));
+        let obs = h.to_observation();
+        assert_eq!(obs.get("agent_pos").unwrap().data, vec![2.0, 3.0]);
+        assert_eq!(obs.get("agent_pos").unwrap().shape, vec![1, 2, 1]);
+        assert_eq!(obs.get("point_cloud").unwrap().shape, vec![1, 2, 1, 3]);
+    }
+
+    /// Issue 10, class 2: an env whose cloud changes size mid-episode, or that leaves out a
+    /// feature of its spec, is an error, not a panic.
     #[test]
     fn a_frame_that_changes_shape_is_an_error() {
         let spec = EnvSpec {
             name: "sim:test".into(),
-            n_points: 2,
-            point_channels: 3,
-            agent_pos_dim: 1,
+            features: vec![
+                EnvFeature::new("point_cloud", FeatureKind::PointCloud, vec![2, 3]),
+                EnvFeature::new("agent_pos", FeatureKind::LowDim, vec![1]),
+            ],
             action_dim: 1,
             max_steps: 5,
         };
-        let frame = |n: usize| EnvObs {
-            point_cloud: vec![0.0; n * 3],
-            agent_pos: vec![0.0],
-        };
-        assert!(check_frame(&frame(2), Some(&frame(2)), &spec).is_ok());
-        let e = check_frame(&frame(3), Some(&frame(2)), &spec)
+        assert!(check_frame(&frame(2, 0.0), None, &spec).is_ok());
+        assert!(check_frame(&frame(2, 0.0), Some(&frame(2, 0.0)), &spec).is_ok());
+        let e = check_frame(&frame(3, 0.0), Some(&frame(2, 0.0)), &spec)
             .unwrap_err()
             .to_string();
-        assert!(e.contains("sim:test") && e.contains("mid-episode"), "{e}");
+        assert!(
+            e.contains("sim:test") && e.contains("point_cloud") && e.contains("whole episode"),
+            "{e}"
+        );
+        let mut missing = frame(2, 0.0);
+        missing.features.remove("agent_pos");
+        let e = check_frame(&missing, None, &spec).unwrap_err().to_string();
+        assert!(e.contains("agent_pos") && e.contains("missing"), "{e}");
     }
 
     #[test]

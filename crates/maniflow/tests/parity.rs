@@ -23,10 +23,10 @@ fn check_case(case: &str) -> f32 {
     let (obs, _) = read_safetensors(&dir.join("obs.safetensors")).unwrap();
     let (noise, _) = read_safetensors(&dir.join("noise.safetensors")).unwrap();
     let (expected, _) = read_safetensors(&dir.join("expected.safetensors")).unwrap();
-    let obs = Observation {
-        point_cloud: obs["point_cloud"].clone(),
-        agent_pos: obs["agent_pos"].clone(),
-    };
+    let obs = Observation::from_features([
+        ("point_cloud", obs["point_cloud"].clone()),
+        ("agent_pos", obs["agent_pos"].clone()),
+    ]);
     let mut worst = 0f32;
     for steps in [1usize, 2, 10] {
         let pred = policy

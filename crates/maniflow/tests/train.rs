@@ -76,16 +76,22 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     let pc = buf.get("point_cloud").unwrap();
     let st = buf.get("state").unwrap();
     let frames = [1usize, 2];
-    let obs = Observation {
-        point_cloud: HostTensor::new(
-            vec![1, 2, 48, 3],
-            frames.iter().flat_map(|&f| pc.frame(f).to_vec()).collect(),
+    let obs = Observation::from_features([
+        (
+            "point_cloud",
+            HostTensor::new(
+                vec![1, 2, 48, 3],
+                frames.iter().flat_map(|&f| pc.frame(f).to_vec()).collect(),
+            ),
         ),
-        agent_pos: HostTensor::new(
-            vec![1, 2, 3],
-            frames.iter().flat_map(|&f| st.frame(f).to_vec()).collect(),
+        (
+            "agent_pos",
+            HostTensor::new(
+                vec![1, 2, 3],
+                frames.iter().flat_map(|&f| st.frame(f).to_vec()).collect(),
+            ),
         ),
-    };
+    ]);
     let noise = HostTensor::new(
         vec![1, 4, 2],
         vec![0.3, -0.2, 0.1, 0.0, -0.5, 0.4, 0.2, -0.1],
@@ -141,22 +147,28 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     for ep in 0..12 {
         for t in [1usize, 3, 5] {
             let f = ep * 30 + t;
-            let obs = Observation {
-                point_cloud: HostTensor::new(
-                    vec![1, 2, 48, 3],
-                    [f - 1, f]
-                        .iter()
-                        .flat_map(|&f| pc.frame(f).to_vec())
-                        .collect(),
+            let obs = Observation::from_features([
+                (
+                    "point_cloud",
+                    HostTensor::new(
+                        vec![1, 2, 48, 3],
+                        [f - 1, f]
+                            .iter()
+                            .flat_map(|&f| pc.frame(f).to_vec())
+                            .collect(),
+                    ),
                 ),
-                agent_pos: HostTensor::new(
-                    vec![1, 2, 3],
-                    [f - 1, f]
-                        .iter()
-                        .flat_map(|&f| st.frame(f).to_vec())
-                        .collect(),
+                (
+                    "agent_pos",
+                    HostTensor::new(
+                        vec![1, 2, 3],
+                        [f - 1, f]
+                            .iter()
+                            .flat_map(|&f| st.frame(f).to_vec())
+                            .collect(),
+                    ),
                 ),
-            };
+            ]);
             let pred = policy.predict(&obs, None, 2, f as u64, &device).unwrap();
             let demo = actions.frame(f);
             err_policy += pred.action.data[..2]
@@ -364,4 +376,74 @@ fn resume_trusts_only_checkpoint_names_and_recovers_interrupted_runs() {
         "{notes:?}"
     );
     assert!(checkpoint::resolve(&early).is_ok());
+}
+
+/// Issue 7: the observation is what the `[features]` table declares. Features with other names
+/// and dataset keys train, checkpoint and act under those names, identically to the same
+/// policy declared the old way; a missing feature is an error naming it.
+#[test]
+fn declared_features_drive_data_policy_and_checkpoint() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    // The synthetic buffer under other array names.
+    let path = dir.path().join("renamed.zarr");
+    let mut arrays = synthetic_buffer(12, 30, 48, 2, 3, 7);
+    let pc = arrays.remove("point_cloud").unwrap();
+    let st = arrays.remove("state").unwrap();
+    arrays.insert("cloud_arr".into(), pc);
+    arrays.insert("proprio_arr".into(), st);
+    let ends: Vec<usize> = (1..=12).map(|i| i * 30).collect();
+    ReplayBuffer::write(&path, &ends, &arrays).unwrap();
+    let tiny = include_str!("../../../configs/tiny.toml")
+        .replace("point_channels = 3\n", "")
+        .replace("agent_pos_dim = 3\n", "");
+    let text = format!(
+        "{tiny}\n[features.cloud]\nkind = \"point_cloud\"\nshape = [48, 3]\nkey = \"cloud_arr\"\n\
+         [features.proprio]\nkind = \"low_dim\"\nshape = [3]\nkey = \"proprio_arr\"\n"
+    );
+    let cfg = Config::from_toml_str(&text, "features.toml", &["train.epochs=2".into()]).unwrap();
+    let out = dir.path().join("run");
+    train(&cfg, &mut options(&path, &out, false), &mut |_| {}).unwrap();
+    let device = Device::flex();
+    let policy = checkpoint::load_policy(&out, &device).unwrap();
+    assert_eq!(policy.features().names(), vec!["cloud", "proprio"]);
+    assert!(policy.normalizer.get("cloud").is_ok() && policy.normalizer.get("proprio").is_ok());
+
+    // The same data and settings declared the old way give the same losses.
+    let plain = dataset(dir.path());
+    let old = Config::load("tiny", &["train.epochs=2".into()]).unwrap();
+    let out_old = dir.path().join("run_old");
+    train(&old, &mut options(&plain, &out_old, false), &mut |_| {}).unwrap();
+    assert_eq!(losses(&out), losses(&out_old));
+
+    let buf = ReplayBuffer::open(&path, &[]).unwrap();
+    let frames = [1usize, 2];
+    let cloud = HostTensor::new(
+        vec![1, 2, 48, 3],
+        frames
+            .iter()
+            .flat_map(|&f| buf.get("cloud_arr").unwrap().frame(f).to_vec())
+            .collect(),
+    );
+    let proprio = HostTensor::new(
+        vec![1, 2, 3],
+        frames
+            .iter()
+            .flat_map(|&f| buf.get("proprio_arr").unwrap().frame(f).to_vec())
+            .collect(),
+    );
+    let obs = Observation::from_features([("cloud", cloud.clone()), ("proprio", proprio)]);
+    let pred = policy.predict(&obs, None, 2, 0, &device).unwrap();
+    assert_eq!(pred.action.shape, vec![1, 3, 2]);
+    let e = policy
+        .predict(
+            &Observation::from_features([("cloud", cloud)]),
+            None,
+            2,
+            0,
+            &device,
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("proprio") && e.contains("missing"), "{e}");
 }

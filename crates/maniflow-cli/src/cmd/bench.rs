@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use maniflow::data::{Batch, ChannelNormalizer, Normalizer};
+use maniflow::features::{keys, FeatureKind, Features};
 use maniflow::train::TrainState;
 use maniflow::weights::HostTensor;
 use maniflow::{Config, Observation, Policy};
@@ -89,10 +90,18 @@ pub fn run(args: Args) -> Result<()> {
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let mut rand_vec =
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+        let features = Features::from_config(&cfg);
+        // Values per preprocessed frame of each feature (point clouds after FPS).
+        let frame_len = |f: &maniflow::features::Feature| match f.kind {
+            FeatureKind::PointCloud => k * f.channels(),
+            _ => f.shape.iter().product(),
+        };
         let batch = Batch {
             size: b,
-            points: rand_vec(b * p.n_obs_steps * k * p.point_channels),
-            agent_pos: rand_vec(b * p.n_obs_steps * p.agent_pos_dim),
+            features: features
+                .iter()
+                .map(|f| (f.name.clone(), rand_vec(b * p.n_obs_steps * frame_len(f))))
+                .collect(),
             action: rand_vec(b * p.horizon * p.action_dim),
         };
         let mut state = TrainState::new(&cfg, &device);
@@ -114,30 +123,29 @@ pub fn run(args: Args) -> Result<()> {
         );
 
         let mut normalizer = Normalizer::default();
+        for f in features.iter() {
+            normalizer
+                .keys
+                .insert(f.name.clone(), identity_normalizer(f.channels()));
+        }
         normalizer
             .keys
-            .insert("point_cloud".into(), identity_normalizer(p.point_channels));
-        normalizer
-            .keys
-            .insert("agent_pos".into(), identity_normalizer(p.agent_pos_dim));
-        normalizer
-            .keys
-            .insert("action".into(), identity_normalizer(p.action_dim));
+            .insert(keys::ACTION.into(), identity_normalizer(p.action_dim));
         let policy = Policy {
             config: cfg.clone(),
             normalizer,
             net: state.ema.clone(),
         };
-        let obs = Observation {
-            point_cloud: HostTensor::new(
-                vec![1, p.n_obs_steps, k, p.point_channels],
-                rand_vec(p.n_obs_steps * k * p.point_channels),
-            ),
-            agent_pos: HostTensor::new(
-                vec![1, p.n_obs_steps, p.agent_pos_dim],
-                rand_vec(p.n_obs_steps * p.agent_pos_dim),
-            ),
-        };
+        // One observation of every feature (point clouds of exactly `fps_points` points).
+        let obs = Observation::from_features(features.iter().map(|f| {
+            let mut shape = vec![1, p.n_obs_steps];
+            shape.extend(&f.shape);
+            if f.kind == FeatureKind::PointCloud {
+                shape[2] = k;
+            }
+            let n = shape.iter().product();
+            (f.name.clone(), HostTensor::new(shape, rand_vec(n)))
+        }));
         let mut infer = Vec::new();
         for &steps in &args.steps {
             for _ in 0..3 {

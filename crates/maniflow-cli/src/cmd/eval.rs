@@ -42,7 +42,10 @@ pub fn run_eval(
     device: &burn::tensor::Device,
     verbose: bool,
 ) -> Result<EvalReport> {
-    let rgb = policy.normalizer.get("point_cloud")?.channels() == 6;
+    // The simulator renders RGB points when the policy was trained on them.
+    let features = policy.features();
+    let cloud = features.point_cloud();
+    let rgb = policy.input_frame_shape(cloud).last() == Some(&6);
     let mut env = crate::envs::make(env_name, rgb)?;
     let report = evaluate(env.as_mut(), policy, settings, device, &mut |i, r| {
         if verbose {

@@ -61,10 +61,11 @@ pub fn run(args: Args) -> Result<()> {
         .policy(&device)
         .with_context(|| format!("loading {}", dir.display()))?;
     let (mut obs, _) = read_safetensors(&args.obs)?;
-    let obs = Observation {
-        point_cloud: take(&mut obs, "point_cloud", &args.obs)?,
-        agent_pos: take(&mut obs, "agent_pos", &args.obs)?,
-    };
+    let mut features = BTreeMap::new();
+    for f in policy.features().iter() {
+        features.insert(f.name.clone(), take(&mut obs, &f.name, &args.obs)?);
+    }
+    let obs = Observation { features };
     let noise = match &args.noise {
         Some(p) => Some(take(&mut read_safetensors(p)?.0, "noise", p)?),
         None => None,

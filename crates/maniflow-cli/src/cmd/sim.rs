@@ -3,8 +3,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use maniflow::data::{ArrayF32, ReplayBuffer};
+use maniflow::features::keys;
 use maniflow_sim::record_expert;
 
 /// Simulator subcommands.
@@ -77,7 +78,8 @@ pub fn write_demos(
     }
     let mut env = crate::envs::sim_task(&format!("sim:{task}"), rgb)?;
     let spec = env.spec();
-    let (mut pc, mut st, mut ac, mut ends) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut values: BTreeMap<String, Vec<f32>> = BTreeMap::new();
+    let (mut ac, mut ends) = (Vec::new(), Vec::new());
     let mut attempts = 0usize;
     let mut kept = 0usize;
     while kept < episodes {
@@ -90,8 +92,15 @@ pub fn write_demos(
             continue;
         }
         for (o, a) in demo.obs.iter().zip(&demo.actions) {
-            pc.extend_from_slice(&o.point_cloud);
-            st.extend_from_slice(&o.agent_pos);
+            for f in &spec.features {
+                let frame = o
+                    .get(&f.name)
+                    .with_context(|| format!("`{task}` observations lack `{}`", f.name))?;
+                values
+                    .entry(f.name.clone())
+                    .or_default()
+                    .extend_from_slice(&frame.data);
+            }
             ac.extend_from_slice(a);
         }
         ends.push(ends.last().copied().unwrap_or(0) + demo.actions.len());
@@ -101,19 +110,22 @@ pub fn write_demos(
         }
     }
     let t = *ends.last().unwrap();
-    let ch = spec.point_channels;
     let mut arrays = BTreeMap::new();
     let arr = |shape: Vec<usize>, data: Vec<f32>| ArrayF32 {
         shape,
         data,
         stored_dtype: "float32".into(),
     };
+    for f in &spec.features {
+        let mut shape = vec![t];
+        shape.extend(&f.shape);
+        let data = values.remove(&f.name).unwrap_or_default();
+        arrays.insert(keys::data_key_of(&f.name).to_string(), arr(shape, data));
+    }
     arrays.insert(
-        "point_cloud".to_string(),
-        arr(vec![t, spec.n_points, ch], pc),
+        keys::DATA_ACTION.to_string(),
+        arr(vec![t, spec.action_dim], ac),
     );
-    arrays.insert("state".to_string(), arr(vec![t, spec.agent_pos_dim], st));
-    arrays.insert("action".to_string(), arr(vec![t, spec.action_dim], ac));
     ReplayBuffer::write(out, &ends, &arrays)?;
     Ok(DemoStats {
         frames: t,

@@ -19,18 +19,30 @@ use super::replay_buffer::ReplayBuffer;
 use super::sampler::{split_episodes, SequenceSampler, Window};
 use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::features::{keys, FeatureKind, Features};
 
 /// A batch of normalised samples, flattened in C order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Batch {
     /// Number of samples.
     pub size: usize,
-    /// `[size, n_obs_steps, fps_points, point_channels]` (`EncoderConfig::fps_points`).
-    pub points: Vec<f32>,
-    /// `[size, n_obs_steps, agent_pos_dim]`.
-    pub agent_pos: Vec<f32>,
+    /// Each observation feature by name, `[size, n_obs_steps, frame_len]` with the feature's
+    /// preprocessed frame (point clouds: `[fps_points, point_channels]`, see
+    /// `EncoderConfig::fps_points`; vectors: `[dim]`).
+    pub features: BTreeMap<String, Vec<f32>>,
     /// `[size, horizon, action_dim]`.
     pub action: Vec<f32>,
+}
+
+/// The preprocessed frames of one feature over the whole buffer.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureFrames {
+    /// Kind of the feature.
+    pub kind: FeatureKind,
+    /// Values per preprocessed frame.
+    pub frame_len: usize,
+    /// `[T, frame_len]`, normalised.
+    pub data: Vec<f32>,
 }
 
 /// Reduces one raw frame `[n, c_in]` to `[k, c_out]`: crop, normalise (all stored channels), FPS
@@ -72,10 +84,8 @@ pub fn preprocess_points(
 pub struct TrainingData {
     /// Normaliser fitted on the whole buffer.
     pub normalizer: Normalizer,
-    /// `[T, fps_points, point_channels]`, normalised.
-    pub points: Vec<f32>,
-    /// `[T, agent_pos_dim]`, normalised.
-    pub agent_pos: Vec<f32>,
+    /// Preprocessed frames of each observation feature, by feature name.
+    pub frames: BTreeMap<String, FeatureFrames>,
     /// `[T, action_dim]`, normalised.
     pub action: Vec<f32>,
     /// Training windows.
@@ -113,8 +123,10 @@ impl TrainingData {
     /// Loads the buffer at `path`, checks its shapes against `cfg`, fits the normaliser and
     /// preprocesses every frame.
     pub fn load(path: &Path, cfg: &Config) -> Result<Self> {
-        let d = &cfg.data;
-        let buf = ReplayBuffer::open(path, &[&d.point_cloud_key, &d.state_key, &d.action_key])?;
+        let features = Features::from_config(cfg);
+        let mut arrays: Vec<&str> = features.iter().map(|f| f.key.as_str()).collect();
+        arrays.push(&cfg.data.action_key);
+        let buf = super::source::open_dataset(path, &arrays)?;
         Self::from_buffer(&buf, cfg)
     }
 
@@ -122,28 +134,46 @@ impl TrainingData {
     pub fn from_buffer(buf: &ReplayBuffer, cfg: &Config) -> Result<Self> {
         let p = &cfg.policy;
         let d = &cfg.data;
-        let pc = buf.get(&d.point_cloud_key)?;
-        let st = buf.get(&d.state_key)?;
+        let features = Features::from_config(cfg);
+        let (pcf, ldf) = (features.point_cloud(), features.low_dim());
+        let pc = buf.get(&pcf.key)?;
+        let st = buf.get(&ldf.key)?;
         let ac = buf.get(&d.action_key)?;
         let c_in = *pc.shape.last().unwrap_or(&0);
+        let pc_path = buf.path.join("data").join(&pcf.key);
         if pc.shape.len() == 3 && pc.shape[1] == 0 {
             return Err(Error::Dataset {
-                path: buf.path.join("data").join(&d.point_cloud_key),
+                path: pc_path,
                 reason: format!("shape {:?}: the clouds have 0 points", pc.shape),
             });
         }
-        if pc.shape.len() != 3 || c_in < p.point_channels || (c_in != 3 && c_in != 6) {
+        let channels = pcf.channels();
+        if pc.shape.len() != 3 || c_in < channels || (c_in != 3 && c_in != 6) {
             return Err(Error::Dataset {
-                path: buf.path.join("data").join(&d.point_cloud_key),
-                reason: format!("shape {:?}: expected [T, N, 3] or [T, N, 6] with at least policy.point_channels = {} channels", pc.shape, p.point_channels),
+                path: pc_path,
+                reason: format!(
+                    "shape {:?}: feature `{}` expects [T, N, 3] or [T, N, 6] with at least {} \
+                     channels",
+                    pc.shape, pcf.name, channels
+                ),
             });
         }
+        if pcf.shape[0] != 0 && pc.shape[1] != pcf.shape[0] {
+            return Err(Error::Dataset {
+                path: pc_path,
+                reason: format!(
+                    "shape {:?}: feature `{}` declares {} points per frame",
+                    pc.shape, pcf.name, pcf.shape[0]
+                ),
+            });
+        }
+        let ld_dim = ldf.channels();
         check_shape(
             &buf.path,
-            &d.state_key,
+            &ldf.key,
             &st.shape,
-            &[Some(p.agent_pos_dim)],
-            &format!("policy.agent_pos_dim = {}", p.agent_pos_dim),
+            &[Some(ld_dim)],
+            &format!("{} = {ld_dim} (feature `{}`)", ld_dim, ldf.name),
         )?;
         check_shape(
             &buf.path,
@@ -155,28 +185,45 @@ impl TrainingData {
         let mut normalizer = Normalizer::default();
         let mode = d.normalizer;
         let pc_norm = ChannelNormalizer::fit(&pc.data, c_in, mode);
-        let st_norm = ChannelNormalizer::fit(&st.data, p.agent_pos_dim, mode);
+        let st_norm = ChannelNormalizer::fit(&st.data, ld_dim, mode);
         let ac_norm = ChannelNormalizer::fit(&ac.data, p.action_dim, mode);
         let t_total = pc.shape[0];
         let k = cfg.encoder.fps_points();
-        let mut points = Vec::with_capacity(t_total * k * p.point_channels);
+        let mut points = Vec::with_capacity(t_total * k * channels);
         for t in 0..t_total {
             points.extend(preprocess_points(
                 pc.frame(t),
                 c_in,
-                p.point_channels,
+                channels,
                 k,
                 cfg,
                 &pc_norm,
             ));
         }
         let mut agent_pos = st.data.clone();
-        st_norm.normalize_in_place(&mut agent_pos, p.agent_pos_dim);
+        st_norm.normalize_in_place(&mut agent_pos, ld_dim);
         let mut action = ac.data.clone();
         ac_norm.normalize_in_place(&mut action, p.action_dim);
-        normalizer.keys.insert("point_cloud".into(), pc_norm);
-        normalizer.keys.insert("agent_pos".into(), st_norm);
-        normalizer.keys.insert("action".into(), ac_norm);
+        normalizer.keys.insert(pcf.name.clone(), pc_norm);
+        normalizer.keys.insert(ldf.name.clone(), st_norm);
+        normalizer.keys.insert(keys::ACTION.into(), ac_norm);
+        let mut frames = BTreeMap::new();
+        frames.insert(
+            pcf.name.clone(),
+            FeatureFrames {
+                kind: pcf.kind,
+                frame_len: k * channels,
+                data: points,
+            },
+        );
+        frames.insert(
+            ldf.name.clone(),
+            FeatureFrames {
+                kind: ldf.kind,
+                frame_len: ld_dim,
+                data: agent_pos,
+            },
+        );
         let (train_eps, val_eps) =
             split_episodes(buf.n_episodes(), d.val_ratio, d.max_train_episodes, d.seed);
         let (pb, pa) = (p.n_obs_steps - 1, p.n_action_steps - 1);
@@ -187,8 +234,7 @@ impl TrainingData {
         }
         Ok(Self {
             normalizer,
-            points,
-            agent_pos,
+            frames,
             action,
             train,
             val,
@@ -210,42 +256,48 @@ impl TrainingData {
         mask_rng: Option<&mut rand::rngs::StdRng>,
     ) -> Batch {
         let p = &self.cfg.policy;
-        let k = self.cfg.encoder.fps_points();
-        let pf = k * p.point_channels;
-        let (da, ds) = (p.action_dim, p.agent_pos_dim);
-        let mut batch = Batch {
-            size: windows.len(),
-            points: Vec::with_capacity(windows.len() * p.n_obs_steps * pf),
-            agent_pos: Vec::with_capacity(windows.len() * p.n_obs_steps * ds),
-            action: Vec::with_capacity(windows.len() * p.horizon * da),
-        };
+        let da = p.action_dim;
+        let n = windows.len();
+        let mut features: BTreeMap<String, Vec<f32>> = self
+            .frames
+            .iter()
+            .map(|(name, f)| {
+                (
+                    name.clone(),
+                    Vec::with_capacity(n * p.n_obs_steps * f.frame_len),
+                )
+            })
+            .collect();
+        let mut action = Vec::with_capacity(n * p.horizon * da);
         let mut mask_rng = mask_rng;
         for w in windows {
+            // Proprioception masking zeroes every low-dimensional feature of the sample.
             let masked = match mask_rng.as_deref_mut() {
                 Some(rng) if self.cfg.encoder.proprio_mask_prob > 0.0 => {
                     rng.random::<f64>() < self.cfg.encoder.proprio_mask_prob
                 }
                 _ => false,
             };
-            for &f in &w.frames[..p.n_obs_steps] {
-                batch
-                    .points
-                    .extend_from_slice(&self.points[f * pf..(f + 1) * pf]);
-                if masked {
-                    batch.agent_pos.extend(std::iter::repeat_n(0.0, ds));
-                } else {
-                    batch
-                        .agent_pos
-                        .extend_from_slice(&self.agent_pos[f * ds..(f + 1) * ds]);
+            for (name, f) in &self.frames {
+                let out = features.get_mut(name).expect("one buffer per feature");
+                let len = f.frame_len;
+                for &t in &w.frames[..p.n_obs_steps] {
+                    if masked && f.kind == FeatureKind::LowDim {
+                        out.extend(std::iter::repeat_n(0.0, len));
+                    } else {
+                        out.extend_from_slice(&f.data[t * len..(t + 1) * len]);
+                    }
                 }
             }
-            for &f in &w.frames {
-                batch
-                    .action
-                    .extend_from_slice(&self.action[f * da..(f + 1) * da]);
+            for &t in &w.frames {
+                action.extend_from_slice(&self.action[t * da..(t + 1) * da]);
             }
         }
-        batch
+        Batch {
+            size: n,
+            features,
+            action,
+        }
     }
 
     /// The training batch number `index` of `epoch`.
@@ -405,9 +457,12 @@ pub fn synthetic_buffer(
         data,
         stored_dtype: "float32".into(),
     };
-    arrays.insert("point_cloud".into(), arr(vec![t_total, n_points, 3], pc));
-    arrays.insert("state".into(), arr(vec![t_total, state_dim], st));
-    arrays.insert("action".into(), arr(vec![t_total, action_dim], ac));
+    arrays.insert(
+        keys::DATA_POINT_CLOUD.into(),
+        arr(vec![t_total, n_points, 3], pc),
+    );
+    arrays.insert(keys::DATA_STATE.into(), arr(vec![t_total, state_dim], st));
+    arrays.insert(keys::DATA_ACTION.into(), arr(vec![t_total, action_dim], ac));
     arrays
 }
 
@@ -434,9 +489,11 @@ mod tests {
         assert_eq!(a, data.train_batch(3, 1));
         assert_ne!(a, data.train_batch(4, 1));
         assert_eq!(a.action.len(), 32 * 4 * 2);
-        assert_eq!(a.points.len(), 32 * 2 * 16 * 3);
+        let points = &a.features["point_cloud"];
+        assert_eq!(points.len(), 32 * 2 * 16 * 3);
+        assert_eq!(a.features["agent_pos"].len(), 32 * 2 * 3);
         assert!(a.action.iter().all(|v| (-1.0001..=1.0001).contains(v)));
-        assert!(a.points.iter().all(|v| (-1.0001..=1.0001).contains(v)));
+        assert!(points.iter().all(|v| (-1.0001..=1.0001).contains(v)));
     }
 
     #[test]
@@ -455,7 +512,12 @@ mod tests {
     #[test]
     fn loader_failure_and_empty_clouds_are_errors() {
         let mut broken = tiny_data();
-        broken.points.truncate(3);
+        broken
+            .frames
+            .get_mut("point_cloud")
+            .unwrap()
+            .data
+            .truncate(3);
         let mut loader = BatchLoader::start(Arc::new(broken), 0, 1).unwrap();
         let e = loader.next_batch().unwrap_err().to_string();
         assert!(

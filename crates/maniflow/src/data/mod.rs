@@ -1,4 +1,4 @@
-//! Demonstration data: zarr replay buffers as DP3 / ManiFlow write them, the sequence sampler
+//! Demonstration data: dataset sources (zarr replay buffers as DP3 / ManiFlow write them), the sequence sampler
 //! with its padding rules, the normaliser, point-cloud preprocessing and the background batch
 //! loader (SPEC section 5).
 
@@ -7,8 +7,10 @@ pub mod normalizer;
 pub mod pointcloud;
 pub mod replay_buffer;
 pub mod sampler;
+pub mod source;
 
 pub use loader::{Batch, BatchLoader, TrainingData};
 pub use normalizer::{ChannelNormalizer, Normalizer};
 pub use replay_buffer::{ArrayF32, ReplayBuffer};
 pub use sampler::{SequenceSampler, Window};
+pub use source::{open_dataset, DatasetSource, ZarrSource};

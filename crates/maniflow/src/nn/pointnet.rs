@@ -6,8 +6,11 @@ use burn::nn::{LayerNorm, LayerNormConfig, Linear};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use std::collections::BTreeMap;
+
 use super::{linear, Init};
 use crate::config::{EncoderConfig, FinalNorm};
+use crate::features::Feature;
 
 /// One PointNet stage: `Linear`, optional LayerNorm, optional ReLU.
 #[derive(Module, Debug)]
@@ -101,16 +104,19 @@ pub struct ObsEncoder {
     /// Append the max over all given points' features of each step as one more token.
     #[module(skip)]
     pub global_token: bool,
+    /// Names of the point-cloud and the proprioception features it reads.
+    #[module(skip)]
+    pub inputs: (String, String),
+    /// Channels per point it reads (3 or 6).
+    #[module(skip)]
+    pub point_channels: usize,
 }
 
 impl ObsEncoder {
-    /// Builds the encoder for `point_channels` input channels and `agent_pos_dim` proprioception.
-    pub fn new(
-        point_channels: usize,
-        agent_pos_dim: usize,
-        cfg: &EncoderConfig,
-        device: &Device,
-    ) -> Self {
+    /// Builds the encoder for the `points` feature (3 or 6 channels) and the `state` feature
+    /// (proprioception).
+    pub fn new(points: &Feature, state: &Feature, cfg: &EncoderConfig, device: &Device) -> Self {
+        let (point_channels, agent_pos_dim) = (points.channels(), state.channels());
         let mut state_mlp = Vec::new();
         let mut d_in = agent_pos_dim;
         for &w in &cfg.state_mlp {
@@ -122,7 +128,24 @@ impl ObsEncoder {
             state_mlp,
             context_points: cfg.context_points,
             global_token: cfg.global_points > 0,
+            inputs: (points.name.clone(), state.name.clone()),
+            point_channels,
         }
+    }
+
+    /// Context tokens from its two features in `inputs` (see [`ObsEncoder::forward`]).
+    ///
+    /// # Shapes
+    /// - inputs: point cloud `[batch, n_obs_steps, points * channels]`, proprioception
+    ///   `[batch, n_obs_steps, agent_pos_dim]`
+    pub fn tokens(&self, inputs: &BTreeMap<String, Tensor<3>>) -> Tensor<3> {
+        let points = inputs[&self.inputs.0].clone();
+        let [b, to, len] = points.dims();
+        let c = self.point_channels;
+        self.forward(
+            points.reshape([b, to, len / c, c]),
+            inputs[&self.inputs.1].clone(),
+        )
     }
 
     /// Encodes a batch of observation histories into context tokens.
@@ -167,7 +190,24 @@ impl ObsEncoder {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::features::FeatureKind;
     use burn::tensor::Distribution;
+
+    fn feature(name: &str, kind: FeatureKind, shape: Vec<usize>) -> Feature {
+        Feature {
+            name: name.into(),
+            kind,
+            shape,
+            key: name.into(),
+        }
+    }
+
+    fn features(channels: usize, dim: usize) -> (Feature, Feature) {
+        (
+            feature("point_cloud", FeatureKind::PointCloud, vec![0, channels]),
+            feature("agent_pos", FeatureKind::LowDim, vec![dim]),
+        )
+    }
 
     #[test]
     fn tokens_per_point_and_state_feature_repeated() {
@@ -177,7 +217,8 @@ mod tests {
             state_mlp: vec![4, 4],
             ..EncoderConfig::default()
         };
-        let enc = ObsEncoder::new(3, 5, &cfg, &device);
+        let (pc, st) = features(3, 5);
+        let enc = ObsEncoder::new(&pc, &st, &cfg, &device);
         let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);
         let out = enc.forward(pts, pos);
@@ -198,7 +239,8 @@ mod tests {
             global_points: 7,
             ..EncoderConfig::default()
         };
-        let enc = ObsEncoder::new(3, 5, &cfg, &device);
+        let (pc, st) = features(3, 5);
+        let enc = ObsEncoder::new(&pc, &st, &cfg, &device);
         let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);
         let out = enc.forward(pts.clone(), pos);

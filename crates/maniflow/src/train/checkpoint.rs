@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::Config;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
+use crate::features::{keys, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{
     collect, load_into, read_safetensors, read_text_bounded, to_safetensors_bytes, write_atomic,
@@ -182,12 +183,16 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
     )?;
     let normalizer: Normalizer = serde_json::from_str(&read_text("normalizer.json")?)
         .map_err(|e| ckpt_err(&dir.join("normalizer.json"), e.to_string()))?;
-    let p = &config.policy;
+    let features = Features::from_config(&config);
+    let (pc, ld) = (features.point_cloud(), features.low_dim());
+    let pc_channels = [pc.channels(), 6];
+    let ld_dim = [ld.channels()];
+    let action_dim = [config.policy.action_dim];
     normalizer.validate(
         &[
-            ("point_cloud", &[p.point_channels, 6][..]),
-            ("agent_pos", &[p.agent_pos_dim]),
-            ("action", &[p.action_dim]),
+            (pc.name.as_str(), &pc_channels[..]),
+            (ld.name.as_str(), &ld_dim[..]),
+            (keys::ACTION, &action_dim[..]),
         ],
         &dir.join("normalizer.json"),
     )?;

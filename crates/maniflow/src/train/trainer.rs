@@ -24,7 +24,7 @@ use crate::data::loader::mix;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
 use crate::flow::{LossInputs, LossParts, Objective};
-use crate::policy::{Policy, PolicyNet};
+use crate::policy::{FeatureTensors, Policy, PolicyNet};
 use crate::weights::load_into;
 
 /// Closed-loop evaluation of a policy during training with the given number of Euler steps:
@@ -141,29 +141,29 @@ struct IndexEntry {
     train_loss: Option<f64>,
 }
 
-fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (Tensor<4>, Tensor<3>, Tensor<3>) {
+/// The batch as network inputs (every feature `[size, n_obs_steps, frame_len]`) and actions
+/// `[size, horizon, action_dim]` on `device`.
+fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (FeatureTensors, Tensor<3>) {
     let p = &cfg.policy;
-    let k = cfg.encoder.fps_points();
-    (
-        Tensor::from_data(
-            TensorData::new(
-                b.points.clone(),
-                [b.size, p.n_obs_steps, k, p.point_channels],
-            ),
-            device,
-        ),
-        Tensor::from_data(
-            TensorData::new(
-                b.agent_pos.clone(),
-                [b.size, p.n_obs_steps, p.agent_pos_dim],
-            ),
-            device,
-        ),
-        Tensor::from_data(
-            TensorData::new(b.action.clone(), [b.size, p.horizon, p.action_dim]),
-            device,
-        ),
-    )
+    let inputs = b
+        .features
+        .iter()
+        .map(|(name, values)| {
+            let len = values.len() / (b.size * p.n_obs_steps).max(1);
+            (
+                name.clone(),
+                Tensor::from_data(
+                    TensorData::new(values.clone(), [b.size, p.n_obs_steps, len]),
+                    device,
+                ),
+            )
+        })
+        .collect();
+    let actions = Tensor::from_data(
+        TensorData::new(b.action.clone(), [b.size, p.horizon, p.action_dim]),
+        device,
+    );
+    (inputs, actions)
 }
 
 /// Loss of one batch. `online` may be on the autodiff device (training) or plain (validation).
@@ -176,11 +176,11 @@ fn batch_loss(
     seed: u64,
     device: &Device,
 ) -> LossParts {
-    let (points, agent_pos, actions) = batch_tensors(batch, cfg, device);
+    let (inputs, actions) = batch_tensors(batch, cfg, device);
     objective.loss(LossInputs {
         online: &online.model,
         teacher,
-        context: online.encode(points, agent_pos),
+        context: online.encode(&inputs),
         actions,
         seed,
     })

@@ -1,0 +1,384 @@
+//! Observation features as data, as Diffusion Policy's `shape_meta` and LeRobot's
+//! `PolicyFeature` describe them: each feature has a name (its key in observations, requests and
+//! the normaliser), a kind, a per-frame shape and the dataset array it is read from. The
+//! dataset reader, the loader, the policy, the server's metadata and request validation and the
+//! environments all follow this one declaration, and [`keys`] is the one place that names the
+//! standard keys.
+//!
+//! A config declares features in a `[features.<name>]` table:
+//!
+//! ```toml
+//! [features.point_cloud]
+//! kind = "point_cloud"
+//! shape = [512, 3]      # [points, channels]; 0 points means any number (FPS reduces them)
+//! [features.agent_pos]
+//! kind = "low_dim"
+//! shape = [9]
+//! key = "state"         # array under data/ (default: the feature's name)
+//! ```
+//!
+//! A config without the table means what it always meant: a point cloud of
+//! `policy.point_channels` channels from `data.point_cloud_key` and a proprioception vector of
+//! `policy.agent_pos_dim` from `data.state_key` ([`Features::from_config`]).
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+
+/// The standard names of observation features, actions and dataset arrays.
+pub mod keys {
+    /// Point-cloud observation feature.
+    pub const POINT_CLOUD: &str = "point_cloud";
+    /// Proprioception observation feature.
+    pub const AGENT_POS: &str = "agent_pos";
+    /// Actions (normaliser key and dataset array).
+    pub const ACTION: &str = "action";
+    /// Dataset array of the point clouds (DP3 layout).
+    pub const DATA_POINT_CLOUD: &str = "point_cloud";
+    /// Dataset array of the proprioception (DP3 layout).
+    pub const DATA_STATE: &str = "state";
+    /// Dataset array of the actions.
+    pub const DATA_ACTION: &str = "action";
+
+    /// The dataset array a recorder writes observation feature `feature` to: `state` for
+    /// `agent_pos` (the DP3 / Diffusion Policy layout), the feature's own name otherwise.
+    pub fn data_key_of(feature: &str) -> &str {
+        if feature == AGENT_POS {
+            DATA_STATE
+        } else {
+            feature
+        }
+    }
+}
+
+/// What kind of signal a feature is; it decides the encoder and the preprocessing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureKind {
+    /// `[points, 3 or 6]` xyz (+ rgb) points: cropped, normalised, reduced by FPS, PointNet.
+    PointCloud,
+    /// `[height, width, 3]` RGB camera image.
+    Rgb,
+    /// `[height, width]` depth image.
+    Depth,
+    /// `[dim]` vector, e.g. proprioception: normalised, joined to the other features' tokens.
+    LowDim,
+    /// `[width]` instruction embedding.
+    Language,
+}
+
+impl FeatureKind {
+    /// The kind's name in configs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FeatureKind::PointCloud => "point_cloud",
+            FeatureKind::Rgb => "rgb",
+            FeatureKind::Depth => "depth",
+            FeatureKind::LowDim => "low_dim",
+            FeatureKind::Language => "language",
+        }
+    }
+
+    /// Rank of one frame of this kind.
+    pub fn frame_rank(self) -> usize {
+        match self {
+            FeatureKind::PointCloud | FeatureKind::Depth => 2,
+            FeatureKind::Rgb => 3,
+            FeatureKind::LowDim | FeatureKind::Language => 1,
+        }
+    }
+}
+
+/// One `[features.<name>]` table of a config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeatureSpec {
+    /// Kind of the feature.
+    pub kind: FeatureKind,
+    /// Shape of one frame (see [`FeatureKind`]); for point clouds `[points, channels]` with 0
+    /// points meaning any number.
+    pub shape: Vec<usize>,
+    /// Array under the dataset's `data/` holding it (default: the feature's name).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key: Option<String>,
+}
+
+/// A resolved observation feature.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Feature {
+    /// Key in observations, requests, environments and the normaliser.
+    pub name: String,
+    /// Kind.
+    pub kind: FeatureKind,
+    /// Shape of one frame (point clouds: `[points or 0, channels]`).
+    pub shape: Vec<usize>,
+    /// Dataset array under `data/`.
+    pub key: String,
+}
+
+impl Feature {
+    /// Channels of the last axis (point channels, image channels, vector width).
+    pub fn channels(&self) -> usize {
+        self.shape.last().copied().unwrap_or(0)
+    }
+
+    /// Checks the shape of one frame, returning what was expected on mismatch. Point clouds
+    /// declared with 0 points accept any positive number of points.
+    pub fn check_frame_shape(&self, got: &[usize]) -> std::result::Result<(), String> {
+        let ok = got.len() == self.shape.len()
+            && got.iter().zip(&self.shape).enumerate().all(|(i, (g, e))| {
+                if self.kind == FeatureKind::PointCloud && i == 0 {
+                    *g > 0 && (*e == 0 || g == e)
+                } else {
+                    g == e
+                }
+            });
+        if ok {
+            Ok(())
+        } else {
+            Err(self.shape_text())
+        }
+    }
+
+    /// The declared frame shape in words, e.g. `[points, 3]`.
+    pub fn shape_text(&self) -> String {
+        let dims: Vec<String> = self
+            .shape
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                if self.kind == FeatureKind::PointCloud && i == 0 && *d == 0 {
+                    "points".to_string()
+                } else {
+                    d.to_string()
+                }
+            })
+            .collect();
+        format!("[{}]", dims.join(", "))
+    }
+}
+
+/// The observation features of a policy, in encoder order: point clouds, images, vectors,
+/// language, each group by name.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Features {
+    list: Vec<Feature>,
+}
+
+impl Features {
+    /// The features `cfg` declares, or, without a `[features]` table, the point cloud and
+    /// proprioception of `policy.point_channels` / `policy.agent_pos_dim` (the meaning of every
+    /// config written before the table existed).
+    pub fn from_config(cfg: &Config) -> Self {
+        if cfg.features.is_empty() {
+            let p = &cfg.policy;
+            return Self {
+                list: vec![
+                    Feature {
+                        name: keys::POINT_CLOUD.into(),
+                        kind: FeatureKind::PointCloud,
+                        shape: vec![0, p.point_channels.unwrap_or(3)],
+                        key: cfg.data.point_cloud_key.clone(),
+                    },
+                    Feature {
+                        name: keys::AGENT_POS.into(),
+                        kind: FeatureKind::LowDim,
+                        shape: vec![p.agent_pos_dim.unwrap_or(9)],
+                        key: cfg.data.state_key.clone(),
+                    },
+                ],
+            };
+        }
+        Self::from_specs(&cfg.features)
+    }
+
+    /// Resolves declared tables (no validation; see [`Features::validate`]).
+    pub fn from_specs(specs: &BTreeMap<String, FeatureSpec>) -> Self {
+        let order = [
+            FeatureKind::PointCloud,
+            FeatureKind::Rgb,
+            FeatureKind::Depth,
+            FeatureKind::LowDim,
+            FeatureKind::Language,
+        ];
+        let mut list = Vec::new();
+        for kind in order {
+            for (name, s) in specs.iter().filter(|(_, s)| s.kind == kind) {
+                list.push(Feature {
+                    name: name.clone(),
+                    kind,
+                    shape: s.shape.clone(),
+                    key: s.key.clone().unwrap_or_else(|| name.clone()),
+                });
+            }
+        }
+        Self { list }
+    }
+
+    /// Checks the declaration against what the encoders of this build support, naming the
+    /// `features.<name>.<field>` key of the first problem.
+    pub fn validate(&self) -> Result<()> {
+        for f in &self.list {
+            let key = |field: &str| format!("features.{}.{field}", f.name);
+            if f.name.is_empty() || f.name == keys::ACTION {
+                return Err(Error::config(
+                    format!("features.{}", f.name),
+                    "a feature name must be non-empty and not `action`",
+                ));
+            }
+            if f.shape.len() != f.kind.frame_rank() {
+                return Err(Error::config(
+                    key("shape"),
+                    format!(
+                        "a {} frame has {} dimensions, got {:?}",
+                        f.kind.as_str(),
+                        f.kind.frame_rank(),
+                        f.shape
+                    ),
+                ));
+            }
+            let zero_ok = f.kind == FeatureKind::PointCloud;
+            if f.shape
+                .iter()
+                .enumerate()
+                .any(|(i, d)| *d == 0 && !(zero_ok && i == 0))
+            {
+                return Err(Error::config(
+                    key("shape"),
+                    format!("dimensions must be positive, got {:?}", f.shape),
+                ));
+            }
+            if f.shape.iter().any(|d| *d > 1 << 20) {
+                return Err(Error::config(
+                    key("shape"),
+                    format!("{:?} exceeds the limit of 1048576 per dimension", f.shape),
+                ));
+            }
+            match f.kind {
+                FeatureKind::PointCloud if f.channels() != 3 && f.channels() != 6 => {
+                    return Err(Error::config(
+                        key("shape"),
+                        format!(
+                            "point channels must be 3 (xyz) or 6 (xyz+rgb), got {}",
+                            f.channels()
+                        ),
+                    ));
+                }
+                FeatureKind::Rgb | FeatureKind::Depth | FeatureKind::Language => {
+                    return Err(Error::config(
+                        key("kind"),
+                        format!(
+                            "`{}` features have no encoder in this version yet (supported: \
+                             point_cloud, low_dim)",
+                            f.kind.as_str()
+                        ),
+                    ));
+                }
+                _ => {}
+            }
+        }
+        let count = |k: FeatureKind| self.list.iter().filter(|f| f.kind == k).count();
+        if count(FeatureKind::PointCloud) != 1 || count(FeatureKind::LowDim) != 1 {
+            return Err(Error::config(
+                "features",
+                format!(
+                    "the point-cloud encoder needs exactly one point_cloud feature and one \
+                     low_dim feature (joined to every point token); declared: {}",
+                    self.names().join(", ")
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// All features, in encoder order.
+    pub fn iter(&self) -> impl Iterator<Item = &Feature> {
+        self.list.iter()
+    }
+
+    /// The feature called `name`.
+    pub fn get(&self, name: &str) -> Option<&Feature> {
+        self.list.iter().find(|f| f.name == name)
+    }
+
+    /// The first feature of `kind`.
+    pub fn first(&self, kind: FeatureKind) -> Option<&Feature> {
+        self.list.iter().find(|f| f.kind == kind)
+    }
+
+    /// The point-cloud feature (a validated config has exactly one).
+    pub fn point_cloud(&self) -> &Feature {
+        self.first(FeatureKind::PointCloud)
+            .expect("a validated config declares a point cloud")
+    }
+
+    /// The low-dimensional (proprioception) feature (a validated config has exactly one).
+    pub fn low_dim(&self) -> &Feature {
+        self.first(FeatureKind::LowDim)
+            .expect("a validated config declares a low_dim feature")
+    }
+
+    /// Feature names, in encoder order.
+    pub fn names(&self) -> Vec<String> {
+        self.list.iter().map(|f| f.name.clone()).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_config_without_features_means_point_cloud_and_proprioception() {
+        let cfg = Config::load("tiny", &[]).unwrap();
+        let f = Features::from_config(&cfg);
+        assert_eq!(f.names(), vec!["point_cloud", "agent_pos"]);
+        assert_eq!(f.point_cloud().shape, vec![0, 3]);
+        assert_eq!(f.point_cloud().key, "point_cloud");
+        assert_eq!(f.low_dim().key, "state");
+        assert_eq!(f.low_dim().shape, vec![cfg.policy.agent_pos_dim.unwrap()]);
+    }
+
+    #[test]
+    fn declared_features_are_ordered_by_kind_and_checked() {
+        let text = "[features.wrist]\nkind = \"low_dim\"\nshape = [4]\nkey = \"state\"\n\
+                    [features.cloud]\nkind = \"point_cloud\"\nshape = [0, 6]\n";
+        let cfg = Config::from_toml_str(text, "f.toml", &[]).unwrap();
+        let f = Features::from_config(&cfg);
+        assert_eq!(f.names(), vec!["cloud", "wrist"]);
+        assert_eq!(f.point_cloud().key, "cloud");
+        assert!(f.point_cloud().check_frame_shape(&[17, 6]).is_ok());
+        assert_eq!(
+            f.point_cloud().check_frame_shape(&[17, 3]).unwrap_err(),
+            "[points, 6]"
+        );
+        assert!(f.low_dim().check_frame_shape(&[5]).is_err());
+        for (bad, key) in [
+            ("[features.a]\nkind = \"low_dim\"\nshape = [0]\n", "features.a.shape"),
+            (
+                "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 4]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n",
+                "features.pc.shape",
+            ),
+            ("[features.cam]\nkind = \"rgb\"\nshape = [84, 84, 3]\n", "features.cam.kind"),
+            ("[features.s]\nkind = \"low_dim\"\nshape = [2]\n", "features"),
+            (
+                "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n[policy]\nagent_pos_dim = 2\n",
+                "policy.agent_pos_dim",
+            ),
+        ] {
+            let e = Config::from_toml_str(bad, "bad.toml", &[]).unwrap_err().to_string();
+            assert!(e.contains(key), "{bad}: {e}");
+        }
+        let e = Config::from_toml_str(
+            "[features.a]\nkind = \"video\"\nshape = [1]\n",
+            "k.toml",
+            &[],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("video") && e.contains("k.toml"), "{e}");
+    }
+}
