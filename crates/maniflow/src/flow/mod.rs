@@ -1,6 +1,6 @@
 //! Generative side of the policy (SPEC section 2): the [`Objective`] trait, its implementations
-//! (ManiFlow's consistency flow training, the regression baseline), time samplers and the Euler
-//! ODE sampler. Independent of the observation encoder: an objective sees only a velocity network,
+//! (ManiFlow's consistency flow training; flow matching and regression baselines), time
+//! samplers and the Euler ODE sampler. Independent of the observation encoder: an objective sees only a velocity network,
 //! context tokens and normalised action chunks.
 //!
 //! To add an objective: write one module with its config struct (implementing
@@ -8,6 +8,7 @@
 //! then add one line to the `objectives!` list in [`registry`].
 
 pub mod consistency_flow;
+pub mod flow_matching;
 pub mod registry;
 pub mod regression;
 pub mod sampling;

@@ -44,6 +44,8 @@ objectives! {
     Maniflow = "maniflow" => super::ConsistencyFlowObjective,
     /// Baseline: the same network regresses the action chunk directly with MSE.
     Regression = "regression" => super::RegressionObjective,
+    /// Baseline: plain conditional flow matching / rectified flow (dt = 0 everywhere).
+    Flow = "flow" => super::flow_matching::FlowMatchingObjective,
 }
 
 impl Default for ObjectiveConfig {

@@ -27,6 +27,24 @@ pub fn euler_sample(
     steps: usize,
     dt_mode: DtMode,
 ) -> Tensor<3> {
+    euler_sample_with(net, ctx, x0, steps, |t_i, dt| match dt_mode {
+        DtMode::Relative => dt,
+        DtMode::Absolute => t_i + dt,
+    })
+}
+
+/// As [`euler_sample`], with the network's step-size input given by `step_input(t_i, dt)` (a
+/// flow-matching network, trained at dt = 0 only, gets `0`).
+///
+/// # Shapes
+/// - x0: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
+pub fn euler_sample_with(
+    net: &Ditx,
+    ctx: &EmbeddedContext,
+    x0: Tensor<3>,
+    steps: usize,
+    step_input: impl Fn(f64, f64) -> f64,
+) -> Tensor<3> {
     let b = x0.dims()[0];
     let device = x0.device();
     let dt = 1.0 / steps as f64;
@@ -34,10 +52,7 @@ pub fn euler_sample(
     let mut cached_kv = None;
     for i in 0..steps {
         let t_i = i as f64 / steps as f64;
-        let dt_in = match dt_mode {
-            DtMode::Relative => dt,
-            DtMode::Absolute => t_i + dt,
-        };
+        let dt_in = step_input(t_i, dt);
         let c = net.condition(
             Tensor::full([b], t_i, &device),
             Tensor::full([b], dt_in, &device),

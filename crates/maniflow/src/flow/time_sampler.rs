@@ -25,6 +25,25 @@ pub enum TimeSamplerKind {
     Discrete,
 }
 
+/// The parameters of every sampler kind (each kind reads its own).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimeSamplerParams {
+    /// Beta alpha.
+    pub beta_alpha: f64,
+    /// Beta beta.
+    pub beta_beta: f64,
+    /// Beta upper cut-off.
+    pub beta_scale: f64,
+    /// Logit-normal location.
+    pub lognorm_m: f64,
+    /// Logit-normal scale.
+    pub lognorm_s: f64,
+    /// Mode sampler scale.
+    pub mode_s: f64,
+    /// T of the discrete grid.
+    pub discrete_steps: usize,
+}
+
 /// A distribution over t in [0, 1].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum TimeSampler {
@@ -63,21 +82,37 @@ pub enum TimeSampler {
 impl TimeSampler {
     /// The sampler of `kind` with the parameters of `cfg`.
     pub fn from_config(kind: TimeSamplerKind, cfg: &ConsistencyFlowConfig) -> Self {
+        Self::from_params(
+            kind,
+            &TimeSamplerParams {
+                beta_alpha: cfg.beta_alpha,
+                beta_beta: cfg.beta_beta,
+                beta_scale: cfg.beta_scale,
+                lognorm_m: cfg.lognorm_m,
+                lognorm_s: cfg.lognorm_s,
+                mode_s: cfg.mode_s,
+                discrete_steps: cfg.denoise_timesteps,
+            },
+        )
+    }
+
+    /// The sampler of `kind` with parameters `p`.
+    pub fn from_params(kind: TimeSamplerKind, p: &TimeSamplerParams) -> Self {
         match kind {
             TimeSamplerKind::Beta => TimeSampler::Beta {
-                alpha: cfg.beta_alpha,
-                beta: cfg.beta_beta,
-                scale: cfg.beta_scale,
+                alpha: p.beta_alpha,
+                beta: p.beta_beta,
+                scale: p.beta_scale,
             },
             TimeSamplerKind::Uniform => TimeSampler::Uniform,
             TimeSamplerKind::Lognorm => TimeSampler::LogitNormal {
-                m: cfg.lognorm_m,
-                s: cfg.lognorm_s,
+                m: p.lognorm_m,
+                s: p.lognorm_s,
             },
-            TimeSamplerKind::Mode => TimeSampler::Mode { s: cfg.mode_s },
+            TimeSamplerKind::Mode => TimeSampler::Mode { s: p.mode_s },
             TimeSamplerKind::Cosmap => TimeSampler::Cosmap,
             TimeSamplerKind::Discrete => TimeSampler::Discrete {
-                steps: cfg.denoise_timesteps,
+                steps: p.discrete_steps,
             },
         }
     }

@@ -1,0 +1,247 @@
+//! Plain conditional flow matching / rectified flow (Lipman et al. 2023, Liu et al. 2023) on the
+//! same network and encoder: every row trains the instantaneous velocity at dt = 0 with target
+//! `x1 - x0`, and sampling integrates it with Euler steps, the network always seeing dt = 0. It
+//! is ManiFlow without the consistency rows (the paper's "Flow Matching" baseline).
+
+use burn::tensor::{Tensor, TensorData};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use super::sampling::euler_sample_with;
+use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
+use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use crate::config::{finite, not_positive};
+use crate::error::{Error, Result};
+use crate::nn::ditx::{Ditx, EmbeddedContext};
+
+/// Settings of flow matching (`[objective]` with `kind = "flow"`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FlowMatchingConfig {
+    /// Distribution of t (default: ManiFlow's flow-row sampler, so that the comparison isolates
+    /// the consistency rows).
+    pub t_sampler: TimeSamplerKind,
+    /// Beta sampler alpha.
+    pub beta_alpha: f64,
+    /// Beta sampler beta.
+    pub beta_beta: f64,
+    /// Beta sampler scale (cut-off below 1).
+    pub beta_scale: f64,
+    /// Logit-normal location.
+    pub lognorm_m: f64,
+    /// Logit-normal scale.
+    pub lognorm_s: f64,
+    /// Mode sampler scale.
+    pub mode_s: f64,
+    /// T of the `discrete` sampler's grid.
+    pub discrete_steps: usize,
+}
+
+impl Default for FlowMatchingConfig {
+    fn default() -> Self {
+        Self {
+            t_sampler: TimeSamplerKind::Beta,
+            beta_alpha: 1.0,
+            beta_beta: 1.5,
+            beta_scale: 0.999,
+            lognorm_m: 0.0,
+            lognorm_s: 1.0,
+            mode_s: 1.29,
+            discrete_steps: 10,
+        }
+    }
+}
+
+impl ObjectiveSettings for FlowMatchingConfig {
+    fn validate(&self) -> Result<()> {
+        for (key, v) in [
+            ("objective.beta_alpha", self.beta_alpha),
+            ("objective.beta_beta", self.beta_beta),
+            ("objective.beta_scale", self.beta_scale),
+            ("objective.lognorm_m", self.lognorm_m),
+            ("objective.lognorm_s", self.lognorm_s),
+            ("objective.mode_s", self.mode_s),
+        ] {
+            finite(key, v)?;
+        }
+        if not_positive(self.beta_alpha) || not_positive(self.beta_beta) {
+            return Err(Error::config(
+                "objective.beta_alpha",
+                "beta_alpha and beta_beta must be positive",
+            ));
+        }
+        if not_positive(self.beta_scale) || self.beta_scale > 1.0 {
+            return Err(Error::config("objective.beta_scale", "must be in (0, 1]"));
+        }
+        if not_positive(self.lognorm_s) {
+            return Err(Error::config("objective.lognorm_s", "must be positive"));
+        }
+        if self.discrete_steps == 0 {
+            return Err(Error::config(
+                "objective.discrete_steps",
+                "must be at least 1",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The flow-matching objective.
+#[derive(Debug, Clone)]
+pub struct FlowMatchingObjective {
+    t: TimeSampler,
+}
+
+impl FlowMatchingObjective {
+    /// Noise `[batch * chunk_len]` and t `[batch]` for one batch, from `seed`.
+    pub fn draw(&self, seed: u64, batch: usize, chunk_len: usize) -> (Vec<f32>, Vec<f32>) {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let t = self
+            .t
+            .sample_n(&mut rng, batch)
+            .into_iter()
+            .map(|x| x as f32)
+            .collect();
+        let noise = (0..batch * chunk_len)
+            .map(|_| StandardNormal.sample(&mut rng))
+            .collect();
+        (noise, t)
+    }
+}
+
+impl Objective for FlowMatchingObjective {
+    fn kind(&self) -> &'static str {
+        "flow"
+    }
+
+    fn loss_names(&self) -> &'static [&'static str] {
+        &["flow"]
+    }
+
+    /// `|v(x_t, t, 0) - (x1 - x0)|^2` averaged over the batch, `x_t = (1 - t) x0 + t x1`.
+    fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
+        let device = inputs.actions.device();
+        let plain = device.clone().inner();
+        let [b, h, a] = inputs.actions.dims();
+        let (noise, t) = self.draw(inputs.seed, b, h * a);
+        let x1 = inputs.actions.inner().to_device(&plain);
+        let x0 = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
+        let t = Tensor::<1>::from_data(TensorData::new(t, [b]), &plain);
+        let t3 = t.clone().reshape([b, 1, 1]);
+        let x_t = x0.clone() * (t3.clone().neg() + 1.0) + x1.clone() * t3;
+        let target = x1 - x0;
+        let pred = inputs.online.forward(
+            lift(x_t, &device),
+            lift(t, &device),
+            lift(Tensor::zeros([b], &plain), &device),
+            inputs.context,
+            None,
+        );
+        LossParts {
+            parts: vec![LossPart {
+                name: "flow",
+                mean: (pred - lift(target, &device)).square().mean(),
+                count: b * h * a,
+            }],
+        }
+    }
+
+    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
+        euler_sample_with(net, ctx, x0, steps, |_, _| 0.0)
+    }
+}
+
+impl ObjectiveSpec for FlowMatchingObjective {
+    type Settings = FlowMatchingConfig;
+
+    fn new(s: &FlowMatchingConfig) -> Self {
+        Self {
+            t: TimeSampler::from_params(
+                s.t_sampler,
+                &TimeSamplerParams {
+                    beta_alpha: s.beta_alpha,
+                    beta_beta: s.beta_beta,
+                    beta_scale: s.beta_scale,
+                    lognorm_m: s.lognorm_m,
+                    lognorm_s: s.lognorm_s,
+                    mode_s: s.mode_s,
+                    discrete_steps: s.discrete_steps,
+                },
+            ),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::DitxConfig;
+    use burn::module::Param;
+    use burn::tensor::Device;
+
+    /// A network whose output is the constant velocity `v`: zero weights except the last bias.
+    fn constant_velocity_net(v: [f32; 2], device: &Device) -> Ditx {
+        let cfg = DitxConfig {
+            n_layer: 1,
+            n_head: 1,
+            n_emb: 4,
+            time_embed_dim: 4,
+            ..DitxConfig::default()
+        };
+        let mut net = Ditx::new(&cfg, 2, 1, 3, 1, device);
+        net.final_layer.ffn_final.fc2.bias =
+            Some(Param::from_tensor(Tensor::from_floats(v, device)));
+        net
+    }
+
+    #[test]
+    fn loss_is_the_velocity_error_against_x1_minus_x0() {
+        let device = Device::flex();
+        let v = [0.5f32, -1.0];
+        let net = constant_velocity_net(v, &device);
+        let obj = FlowMatchingObjective::new(&FlowMatchingConfig::default());
+        let actions = Tensor::<3>::from_data(
+            TensorData::new(vec![0.0f32, 1.0, 2.0, -2.0], [2, 1, 2]),
+            &device,
+        );
+        let (noise, t) = obj.draw(7, 2, 2);
+        assert!(t.iter().all(|t| (0.0..=0.999).contains(t)));
+        let x1 = [0.0f32, 1.0, 2.0, -2.0];
+        let want: f64 = (0..4)
+            .map(|i| ((v[i % 2] - (x1[i] - noise[i])) as f64).powi(2))
+            .sum::<f64>()
+            / 4.0;
+        let parts = obj.loss(LossInputs {
+            online: &net,
+            teacher: &net,
+            context: Tensor::zeros([2, 1, 3], &device),
+            actions,
+            seed: 7,
+        });
+        let got = parts.values();
+        assert_eq!(got[0].0, "flow");
+        assert!((got[0].1 - want).abs() < 1e-5, "{got:?} vs {want}");
+        assert_eq!(parts.parts[0].count, 4);
+    }
+
+    #[test]
+    fn sampling_integrates_the_velocity_over_unit_time() {
+        let device = Device::flex();
+        let net = constant_velocity_net([0.5, -1.0], &device);
+        let obj = FlowMatchingObjective::new(&FlowMatchingConfig::default());
+        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
+        let x0 = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0], [1, 1, 2]), &device);
+        for steps in [1, 4] {
+            let x = obj
+                .sample(&net, &ctx, x0.clone(), steps)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            assert!(
+                (x[0] - 1.5).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5,
+                "{x:?}"
+            );
+        }
+    }
+}
