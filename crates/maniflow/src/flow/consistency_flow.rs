@@ -13,9 +13,9 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::{euler_sample, DtMode};
-use super::time_sampler::{TimeSampler, TimeSamplerKind};
+use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
-use crate::config::{finite, not_positive, positive, unit_interval};
+use crate::config::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
 use crate::nn::ditx::{Ditx, EmbeddedContext};
 
@@ -68,23 +68,29 @@ impl Default for ConsistencyFlowConfig {
     }
 }
 
+impl ConsistencyFlowConfig {
+    /// The parameters of both time samplers.
+    pub fn sampler_params(&self) -> TimeSamplerParams {
+        TimeSamplerParams {
+            beta_alpha: self.beta_alpha,
+            beta_beta: self.beta_beta,
+            beta_scale: self.beta_scale,
+            lognorm_m: self.lognorm_m,
+            lognorm_s: self.lognorm_s,
+            mode_s: self.mode_s,
+            discrete_steps: self.denoise_timesteps,
+        }
+    }
+}
+
 impl ObjectiveSettings for ConsistencyFlowConfig {
     fn validate(&self) -> Result<()> {
-        for (key, v) in [
-            ("objective.flow_batch_ratio", self.flow_batch_ratio),
-            (
-                "objective.consistency_batch_ratio",
-                self.consistency_batch_ratio,
-            ),
-            ("objective.beta_alpha", self.beta_alpha),
-            ("objective.beta_beta", self.beta_beta),
-            ("objective.beta_scale", self.beta_scale),
-            ("objective.lognorm_m", self.lognorm_m),
-            ("objective.lognorm_s", self.lognorm_s),
-            ("objective.mode_s", self.mode_s),
-        ] {
-            finite(key, v)?;
-        }
+        finite("objective.flow_batch_ratio", self.flow_batch_ratio)?;
+        finite(
+            "objective.consistency_batch_ratio",
+            self.consistency_batch_ratio,
+        )?;
+        self.sampler_params().validate()?;
         unit_interval("objective.flow_batch_ratio", self.flow_batch_ratio, true)?;
         unit_interval(
             "objective.consistency_batch_ratio",
@@ -101,18 +107,6 @@ impl ObjectiveSettings for ConsistencyFlowConfig {
             ));
         }
         positive("objective.denoise_timesteps", self.denoise_timesteps)?;
-        if not_positive(self.beta_alpha) || not_positive(self.beta_beta) {
-            return Err(Error::config(
-                "objective.beta_alpha",
-                "beta_alpha and beta_beta must be positive",
-            ));
-        }
-        if not_positive(self.beta_scale) || self.beta_scale > 1.0 {
-            return Err(Error::config("objective.beta_scale", "must be in (0, 1]"));
-        }
-        if not_positive(self.lognorm_s) {
-            return Err(Error::config("objective.lognorm_s", "must be positive"));
-        }
         Ok(())
     }
 }
@@ -342,24 +336,8 @@ impl ObjectiveSpec for ConsistencyFlowObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::DitxConfig;
-    use burn::module::{Module, Param};
-
-    /// A network whose output is a constant velocity `v` everywhere: zero weights except the
-    /// last bias.
-    fn constant_velocity_net(v: [f32; 2], device: &Device) -> Ditx {
-        let cfg = DitxConfig {
-            n_layer: 1,
-            n_head: 1,
-            n_emb: 4,
-            time_embed_dim: 4,
-            ..DitxConfig::default()
-        };
-        let mut net = Ditx::new(&cfg, 2, 1, 3, 1, device);
-        net.final_layer.ffn_final.fc2.bias =
-            Some(Param::from_tensor(Tensor::from_floats(v, device)));
-        net
-    }
+    use crate::flow::test_nets::constant_velocity_net;
+    use burn::module::Module;
 
     #[test]
     fn consistency_target_matches_hand_computation() {

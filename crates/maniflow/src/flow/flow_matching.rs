@@ -11,7 +11,6 @@ use serde::{Deserialize, Serialize};
 use super::sampling::euler_sample_with;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
-use crate::config::{finite, not_positive};
 use crate::error::{Error, Result};
 use crate::nn::ditx::{Ditx, EmbeddedContext};
 
@@ -53,30 +52,24 @@ impl Default for FlowMatchingConfig {
     }
 }
 
+impl FlowMatchingConfig {
+    /// The parameters of the time sampler.
+    pub fn sampler_params(&self) -> TimeSamplerParams {
+        TimeSamplerParams {
+            beta_alpha: self.beta_alpha,
+            beta_beta: self.beta_beta,
+            beta_scale: self.beta_scale,
+            lognorm_m: self.lognorm_m,
+            lognorm_s: self.lognorm_s,
+            mode_s: self.mode_s,
+            discrete_steps: self.discrete_steps,
+        }
+    }
+}
+
 impl ObjectiveSettings for FlowMatchingConfig {
     fn validate(&self) -> Result<()> {
-        for (key, v) in [
-            ("objective.beta_alpha", self.beta_alpha),
-            ("objective.beta_beta", self.beta_beta),
-            ("objective.beta_scale", self.beta_scale),
-            ("objective.lognorm_m", self.lognorm_m),
-            ("objective.lognorm_s", self.lognorm_s),
-            ("objective.mode_s", self.mode_s),
-        ] {
-            finite(key, v)?;
-        }
-        if not_positive(self.beta_alpha) || not_positive(self.beta_beta) {
-            return Err(Error::config(
-                "objective.beta_alpha",
-                "beta_alpha and beta_beta must be positive",
-            ));
-        }
-        if not_positive(self.beta_scale) || self.beta_scale > 1.0 {
-            return Err(Error::config("objective.beta_scale", "must be in (0, 1]"));
-        }
-        if not_positive(self.lognorm_s) {
-            return Err(Error::config("objective.lognorm_s", "must be positive"));
-        }
+        self.sampler_params().validate()?;
         if self.discrete_steps == 0 {
             return Err(Error::config(
                 "objective.discrete_steps",
@@ -157,18 +150,7 @@ impl ObjectiveSpec for FlowMatchingObjective {
 
     fn new(s: &FlowMatchingConfig) -> Self {
         Self {
-            t: TimeSampler::from_params(
-                s.t_sampler,
-                &TimeSamplerParams {
-                    beta_alpha: s.beta_alpha,
-                    beta_beta: s.beta_beta,
-                    beta_scale: s.beta_scale,
-                    lognorm_m: s.lognorm_m,
-                    lognorm_s: s.lognorm_s,
-                    mode_s: s.mode_s,
-                    discrete_steps: s.discrete_steps,
-                },
-            ),
+            t: TimeSampler::from_params(s.t_sampler, &s.sampler_params()),
         }
     }
 }
@@ -176,24 +158,8 @@ impl ObjectiveSpec for FlowMatchingObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::DitxConfig;
-    use burn::module::Param;
+    use crate::flow::test_nets::constant_velocity_net;
     use burn::tensor::Device;
-
-    /// A network whose output is the constant velocity `v`: zero weights except the last bias.
-    fn constant_velocity_net(v: [f32; 2], device: &Device) -> Ditx {
-        let cfg = DitxConfig {
-            n_layer: 1,
-            n_head: 1,
-            n_emb: 4,
-            time_embed_dim: 4,
-            ..DitxConfig::default()
-        };
-        let mut net = Ditx::new(&cfg, 2, 1, 3, 1, device);
-        net.final_layer.ffn_final.fc2.bias =
-            Some(Param::from_tensor(Tensor::from_floats(v, device)));
-        net
-    }
 
     #[test]
     fn loss_is_the_velocity_error_against_x1_minus_x0() {

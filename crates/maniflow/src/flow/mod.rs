@@ -162,3 +162,29 @@ pub(crate) fn lift<const D: usize>(x: Tensor<D>, device: &Device) -> Tensor<D> {
         x
     }
 }
+
+/// Networks with known outputs for the objectives' unit tests.
+#[cfg(test)]
+pub(crate) mod test_nets {
+    use burn::module::Param;
+    use burn::tensor::{Device, Tensor};
+
+    use crate::config::DitxConfig;
+    use crate::nn::ditx::Ditx;
+
+    /// A network whose output is the constant velocity `v` everywhere (action dim 2, horizon 1,
+    /// token dim 3, one context token): zero weights except the last bias.
+    pub(crate) fn constant_velocity_net(v: [f32; 2], device: &Device) -> Ditx {
+        let cfg = DitxConfig {
+            n_layer: 1,
+            n_head: 1,
+            n_emb: 4,
+            time_embed_dim: 4,
+            ..DitxConfig::default()
+        };
+        let mut net = Ditx::new(&cfg, 2, 1, 3, 1, device);
+        net.final_layer.ffn_final.fc2.bias =
+            Some(Param::from_tensor(Tensor::from_floats(v, device)));
+        net
+    }
+}

@@ -6,6 +6,8 @@ use rand_distr::{Beta, Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::ConsistencyFlowConfig;
+use crate::config::{finite, not_positive};
+use crate::error::{Error, Result};
 
 /// Distribution of the flow time t (ablation Table "Time Scheduler").
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -42,6 +44,36 @@ pub struct TimeSamplerParams {
     pub mode_s: f64,
     /// T of the discrete grid.
     pub discrete_steps: usize,
+}
+
+impl TimeSamplerParams {
+    /// Checks the parameters (finite, positive where a distribution needs it), naming
+    /// `objective.<key>`.
+    pub fn validate(&self) -> Result<()> {
+        for (key, v) in [
+            ("objective.beta_alpha", self.beta_alpha),
+            ("objective.beta_beta", self.beta_beta),
+            ("objective.beta_scale", self.beta_scale),
+            ("objective.lognorm_m", self.lognorm_m),
+            ("objective.lognorm_s", self.lognorm_s),
+            ("objective.mode_s", self.mode_s),
+        ] {
+            finite(key, v)?;
+        }
+        if not_positive(self.beta_alpha) || not_positive(self.beta_beta) {
+            return Err(Error::config(
+                "objective.beta_alpha",
+                "beta_alpha and beta_beta must be positive",
+            ));
+        }
+        if not_positive(self.beta_scale) || self.beta_scale > 1.0 {
+            return Err(Error::config("objective.beta_scale", "must be in (0, 1]"));
+        }
+        if not_positive(self.lognorm_s) {
+            return Err(Error::config("objective.lognorm_s", "must be positive"));
+        }
+        Ok(())
+    }
 }
 
 /// A distribution over t in [0, 1].
@@ -82,18 +114,7 @@ pub enum TimeSampler {
 impl TimeSampler {
     /// The sampler of `kind` with the parameters of `cfg`.
     pub fn from_config(kind: TimeSamplerKind, cfg: &ConsistencyFlowConfig) -> Self {
-        Self::from_params(
-            kind,
-            &TimeSamplerParams {
-                beta_alpha: cfg.beta_alpha,
-                beta_beta: cfg.beta_beta,
-                beta_scale: cfg.beta_scale,
-                lognorm_m: cfg.lognorm_m,
-                lognorm_s: cfg.lognorm_s,
-                mode_s: cfg.mode_s,
-                discrete_steps: cfg.denoise_timesteps,
-            },
-        )
+        Self::from_params(kind, &cfg.sampler_params())
     }
 
     /// The sampler of `kind` with parameters `p`.
