@@ -166,6 +166,7 @@ mod tests {
         let mut env = AvoidTask::new(ObsOptions {
             n_points: 32,
             rgb: false,
+            image_size: None,
         });
         env.reset(3);
         let mut failed = false;

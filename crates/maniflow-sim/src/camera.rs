@@ -77,21 +77,60 @@ impl Camera {
         Self { cfg, dirs }
     }
 
-    /// The observation of `scene`: its point cloud and the end-effector position.
+    /// The observation of `scene`: its point cloud (or its RGB image, with
+    /// `opts.image_size`) and the end-effector position.
     pub(crate) fn observe<R: Rng>(&self, scene: &Scene, rng: &mut R, opts: ObsOptions) -> EnvObs {
-        EnvObs::from_features([
-            (
+        let visual = match opts.image_size {
+            Some(n) => (
+                keys::IMAGE,
+                HostTensor::new(vec![n, n, 3], self.render_rgb(&scene.world, n)),
+            ),
+            None => (
                 keys::POINT_CLOUD,
                 HostTensor::new(
                     vec![opts.n_points, opts.point_channels()],
                     self.capture(&scene.world, rng, opts.n_points, opts.rgb),
                 ),
             ),
+        };
+        EnvObs::from_features([
+            visual,
             (
                 keys::AGENT_POS,
                 HostTensor::new(vec![2], scene.ee_xy().to_vec()),
             ),
         ])
+    }
+
+    /// Renders an `n x n` RGB image of `world` (values 0-255, `[n, n, 3]` row-major, top row
+    /// first): one ray per pixel centre, each collider in its colour with Lambert shading from
+    /// a fixed light, a grey-blue background where nothing is hit.
+    pub fn render_rgb(&self, world: &PhysicsWorld, n: usize) -> Vec<f32> {
+        let c = self.cfg;
+        let eye = Vector::new(c.eye[0], c.eye[1], c.eye[2]);
+        let forward = (Vector::new(c.look_at[0], c.look_at[1], c.look_at[2]) - eye).normalize();
+        let right = forward.cross(Vector::new(0.0, 1.0, 0.0)).normalize();
+        let up = right.cross(forward);
+        let half = (c.fov_deg.to_radians() / 2.0).tan();
+        let light = Vector::new(0.3, 1.0, -0.4).normalize();
+        let mut px = Vec::with_capacity(n * n * 3);
+        for row in 0..n {
+            for col in 0..n {
+                let u = ((col as f32 + 0.5) / n as f32 * 2.0 - 1.0) * half;
+                let v = (1.0 - (row as f32 + 0.5) / n as f32 * 2.0) * half;
+                let ray = Ray::new(eye, (forward + right * u + up * v).normalize());
+                let colour =
+                    match world.cast_ray_and_get_normal(&ray, 4.0, true, QueryFilter::default()) {
+                        Some((handle, hit)) => {
+                            let shade = 0.35 + 0.65 * hit.normal.dot(light).max(0.0);
+                            rgb(world.colliders[handle].user_data).map(|x| x * shade)
+                        }
+                        None => [0.55, 0.6, 0.7],
+                    };
+                px.extend(colour.map(|x| (x * 255.0).round().clamp(0.0, 255.0)));
+            }
+        }
+        px
     }
 
     /// Renders the visible surface points of `world`: `[n_points, 3 or 6]` in observation

@@ -68,6 +68,8 @@ pub struct ObsOptions {
     pub n_points: usize,
     /// Append RGB (0-1) to every point (6 channels instead of 3).
     pub rgb: bool,
+    /// Observe an `n x n` RGB camera image (feature `image`) instead of the point cloud.
+    pub image_size: Option<usize>,
 }
 
 impl ObsOptions {
@@ -76,11 +78,14 @@ impl ObsOptions {
         EnvSpec {
             name: name.to_string(),
             features: vec![
-                EnvFeature::new(
-                    keys::POINT_CLOUD,
-                    FeatureKind::PointCloud,
-                    vec![self.n_points, self.point_channels()],
-                ),
+                match self.image_size {
+                    Some(n) => EnvFeature::new(keys::IMAGE, FeatureKind::Rgb, vec![n, n, 3]),
+                    None => EnvFeature::new(
+                        keys::POINT_CLOUD,
+                        FeatureKind::PointCloud,
+                        vec![self.n_points, self.point_channels()],
+                    ),
+                },
                 EnvFeature::new(keys::AGENT_POS, FeatureKind::LowDim, vec![2]),
             ],
             action_dim: 2,
@@ -103,6 +108,7 @@ impl Default for ObsOptions {
         Self {
             n_points: 256,
             rgb: false,
+            image_size: None,
         }
     }
 }

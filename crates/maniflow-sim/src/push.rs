@@ -157,6 +157,7 @@ mod tests {
         let mut env = PushTask::new(ObsOptions {
             n_points: 32,
             rgb: false,
+            image_size: None,
         });
         env.reset(1);
         let p0 = env.puck_xy();

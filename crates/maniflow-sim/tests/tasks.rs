@@ -27,6 +27,7 @@ fn experts_succeed_at_least_95_percent() {
             ObsOptions {
                 n_points: 64,
                 rgb: false,
+                image_size: None,
             },
         )
         .unwrap();

@@ -8,8 +8,9 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::features::{keys, FeatureSpec, Features};
+use crate::features::{keys, FeatureKind, FeatureSpec, Features};
 pub use crate::flow::{DtMode, ObjectiveConfig, TimeSamplerKind};
+pub use crate::nn::image_encoder::{ImageEncoderConfig, ImageTokens};
 
 /// The whole configuration of a run; serialised into every checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -26,6 +27,8 @@ pub struct Config {
     pub features: BTreeMap<String, FeatureSpec>,
     /// Point-cloud + proprioception encoder.
     pub encoder: EncoderConfig,
+    /// Image encoder (ResNet-18 with GroupNorm) and its augmentation, for rgb features.
+    pub image_encoder: ImageEncoderConfig,
     /// DiT-X velocity network.
     pub model: DitxConfig,
     /// Training objective: `kind` (one of [`ObjectiveConfig::KINDS`], default `maniflow`) and
@@ -44,6 +47,7 @@ impl Default for Config {
             policy: PolicyConfig::default(),
             features: BTreeMap::new(),
             encoder: EncoderConfig::default(),
+            image_encoder: ImageEncoderConfig::default(),
             model: DitxConfig::default(),
             objective: ObjectiveConfig::default(),
             data: DataConfig::default(),
@@ -375,6 +379,7 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("tiny", include_str!("../../../configs/tiny.toml")),
     ("small", include_str!("../../../configs/small.toml")),
     ("sim", include_str!("../../../configs/sim.toml")),
+    ("sim_image", include_str!("../../../configs/sim_image.toml")),
     ("metaworld", include_str!("../../../configs/metaworld.toml")),
     (
         "metaworld_cpu",
@@ -486,7 +491,37 @@ impl Config {
                 return Err(twice("data.state_key"));
             }
         }
-        Features::from_config(self).validate()?;
+        let features = Features::from_config(self);
+        features.validate()?;
+        if features.is_image_policy() {
+            if self.model.global_cond {
+                return Err(Error::config(
+                    "model.global_cond",
+                    "feeds the pooled point-cloud token into c; an image policy has none",
+                ));
+            }
+            let ie = &self.image_encoder;
+            if !(ie.crop_ratio > 0.0 && ie.crop_ratio <= 1.0) {
+                return Err(Error::config(
+                    "image_encoder.crop_ratio",
+                    "must be in (0, 1]",
+                ));
+            }
+            for (key, v, max) in [
+                ("image_encoder.rotation_degrees", ie.rotation_degrees, 180.0),
+                ("image_encoder.brightness", ie.brightness, 1.0),
+                ("image_encoder.contrast", ie.contrast, 1.0),
+                ("image_encoder.saturation", ie.saturation, 1.0),
+                ("image_encoder.hue", ie.hue, 0.5),
+            ] {
+                if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                    return Err(Error::config(
+                        key,
+                        format!("must be in [0, {max}], got {v}"),
+                    ));
+                }
+            }
+        }
         let e = &self.encoder;
         positive("encoder.context_points", e.context_points)?;
         positive("encoder.output_dim", e.output_dim)?;
@@ -605,6 +640,26 @@ impl Config {
 }
 
 impl Config {
+    /// `(context tokens, token width)` the encoder parts give DiT-X: the point-cloud encoder's
+    /// `n_obs_steps * tokens_per_step` tokens of `token_dim`, or the image encoder's layout.
+    pub fn context_layout(&self) -> (usize, usize) {
+        let f = Features::from_config(self);
+        let n_obs = self.policy.n_obs_steps;
+        let cams: Vec<_> = f.of_kind(FeatureKind::Rgb).collect();
+        match cams.first() {
+            Some(c) => self.image_encoder.layout(
+                cams.len(),
+                [c.shape[0], c.shape[1]],
+                n_obs,
+                f.low_dim().map_or(0, |l| l.channels()),
+            ),
+            None => (
+                self.encoder.tokens_per_step() * n_obs,
+                self.encoder.token_dim(),
+            ),
+        }
+    }
+
     /// Every float of the config is finite (NaN and infinities are named by key, never blamed
     /// on another key later).
     fn check_finite(&self) -> Result<()> {

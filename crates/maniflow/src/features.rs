@@ -34,6 +34,8 @@ pub mod keys {
     pub const POINT_CLOUD: &str = "point_cloud";
     /// Proprioception observation feature.
     pub const AGENT_POS: &str = "agent_pos";
+    /// Camera image observation feature (one camera).
+    pub const IMAGE: &str = "image";
     /// Actions (normaliser key and dataset array).
     pub const ACTION: &str = "action";
     /// Dataset array of the point clouds (DP3 layout).
@@ -42,14 +44,17 @@ pub mod keys {
     pub const DATA_STATE: &str = "state";
     /// Dataset array of the actions.
     pub const DATA_ACTION: &str = "action";
+    /// Dataset array of the camera images (DP3 / ManiFlow layout, uint8 `[T, h, w, 3]`).
+    pub const DATA_IMAGE: &str = "img";
 
     /// The dataset array a recorder writes observation feature `feature` to: `state` for
-    /// `agent_pos` (the DP3 / Diffusion Policy layout), the feature's own name otherwise.
+    /// `agent_pos` and `img` for `image` (the DP3 / ManiFlow layout), the feature's own name
+    /// otherwise.
     pub fn data_key_of(feature: &str) -> &str {
-        if feature == AGENT_POS {
-            DATA_STATE
-        } else {
-            feature
+        match feature {
+            AGENT_POS => DATA_STATE,
+            IMAGE => DATA_IMAGE,
+            other => other,
         }
     }
 }
@@ -267,12 +272,18 @@ impl Features {
                         ),
                     ));
                 }
-                FeatureKind::Rgb | FeatureKind::Depth | FeatureKind::Language => {
+                FeatureKind::Rgb if f.channels() != 3 => {
+                    return Err(Error::config(
+                        key("shape"),
+                        format!("rgb frames are [height, width, 3], got {:?}", f.shape),
+                    ));
+                }
+                FeatureKind::Depth | FeatureKind::Language => {
                     return Err(Error::config(
                         key("kind"),
                         format!(
                             "`{}` features have no encoder in this version yet (supported: \
-                             point_cloud, low_dim)",
+                             point_cloud, rgb, low_dim)",
                             f.kind.as_str()
                         ),
                     ));
@@ -281,7 +292,33 @@ impl Features {
             }
         }
         let count = |k: FeatureKind| self.list.iter().filter(|f| f.kind == k).count();
-        if count(FeatureKind::PointCloud) != 1 || count(FeatureKind::LowDim) != 1 {
+        let (clouds, images, vectors) = (
+            count(FeatureKind::PointCloud),
+            count(FeatureKind::Rgb),
+            count(FeatureKind::LowDim),
+        );
+        if images > 0 {
+            if clouds > 0 || vectors > 1 {
+                return Err(Error::config(
+                    "features",
+                    format!(
+                        "an image policy reads rgb features and at most one low_dim feature \
+                         (no point cloud); declared: {}",
+                        self.names().join(", ")
+                    ),
+                ));
+            }
+            let rgb: Vec<&Feature> = self.of_kind(FeatureKind::Rgb).collect();
+            if let Some(f) = rgb.iter().find(|f| f.shape != rgb[0].shape) {
+                return Err(Error::config(
+                    format!("features.{}.shape", f.name),
+                    format!(
+                        "every camera must have the same image size: {:?} vs `{}` {:?}",
+                        f.shape, rgb[0].name, rgb[0].shape
+                    ),
+                ));
+            }
+        } else if clouds != 1 || vectors != 1 {
             return Err(Error::config(
                 "features",
                 format!(
@@ -292,6 +329,16 @@ impl Features {
             ));
         }
         Ok(())
+    }
+
+    /// Whether the policy reads images (and no point cloud).
+    pub fn is_image_policy(&self) -> bool {
+        self.first(FeatureKind::Rgb).is_some()
+    }
+
+    /// The features of `kind`, in encoder order.
+    pub fn of_kind(&self, kind: FeatureKind) -> impl Iterator<Item = &Feature> {
+        self.list.iter().filter(move |f| f.kind == kind)
     }
 
     /// All features, in encoder order.
@@ -309,16 +356,14 @@ impl Features {
         self.list.iter().find(|f| f.kind == kind)
     }
 
-    /// The point-cloud feature (a validated config has exactly one).
-    pub fn point_cloud(&self) -> &Feature {
+    /// The point-cloud feature (a validated point-cloud policy has exactly one).
+    pub fn point_cloud(&self) -> Option<&Feature> {
         self.first(FeatureKind::PointCloud)
-            .expect("a validated config declares a point cloud")
     }
 
-    /// The low-dimensional (proprioception) feature (a validated config has exactly one).
-    pub fn low_dim(&self) -> &Feature {
+    /// The low-dimensional (proprioception) feature (at most one in a validated config).
+    pub fn low_dim(&self) -> Option<&Feature> {
         self.first(FeatureKind::LowDim)
-            .expect("a validated config declares a low_dim feature")
     }
 
     /// Feature names, in encoder order.
@@ -336,10 +381,13 @@ mod tests {
         let cfg = Config::load("tiny", &[]).unwrap();
         let f = Features::from_config(&cfg);
         assert_eq!(f.names(), vec!["point_cloud", "agent_pos"]);
-        assert_eq!(f.point_cloud().shape, vec![0, 3]);
-        assert_eq!(f.point_cloud().key, "point_cloud");
-        assert_eq!(f.low_dim().key, "state");
-        assert_eq!(f.low_dim().shape, vec![cfg.policy.agent_pos_dim.unwrap()]);
+        assert_eq!(f.point_cloud().unwrap().shape, vec![0, 3]);
+        assert_eq!(f.point_cloud().unwrap().key, "point_cloud");
+        assert_eq!(f.low_dim().unwrap().key, "state");
+        assert_eq!(
+            f.low_dim().unwrap().shape,
+            vec![cfg.policy.agent_pos_dim.unwrap()]
+        );
     }
 
     #[test]
@@ -349,20 +397,19 @@ mod tests {
         let cfg = Config::from_toml_str(text, "f.toml", &[]).unwrap();
         let f = Features::from_config(&cfg);
         assert_eq!(f.names(), vec!["cloud", "wrist"]);
-        assert_eq!(f.point_cloud().key, "cloud");
-        assert!(f.point_cloud().check_frame_shape(&[17, 6]).is_ok());
-        assert_eq!(
-            f.point_cloud().check_frame_shape(&[17, 3]).unwrap_err(),
-            "[points, 6]"
-        );
-        assert!(f.low_dim().check_frame_shape(&[5]).is_err());
+        let (pc, ld) = (f.point_cloud().unwrap(), f.low_dim().unwrap());
+        assert_eq!(pc.key, "cloud");
+        assert!(pc.check_frame_shape(&[17, 6]).is_ok());
+        assert_eq!(pc.check_frame_shape(&[17, 3]).unwrap_err(), "[points, 6]");
+        assert!(ld.check_frame_shape(&[5]).is_err());
         for (bad, key) in [
             ("[features.a]\nkind = \"low_dim\"\nshape = [0]\n", "features.a.shape"),
             (
                 "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 4]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n",
                 "features.pc.shape",
             ),
-            ("[features.cam]\nkind = \"rgb\"\nshape = [84, 84, 3]\n", "features.cam.kind"),
+            ("[features.cam]\nkind = \"depth\"\nshape = [84, 84]\n", "features.cam.kind"),
+            ("[features.cam]\nkind = \"rgb\"\nshape = [84, 84, 4]\n", "features.cam.shape"),
             ("[features.s]\nkind = \"low_dim\"\nshape = [2]\n", "features"),
             (
                 "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n[policy]\nagent_pos_dim = 2\n",

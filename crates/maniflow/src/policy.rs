@@ -9,11 +9,13 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::Config;
+use crate::data::image::preprocess_image;
 use crate::data::loader::preprocess_points;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
 use crate::features::{keys, Feature, FeatureKind, Features};
 use crate::nn::ditx::Ditx;
+use crate::nn::image_encoder::ImageEncoder;
 use crate::nn::pointnet::ObsEncoder;
 use crate::weights::HostTensor;
 
@@ -31,8 +33,10 @@ pub type FeatureTensors = BTreeMap<String, Tensor<3>>;
 /// so that the checkpoint paths of the existing parts stay as they are.
 #[derive(Module, Debug)]
 pub struct PolicyNet {
-    /// Point cloud + proprioception encoder (DP3's, pointwise).
-    pub obs_encoder: ObsEncoder,
+    /// Point cloud + proprioception encoder (DP3's, pointwise), for point-cloud policies.
+    pub obs_encoder: Option<ObsEncoder>,
+    /// ResNet-18 image encoder (+ proprioception), for image policies.
+    pub image_encoder: Option<ImageEncoder>,
     /// DiT-X velocity network.
     pub model: Ditx,
 }
@@ -42,35 +46,44 @@ impl PolicyNet {
     pub fn new(cfg: &Config, device: &Device) -> Self {
         let p = &cfg.policy;
         let features = Features::from_config(cfg);
-        let token_dim = cfg.encoder.token_dim();
-        let context_len = cfg.encoder.tokens_per_step() * p.n_obs_steps;
-        Self {
-            obs_encoder: ObsEncoder::new(
-                features.point_cloud(),
-                features.low_dim(),
-                &cfg.encoder,
-                device,
-            ),
-            model: {
-                let net = Ditx::new(
-                    &cfg.model,
-                    p.action_dim,
-                    p.horizon,
-                    token_dim,
-                    context_len,
+        let (context_len, token_dim) = cfg.context_layout();
+        let cameras: Vec<&Feature> = features.of_kind(FeatureKind::Rgb).collect();
+        let (obs_encoder, image_encoder) = match (features.point_cloud(), features.low_dim()) {
+            (Some(pc), Some(state)) if cameras.is_empty() => {
+                (Some(ObsEncoder::new(pc, state, &cfg.encoder, device)), None)
+            }
+            (_, state) => (
+                None,
+                Some(ImageEncoder::new(
+                    &cameras,
+                    state,
+                    &cfg.image_encoder,
                     device,
-                );
-                if cfg.model.global_cond {
-                    net.with_global_cond(
-                        p.n_obs_steps,
-                        cfg.encoder.tokens_per_step(),
-                        token_dim,
-                        device,
-                    )
-                } else {
-                    net
-                }
-            },
+                )),
+            ),
+        };
+        let net = Ditx::new(
+            &cfg.model,
+            p.action_dim,
+            p.horizon,
+            token_dim,
+            context_len,
+            device,
+        );
+        let model = if cfg.model.global_cond {
+            net.with_global_cond(
+                p.n_obs_steps,
+                cfg.encoder.tokens_per_step(),
+                token_dim,
+                device,
+            )
+        } else {
+            net
+        };
+        Self {
+            obs_encoder,
+            image_encoder,
+            model,
         }
     }
 
@@ -82,7 +95,14 @@ impl PolicyNet {
     /// - output: `[batch, context_len, token_dim]` (`context_len = n_obs_steps *
     ///   tokens_per_step`)
     pub fn encode(&self, inputs: &FeatureTensors) -> Tensor<3> {
-        self.obs_encoder.tokens(inputs)
+        let mut parts = Vec::with_capacity(2);
+        if let Some(e) = &self.obs_encoder {
+            parts.push(e.tokens(inputs));
+        }
+        if let Some(e) = &self.image_encoder {
+            parts.push(e.tokens(inputs));
+        }
+        Tensor::cat(parts, 1)
     }
 }
 
@@ -211,7 +231,8 @@ impl Policy {
     ///
     /// # Shapes
     /// - returns [`FeatureTensors`]: point clouds `[batch, n_obs_steps, fps_points *
-    ///   point_channels]`, vectors `[batch, n_obs_steps, dim]`
+    ///   point_channels]`, images `[batch, n_obs_steps, 3 * h * w]` (channel first, [0, 1]),
+    ///   vectors `[batch, n_obs_steps, dim]`
     pub fn preprocess(&self, obs: &Observation, device: &Device) -> Result<FeatureTensors> {
         let b = self.check_observation(obs)?;
         let n_obs = self.config.policy.n_obs_steps;
@@ -219,7 +240,11 @@ impl Policy {
         let mut out = FeatureTensors::new();
         for f in self.features().iter() {
             let t = &obs.features[&f.name];
-            let norm = self.normalizer.get(&f.name)?;
+            // Images are scaled by a fixed 1/255 and have no fitted normaliser.
+            let norm = match f.kind {
+                FeatureKind::Rgb => None,
+                _ => Some(self.normalizer.get(&f.name)?),
+            };
             let steps = t.shape[1];
             let frame: usize = t.shape[2..].iter().product();
             let mut values = Vec::new();
@@ -227,8 +252,14 @@ impl Policy {
                 for s in 0..n_obs {
                     let off = (i * steps + s) * frame;
                     let raw = &t.data[off..off + frame];
-                    match f.kind {
-                        FeatureKind::PointCloud => values.extend(preprocess_points(
+                    match (f.kind, norm) {
+                        (FeatureKind::Rgb, _) => values.extend(preprocess_image(
+                            raw,
+                            f.shape[0],
+                            f.shape[1],
+                            &self.config.image_encoder,
+                        )),
+                        (FeatureKind::PointCloud, Some(norm)) => values.extend(preprocess_points(
                             raw,
                             t.shape[3],
                             f.channels(),
@@ -236,11 +267,12 @@ impl Policy {
                             &self.config,
                             norm,
                         )),
-                        _ => {
+                        (_, Some(norm)) => {
                             let mut v = raw.to_vec();
                             norm.normalize_in_place(&mut v, f.channels());
                             values.extend(v);
                         }
+                        (_, None) => unreachable!("every non-image feature has a normaliser"),
                     }
                 }
             }

@@ -31,7 +31,7 @@ use burn::tensor::Device;
 use crate::config::Config;
 use crate::data::{ChannelNormalizer, Normalizer};
 use crate::error::{Error, Result};
-use crate::features::{keys, Features};
+use crate::features::{keys, FeatureKind, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{load_into, HostTensor};
 
@@ -114,13 +114,53 @@ pub fn map_name(name: &str) -> Option<String> {
     Some(out.join("."))
 }
 
-/// Builds the normaliser from the `normalizer.params_dict.*` tensors.
+/// Renames one key of the authors' image encoder (`TimmObsEncoder`, a timm ResNet-18 cut to
+/// `Sequential(conv1, bn1, act1, maxpool, layer1..4)`):
+/// `obs_encoder.key_model_map.<camera>.<i>...` -> `image_encoder.backbones.<k>...`, with `k`
+/// the camera's place in `cameras` (the encoder order). `None` for other keys.
+pub fn map_image_encoder_name(name: &str, cameras: &[String]) -> Option<String> {
+    let rest = name.strip_prefix("obs_encoder.key_model_map.")?;
+    let (camera, rest) = rest.split_once('.')?;
+    let k = cameras.iter().position(|c| c == camera)?;
+    let (stage, rest) = rest.split_once('.')?;
+    let mut out = vec![
+        "image_encoder".to_string(),
+        "backbones".into(),
+        k.to_string(),
+    ];
+    match stage {
+        "0" => out.push("conv1".into()),
+        "1" => out.push("bn1".into()),
+        "4" | "5" | "6" | "7" => {
+            out.push(format!("layer{}", stage.parse::<usize>().ok()? - 3));
+        }
+        _ => return None,
+    }
+    out.extend(
+        rest.replace("downsample.0", "downsample.conv")
+            .replace("downsample.1", "downsample.norm")
+            .split('.')
+            .map(str::to_string),
+    );
+    let n = out.len();
+    if matches!(out[n - 2].as_str(), "bn1" | "bn2" | "norm") {
+        match out[n - 1].as_str() {
+            "weight" => out[n - 1] = "gamma".into(),
+            "bias" => out[n - 1] = "beta".into(),
+            _ => {}
+        }
+    }
+    Some(out.join("."))
+}
+
+/// Builds the normaliser of `keys` from the `normalizer.params_dict.*` tensors.
 fn normalizer_from_state_dict(
     sd: &BTreeMap<String, HostTensor>,
+    keys: &[String],
     source: &Path,
 ) -> Result<Normalizer> {
     let mut norm = Normalizer::default();
-    for key in [keys::POINT_CLOUD, keys::AGENT_POS, keys::ACTION] {
+    for key in keys {
         let get = |field: &str| -> Result<Vec<f32>> {
             let name = format!("normalizer.params_dict.{key}.{field}");
             sd.get(&name)
@@ -152,10 +192,28 @@ pub fn policy_from_state_dict(
     source: &Path,
     device: &Device,
 ) -> Result<Policy> {
+    let features = Features::from_config(config);
+    let cameras: Vec<String> = features
+        .of_kind(FeatureKind::Rgb)
+        .map(|f| f.name.clone())
+        .collect();
     let mut mapped = BTreeMap::new();
     for (name, t) in sd {
-        let Some(new) = map_name(name) else { continue };
-        let t = if t.shape.len() == 2 {
+        if name.ends_with("_dummy_variable") {
+            continue;
+        }
+        let new = if name.starts_with("obs_encoder.key_model_map.") {
+            map_image_encoder_name(name, &cameras).ok_or_else(|| Error::TensorFile {
+                path: source.to_path_buf(),
+                reason: format!(
+                    "`{name}`: not a parameter of a ResNet-18 image encoder with cameras {cameras:?}"
+                ),
+            })?
+        } else {
+            let Some(new) = map_name(name) else { continue };
+            new
+        };
+        let t = if t.shape.len() == 2 && !new.starts_with("image_encoder.") {
             let (r, c) = (t.shape[0], t.shape[1]);
             let mut data = vec![0f32; r * c];
             for i in 0..r {
@@ -174,10 +232,30 @@ pub fn policy_from_state_dict(
             });
         }
     }
-    let net = load_into(PolicyNet::new(config, device), &mapped, source)?;
-    let normalizer = normalizer_from_state_dict(sd, source)?;
-    let want = Features::from_config(config).point_cloud().channels();
-    let pc = normalizer.get(keys::POINT_CLOUD)?.channels();
+    let net = PolicyNet::new(config, device);
+    // The reference's context positional embedding has a row per possible token; only the
+    // first `context_len` are ever used (`[:, :len]`).
+    let (context_len, _) = config.context_layout();
+    if let Some(pe) = mapped.get_mut("model.vis_cond_pos_embed") {
+        if pe.shape.len() == 3 && pe.shape[1] > context_len {
+            let w = pe.shape[2];
+            *pe = HostTensor::new(vec![1, context_len, w], pe.data[..context_len * w].to_vec());
+        }
+    }
+    let net = load_into(net, &mapped, source)?;
+    let mut normalized: Vec<String> = features
+        .iter()
+        .filter(|f| f.kind != FeatureKind::Rgb)
+        .map(|f| f.name.clone())
+        .collect();
+    normalized.push(keys::ACTION.to_string());
+    let normalizer = normalizer_from_state_dict(sd, &normalized, source)?;
+    let want = Features::from_config(config)
+        .point_cloud()
+        .map_or(0, |f| f.channels());
+    let pc = normalizer
+        .get(keys::POINT_CLOUD)
+        .map_or(0, |n| n.channels());
     if pc < want {
         return Err(Error::TensorFile {
             path: source.to_path_buf(),

@@ -61,3 +61,80 @@ fn xyz_policy_matches_reference() {
 fn rgb_prenorm_qknorm_policy_matches_reference() {
     check_case("rgb");
 }
+
+/// The value of every element of reference parameter `name` in the image fixture: the same
+/// formula as `formula_values` of `fixtures/parity_image/make_image_fixture.py` (SplitMix64 of
+/// FNV-1a(name) and the index, scaled, rounded to 2^-12), so the 88 MB of two ResNet-18s need
+/// not be committed.
+fn formula_values(name: &str, shape: &[usize]) -> Vec<f32> {
+    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
+    for b in name.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x100_0000_01B3);
+    }
+    let n: usize = shape.iter().product();
+    (0..n as u64)
+        .map(|i| {
+            let x = h ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            let u = (z >> 40) as f64 / (1u64 << 23) as f64 - 1.0;
+            let v = if shape.len() >= 4 {
+                u / (shape[1..].iter().product::<usize>() as f64).sqrt()
+            } else if shape.len() >= 2 {
+                u / (shape[shape.len() - 1] as f64).sqrt()
+            } else if name.ends_with("weight") {
+                1.0 + 0.1 * u
+            } else {
+                0.1 * u
+            };
+            ((v * 4096.0 + 0.5).floor() / 4096.0) as f32
+        })
+        .collect()
+}
+
+/// Issue 7: the image policy (two cameras, ResNet-18 with GroupNorm per camera, `avg` tokens,
+/// proprioception) matches the authors' `ManiFlowTransformerImagePolicy` with their
+/// `TimmObsEncoder` to 1e-4 at 1, 2 and 10 steps.
+#[test]
+fn image_policy_matches_reference() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity_image/avg");
+    let device = Device::flex();
+    let config = Config::load(dir.join("config.toml").to_str().unwrap(), &[]).unwrap();
+    let (mut sd, _) = read_safetensors(&dir.join("normalizer.safetensors")).unwrap();
+    for line in std::fs::read_to_string(dir.join("names.txt"))
+        .unwrap()
+        .lines()
+    {
+        let mut it = line.split_whitespace();
+        let name = it.next().unwrap();
+        let shape: Vec<usize> = it.map(|d| d.parse().unwrap()).collect();
+        sd.insert(
+            name.to_string(),
+            maniflow::weights::HostTensor::new(shape.clone(), formula_values(name, &shape)),
+        );
+    }
+    let policy = maniflow::reference::policy_from_state_dict(&sd, &config, &dir, &device).unwrap();
+    let (obs, _) = read_safetensors(&dir.join("obs.safetensors")).unwrap();
+    let (noise, _) = read_safetensors(&dir.join("noise.safetensors")).unwrap();
+    let (expected, _) = read_safetensors(&dir.join("expected.safetensors")).unwrap();
+    let obs = Observation::from_features(obs);
+    for steps in [1usize, 2, 10] {
+        let pred = policy
+            .predict(&obs, Some(&noise["noise"]), steps, 0, &device)
+            .unwrap();
+        for (name, got) in [("action_pred", &pred.action_pred), ("action", &pred.action)] {
+            let want = &expected[&format!("{name}_steps{steps}")];
+            assert_eq!(got.shape, want.shape, "{name} steps {steps}");
+            let err = got
+                .data
+                .iter()
+                .zip(&want.data)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            eprintln!("image: {name} steps={steps}: max |diff| = {err:.3e}");
+            assert!(err < 1e-4, "image {name} steps {steps}: max abs diff {err}");
+        }
+    }
+}

@@ -447,3 +447,170 @@ fn declared_features_drive_data_policy_and_checkpoint() {
         .to_string();
     assert!(e.contains("proprio") && e.contains("missing"), "{e}");
 }
+
+/// A small image dataset: a bright square moves towards the image centre; the action is its
+/// velocity, the state its position. Images are uint8 `[T, 32, 32, 3]` under `img`.
+fn image_dataset(dir: &Path, dtype_u16: bool) -> PathBuf {
+    use maniflow::data::{ArrayF32, ArrayU8};
+    use std::collections::BTreeMap;
+    let (eps, len, n) = (6usize, 10usize, 32usize);
+    let (mut img, mut st, mut ac) = (Vec::new(), Vec::new(), Vec::new());
+    for e in 0..eps {
+        let mut p = [4.0 + 4.0 * e as f32, 26.0 - 3.0 * e as f32];
+        for _ in 0..len {
+            let v = [(16.0 - p[0]) * 0.2, (16.0 - p[1]) * 0.2];
+            for y in 0..n {
+                for x in 0..n {
+                    let inside = (x as f32 - p[0]).abs() < 3.0 && (y as f32 - p[1]).abs() < 3.0;
+                    img.extend(if inside {
+                        [230u8, 40, 40]
+                    } else {
+                        [90, 90, 100]
+                    });
+                }
+            }
+            st.extend(p.map(|c| c / n as f32));
+            ac.extend(v);
+            p = [p[0] + v[0], p[1] + v[1]];
+        }
+    }
+    let t = eps * len;
+    let ends: Vec<usize> = (1..=eps).map(|i| i * len).collect();
+    let f32a = |shape: Vec<usize>, data: Vec<f32>| ArrayF32 {
+        shape,
+        data,
+        stored_dtype: "float32".into(),
+    };
+    let mut arrays = BTreeMap::new();
+    arrays.insert("state".to_string(), f32a(vec![t, 2], st));
+    arrays.insert("action".to_string(), f32a(vec![t, 2], ac));
+    let path = dir.join(if dtype_u16 { "img16.zarr" } else { "img.zarr" });
+    if dtype_u16 {
+        // The same pixels stored as float32: not uint8, which image features must be.
+        arrays.insert(
+            "img".to_string(),
+            f32a(vec![t, n, n, 3], img.iter().map(|&v| v as f32).collect()),
+        );
+        ReplayBuffer::write(&path, &ends, &arrays).unwrap();
+    } else {
+        let mut images = BTreeMap::new();
+        images.insert(
+            "img".to_string(),
+            ArrayU8 {
+                shape: vec![t, n, n, 3],
+                data: img,
+            },
+        );
+        ReplayBuffer::write_with_images(&path, &ends, &arrays, &images).unwrap();
+    }
+    path
+}
+
+fn image_config(extra: &[&str]) -> Config {
+    let text = "name = \"tiny-image\"\n[policy]\nhorizon = 4\nn_obs_steps = 2\nn_action_steps = 3\n\
+                action_dim = 2\n[features.image]\nkind = \"rgb\"\nshape = [32, 32, 3]\nkey = \"img\"\n\
+                [features.agent_pos]\nkind = \"low_dim\"\nshape = [2]\nkey = \"state\"\n\
+                [model]\nn_layer = 1\nn_head = 2\nn_emb = 32\ntime_embed_dim = 16\n\
+                [data]\nval_ratio = 0.0\n[train]\nbatch_size = 8\nepochs = 2\nlr = 1.0e-3\n\
+                warmup_steps = 2\nval_every = 1\ncheckpoint_every = 1\n";
+    let extra: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
+    Config::from_toml_str(text, "tiny-image.toml", &extra).unwrap()
+}
+
+/// Issue 7: an image policy (uint8 images kept as bytes, augmented per batch, ResNet-18 with
+/// GroupNorm) trains, checkpoints, loads and acts; bad image inputs are errors that name the
+/// feature.
+#[test]
+fn image_policy_trains_saves_loads_and_acts() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = image_dataset(dir.path(), false);
+    let out = dir.path().join("run");
+    let cfg = image_config(&[]);
+    let summary = train(&cfg, &mut options(&data, &out, false), &mut |_| {}).unwrap();
+    assert_eq!(summary.final_step, 2 * (60 / 8));
+    assert!(losses(&out).iter().all(|(_, l)| l.is_finite()));
+    let device = Device::flex();
+    let policy = checkpoint::load_policy(&out, &device).unwrap();
+    assert!(policy.net.image_encoder.is_some() && policy.net.obs_encoder.is_none());
+    let buf = ReplayBuffer::open_with_images(&data, &["state"], &["img"]).unwrap();
+    let frames = [3usize, 4];
+    let image: Vec<f32> = frames
+        .iter()
+        .flat_map(|&f| {
+            buf.get_u8("img")
+                .unwrap()
+                .frame(f)
+                .iter()
+                .map(|&v| v as f32)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let state: Vec<f32> = frames
+        .iter()
+        .flat_map(|&f| buf.get("state").unwrap().frame(f).to_vec())
+        .collect();
+    let obs = Observation::from_features([
+        (
+            "image",
+            HostTensor::new(vec![1, 2, 32, 32, 3], image.clone()),
+        ),
+        ("agent_pos", HostTensor::new(vec![1, 2, 2], state.clone())),
+    ]);
+    let a = policy.predict(&obs, None, 2, 0, &device).unwrap();
+    assert_eq!(a.action.shape, vec![1, 3, 2]);
+    assert_eq!(a, policy.predict(&obs, None, 2, 0, &device).unwrap());
+
+    // Wrong image size, a missing camera: errors naming the feature.
+    let small = Observation::from_features([
+        (
+            "image",
+            HostTensor::new(vec![1, 2, 16, 16, 3], vec![0.0; 2 * 16 * 16 * 3]),
+        ),
+        ("agent_pos", HostTensor::new(vec![1, 2, 2], state.clone())),
+    ]);
+    let e = policy
+        .predict(&small, None, 2, 0, &device)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("image") && e.contains("32, 32, 3"), "{e}");
+    let blind = Observation::from_features([("agent_pos", HostTensor::new(vec![1, 2, 2], state))]);
+    let e = policy
+        .predict(&blind, None, 2, 0, &device)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("image") && e.contains("missing"), "{e}");
+
+    // Images stored in another dtype, a declared image size the data does not have, and a
+    // camera the dataset lacks.
+    let f32_images = image_dataset(dir.path(), true);
+    let e = train(
+        &cfg,
+        &mut options(&f32_images, &dir.path().join("r2"), false),
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("img") && e.contains("uint8"), "{e}");
+    let wrong = image_config(&["features.image.shape=[48, 48, 3]"]);
+    let e = train(
+        &wrong,
+        &mut options(&data, &dir.path().join("r3"), false),
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("img") && e.contains("48, 48"), "{e}");
+    let extra_cam = image_config(&[
+        "features.wrist.kind=\"rgb\"",
+        "features.wrist.shape=[32, 32, 3]",
+    ]);
+    let e = train(
+        &extra_cam,
+        &mut options(&data, &dir.path().join("r4"), false),
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("wrist"), "{e}");
+}

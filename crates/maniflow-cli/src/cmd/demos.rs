@@ -23,6 +23,9 @@ pub struct Args {
     /// Record xyz + rgb points.
     #[arg(long)]
     pub rgb: bool,
+    /// What the demonstrations observe: `point_cloud` or `image` (84 x 84 RGB camera).
+    #[arg(long, value_enum, default_value_t = super::sim::Modality::PointCloud)]
+    pub modality: super::sim::Modality,
 }
 
 /// Runs `maniflow demos`.
@@ -31,7 +34,8 @@ pub fn run(a: Args) -> Result<()> {
         bail!("--episodes must be at least 1");
     }
     if let Some(task) = a.env.strip_prefix("sim:") {
-        let stats = super::sim::write_demos(task, a.episodes, a.seed, &a.out, a.rgb, true)?;
+        let view = a.modality.view(a.rgb);
+        let stats = super::sim::write_demos(task, a.episodes, a.seed, &a.out, view, true)?;
         println!(
             "wrote {} ({} episodes, {} frames)",
             a.out.display(),
@@ -52,6 +56,9 @@ pub fn run(a: Args) -> Result<()> {
         ];
         if a.rgb {
             args.push("--rgb".into());
+        }
+        if a.modality == super::sim::Modality::Image {
+            bail!("--modality image is not available for metaworld:<task> yet (sim:<task> only)");
         }
         crate::python::run_module("maniflow_envs.demos", &args)
     } else {

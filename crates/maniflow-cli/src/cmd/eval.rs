@@ -42,11 +42,8 @@ pub fn run_eval(
     device: &burn::tensor::Device,
     verbose: bool,
 ) -> Result<EvalReport> {
-    // The simulator renders RGB points when the policy was trained on them.
-    let features = policy.features();
-    let cloud = features.point_cloud();
-    let rgb = policy.input_frame_shape(cloud).last() == Some(&6);
-    let mut env = crate::envs::make(env_name, rgb)?;
+    // The simulator shows what the policy was trained on (images, or clouds with RGB or not).
+    let mut env = crate::envs::make(env_name, crate::envs::view_for(policy))?;
     let report = evaluate(env.as_mut(), policy, settings, device, &mut |i, r| {
         if verbose {
             eprintln!(
@@ -87,7 +84,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let device = crate::device::parse(&args.device)?;
     // Resolve the environment before loading anything, so a typo fails fast.
-    crate::envs::make(&args.env, false)?;
+    crate::envs::make(&args.env, crate::envs::SimView::Cloud { rgb: false })?;
     let (policy, steps) = super::load_acting_policy(&args.checkpoint, args.steps, &device)?;
     let settings = EvalSettings {
         episodes: args.episodes,

@@ -24,12 +24,26 @@ pub struct Args {
     /// Evaluation episodes per row of the table.
     #[arg(long, default_value_t = 50)]
     pub episodes: usize,
-    /// Override a key of the `sim` config for every run (repeatable), e.g. --set train.epochs=5.
+    /// Override a key of the config for every run (repeatable), e.g. --set train.epochs=5.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// What the policies observe: `point_cloud` (config `sim`) or `image` (84 x 84 RGB camera,
+    /// ResNet-18 encoder, config `sim_image`).
+    #[arg(long, value_enum, default_value_t = super::sim::Modality::PointCloud)]
+    pub modality: super::sim::Modality,
+}
+
+impl Args {
+    /// The preset of the chosen modality.
+    fn preset(&self) -> &'static str {
+        match self.modality {
+            super::sim::Modality::PointCloud => "sim",
+            super::sim::Modality::Image => "sim_image",
+        }
+    }
 }
 
 struct Row {
@@ -50,7 +64,7 @@ fn train_run(
     let mut overrides: Vec<String> = extra.iter().map(|s| s.to_string()).collect();
     overrides.extend(args.set.iter().cloned());
     overrides.push(format!("name=\"quickstart-{name}\""));
-    let cfg = Config::load("sim", &overrides)?;
+    let cfg = Config::load(args.preset(), &overrides)?;
     let run = args.out.join(name);
     let resume = run.join("checkpoints/LATEST").exists();
     eprintln!(
@@ -81,8 +95,12 @@ pub fn run(args: Args) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mut datasets = Vec::new();
+    let suffix = match args.modality {
+        super::sim::Modality::PointCloud => "",
+        super::sim::Modality::Image => "_image",
+    };
     for task in ["push", "avoid"] {
-        let path = args.out.join(format!("{task}_demos.zarr"));
+        let path = args.out.join(format!("{task}{suffix}_demos.zarr"));
         if path.exists() {
             eprintln!("== reusing demonstrations {}", path.display());
         } else {
@@ -90,12 +108,13 @@ pub fn run(args: Args) -> Result<()> {
                 "== recording {} expert demonstrations of sim:{task}",
                 args.demos
             );
-            super::sim::write_demos(task, args.demos, 0, &path, false, true)?;
+            let view = args.modality.view(false);
+            super::sim::write_demos(task, args.demos, 0, &path, view, true)?;
         }
         datasets.push(path);
     }
     let push_run = train_run(
-        "push-maniflow",
+        &format!("push-maniflow{suffix}"),
         "sim:push",
         &[],
         &args,
@@ -103,7 +122,7 @@ pub fn run(args: Args) -> Result<()> {
         &device,
     )?;
     let avoid_run = train_run(
-        "avoid-maniflow",
+        &format!("avoid-maniflow{suffix}"),
         "sim:avoid",
         &[],
         &args,
@@ -111,7 +130,7 @@ pub fn run(args: Args) -> Result<()> {
         &device,
     )?;
     let avoid_reg = train_run(
-        "avoid-regression",
+        &format!("avoid-regression{suffix}"),
         "sim:avoid",
         &["objective.kind=\"regression\""],
         &args,

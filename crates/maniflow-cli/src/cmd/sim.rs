@@ -4,8 +4,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use maniflow::data::{ArrayF32, ReplayBuffer};
-use maniflow::features::keys;
+use maniflow::data::{ArrayF32, ArrayU8, ReplayBuffer};
+use maniflow::features::{keys, FeatureKind};
+
+use crate::envs::SimView;
 use maniflow_sim::record_expert;
 
 /// Simulator subcommands.
@@ -33,13 +35,36 @@ pub struct DemosArgs {
     /// Record xyz + rgb points.
     #[arg(long)]
     pub rgb: bool,
+    /// What the demonstrations observe: `point_cloud` or `image` (84 x 84 RGB camera).
+    #[arg(long, value_enum, default_value_t = Modality::PointCloud)]
+    pub modality: Modality,
+}
+
+/// The visual observation of recorded demonstrations.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Modality {
+    /// Ray-cast depth point clouds (DP3's input).
+    PointCloud,
+    /// RGB camera images (uint8, `img` in the zarr).
+    Image,
+}
+
+impl Modality {
+    /// The simulator view for this modality.
+    pub fn view(self, rgb: bool) -> SimView {
+        match self {
+            Modality::PointCloud => SimView::Cloud { rgb },
+            Modality::Image => SimView::Image(crate::envs::SIM_IMAGE),
+        }
+    }
 }
 
 /// Runs a `maniflow sim` subcommand.
 pub fn run(cmd: Command) -> Result<()> {
     match cmd {
         Command::Demos(a) => {
-            let stats = write_demos(&a.task, a.episodes, a.seed, &a.out, a.rgb, true)?;
+            let view = a.modality.view(a.rgb);
+            let stats = write_demos(&a.task, a.episodes, a.seed, &a.out, view, true)?;
             println!(
                 "wrote {} ({} episodes, {} frames; expert solved {}/{} attempts)",
                 a.out.display(),
@@ -67,7 +92,7 @@ pub fn write_demos(
     episodes: usize,
     seed: u64,
     out: &Path,
-    rgb: bool,
+    view: SimView,
     progress: bool,
 ) -> Result<DemoStats> {
     if episodes == 0 {
@@ -76,7 +101,7 @@ pub fn write_demos(
     if out.exists() {
         bail!("{} already exists; refusing to overwrite", out.display());
     }
-    let mut env = crate::envs::sim_task(&format!("sim:{task}"), rgb)?;
+    let mut env = crate::envs::sim_task(&format!("sim:{task}"), view)?;
     let spec = env.spec();
     let mut values: BTreeMap<String, Vec<f32>> = BTreeMap::new();
     let (mut ac, mut ends) = (Vec::new(), Vec::new());
@@ -116,17 +141,28 @@ pub fn write_demos(
         data,
         stored_dtype: "float32".into(),
     };
+    let mut images = BTreeMap::new();
     for f in &spec.features {
         let mut shape = vec![t];
         shape.extend(&f.shape);
         let data = values.remove(&f.name).unwrap_or_default();
-        arrays.insert(keys::data_key_of(&f.name).to_string(), arr(shape, data));
+        let key = keys::data_key_of(&f.name).to_string();
+        if f.kind == FeatureKind::Rgb {
+            // Rendered pixels are integers in 0-255: stored as uint8, as the DP3 layout does.
+            let data = data
+                .iter()
+                .map(|v| v.round().clamp(0.0, 255.0) as u8)
+                .collect();
+            images.insert(key, ArrayU8 { shape, data });
+        } else {
+            arrays.insert(key, arr(shape, data));
+        }
     }
     arrays.insert(
         keys::DATA_ACTION.to_string(),
         arr(vec![t, spec.action_dim], ac),
     );
-    ReplayBuffer::write(out, &ends, &arrays)?;
+    ReplayBuffer::write_with_images(out, &ends, &arrays, &images)?;
     Ok(DemoStats {
         frames: t,
         attempts,

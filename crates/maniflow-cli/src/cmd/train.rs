@@ -181,7 +181,7 @@ pub fn periodic_evaluator(
             run().map_err(&to_error)
         })));
     }
-    crate::envs::make(&env, false)?;
+    crate::envs::make(&env, crate::envs::SimView::Cloud { rgb: false })?;
     let device = device.clone();
     Ok(Some(Box::new(move |policy: &maniflow::Policy, steps| {
         let settings = maniflow::rollout::EvalSettings {

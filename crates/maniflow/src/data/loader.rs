@@ -13,13 +13,14 @@ use crossbeam_channel::{bounded, Receiver};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
+use super::image::{augment_image, preprocess_image};
 use super::normalizer::{ChannelNormalizer, Normalizer};
 use super::pointcloud::{crop, farthest_point_indices, gather};
 use super::replay_buffer::ReplayBuffer;
 use super::sampler::{split_episodes, SequenceSampler, Window};
 use crate::config::Config;
 use crate::error::{Error, Result};
-use crate::features::{keys, FeatureKind, Features};
+use crate::features::{keys, Feature, FeatureKind, Features};
 
 /// A batch of normalised samples, flattened in C order.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,10 +40,26 @@ pub struct Batch {
 pub struct FeatureFrames {
     /// Kind of the feature.
     pub kind: FeatureKind,
-    /// Values per preprocessed frame.
+    /// Values per frame in a batch (images: `3 * h * w`).
     pub frame_len: usize,
-    /// `[T, frame_len]`, normalised.
+    /// `[T, frame_len]`, normalised (empty for images).
     pub data: Vec<f32>,
+    /// Images: `[T, h, w, 3]` pixels as stored, decoded (and augmented) per batch.
+    pub pixels: Vec<u8>,
+    /// Images: `[h, w]`.
+    pub image_hw: [usize; 2],
+}
+
+impl FeatureFrames {
+    fn values(kind: FeatureKind, frame_len: usize, data: Vec<f32>) -> Self {
+        Self {
+            kind,
+            frame_len,
+            data,
+            pixels: Vec::new(),
+            image_hw: [0, 0],
+        }
+    }
 }
 
 /// Reduces one raw frame `[n, c_in]` to `[k, c_out]`: crop, normalise (all stored channels), FPS
@@ -124,9 +141,12 @@ impl TrainingData {
     /// preprocesses every frame.
     pub fn load(path: &Path, cfg: &Config) -> Result<Self> {
         let features = Features::from_config(cfg);
-        let mut arrays: Vec<&str> = features.iter().map(|f| f.key.as_str()).collect();
-        arrays.push(&cfg.data.action_key);
-        let buf = super::source::open_dataset(path, &arrays)?;
+        let (images, mut arrays): (Vec<&Feature>, Vec<&Feature>) =
+            features.iter().partition(|f| f.kind == FeatureKind::Rgb);
+        let image_keys: Vec<&str> = images.iter().map(|f| f.key.as_str()).collect();
+        let mut keys: Vec<&str> = arrays.drain(..).map(|f| f.key.as_str()).collect();
+        keys.push(&cfg.data.action_key);
+        let buf = super::source::open_dataset(path, &keys, &image_keys)?;
         Self::from_buffer(&buf, cfg)
     }
 
@@ -134,47 +154,8 @@ impl TrainingData {
     pub fn from_buffer(buf: &ReplayBuffer, cfg: &Config) -> Result<Self> {
         let p = &cfg.policy;
         let d = &cfg.data;
-        let features = Features::from_config(cfg);
-        let (pcf, ldf) = (features.point_cloud(), features.low_dim());
-        let pc = buf.get(&pcf.key)?;
-        let st = buf.get(&ldf.key)?;
+        let mode = d.normalizer;
         let ac = buf.get(&d.action_key)?;
-        let c_in = *pc.shape.last().unwrap_or(&0);
-        let pc_path = buf.path.join("data").join(&pcf.key);
-        if pc.shape.len() == 3 && pc.shape[1] == 0 {
-            return Err(Error::Dataset {
-                path: pc_path,
-                reason: format!("shape {:?}: the clouds have 0 points", pc.shape),
-            });
-        }
-        let channels = pcf.channels();
-        if pc.shape.len() != 3 || c_in < channels || (c_in != 3 && c_in != 6) {
-            return Err(Error::Dataset {
-                path: pc_path,
-                reason: format!(
-                    "shape {:?}: feature `{}` expects [T, N, 3] or [T, N, 6] with at least {} \
-                     channels",
-                    pc.shape, pcf.name, channels
-                ),
-            });
-        }
-        if pcf.shape[0] != 0 && pc.shape[1] != pcf.shape[0] {
-            return Err(Error::Dataset {
-                path: pc_path,
-                reason: format!(
-                    "shape {:?}: feature `{}` declares {} points per frame",
-                    pc.shape, pcf.name, pcf.shape[0]
-                ),
-            });
-        }
-        let ld_dim = ldf.channels();
-        check_shape(
-            &buf.path,
-            &ldf.key,
-            &st.shape,
-            &[Some(ld_dim)],
-            &format!("{} = {ld_dim} (feature `{}`)", ld_dim, ldf.name),
-        )?;
         check_shape(
             &buf.path,
             &d.action_key,
@@ -183,47 +164,92 @@ impl TrainingData {
             &format!("policy.action_dim = {}", p.action_dim),
         )?;
         let mut normalizer = Normalizer::default();
-        let mode = d.normalizer;
-        let pc_norm = ChannelNormalizer::fit(&pc.data, c_in, mode);
-        let st_norm = ChannelNormalizer::fit(&st.data, ld_dim, mode);
-        let ac_norm = ChannelNormalizer::fit(&ac.data, p.action_dim, mode);
-        let t_total = pc.shape[0];
-        let k = cfg.encoder.fps_points();
-        let mut points = Vec::with_capacity(t_total * k * channels);
-        for t in 0..t_total {
-            points.extend(preprocess_points(
-                pc.frame(t),
-                c_in,
-                channels,
-                k,
-                cfg,
-                &pc_norm,
-            ));
+        let mut frames = BTreeMap::new();
+        for f in Features::from_config(cfg).iter() {
+            let path = buf.path.join("data").join(&f.key);
+            let bad = |reason: String| Error::Dataset {
+                path: path.clone(),
+                reason,
+            };
+            let frame = match f.kind {
+                FeatureKind::PointCloud => {
+                    let pc = buf.get(&f.key)?;
+                    let c_in = *pc.shape.last().unwrap_or(&0);
+                    if pc.shape.len() == 3 && pc.shape[1] == 0 {
+                        return Err(bad(format!(
+                            "shape {:?}: the clouds have 0 points",
+                            pc.shape
+                        )));
+                    }
+                    let channels = f.channels();
+                    if pc.shape.len() != 3 || c_in < channels || (c_in != 3 && c_in != 6) {
+                        return Err(bad(format!(
+                            "shape {:?}: feature `{}` expects [T, N, 3] or [T, N, 6] with at \
+                             least {channels} channels",
+                            pc.shape, f.name
+                        )));
+                    }
+                    if f.shape[0] != 0 && pc.shape[1] != f.shape[0] {
+                        return Err(bad(format!(
+                            "shape {:?}: feature `{}` declares {} points per frame",
+                            pc.shape, f.name, f.shape[0]
+                        )));
+                    }
+                    let norm = ChannelNormalizer::fit(&pc.data, c_in, mode);
+                    let k = cfg.encoder.fps_points();
+                    let mut points = Vec::with_capacity(pc.shape[0] * k * channels);
+                    for t in 0..pc.shape[0] {
+                        points.extend(preprocess_points(
+                            pc.frame(t),
+                            c_in,
+                            channels,
+                            k,
+                            cfg,
+                            &norm,
+                        ));
+                    }
+                    normalizer.keys.insert(f.name.clone(), norm);
+                    FeatureFrames::values(f.kind, k * channels, points)
+                }
+                FeatureKind::Rgb => {
+                    let img = buf.get_u8(&f.key)?;
+                    if img.shape.len() != 4 || img.shape[1..] != f.shape[..] {
+                        return Err(bad(format!(
+                            "shape {:?}: feature `{}` expects [T, {}, {}, 3] (uint8 RGB)",
+                            img.shape, f.name, f.shape[0], f.shape[1]
+                        )));
+                    }
+                    FeatureFrames {
+                        kind: f.kind,
+                        frame_len: 3 * f.shape[0] * f.shape[1],
+                        data: Vec::new(),
+                        pixels: img.data.clone(),
+                        image_hw: [f.shape[0], f.shape[1]],
+                    }
+                }
+                _ => {
+                    let dim = f.channels();
+                    let st = buf.get(&f.key)?;
+                    check_shape(
+                        &buf.path,
+                        &f.key,
+                        &st.shape,
+                        &[Some(dim)],
+                        &format!("{dim} (feature `{}`)", f.name),
+                    )?;
+                    let norm = ChannelNormalizer::fit(&st.data, dim, mode);
+                    let mut values = st.data.clone();
+                    norm.normalize_in_place(&mut values, dim);
+                    normalizer.keys.insert(f.name.clone(), norm);
+                    FeatureFrames::values(f.kind, dim, values)
+                }
+            };
+            frames.insert(f.name.clone(), frame);
         }
-        let mut agent_pos = st.data.clone();
-        st_norm.normalize_in_place(&mut agent_pos, ld_dim);
+        let ac_norm = ChannelNormalizer::fit(&ac.data, p.action_dim, mode);
         let mut action = ac.data.clone();
         ac_norm.normalize_in_place(&mut action, p.action_dim);
-        normalizer.keys.insert(pcf.name.clone(), pc_norm);
-        normalizer.keys.insert(ldf.name.clone(), st_norm);
         normalizer.keys.insert(keys::ACTION.into(), ac_norm);
-        let mut frames = BTreeMap::new();
-        frames.insert(
-            pcf.name.clone(),
-            FeatureFrames {
-                kind: pcf.kind,
-                frame_len: k * channels,
-                data: points,
-            },
-        );
-        frames.insert(
-            ldf.name.clone(),
-            FeatureFrames {
-                kind: ldf.kind,
-                frame_len: ld_dim,
-                data: agent_pos,
-            },
-        );
         let (train_eps, val_eps) =
             split_episodes(buf.n_episodes(), d.val_ratio, d.max_train_episodes, d.seed);
         let (pb, pa) = (p.n_obs_steps - 1, p.n_action_steps - 1);
@@ -248,13 +274,18 @@ impl TrainingData {
         (self.train.len() / self.cfg.train.batch_size).max(1)
     }
 
-    /// Assembles the batch of `windows`; `mask_rng` zeroes proprioception with the configured
-    /// probability (training only).
+    /// Assembles the batch of `windows`. Training batches pass `rngs` = (proprioception mask,
+    /// image augmentation): proprioception is zeroed with the configured probability and images
+    /// are augmented; validation batches get the inference preprocessing.
     pub fn assemble(
         &self,
         windows: &[&Window],
-        mask_rng: Option<&mut rand::rngs::StdRng>,
+        rngs: Option<(&mut rand::rngs::StdRng, &mut rand::rngs::StdRng)>,
     ) -> Batch {
+        let (mask_rng, mut aug_rng) = match rngs {
+            Some((m, a)) => (Some(m), Some(a)),
+            None => (None, None),
+        };
         let p = &self.cfg.policy;
         let da = p.action_dim;
         let n = windows.len();
@@ -282,7 +313,15 @@ impl TrainingData {
                 let out = features.get_mut(name).expect("one buffer per feature");
                 let len = f.frame_len;
                 for &t in &w.frames[..p.n_obs_steps] {
-                    if masked && f.kind == FeatureKind::LowDim {
+                    if f.kind == FeatureKind::Rgb {
+                        let [h, wd] = f.image_hw;
+                        let px = &f.pixels[t * len..(t + 1) * len];
+                        let ie = &self.cfg.image_encoder;
+                        out.extend(match aug_rng.as_deref_mut() {
+                            Some(rng) if ie.augment => augment_image(px, h, wd, ie, rng),
+                            _ => preprocess_image(px, h, wd, ie),
+                        });
+                    } else if masked && f.kind == FeatureKind::LowDim {
                         out.extend(std::iter::repeat_n(0.0, len));
                     } else {
                         out.extend_from_slice(&f.data[t * len..(t + 1) * len]);
@@ -315,7 +354,9 @@ impl TrainingData {
             .map(|&i| &self.train.windows[i])
             .collect();
         let mut rng = rand::rngs::StdRng::seed_from_u64(mix(seed, epoch as u64, index as u64 + 1));
-        self.assemble(&chosen, Some(&mut rng))
+        let mut aug =
+            rand::rngs::StdRng::seed_from_u64(mix(seed ^ 0x1a6e, epoch as u64, index as u64 + 1));
+        self.assemble(&chosen, Some((&mut rng, &mut aug)))
     }
 
     /// Validation batches (in order, no masking).
@@ -478,6 +519,7 @@ mod tests {
             path: "mem".into(),
             episode_ends: ends,
             arrays,
+            ..Default::default()
         };
         TrainingData::from_buffer(&buf, &cfg).unwrap()
     }
@@ -538,6 +580,7 @@ mod tests {
             path: "mem".into(),
             episode_ends: vec![10, 20],
             arrays,
+            ..Default::default()
         };
         let e = TrainingData::from_buffer(&buf, &cfg)
             .unwrap_err()
@@ -553,6 +596,7 @@ mod tests {
             path: "mem".into(),
             episode_ends: vec![10, 20],
             arrays,
+            ..Default::default()
         };
         let err = TrainingData::from_buffer(&buf, &cfg)
             .unwrap_err()

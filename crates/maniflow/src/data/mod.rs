@@ -2,6 +2,7 @@
 //! with its padding rules, the normaliser, point-cloud preprocessing and the background batch
 //! loader (SPEC section 5).
 
+pub mod image;
 pub mod loader;
 pub mod normalizer;
 pub mod pointcloud;
@@ -11,6 +12,6 @@ pub mod source;
 
 pub use loader::{Batch, BatchLoader, TrainingData};
 pub use normalizer::{ChannelNormalizer, Normalizer};
-pub use replay_buffer::{ArrayF32, ReplayBuffer};
+pub use replay_buffer::{ArrayF32, ArrayU8, ReplayBuffer};
 pub use sampler::{SequenceSampler, Window};
 pub use source::{open_dataset, DatasetSource, ZarrSource};

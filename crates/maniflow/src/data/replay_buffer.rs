@@ -47,8 +47,26 @@ impl ArrayF32 {
     }
 }
 
+/// A `uint8` array read as stored (camera images `[T, h, w, 3]`), so that images are not
+/// inflated to f32 in memory.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ArrayU8 {
+    /// Shape, time first.
+    pub shape: Vec<usize>,
+    /// Values, C order.
+    pub data: Vec<u8>,
+}
+
+impl ArrayU8 {
+    /// The values of frame `t`.
+    pub fn frame(&self, t: usize) -> &[u8] {
+        let n: usize = self.shape[1..].iter().product();
+        &self.data[t * n..(t + 1) * n]
+    }
+}
+
 /// A replay buffer loaded into memory.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct ReplayBuffer {
     /// Where it was read from.
     pub path: PathBuf,
@@ -56,6 +74,8 @@ pub struct ReplayBuffer {
     pub episode_ends: Vec<usize>,
     /// Loaded arrays by key.
     pub arrays: BTreeMap<String, ArrayF32>,
+    /// Loaded `uint8` image arrays by key.
+    pub images: BTreeMap<String, ArrayU8>,
 }
 
 fn dataset_err(path: &Path, reason: impl Into<String>) -> Error {
@@ -257,6 +277,28 @@ fn read_array(
     })
 }
 
+/// Reads one whole `uint8` array as stored.
+fn read_u8_array(
+    store: &Arc<FilesystemStore>,
+    root: &Path,
+    key: &str,
+    expect_frames: Option<usize>,
+) -> Result<ArrayU8> {
+    let apath = root.join(key.trim_start_matches('/'));
+    let (array, shape) = open_checked(store, root, key, expect_frames)?;
+    let dtype = array.data_type().to_string();
+    if dtype.split_whitespace().next() != Some("uint8") {
+        return Err(dataset_err(
+            &apath,
+            format!("dtype {dtype}: image arrays must be uint8 (T x height x width x 3)"),
+        ));
+    }
+    let data = array
+        .retrieve_array_subset::<Vec<u8>>(&array.subset_all())
+        .map_err(|e| dataset_err(&apath, format!("cannot decode (uint8): {e}")))?;
+    Ok(ArrayU8 { shape, data })
+}
+
 impl ReplayBuffer {
     /// Names of the arrays under `data/` (folders holding a `.zarray`).
     pub fn list_keys(path: &Path) -> Result<Vec<String>> {
@@ -276,6 +318,12 @@ impl ReplayBuffer {
     /// `meta/episode_ends` exists and is increasing, that every array has as many frames as the
     /// last episode end, and that no value is NaN or infinite.
     pub fn open(path: &Path, keys: &[&str]) -> Result<Self> {
+        Self::open_with_images(path, keys, &[])
+    }
+
+    /// As [`open`](Self::open), also loading the `uint8` image arrays `image_keys` as stored
+    /// (an image array of another dtype is an error naming it).
+    pub fn open_with_images(path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<Self> {
         let store = open_store(path)?;
         if !path.join("meta/episode_ends/.zarray").is_file() {
             return Err(dataset_err(
@@ -330,10 +378,25 @@ impl ReplayBuffer {
             }
             arrays.insert(key, arr);
         }
+        let mut images = BTreeMap::new();
+        for &key in image_keys {
+            if !available.iter().any(|k| k == key) {
+                return Err(dataset_err(
+                    path,
+                    format!(
+                        "missing image key `data/{key}` (available: {})",
+                        available.join(", ")
+                    ),
+                ));
+            }
+            let arr = read_u8_array(&store, path, &format!("/data/{key}"), Some(total))?;
+            images.insert(key.to_string(), arr);
+        }
         Ok(Self {
             path: path.to_path_buf(),
             episode_ends,
             arrays,
+            images,
         })
     }
 
@@ -346,6 +409,13 @@ impl ReplayBuffer {
     pub fn episode_range(&self, i: usize) -> std::ops::Range<usize> {
         let start = if i == 0 { 0 } else { self.episode_ends[i - 1] };
         start..self.episode_ends[i]
+    }
+
+    /// The image array of `key`, or an error naming it.
+    pub fn get_u8(&self, key: &str) -> Result<&ArrayU8> {
+        self.images.get(key).ok_or_else(|| {
+            dataset_err(&self.path, format!("image key `data/{key}` was not loaded"))
+        })
     }
 
     /// The array of `key`, or an error naming it.
@@ -362,6 +432,16 @@ impl ReplayBuffer {
         path: &Path,
         episode_ends: &[usize],
         arrays: &BTreeMap<String, ArrayF32>,
+    ) -> Result<()> {
+        Self::write_with_images(path, episode_ends, arrays, &BTreeMap::new())
+    }
+
+    /// As [`write`](Self::write), plus `uint8` image arrays stored as `|u1`.
+    pub fn write_with_images(
+        path: &Path,
+        episode_ends: &[usize],
+        arrays: &BTreeMap<String, ArrayF32>,
+        images: &BTreeMap<String, ArrayU8>,
     ) -> Result<()> {
         let total = *episode_ends
             .last()
@@ -414,6 +494,25 @@ impl ReplayBuffer {
                     &format!("/data/{key}"),
                     &arr.shape,
                     "<f4",
+                    &arr.data,
+                )?;
+            }
+            for (key, arr) in images {
+                if arr.shape.first() != Some(&total) {
+                    return Err(dataset_err(
+                        path,
+                        format!(
+                            "image array `{key}` has shape {:?}, expected {total} frames",
+                            arr.shape
+                        ),
+                    ));
+                }
+                write_array(
+                    &store,
+                    &tmp,
+                    &format!("/data/{key}"),
+                    &arr.shape,
+                    "|u1",
                     &arr.data,
                 )?;
             }

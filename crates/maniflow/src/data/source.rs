@@ -18,8 +18,9 @@ pub trait DatasetSource: Sync {
     /// Whether `path` holds a dataset of this format (a cheap check of its layout).
     fn recognises(&self, path: &Path) -> bool;
 
-    /// Reads the arrays `keys` (every array when empty) and the episode ends of `path`.
-    fn read(&self, path: &Path, keys: &[&str]) -> Result<ReplayBuffer>;
+    /// Reads the arrays `keys` (every array when empty), the `uint8` image arrays
+    /// `image_keys` and the episode ends of `path`.
+    fn read(&self, path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<ReplayBuffer>;
 }
 
 /// Zarr v2 replay buffers in the Diffusion Policy / DP3 layout (`data/<key>`,
@@ -36,17 +37,18 @@ impl DatasetSource for ZarrSource {
         path.join(".zgroup").is_file() || path.join("meta").join(".zgroup").is_file()
     }
 
-    fn read(&self, path: &Path, keys: &[&str]) -> Result<ReplayBuffer> {
-        ReplayBuffer::open(path, keys)
+    fn read(&self, path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<ReplayBuffer> {
+        ReplayBuffer::open_with_images(path, keys, image_keys)
     }
 }
 
 /// Every registered format, tried in order.
 pub const SOURCES: &[&dyn DatasetSource] = &[&ZarrSource];
 
-/// Reads the dataset at `path` with the first source that recognises it. A path no source
-/// recognises is read as zarr, whose reader names what is missing.
-pub fn open_dataset(path: &Path, keys: &[&str]) -> Result<ReplayBuffer> {
+/// Reads the dataset at `path` (arrays `keys`, image arrays `image_keys`) with the first source
+/// that recognises it. A path no source recognises is read as zarr, whose reader names what is
+/// missing.
+pub fn open_dataset(path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<ReplayBuffer> {
     if !path.exists() {
         return Err(Error::Dataset {
             path: path.to_path_buf(),
@@ -65,7 +67,7 @@ pub fn open_dataset(path: &Path, keys: &[&str]) -> Result<ReplayBuffer> {
         .find(|s| s.recognises(path))
         .copied()
         .unwrap_or(&ZarrSource);
-    source.read(path, keys)
+    source.read(path, keys, image_keys)
 }
 
 #[cfg(test)]
@@ -74,7 +76,7 @@ mod tests {
 
     #[test]
     fn a_missing_dataset_names_the_formats() {
-        let e = open_dataset(Path::new("/nonexistent/demo.zarr"), &[])
+        let e = open_dataset(Path::new("/nonexistent/demo.zarr"), &[], &[])
             .unwrap_err()
             .to_string();
         assert!(

@@ -1,5 +1,6 @@
 //! Neural-network building blocks: the DiT-X velocity network (SPEC section 3), its attention
-//! layers and embeddings, and the DP3-style point-cloud encoder (SPEC section 4).
+//! layers and embeddings, the DP3-style point-cloud encoder (SPEC section 4), and the
+//! ResNet-18 image encoder of the authors' image policies.
 //!
 //! Parameter names follow the authors' PyTorch module tree where it can, so that the name map
 //! of [`crate::reference`] stays short.
@@ -7,7 +8,9 @@
 pub mod attention;
 pub mod ditx;
 pub mod embedding;
+pub mod image_encoder;
 pub mod pointnet;
+pub mod resnet;
 
 use burn::module::Param;
 use burn::nn::{Initializer, Linear, LinearConfig};

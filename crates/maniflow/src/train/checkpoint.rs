@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::Config;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
-use crate::features::{keys, Features};
+use crate::features::{keys, FeatureKind, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{
     collect, load_into, read_safetensors, read_text_bounded, to_safetensors_bytes, write_atomic,
@@ -184,18 +184,26 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
     let normalizer: Normalizer = serde_json::from_str(&read_text("normalizer.json")?)
         .map_err(|e| ckpt_err(&dir.join("normalizer.json"), e.to_string()))?;
     let features = Features::from_config(&config);
-    let (pc, ld) = (features.point_cloud(), features.low_dim());
-    let pc_channels = [pc.channels(), 6];
-    let ld_dim = [ld.channels()];
-    let action_dim = [config.policy.action_dim];
-    normalizer.validate(
-        &[
-            (pc.name.as_str(), &pc_channels[..]),
-            (ld.name.as_str(), &ld_dim[..]),
-            (keys::ACTION, &action_dim[..]),
-        ],
-        &dir.join("normalizer.json"),
-    )?;
+    // Every normalised feature (images are scaled by a fixed 1/255) and the actions.
+    let channels: Vec<(String, Vec<usize>)> = features
+        .iter()
+        .filter(|f| f.kind != FeatureKind::Rgb)
+        .map(|f| {
+            let c = f.channels();
+            let allowed = if f.kind == FeatureKind::PointCloud {
+                vec![c, 6]
+            } else {
+                vec![c]
+            };
+            (f.name.clone(), allowed)
+        })
+        .chain([(keys::ACTION.to_string(), vec![config.policy.action_dim])])
+        .collect();
+    let expected: Vec<(&str, &[usize])> = channels
+        .iter()
+        .map(|(k, c)| (k.as_str(), c.as_slice()))
+        .collect();
+    normalizer.validate(&expected, &dir.join("normalizer.json"))?;
     let state = read_state(dir)?;
     let (model, _) = read_safetensors(&dir.join("model.safetensors"))?;
     let (ema, _) = read_safetensors(&dir.join("ema.safetensors"))?;
