@@ -289,3 +289,79 @@ fn whole_history_requests_replace_the_server_side_history() {
     );
     stop.store(true, Ordering::Relaxed);
 }
+
+/// Issue 7: an image policy is served like any other. The metadata lists its image feature with
+/// its frame shape, a request with a uint8 camera image (as numpy clients send them) gets
+/// actions, and an image of the wrong size is an error naming the feature.
+#[test]
+fn image_policies_are_served_and_validated() {
+    let device = Device::flex();
+    let text = "name = \"image\"\n[policy]\nhorizon = 4\nn_obs_steps = 2\nn_action_steps = 3\n\
+                action_dim = 2\n[features.image]\nkind = \"rgb\"\nshape = [16, 16, 3]\n\
+                [features.agent_pos]\nkind = \"low_dim\"\nshape = [3]\n\
+                [model]\nn_layer = 1\nn_head = 2\nn_emb = 32\ntime_embed_dim = 16\n";
+    let config = Config::from_toml_str(text, "image.toml", &[]).unwrap();
+    let mut normalizer = Normalizer::default();
+    normalizer.keys.insert("agent_pos".into(), identity(3));
+    normalizer.keys.insert("action".into(), identity(2));
+    let policy = Policy {
+        net: PolicyNet::new(&config, &device),
+        config,
+        normalizer,
+    };
+    let server = Arc::new(PolicyServer::new(
+        policy,
+        device,
+        ServerConfig {
+            steps: 1,
+            execution: Execution::Chunk,
+            max_message_bytes: 1 << 16,
+            n_points: 20,
+        },
+    ));
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (s, st) = (server.clone(), stop.clone());
+    std::thread::spawn(move || s.serve(listener, st));
+
+    let (mut ws, meta) = connect(port);
+    let obs_meta = map_get(&meta, "observation");
+    let dims = |v: &Value| -> Vec<i64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d.as_i64().unwrap())
+            .collect()
+    };
+    assert_eq!(dims(map_get(obs_meta, "image")), vec![16, 16, 3]);
+    assert_eq!(dims(map_get(obs_meta, "agent_pos")), vec![3]);
+    let u8_image = |side: usize| {
+        Value::Map(vec![
+            (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+            (
+                Value::Binary(b"data".to_vec()),
+                Value::Binary((0..side * side * 3).map(|i| (i % 251) as u8).collect()),
+            ),
+            (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
+            (
+                Value::Binary(b"shape".to_vec()),
+                Value::Array(vec![(side as u64).into(), (side as u64).into(), 3u64.into()]),
+            ),
+        ])
+    };
+    let request = |side: usize| {
+        wire::pack(&Value::Map(vec![
+            ("image".into(), u8_image(side)),
+            ("agent_pos".into(), wire::f32_array(&[3], &[0.1, 0.2, 0.3])),
+        ]))
+    };
+    ws.send(Message::Binary(request(16).into())).unwrap();
+    let r = reply(&mut ws).unwrap();
+    let actions = NdArray::from_value(map_get(&r, "actions"), "actions").unwrap();
+    assert_eq!(actions.shape, vec![3, 2]);
+    ws.send(Message::Binary(request(12).into())).unwrap();
+    let e = reply(&mut ws).unwrap_err();
+    assert!(e.contains("image") && e.contains("[16, 16, 3]"), "{e}");
+    stop.store(true, Ordering::Relaxed);
+}

@@ -44,6 +44,7 @@ pub struct DemosArgs {
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Modality {
     /// Ray-cast depth point clouds (DP3's input).
+    #[value(name = "point_cloud")]
     PointCloud,
     /// RGB camera images (uint8, `img` in the zarr).
     Image,
