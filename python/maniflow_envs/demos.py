@@ -51,6 +51,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-steps", type=int, default=200, help="episode length (DP3: 200)")
     p.add_argument("--rgb", action="store_true", help="xyz+rgb points (6 channels; slow render)")
     p.add_argument("--num-points", type=int, default=512)
+    p.add_argument("--image-size", type=int, default=None,
+                   help="record N x N RGB camera images (data/img, uint8) instead of point clouds "
+                        "(the authors' image configs use 84)")
     p.add_argument("--max-attempts", type=int, default=None,
                    help="give up after this many attempts (default 5*episodes+10)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
@@ -78,7 +81,12 @@ def generate(args: argparse.Namespace) -> dict:
     if out.exists() and not args.overwrite:
         raise FileExistsError(f"{out} exists (use --overwrite to replace it)")
 
-    env = MetaWorldPointCloudEnv(task, num_points=args.num_points, use_rgb=args.rgb)
+    if args.image_size is not None and args.image_size <= 0:
+        raise ValueError(f"--image-size must be > 0 (got {args.image_size})")
+    image = args.image_size is not None
+    visual = "image" if image else "point_cloud"
+    env = MetaWorldPointCloudEnv(task, num_points=args.num_points, use_rgb=args.rgb,
+                                 with_camera=not image, rgb_image=args.image_size)
     if args.max_steps > env.max_path_length:
         env.close()
         raise ValueError(f"--max-steps must be <= {env.max_path_length} (MetaWorld max_path_length)")
@@ -103,7 +111,7 @@ def generate(args: argparse.Namespace) -> dict:
             first_success = None
             for t in range(args.max_steps):
                 action = env.expert_action(obs["full_state"])
-                ep_pc.append(obs["point_cloud"])
+                ep_pc.append(obs[visual])
                 ep_st.append(obs["agent_pos"])
                 ep_fs.append(obs["full_state"].astype(np.float32))
                 ep_ac.append(action)
@@ -136,7 +144,8 @@ def generate(args: argparse.Namespace) -> dict:
 
     attempts = len(kept_seeds) + len(failed_seeds)
     arrays = {
-        "point_cloud": np.stack(pcs).astype(np.float32),
+        ("img" if image else "point_cloud"): (np.stack(pcs).astype(np.uint8) if image
+                                              else np.stack(pcs).astype(np.float32)),
         "state": np.stack(states).astype(np.float32),
         "full_state": np.stack(fulls).astype(np.float32),
         "action": np.stack(actions).astype(np.float32),
@@ -150,7 +159,7 @@ def generate(args: argparse.Namespace) -> dict:
         meta = root.create_group("meta")
         for name, arr in arrays.items():
             data.create_dataset(name, data=arr, chunks=(CHUNK_FRAMES,) + arr.shape[1:],
-                                dtype="float32", compressor=compressor)
+                                dtype=arr.dtype, compressor=compressor)
         meta.create_dataset("episode_ends", data=np.asarray(ends, dtype=np.int64),
                             dtype="int64", compressor=compressor)
         root.attrs.update({
@@ -161,6 +170,8 @@ def generate(args: argparse.Namespace) -> dict:
             "max_steps": args.max_steps,
             "num_points": args.num_points,
             "point_channels": 6 if args.rgb else 3,
+            "observation": visual,
+            "image_size": args.image_size,
             "episode_convention": "fixed length max_steps, kept iff success at any step (DP3)",
         })
         if out.exists():  # --overwrite: swap in the new output, then delete the old one

@@ -8,6 +8,7 @@ history per connection, so a new connection is a fresh history), reset the envir
 episode seed, then loop
 
     send    {"point_cloud": float32 [To, 512, C], "agent_pos": float32 [To, 9]}
+            (with --image-size N: {"image": uint8 [To, N, N, 3], "agent_pos": ...})
             (the last To = n_obs_steps control steps, oldest first, the first frame repeated
             at the start; one frame when the server does not accept histories)
     receive {"actions": [n, 4], ...}                                      (any float dtype)
@@ -81,12 +82,19 @@ class MetadataMismatch(ValueError):
 
 
 def check_metadata(md: dict, num_points: int, channels: int, agent_dim: int = 9,
-                   action_dim: int = 4) -> None:
-    """Fail clearly when the server expects other observation/action shapes (lenient if absent)."""
+                   action_dim: int = 4, image_size: int | None = None) -> None:
+    """Fail clearly when the server expects other observation/action shapes (lenient if absent).
+    With ``image_size`` the environment sends an ``image`` [n, n, 3] instead of a point cloud."""
     problems = []
     obs = md.get("observation")
     if isinstance(obs, dict):
-        want = {"point_cloud": [num_points, channels], "agent_pos": [agent_dim]}
+        visual = ({"image": [image_size, image_size, 3]} if image_size is not None
+                  else {"point_cloud": [num_points, channels]})
+        want = {**visual, "agent_pos": [agent_dim]}
+        for key in ("image", "point_cloud"):
+            if key in obs and key not in want:
+                problems.append(f"server expects `{key}`, the environment sends "
+                                f"{'an image' if image_size is not None else 'a point cloud'}")
         for key, shape in want.items():
             got = obs.get(key)
             if got is None:
@@ -103,7 +111,8 @@ def check_metadata(md: dict, num_points: int, channels: int, agent_dim: int = 9,
     if ad is not None and ad != action_dim:
         problems.append(f"server action_dim = {ad}, MetaWorld needs {action_dim}")
     if problems:
-        hint = " (use --rgb for 6-channel point clouds, --num-points to change the count)"
+        hint = (" (use --rgb for 6-channel point clouds, --num-points to change the count, "
+                "--image-size for image policies)")
         raise MetadataMismatch("; ".join(problems) + hint)
 
 
@@ -124,8 +133,9 @@ class ObservationHistory:
     ``n_action_steps`` steps apart instead of the consecutive frames of training.
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, keys: tuple = ("point_cloud", "agent_pos")) -> None:
         self.n = n
+        self.keys = keys
         self.frames: list[dict] = []
 
     def reset(self, obs: dict) -> None:
@@ -137,11 +147,8 @@ class ObservationHistory:
     def request(self) -> dict:
         if self.n == 1:
             f = self.frames[-1]
-            return {"point_cloud": f["point_cloud"], "agent_pos": f["agent_pos"]}
-        return {
-            "point_cloud": np.stack([f["point_cloud"] for f in self.frames]),
-            "agent_pos": np.stack([f["agent_pos"] for f in self.frames]),
-        }
+            return {k: f[k] for k in self.keys}
+        return {k: np.stack([f[k] for f in self.frames]) for k in self.keys}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -157,6 +164,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-steps", type=int, default=200)
     p.add_argument("--rgb", action="store_true", help="send xyz+rgb (6-channel) point clouds")
     p.add_argument("--num-points", type=int, default=512)
+    p.add_argument("--image-size", type=int, default=None,
+                   help="send N x N RGB camera images (`image`, uint8) instead of point clouds, "
+                        "for image policies")
     p.add_argument("--quiet", action="store_true", help="no per-episode log lines")
     p.add_argument("--one-frame", action="store_true",
                    help="send only the newest frame and let the server pair it with the frame of "
@@ -174,7 +184,12 @@ def evaluate(args: argparse.Namespace) -> dict:
         raise ValueError(f"--episodes must be > 0 (got {args.episodes})")
     if args.max_steps <= 0:
         raise ValueError(f"--max-steps must be > 0 (got {args.max_steps})")
-    env = MetaWorldPointCloudEnv(task, num_points=args.num_points, use_rgb=args.rgb)
+    image = getattr(args, "image_size", None)
+    if image is not None and image <= 0:
+        raise ValueError(f"--image-size must be > 0 (got {image})")
+    env = MetaWorldPointCloudEnv(task, num_points=args.num_points, use_rgb=args.rgb,
+                                 with_camera=image is None, rgb_image=image)
+    keys = ("image" if image is not None else "point_cloud", "agent_pos")
     if args.max_steps > env.max_path_length:
         env.close()
         raise ValueError(f"--max-steps must be <= {env.max_path_length}")
@@ -189,9 +204,11 @@ def evaluate(args: argparse.Namespace) -> dict:
             with PolicyClient(args.host, args.port, api_key=args.api_key) as client:
                 if i == 0:
                     server_metadata = client.metadata
-                    check_metadata(server_metadata, args.num_points, env.channels)
+                    check_metadata(server_metadata, args.num_points, env.channels,
+                                   image_size=image)
                 obs = env.reset(seed)
-                history = ObservationHistory(1 if args.one_frame else history_length(server_metadata))
+                history = ObservationHistory(
+                    1 if args.one_frame else history_length(server_metadata), keys)
                 history.reset(obs)
                 length, success, calls = 0, False, 0
                 while length < args.max_steps and not success:

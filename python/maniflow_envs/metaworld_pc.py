@@ -254,8 +254,11 @@ class MetaWorldPointCloudEnv:
         use_rgb: bool = False,
         image_size: int = IMAGE_SIZE,
         with_camera: bool = True,
+        rgb_image: int | None = None,
     ) -> None:
-        """``with_camera=False`` creates no renderer (state-only use, e.g. the fake server)."""
+        """``with_camera=False`` creates no depth renderer (state-only use, e.g. the fake
+        server). ``rgb_image=n`` observes an ``image``: the ``corner2`` camera's ``n x n`` RGB
+        frame (uint8, top row first, no shadows), instead of the point cloud."""
         self.task = normalize_task(task)
         cls = _env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{self.task}-v3-goal-observable"]
         self.env = cls(seed=0)
@@ -275,6 +278,12 @@ class MetaWorldPointCloudEnv:
             self.camera = PointCloudCamera(
                 model, CAMERA, image_size=image_size, num_points=num_points, use_rgb=use_rgb
             )
+        self.rgb_image_size = rgb_image
+        self._rgb: "mujoco.Renderer | None" = None
+        if rgb_image is not None:
+            if rgb_image <= 0:
+                raise ValueError(f"rgb_image must be a positive size, got {rgb_image}")
+            self._rgb = mujoco.Renderer(model, rgb_image, rgb_image)
         self._expert = None
         self._last_full_state: np.ndarray | None = None
         self.steps = 0
@@ -295,11 +304,23 @@ class MetaWorldPointCloudEnv:
             raise RuntimeError("environment was created with with_camera=False")
         return self.camera(self.env.data)
 
+    def image(self) -> np.ndarray:
+        """The ``corner2`` RGB frame, ``(n, n, 3)`` uint8 (``rgb_image=n``)."""
+        if self._rgb is None:
+            raise RuntimeError("environment was created without rgb_image")
+        self._rgb.update_scene(self.env.data, camera=CAMERA)
+        # Shadows cost ~85 ms of the ~105 ms of an RGB frame on llvmpipe (METAWORLD.md).
+        self._rgb.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        return np.ascontiguousarray(self._rgb.render(), dtype=np.uint8)
+
     def _obs(self, full_state: np.ndarray, render: bool = True) -> dict:
         self._last_full_state = np.asarray(full_state, dtype=np.float64)
         obs = {"agent_pos": self.agent_pos(), "full_state": self._last_full_state}
         if render:
-            obs["point_cloud"] = self.point_cloud()
+            if self._rgb is not None:
+                obs["image"] = self.image()
+            else:
+                obs["point_cloud"] = self.point_cloud()
         return obs
 
     # -- control --------------------------------------------------------------------------------
@@ -333,6 +354,9 @@ class MetaWorldPointCloudEnv:
     def close(self) -> None:
         if self.camera is not None:
             self.camera.close()
+        if self._rgb is not None:
+            self._rgb.close()
+            self._rgb = None
         try:
             self.env.close()
         except Exception:  # pragma: no cover - best effort

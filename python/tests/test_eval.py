@@ -85,3 +85,25 @@ def test_history_holds_every_control_step():
     assert one.request()["point_cloud"].shape == (4, 3)
     assert history_length({"n_obs_steps": 2, "accepts_history": True}) == 2
     assert history_length({"n_obs_steps": 2}) == 1
+
+
+def test_image_requests_and_metadata():
+    """Image policies: the history sends `image` frames; the metadata check names the feature
+    the server expects when the client sends the other kind."""
+    from maniflow_envs.eval import MetadataMismatch, ObservationHistory, check_metadata
+
+    def frame(i):
+        return {"image": np.full((8, 8, 3), i, np.uint8), "agent_pos": np.full(9, i, np.float32)}
+
+    h = ObservationHistory(2, ("image", "agent_pos"))
+    h.reset(frame(0))
+    h.push(frame(1))
+    r = h.request()
+    assert set(r) == {"image", "agent_pos"} and r["image"].shape == (2, 8, 8, 3)
+    assert r["image"].dtype == np.uint8 and r["image"][:, 0, 0, 0].tolist() == [0, 1]
+    md = {"observation": {"image": [84, 84, 3], "agent_pos": [9]}, "action_dim": 4}
+    check_metadata(md, 512, 3, image_size=84)
+    with pytest.raises(MetadataMismatch, match="server expects image"):
+        check_metadata(md, 512, 3, image_size=64)
+    with pytest.raises(MetadataMismatch, match="`image`"):
+        check_metadata(md, 512, 3)

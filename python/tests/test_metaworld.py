@@ -114,3 +114,21 @@ def test_rgb_point_cloud():
     with mpc.MetaWorldPointCloudEnv("reach") as env:
         xyz = env.reset(3)["point_cloud"]
     np.testing.assert_array_equal(pc[:, :3], xyz)  # colour does not change the sampled xyz
+
+
+def test_demos_images(tmp_path):
+    """--image-size records the corner2 camera's RGB frames as uint8 data/img, no point cloud."""
+    out = tmp_path / "reach_img.zarr"
+    p = run_module("maniflow_envs.demos", "--task", "reach", "--episodes", 1, "--seed", 0,
+                   "--out", out, "--max-steps", 60, "--image-size", 32)
+    assert p.returncode == 0, p.stderr
+    root = zarr.open_group(str(out), mode="r")
+    img = root["data"]["img"]
+    assert img.shape == (60, 32, 32, 3) and img.dtype == np.uint8
+    assert "point_cloud" not in root["data"]
+    frames = img[:]
+    assert frames.std() > 5  # a real picture, not a constant
+    assert root.attrs["observation"] == "image" and root.attrs["image_size"] == 32
+    p = run_module("maniflow_envs.demos", "--task", "reach", "--episodes", 1, "--out",
+                   tmp_path / "bad.zarr", "--max-steps", 5, "--image-size", 0)
+    assert p.returncode != 0 and "--image-size" in p.stderr

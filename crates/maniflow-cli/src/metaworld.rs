@@ -11,6 +11,7 @@ use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
 use burn::tensor::Device;
+use maniflow::features::{keys, FeatureKind};
 use maniflow::Policy;
 use maniflow_serve::{Execution, PolicyServer, ServerConfig};
 
@@ -20,6 +21,8 @@ pub const POINTS: i64 = 512;
 /// An in-process policy server on a free loopback port, stopped when dropped.
 pub struct MetaWorldEvaluator {
     server: Arc<PolicyServer>,
+    /// Side of the camera images the client sends (image policies), or `None` for clouds.
+    image_size: Option<usize>,
     port: u16,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
@@ -28,6 +31,7 @@ pub struct MetaWorldEvaluator {
 impl MetaWorldEvaluator {
     /// Starts serving `policy` with `steps` Euler steps.
     pub fn start(policy: Policy, steps: usize, device: Device) -> Result<Self> {
+        let image_size = image_size_of(&policy)?;
         let cfg = ServerConfig {
             steps,
             execution: Execution::Chunk,
@@ -47,6 +51,7 @@ impl MetaWorldEvaluator {
         );
         Ok(Self {
             server,
+            image_size,
             port,
             stop,
             thread,
@@ -83,10 +88,33 @@ impl MetaWorldEvaluator {
         if quiet {
             args.push("--quiet".into());
         }
+        if let Some(n) = self.image_size {
+            args.extend(["--image-size".into(), n.to_string()]);
+        }
         crate::python::run_module("maniflow_envs.eval", &args)?;
         let text = std::fs::read_to_string(out)
             .with_context(|| format!("reading the evaluation report {}", out.display()))?;
         serde_json::from_str(&text).with_context(|| format!("parsing {}", out.display()))
+    }
+}
+
+/// The camera image side an image policy expects from the MetaWorld client (which sends one
+/// square `image`), or `None` for a point-cloud policy.
+fn image_size_of(policy: &Policy) -> Result<Option<usize>> {
+    let features = policy.features();
+    let cameras: Vec<_> = features.of_kind(FeatureKind::Rgb).collect();
+    match cameras.as_slice() {
+        [] => Ok(None),
+        [cam] if cam.name == keys::IMAGE && cam.shape[0] == cam.shape[1] => Ok(Some(cam.shape[0])),
+        _ => anyhow::bail!(
+            "the MetaWorld client sends one square camera image called `{}`; this policy reads {}",
+            keys::IMAGE,
+            cameras
+                .iter()
+                .map(|c| format!("`{}` {:?}", c.name, c.shape))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
     }
 }
 

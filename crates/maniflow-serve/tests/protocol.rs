@@ -346,7 +346,11 @@ fn image_policies_are_served_and_validated() {
             (Value::Binary(b"dtype".to_vec()), Value::from("|u1")),
             (
                 Value::Binary(b"shape".to_vec()),
-                Value::Array(vec![(side as u64).into(), (side as u64).into(), 3u64.into()]),
+                Value::Array(vec![
+                    (side as u64).into(),
+                    (side as u64).into(),
+                    3u64.into(),
+                ]),
             ),
         ])
     };

@@ -58,7 +58,8 @@ pub fn run(a: Args) -> Result<()> {
             args.push("--rgb".into());
         }
         if a.modality == super::sim::Modality::Image {
-            bail!("--modality image is not available for metaworld:<task> yet (sim:<task> only)");
+            // The authors' image configs use 84 x 84 camera images.
+            args.extend(["--image-size".into(), crate::envs::SIM_IMAGE.to_string()]);
         }
         crate::python::run_module("maniflow_envs.demos", &args)
     } else {
