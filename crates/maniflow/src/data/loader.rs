@@ -196,6 +196,7 @@ impl TrainingData {
                         )));
                     }
                     let norm = ChannelNormalizer::fit(&pc.data, c_in, mode);
+                    norm.check_fitted().map_err(&bad)?;
                     let k = cfg.encoder.fps_points();
                     let mut points = Vec::with_capacity(pc.shape[0] * k * channels);
                     for t in 0..pc.shape[0] {
@@ -238,6 +239,7 @@ impl TrainingData {
                         &format!("{dim} (feature `{}`)", f.name),
                     )?;
                     let norm = ChannelNormalizer::fit(&st.data, dim, mode);
+                    norm.check_fitted().map_err(&bad)?;
                     let mut values = st.data.clone();
                     norm.normalize_in_place(&mut values, dim);
                     normalizer.keys.insert(f.name.clone(), norm);
@@ -247,6 +249,10 @@ impl TrainingData {
             frames.insert(f.name.clone(), frame);
         }
         let ac_norm = ChannelNormalizer::fit(&ac.data, p.action_dim, mode);
+        ac_norm.check_fitted().map_err(|reason| Error::Dataset {
+            path: buf.path.join("data").join(&d.action_key),
+            reason,
+        })?;
         let mut action = ac.data.clone();
         ac_norm.normalize_in_place(&mut action, p.action_dim);
         normalizer.keys.insert(keys::ACTION.into(), ac_norm);
@@ -586,6 +592,26 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("point_cloud") && e.contains("0 points"), "{e}");
+    }
+
+    /// Issue 10: actions near the f32 limit are a dataset error naming the array, not a
+    /// normaliser that maps every action to one value.
+    #[test]
+    fn values_too_large_to_normalise_name_the_array() {
+        let cfg = Config::load("tiny", &[]).unwrap();
+        let mut arrays = synthetic_buffer(2, 10, 8, 2, 3, 0);
+        arrays.get_mut("action").unwrap().data[0] = 3.0e38;
+        arrays.get_mut("action").unwrap().data[2] = -3.0e38;
+        let buf = ReplayBuffer {
+            path: "mem".into(),
+            episode_ends: vec![10, 20],
+            arrays,
+            ..Default::default()
+        };
+        let e = TrainingData::from_buffer(&buf, &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("data/action") && e.contains("float32"), "{e}");
     }
 
     #[test]

@@ -55,6 +55,8 @@ impl ChannelNormalizer {
         for c in 0..channels {
             match mode {
                 NormalizerMode::Limits => {
+                    // Values near +-3e38 overflow the range to infinity and the scale to 0;
+                    // `check_fitted` reports that.
                     let range = max[c] - min[c];
                     if range < RANGE_EPS {
                         scale[c] = 1.0;
@@ -79,6 +81,31 @@ impl ChannelNormalizer {
             mean,
             std,
         }
+    }
+
+    /// Checks that a fitted normaliser maps its data's range to finite values and back: a
+    /// channel whose values are so large (beyond about 1e30) that its scale underflows f32, or
+    /// whose offset overflows, would turn every value into the same number or into infinity.
+    /// Returns the first bad channel in words.
+    pub fn check_fitted(&self) -> std::result::Result<(), String> {
+        for c in 0..self.channels() {
+            let (lo, hi) = (self.min[c], self.max[c]);
+            let round_trip = |x: f32| {
+                let y = x * self.scale[c] + self.offset[c];
+                let back = (y - self.offset[c]) / self.scale[c];
+                y.is_finite()
+                    && back.is_finite()
+                    && (back - x).abs() <= 1e-3 * (hi - lo).abs().max(1.0)
+            };
+            let normal = self.scale[c].is_normal() && self.offset[c].is_finite();
+            if !(normal && round_trip(lo) && round_trip(hi)) {
+                return Err(format!(
+                    "channel {c} ranges over [{lo:e}, {hi:e}]: too large to normalise in float32 \
+                     (values must stay within about +-1e30)"
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Number of channels.
@@ -175,6 +202,20 @@ impl Normalizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 10: data near +-3e38 is finite but its range is not: an error naming the channel,
+    /// not a normaliser that maps everything to one value.
+    #[test]
+    fn values_near_the_f32_limit_are_refused() {
+        let data = [-3.0e38f32, 1.0, 3.0e38, 2.0];
+        let n = ChannelNormalizer::fit(&data, 2, NormalizerMode::Limits);
+        let e = n.check_fitted().unwrap_err();
+        assert!(e.contains("channel 0") && e.contains("float32"), "{e}");
+        let ok = ChannelNormalizer::fit(&[-1.0e20, 0.0, 1.0e20, 1.0], 2, NormalizerMode::Limits);
+        assert!(ok.check_fitted().is_ok());
+        let g = ChannelNormalizer::fit(&data, 2, NormalizerMode::Gaussian);
+        assert!(g.check_fitted().is_err());
+    }
 
     #[test]
     fn validate_names_the_bad_vector() {
