@@ -1,5 +1,5 @@
 //! Generative side of the policy (SPEC section 2): the [`Objective`] trait, its implementations
-//! (ManiFlow's consistency flow training; flow matching and regression baselines), time
+//! (ManiFlow's consistency flow training; flow matching, shortcut and regression baselines), time
 //! samplers and the Euler ODE sampler. Independent of the observation encoder: an objective sees only a velocity network,
 //! context tokens and normalised action chunks.
 //!
@@ -12,6 +12,7 @@ pub mod flow_matching;
 pub mod registry;
 pub mod regression;
 pub mod sampling;
+pub mod shortcut;
 pub mod time_sampler;
 
 use burn::tensor::{Device, Tensor};

@@ -46,6 +46,8 @@ objectives! {
     Regression = "regression" => super::RegressionObjective,
     /// Baseline: plain conditional flow matching / rectified flow (dt = 0 everywhere).
     Flow = "flow" => super::flow_matching::FlowMatchingObjective,
+    /// Baseline: shortcut models (flow rows + two-half-step self-consistency rows).
+    Shortcut = "shortcut" => super::shortcut::ShortcutObjective,
 }
 
 impl Default for ObjectiveConfig {
