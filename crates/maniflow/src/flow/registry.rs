@@ -48,6 +48,8 @@ objectives! {
     Flow = "flow" => super::flow_matching::FlowMatchingObjective,
     /// Baseline: shortcut models (flow rows + two-half-step self-consistency rows).
     Shortcut = "shortcut" => super::shortcut::ShortcutObjective,
+    /// Baseline: DP3's diffusion (DDPM training with epsilon prediction, DDIM sampling).
+    Ddim = "ddim" => super::ddim::DdimObjective,
 }
 
 impl Default for ObjectiveConfig {
