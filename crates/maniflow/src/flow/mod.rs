@@ -1,6 +1,6 @@
 //! Generative side of the policy (SPEC section 2): the [`Objective`] trait, its implementations
-//! (ManiFlow's consistency flow training; DDIM, flow matching, shortcut and regression
-//! baselines), time
+//! (ManiFlow's consistency flow training; DDIM, flow matching, consistency flow matching,
+//! shortcut and regression baselines), time
 //! samplers and the Euler ODE sampler. Independent of the observation encoder: an objective sees only a velocity network,
 //! context tokens and normalised action chunks.
 //!
@@ -9,6 +9,7 @@
 //! then add one line to the `objectives!` list in [`registry`].
 
 pub mod consistency_flow;
+pub mod consistency_fm;
 pub mod ddim;
 pub mod flow_matching;
 pub mod registry;

@@ -50,6 +50,8 @@ objectives! {
     Shortcut = "shortcut" => super::shortcut::ShortcutObjective,
     /// Baseline: DP3's diffusion (DDPM training with epsilon prediction, DDIM sampling).
     Ddim = "ddim" => super::ddim::DdimObjective,
+    /// Baseline: Consistency Flow Matching (multi-segment velocity consistency).
+    ConsistencyFm = "consistency_fm" => super::consistency_fm::ConsistencyFmObjective,
 }
 
 impl Default for ObjectiveConfig {
