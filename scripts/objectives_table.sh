@@ -22,10 +22,12 @@ data="$OUT/${TASK}_demos.zarr"
 for kind in $KINDS; do
   run="$OUT/${TASK}_$kind"
   start=$(date +%s)
+  # A shortcut model samples with powers of two of steps: 8 instead of 10.
+  many=10; [[ "$kind" == shortcut ]] && many=8
   [[ -f "$run/checkpoints/LATEST" ]] || "$BIN" train --config sim --data "$data" --out "$run" \
-    --set "objective.kind=\"$kind\"" --set "train.epochs=$EPOCHS"
+    --set "objective.kind=\"$kind\"" --set "train.epochs=$EPOCHS" --set "policy.num_inference_steps=$many"
   echo "{\"train_s\": $(( $(date +%s) - start ))}" > "$run/timing.json"
-  for steps in 1 10; do
+  for steps in 1 $many; do
     report="$OUT/eval_${kind}_${steps}.json"
     [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "sim:$TASK" --episodes "$EPISODES" \
       --seed 100000 --steps "$steps" --out "$report"
@@ -39,7 +41,7 @@ print(f"| objective | steps | {task} success | 95% CI | latency p50 | training |
 print("|---|---|---|---|---|---|")
 for k in kinds:
     timing = json.loads((out / f"{task}_{k}" / "timing.json").read_text())
-    for s in [1, 10]:
+    for s in [1, 8 if k == "shortcut" else 10]:
         r = json.loads((out / f"eval_{k}_{s}.json").read_text())
         lo, hi = r["success_ci95"]
         print(f"| {k} | {s} | {100 * r['success_rate']:.0f}% | {100 * lo:.0f}-{100 * hi:.0f}% | "

@@ -626,9 +626,20 @@ impl Config {
                 "needs at least one step count, e.g. [1, 10]",
             ));
         }
+        let objective = self.objective.build();
+        let steps_err = |key: &str, e: Error| match e {
+            Error::Config { reason, .. } => Error::config(key, reason),
+            other => other,
+        };
         for &n in &t.eval_steps {
             positive("train.eval_steps", n)?;
+            objective
+                .check_steps(n)
+                .map_err(|e| steps_err("train.eval_steps", e))?;
         }
+        objective
+            .check_steps(p.num_inference_steps)
+            .map_err(|e| steps_err("policy.num_inference_steps", e))?;
         if t.eval_every > 0 && t.eval_env.is_none() {
             return Err(Error::config(
                 "train.eval_env",
@@ -986,6 +997,37 @@ mod tests {
         assert_eq!(same, Config::load("sim", &[]).unwrap());
         let back = Config::from_toml_str(&reg.to_toml_string(), "rt", &[]).unwrap();
         assert_eq!(back, reg);
+    }
+
+    /// Issue 9: a step count the objective cannot sample with is refused at load, naming the key.
+    #[test]
+    fn step_counts_are_checked_against_the_objective() {
+        let shortcut = "objective.kind=\"shortcut\"".to_string();
+        let e = Config::load("sim", std::slice::from_ref(&shortcut))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("policy.num_inference_steps") && e.contains("power of two"),
+            "{e}"
+        );
+        let ok = [shortcut.clone(), "policy.num_inference_steps=8".into()];
+        assert!(Config::load("sim", &ok).is_ok());
+        let bad_eval = [
+            shortcut,
+            "policy.num_inference_steps=8".into(),
+            "train.eval_steps=[1, 10]".into(),
+        ];
+        let e = Config::load("sim", &bad_eval).unwrap_err().to_string();
+        assert!(e.contains("train.eval_steps") && e.contains("10"), "{e}");
+        let ddim = [
+            "objective.kind=\"ddim\"".into(),
+            "policy.num_inference_steps=200".into(),
+        ];
+        let e = Config::load("sim", &ddim).unwrap_err().to_string();
+        assert!(
+            e.contains("policy.num_inference_steps") && e.contains("200"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -326,17 +326,11 @@ impl Policy {
                 )
             }
         };
-        if steps == 0 {
-            return Err(Error::config("steps", "must be at least 1"));
-        }
+        let objective = self.config.objective.build();
+        objective.check_steps(steps)?;
         let ctx_tokens = self.net.encode(&inputs);
         let ctx = self.net.model.embed_context(ctx_tokens, None);
-        let x = self.config.objective.build().sample(
-            &self.net.model,
-            &ctx,
-            x0.to_tensor(device),
-            steps,
-        );
+        let x = objective.sample(&self.net.model, &ctx, x0.to_tensor(device), steps);
         let mut pred = HostTensor::from_tensor(&x);
         self.normalizer
             .get(keys::ACTION)?

@@ -27,6 +27,13 @@ pub fn load_acting_policy(
         .policy(device)
         .with_context(|| format!("loading {}", dir.display()))?;
     let steps = steps.unwrap_or(policy.config.policy.num_inference_steps);
+    // Refuse a step count the checkpoint's objective cannot sample with before anything runs.
+    policy
+        .config
+        .objective
+        .build()
+        .check_steps(steps)
+        .with_context(|| format!("--steps {steps} with the objective of {}", dir.display()))?;
     Ok((policy, steps))
 }
 

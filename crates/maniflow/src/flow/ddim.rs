@@ -135,7 +135,8 @@ impl DdimObjective {
     }
 
     /// The DDIM timesteps of an `steps`-step sampler, from the noisiest: `(S - 1 - i) * (T / S)`
-    /// (diffusers' "leading" spacing, `steps_offset = 0`); more steps than T are capped at T.
+    /// (diffusers' "leading" spacing, `steps_offset = 0`); more steps than T (refused by
+    /// `check_steps`) are capped at T.
     pub fn timesteps(&self, steps: usize) -> Vec<usize> {
         let t = self.cfg.num_train_timesteps;
         let s = steps.clamp(1, t);
@@ -201,6 +202,10 @@ impl Objective for DdimObjective {
         }
     }
 
+    fn check_steps(&self, steps: usize) -> Result<()> {
+        self.steps_error(steps).map_or(Ok(()), Err)
+    }
+
     /// DDIM (eta = 0) from `x0` ~ N(0, I) over [`DdimObjective::timesteps`].
     fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         let b = x0.dims()[0];
@@ -243,6 +248,20 @@ impl Objective for DdimObjective {
             x = a_hat * ap.sqrt() + e_hat * (1.0 - ap).sqrt();
         }
         x
+    }
+}
+
+impl DdimObjective {
+    fn steps_error(&self, steps: usize) -> Option<Error> {
+        let t = self.cfg.num_train_timesteps;
+        (steps == 0 || steps > t).then(|| {
+            Error::config(
+                "steps",
+                format!(
+                    "DDIM samples with 1 to objective.num_train_timesteps = {t} steps, got {steps}"
+                ),
+            )
+        })
     }
 }
 
@@ -290,6 +309,12 @@ mod tests {
         assert_eq!(obj.timesteps(3), vec![66, 33, 0]);
         assert_eq!(obj.timesteps(1), vec![0]);
         assert_eq!(obj.timesteps(1000).len(), 100);
+        assert!(obj.check_steps(100).is_ok());
+        let e = obj.check_steps(101).unwrap_err().to_string();
+        assert!(
+            e.contains("num_train_timesteps = 100") && e.contains("101"),
+            "{e}"
+        );
     }
 
     /// One DDIM step from k = 0 lands on the predicted clean chunk (abar_prev = 1):

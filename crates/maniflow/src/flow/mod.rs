@@ -139,6 +139,15 @@ pub trait Objective: std::fmt::Debug + Send + Sync {
     fn is_generative(&self) -> bool {
         true
     }
+
+    /// Refuses a step count the sampler cannot use, with the reason (checked before sampling by
+    /// `Policy::predict`, so eval, serve and predict all refuse it).
+    fn check_steps(&self, steps: usize) -> Result<()> {
+        if steps == 0 {
+            return Err(crate::error::Error::config("steps", "must be at least 1"));
+        }
+        Ok(())
+    }
 }
 
 /// The settings table of one objective kind: parsed from `[objective]` (unknown keys rejected)

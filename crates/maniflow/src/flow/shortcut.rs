@@ -225,6 +225,22 @@ impl Objective for ShortcutObjective {
     fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         euler_sample_with(net, ctx, x0, steps, |_, dt| dt)
     }
+
+    /// The trained step sizes are 1, 1/2, ..., 1/T: a step count must be a power of two up to T.
+    fn check_steps(&self, steps: usize) -> Result<()> {
+        let t = self.cfg.denoise_timesteps;
+        if steps == 0 || !steps.is_power_of_two() || steps > t {
+            return Err(Error::config(
+                "steps",
+                format!(
+                    "a shortcut model samples with a power of two of steps up to \
+                     objective.denoise_timesteps = {t} (the step sizes it was trained on), got \
+                     {steps}"
+                ),
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl ObjectiveSpec for ShortcutObjective {
@@ -249,6 +265,15 @@ mod tests {
             denoise_timesteps: 8,
             ..ShortcutConfig::default()
         });
+        // Step counts: powers of two up to T only.
+        assert!(obj.check_steps(1).is_ok() && obj.check_steps(8).is_ok());
+        for bad in [0, 3, 10, 16] {
+            let e = obj.check_steps(bad).unwrap_err().to_string();
+            assert!(
+                e.contains("power of two") && e.contains(&bad.to_string()),
+                "{e}"
+            );
+        }
         let d = obj.draw(3, 12, 2);
         assert_eq!(d.n_flow, 6);
         assert!(d.step[..6].iter().all(|s| *s == 0.125));
