@@ -21,12 +21,10 @@ data="$OUT/${TASK}_demos.zarr"
 [[ -d "$data" ]] || "$BIN" sim demos --task "$TASK" --episodes "$DEMOS" --seed 0 --out "$data"
 for kind in $KINDS; do
   run="$OUT/${TASK}_$kind"
-  start=$(date +%s)
   # A shortcut model samples with powers of two of steps: 8 instead of 10.
   many=10; [[ "$kind" == shortcut ]] && many=8
   [[ -f "$run/checkpoints/LATEST" ]] || "$BIN" train --config sim --data "$data" --out "$run" \
     --set "objective.kind=\"$kind\"" --set "train.epochs=$EPOCHS" --set "policy.num_inference_steps=$many"
-  echo "{\"train_s\": $(( $(date +%s) - start ))}" > "$run/timing.json"
   for steps in 1 $many; do
     report="$OUT/eval_${kind}_${steps}.json"
     [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "sim:$TASK" --episodes "$EPISODES" \
@@ -40,10 +38,12 @@ out, task, kinds = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
 print(f"| objective | steps | {task} success | 95% CI | latency p50 | training |")
 print("|---|---|---|---|---|---|")
 for k in kinds:
-    timing = json.loads((out / f"{task}_{k}" / "timing.json").read_text())
+    # Seconds of training, from the run's own metrics (the last line's elapsed time).
+    lines = (out / f"{task}_{k}" / "metrics.jsonl").read_text().split("\n")
+    train_s = json.loads([l for l in lines if l.strip()][-1])["time"]
     for s in [1, 8 if k == "shortcut" else 10]:
         r = json.loads((out / f"eval_{k}_{s}.json").read_text())
         lo, hi = r["success_ci95"]
         print(f"| {k} | {s} | {100 * r['success_rate']:.0f}% | {100 * lo:.0f}-{100 * hi:.0f}% | "
-              f"{r['latency_ms']['median']:.2f} ms | {timing['train_s']} s |")
+              f"{r['latency_ms']['median']:.2f} ms | {train_s:.0f} s |")
 PY
