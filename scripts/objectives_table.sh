@@ -1,11 +1,15 @@
 #!/usr/bin/env bash
 # Every registered objective on the same trunk, data and budget (issue 9): `configs/sim.toml`
-# (point clouds, DiT-X) trained with `--set objective.kind=K` on the same expert episodes of a
-# built-in task, evaluated at 1 and 10 steps on the same episode seeds. Prints a Markdown table
-# (success with Wilson 95% interval, batch-1 latency).
+# (point clouds, DiT-X) trained with `--set objective.kind=K` (and `train.seed=S` per seed) on
+# the same expert episodes of a built-in task, each evaluated at 1 and 10 Euler steps (8 for
+# shortcut, which samples with powers of two) on the same episode seeds.
+# Writes OUT/compare.json (one row per objective, seed and step count: objective, seed, steps,
+# success_rate, success_ci95, latency_ms, train_s), OUT/compare.md (the Markdown table, also
+# printed) and OUT/compare.png (a bar chart of success per objective and step count, mean over
+# seeds).
 #
 # Usage: scripts/objectives_table.sh [OUT_DIR]
-# Env:   TASK=avoid DEMOS=150 EPOCHS=40 EPISODES=50 KINDS="maniflow flow shortcut ddim regression"
+# Env:   TASK=avoid DEMOS=150 EPOCHS=40 EPISODES=50 SEEDS="0" KINDS="maniflow flow ..."
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${1:-$ROOT/runs/objectives}"
@@ -13,37 +17,87 @@ TASK="${TASK:-avoid}"
 DEMOS="${DEMOS:-150}"
 EPOCHS="${EPOCHS:-40}"
 EPISODES="${EPISODES:-50}"
-KINDS="${KINDS:-maniflow flow shortcut ddim regression}"
+SEEDS="${SEEDS:-0}"
+KINDS="${KINDS:-maniflow flow consistency_fm shortcut ddim regression}"
 BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
 [[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
 mkdir -p "$OUT"
 data="$OUT/${TASK}_demos.zarr"
 [[ -d "$data" ]] || "$BIN" sim demos --task "$TASK" --episodes "$DEMOS" --seed 0 --out "$data"
-for kind in $KINDS; do
-  run="$OUT/${TASK}_$kind"
-  # A shortcut model samples with powers of two of steps: 8 instead of 10.
-  many=10; [[ "$kind" == shortcut ]] && many=8
-  [[ -f "$run/checkpoints/LATEST" ]] || "$BIN" train --config sim --data "$data" --out "$run" \
-    --set "objective.kind=\"$kind\"" --set "train.epochs=$EPOCHS" --set "policy.num_inference_steps=$many"
-  for steps in 1 $many; do
-    report="$OUT/eval_${kind}_${steps}.json"
-    [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "sim:$TASK" --episodes "$EPISODES" \
-      --seed 100000 --steps "$steps" --out "$report"
+for seed in $SEEDS; do
+  for kind in $KINDS; do
+    tag="$kind"; [[ "$seed" == 0 ]] || tag="${kind}_s$seed"
+    run="$OUT/${TASK}_$tag"
+    # A shortcut model samples with powers of two of steps: 8 instead of 10.
+    many=10; [[ "$kind" == shortcut ]] && many=8
+    [[ -f "$run/checkpoints/LATEST" ]] || "$BIN" train --config sim --data "$data" --out "$run" \
+      --set "objective.kind=\"$kind\"" --set "train.epochs=$EPOCHS" \
+      --set "policy.num_inference_steps=$many" --set "train.seed=$seed"
+    for steps in 1 $many; do
+      report="$OUT/eval_${tag}_${steps}.json"
+      [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "sim:$TASK" --episodes "$EPISODES" \
+        --seed 100000 --steps "$steps" --out "$report"
+    done
   done
 done
-python3 - "$OUT" "$TASK" $KINDS <<'PY'
+python3 - "$OUT" "$TASK" "$SEEDS" $KINDS <<'PY'
 import json, sys
 from pathlib import Path
-out, task, kinds = Path(sys.argv[1]), sys.argv[2], sys.argv[3:]
-print(f"| objective | steps | {task} success | 95% CI | latency p50 | training |")
-print("|---|---|---|---|---|---|")
+out, task, seeds, kinds = Path(sys.argv[1]), sys.argv[2], sys.argv[3].split(), sys.argv[4:]
+rows = []
 for k in kinds:
-    # Seconds of training, from the run's own metrics (the last line's elapsed time).
-    lines = (out / f"{task}_{k}" / "metrics.jsonl").read_text().split("\n")
-    train_s = json.loads([l for l in lines if l.strip()][-1])["time"]
-    for s in [1, 8 if k == "shortcut" else 10]:
-        r = json.loads((out / f"eval_{k}_{s}.json").read_text())
-        lo, hi = r["success_ci95"]
-        print(f"| {k} | {s} | {100 * r['success_rate']:.0f}% | {100 * lo:.0f}-{100 * hi:.0f}% | "
-              f"{r['latency_ms']['median']:.2f} ms | {train_s:.0f} s |")
+    for seed in seeds:
+        tag = k if seed == "0" else f"{k}_s{seed}"
+        # Seconds of training, from the run's own metrics (the last line's elapsed time).
+        lines = [l for l in (out / f"{task}_{tag}" / "metrics.jsonl").read_text().split("\n") if l.strip()]
+        train_s = json.loads(lines[-1])["time"]
+        for s in [1, 8 if k == "shortcut" else 10]:
+            r = json.loads((out / f"eval_{tag}_{s}.json").read_text())
+            rows.append(dict(objective=k, seed=int(seed), steps=s, task=task,
+                             success_rate=r["success_rate"], success_ci95=r["success_ci95"],
+                             latency_ms=r["latency_ms"], episodes=r["episodes"], train_s=train_s))
+(out / "compare.json").write_text(json.dumps(rows, indent=1) + "\n")
+md = [f"| objective | seed | steps | {task} success | 95% CI | latency p50 / p95 | training |",
+      "|---|---|---|---|---|---|---|"]
+for r in rows:
+    lo, hi = r["success_ci95"]
+    md.append(f"| {r['objective']} | {r['seed']} | {r['steps']} | {100 * r['success_rate']:.0f}% | "
+              f"{100 * lo:.0f}-{100 * hi:.0f}% | {r['latency_ms']['median']:.2f} / "
+              f"{r['latency_ms']['p95']:.2f} ms | {r['train_s']:.0f} s |")
+(out / "compare.md").write_text("\n".join(md) + "\n")
+print("\n".join(md))
+PY
+# The bar chart, with the project's openpi venv (pillow); made by scripts/setup_python.sh.
+PY_IMG="$ROOT/.venv-openpi/bin/python"
+[[ -x "$PY_IMG" ]] || "$ROOT/scripts/setup_python.sh" >&2
+"$PY_IMG" - "$OUT" <<'PY'
+import json, sys
+from pathlib import Path
+from PIL import Image, ImageDraw
+out = Path(sys.argv[1])
+rows = json.loads((out / "compare.json").read_text())
+groups = {}
+for r in rows:
+    groups.setdefault((r["objective"], r["steps"]), []).append(r["success_rate"])
+bars = [(f"{k} {s}", sum(v) / len(v)) for (k, s), v in groups.items()]
+w, h, left, bottom, bw = 80 + 70 * len(bars), 360, 50, 90, 40
+img = Image.new("RGB", (w, h), "white")
+d = ImageDraw.Draw(img)
+top = 20
+d.line([(left, top), (left, h - bottom), (w - 10, h - bottom)], fill="black")
+for p in (0, 25, 50, 75, 100):
+    y = h - bottom - (h - bottom - top) * p / 100
+    d.line([(left - 4, y), (w - 10, y)], fill=(220, 220, 220))
+    d.text((8, y - 6), f"{p}%", fill="black")
+for i, (label, v) in enumerate(bars):
+    x = left + 20 + 70 * i
+    y = h - bottom - (h - bottom - top) * v
+    d.rectangle([x, y, x + bw, h - bottom], fill=(31, 119, 180) if label.endswith(" 1") else (255, 127, 14))
+    d.text((x, y - 14), f"{100 * v:.0f}%", fill="black")
+    name, steps = label.rsplit(" ", 1)
+    d.text((x - 6, h - bottom + 6), name[:11], fill="black")
+    d.text((x + 4, h - bottom + 20), f"{steps} step{'s' if steps != '1' else ''}", fill="black")
+d.text((left, h - 30), f"success rate (mean over seeds), {rows[0]['task']}: blue 1 step, orange many", fill="black")
+img.save(out / "compare.png")
+print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}, {out / 'compare.png'}", file=sys.stderr)
 PY
