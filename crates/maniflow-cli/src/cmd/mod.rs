@@ -41,6 +41,8 @@ pub fn load_acting_policy(
 pub fn hint(err: &anyhow::Error) -> Option<String> {
     let lib = err.chain().find_map(|e| e.downcast_ref::<Error>())?;
     Some(match lib {
+        // `steps` is the command's --steps, not a config key.
+        Error::Config { key, .. } if key == "steps" => "pass --steps with a step count the checkpoint's objective accepts (the message says which)".into(),
         Error::Config { key, .. } => format!("fix `{key}` in the config file or pass --set {key}=VALUE"),
         Error::ConfigParse { .. } => "see configs/*.toml for every key and its default; presets: tiny, small, metaworld, adroit, dexart, robotwin1, robotwin2".into(),
         Error::Dataset { .. } => "`maniflow data inspect PATH` lists the episodes, keys and shapes of a replay buffer".into(),
