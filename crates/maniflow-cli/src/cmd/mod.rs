@@ -44,7 +44,14 @@ pub fn hint(err: &anyhow::Error) -> Option<String> {
         // `steps` is the command's --steps, not a config key.
         Error::Config { key, .. } if key == "steps" => "pass --steps with a step count the checkpoint's objective accepts (the message says which)".into(),
         Error::Config { key, .. } => format!("fix `{key}` in the config file or pass --set {key}=VALUE"),
-        Error::ConfigParse { .. } => "see configs/*.toml for every key and its default; presets: tiny, small, metaworld, adroit, dexart, robotwin1, robotwin2".into(),
+        Error::ConfigParse { .. } => format!(
+            "see configs/*.toml for every key and its default; presets: {}",
+            maniflow::config::PRESETS
+                .iter()
+                .map(|(name, _)| *name)
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
         Error::Dataset { .. } => "`maniflow data inspect PATH` lists the episodes, keys and shapes of a replay buffer".into(),
         Error::Shape { .. } => "the checkpoint's config.toml gives the expected shapes (policy.* and encoder.*)".into(),
         Error::Checkpoint { .. } => "pass a checkpoint folder (with state.json) or a run folder (with checkpoints/LATEST)".into(),

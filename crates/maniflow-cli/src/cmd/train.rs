@@ -12,7 +12,8 @@ use maniflow::Config;
 /// Arguments of `maniflow train`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Config file or preset name (tiny, small, metaworld, adroit, dexart, robotwin1, robotwin2).
+    /// Config file or preset name (tiny, small, sim, sim_image, metaworld, metaworld_cpu, adroit,
+    /// dexart, robotwin1, robotwin2; the list is `maniflow::config::PRESETS`).
     /// With --resume, defaults to the run folder's config.toml.
     #[arg(long)]
     pub config: Option<String>,
