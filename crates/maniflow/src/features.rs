@@ -125,6 +125,17 @@ pub struct Feature {
 }
 
 impl Feature {
+    /// A feature called `name` of `kind` with frames of `shape`, read from the dataset array of
+    /// the same name.
+    pub fn new(name: &str, kind: FeatureKind, shape: Vec<usize>) -> Self {
+        Self {
+            name: name.into(),
+            kind,
+            shape,
+            key: name.into(),
+        }
+    }
+
     /// Channels of the last axis (point channels, image channels, vector width).
     pub fn channels(&self) -> usize {
         self.shape.last().copied().unwrap_or(0)

@@ -14,24 +14,19 @@ fn fixture(case: &str) -> PathBuf {
         .join(case)
 }
 
-fn check_case(case: &str) -> f32 {
-    let dir = fixture(case);
+/// Runs `policy` at 1, 2 and 10 steps on the fixture's observation and noise and checks
+/// `action_pred` and `action` against the reference to 1e-4; returns the worst difference.
+fn compare_with_reference(
+    case: &str,
+    policy: &maniflow::Policy,
+    obs: &Observation,
+    noise: &maniflow::weights::HostTensor,
+    expected: &std::collections::BTreeMap<String, maniflow::weights::HostTensor>,
+) -> f32 {
     let device = Device::flex();
-    let config = Config::load(dir.join("config.toml").to_str().unwrap(), &[]).unwrap();
-    let (sd, _) = read_safetensors(&dir.join("state_dict.safetensors")).unwrap();
-    let policy = maniflow::reference::policy_from_state_dict(&sd, &config, &dir, &device).unwrap();
-    let (obs, _) = read_safetensors(&dir.join("obs.safetensors")).unwrap();
-    let (noise, _) = read_safetensors(&dir.join("noise.safetensors")).unwrap();
-    let (expected, _) = read_safetensors(&dir.join("expected.safetensors")).unwrap();
-    let obs = Observation::from_features([
-        ("point_cloud", obs["point_cloud"].clone()),
-        ("agent_pos", obs["agent_pos"].clone()),
-    ]);
     let mut worst = 0f32;
     for steps in [1usize, 2, 10] {
-        let pred = policy
-            .predict(&obs, Some(&noise["noise"]), steps, 0, &device)
-            .unwrap();
+        let pred = policy.predict(obs, Some(noise), steps, 0, &device).unwrap();
         for (name, got) in [("action_pred", &pred.action_pred), ("action", &pred.action)] {
             let want = &expected[&format!("{name}_steps{steps}")];
             assert_eq!(got.shape, want.shape, "{case} {name} steps {steps}");
@@ -50,6 +45,22 @@ fn check_case(case: &str) -> f32 {
         }
     }
     worst
+}
+
+fn check_case(case: &str) -> f32 {
+    let dir = fixture(case);
+    let device = Device::flex();
+    let config = Config::load(dir.join("config.toml").to_str().unwrap(), &[]).unwrap();
+    let (sd, _) = read_safetensors(&dir.join("state_dict.safetensors")).unwrap();
+    let policy = maniflow::reference::policy_from_state_dict(&sd, &config, &dir, &device).unwrap();
+    let (obs, _) = read_safetensors(&dir.join("obs.safetensors")).unwrap();
+    let (noise, _) = read_safetensors(&dir.join("noise.safetensors")).unwrap();
+    let (expected, _) = read_safetensors(&dir.join("expected.safetensors")).unwrap();
+    let obs = Observation::from_features([
+        ("point_cloud", obs["point_cloud"].clone()),
+        ("agent_pos", obs["agent_pos"].clone()),
+    ]);
+    compare_with_reference(case, &policy, &obs, &noise["noise"], &expected)
 }
 
 #[test]
@@ -120,21 +131,5 @@ fn image_policy_matches_reference() {
     let (noise, _) = read_safetensors(&dir.join("noise.safetensors")).unwrap();
     let (expected, _) = read_safetensors(&dir.join("expected.safetensors")).unwrap();
     let obs = Observation::from_features(obs);
-    for steps in [1usize, 2, 10] {
-        let pred = policy
-            .predict(&obs, Some(&noise["noise"]), steps, 0, &device)
-            .unwrap();
-        for (name, got) in [("action_pred", &pred.action_pred), ("action", &pred.action)] {
-            let want = &expected[&format!("{name}_steps{steps}")];
-            assert_eq!(got.shape, want.shape, "{name} steps {steps}");
-            let err = got
-                .data
-                .iter()
-                .zip(&want.data)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
-            eprintln!("image: {name} steps={steps}: max |diff| = {err:.3e}");
-            assert!(err < 1e-4, "image {name} steps {steps}: max abs diff {err}");
-        }
-    }
+    compare_with_reference("image", &policy, &obs, &noise["noise"], &expected);
 }

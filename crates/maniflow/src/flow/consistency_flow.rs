@@ -14,7 +14,9 @@ use serde::{Deserialize, Serialize};
 
 use super::sampling::{euler_sample, DtMode};
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
-use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use super::{
+    lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings, ObjectiveSpec,
+};
 use crate::config::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
 use crate::nn::ditx::{Ditx, EmbeddedContext};
@@ -268,22 +270,7 @@ impl ConsistencyFlowObjective {
     /// # Shapes
     /// - pred, target: `[batch, horizon, action_dim]`
     pub fn loss_parts(&self, pred: Tensor<3>, target: Tensor<3>, n_flow: usize) -> LossParts {
-        let [b, h, a] = pred.dims();
-        let sq = (pred - target).square();
-        let parts = ["flow", "ct"]
-            .into_iter()
-            .zip([(0, n_flow), (n_flow, b - n_flow)])
-            .map(|(name, (start, len))| LossPart {
-                name,
-                mean: if len == 0 {
-                    sq.clone().sum() * 0.0
-                } else {
-                    sq.clone().narrow(0, start, len).mean()
-                },
-                count: len * h * a,
-            })
-            .collect();
-        LossParts { parts }
+        two_part_mse(pred, target, ["flow", "ct"], n_flow)
     }
 }
 

@@ -98,6 +98,35 @@ impl LossParts {
     }
 }
 
+/// The squared error of `pred` vs `target` as two named parts: the mean over the first
+/// `n_first` rows and the mean over the rest (an empty part is 0 with count 0).
+///
+/// # Shapes
+/// - pred, target: `[batch, horizon, action_dim]`
+pub fn two_part_mse(
+    pred: Tensor<3>,
+    target: Tensor<3>,
+    names: [&'static str; 2],
+    n_first: usize,
+) -> LossParts {
+    let [b, h, a] = pred.dims();
+    let sq = (pred - target).square();
+    let parts = names
+        .into_iter()
+        .zip([(0, n_first), (n_first, b - n_first)])
+        .map(|(name, (start, len))| LossPart {
+            name,
+            mean: if len == 0 {
+                sq.clone().sum() * 0.0
+            } else {
+                sq.clone().narrow(0, start, len).mean()
+            },
+            count: len * h * a,
+        })
+        .collect();
+    LossParts { parts }
+}
+
 /// What an objective needs to compute the training loss of one batch.
 #[derive(Debug)]
 pub struct LossInputs<'a> {

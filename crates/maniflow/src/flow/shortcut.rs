@@ -22,7 +22,9 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
-use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use super::{
+    lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings, ObjectiveSpec,
+};
 use crate::config::{finite, unit_interval};
 use crate::error::{Error, Result};
 use crate::nn::ditx::{Ditx, EmbeddedContext};
@@ -204,22 +206,12 @@ impl Objective for ShortcutObjective {
             inputs.context,
             None,
         );
-        let sq = (pred - lift(target, &device)).square();
-        let nf = draws.n_flow;
-        let parts = ["flow", "shortcut"]
-            .into_iter()
-            .zip([(0, nf), (nf, b - nf)])
-            .map(|(name, (start, len))| LossPart {
-                name,
-                mean: if len == 0 {
-                    sq.clone().sum() * 0.0
-                } else {
-                    sq.clone().narrow(0, start, len).mean()
-                },
-                count: len * h * a,
-            })
-            .collect();
-        LossParts { parts }
+        two_part_mse(
+            pred,
+            lift(target, &device),
+            ["flow", "shortcut"],
+            draws.n_flow,
+        )
     }
 
     fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {

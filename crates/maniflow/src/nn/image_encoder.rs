@@ -197,23 +197,14 @@ mod tests {
     use crate::features::FeatureKind;
     use burn::tensor::Distribution;
 
-    fn feature(name: &str, kind: FeatureKind, shape: Vec<usize>) -> Feature {
-        Feature {
-            name: name.into(),
-            kind,
-            shape,
-            key: name.into(),
-        }
-    }
-
     #[test]
     fn token_layouts_match_their_declared_sizes() {
         let device = Device::flex();
         let cams = [
-            feature("front", FeatureKind::Rgb, vec![32, 32, 3]),
-            feature("wrist", FeatureKind::Rgb, vec![32, 32, 3]),
+            Feature::new("front", FeatureKind::Rgb, vec![32, 32, 3]),
+            Feature::new("wrist", FeatureKind::Rgb, vec![32, 32, 3]),
         ];
-        let state = feature("agent_pos", FeatureKind::LowDim, vec![5]);
+        let state = Feature::new("agent_pos", FeatureKind::LowDim, vec![5]);
         let mut inputs = BTreeMap::new();
         for c in &cams {
             inputs.insert(

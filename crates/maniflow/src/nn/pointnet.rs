@@ -193,19 +193,10 @@ mod tests {
     use crate::features::FeatureKind;
     use burn::tensor::Distribution;
 
-    fn feature(name: &str, kind: FeatureKind, shape: Vec<usize>) -> Feature {
-        Feature {
-            name: name.into(),
-            kind,
-            shape,
-            key: name.into(),
-        }
-    }
-
     fn features(channels: usize, dim: usize) -> (Feature, Feature) {
         (
-            feature("point_cloud", FeatureKind::PointCloud, vec![0, channels]),
-            feature("agent_pos", FeatureKind::LowDim, vec![dim]),
+            Feature::new("point_cloud", FeatureKind::PointCloud, vec![0, channels]),
+            Feature::new("agent_pos", FeatureKind::LowDim, vec![dim]),
         )
     }
 
