@@ -27,11 +27,9 @@ for task in $TASKS; do
     [[ -d "$data" ]] || "$BIN" sim demos --task "$task" --episodes "$DEMOS" --seed 0 --modality "$modality" --out "$data"
     config=sim; [[ "$modality" == image ]] && config=sim_image
     run="$OUT/${task}_${modality}"
-    start=$(date +%s)
     if [[ ! -f "$run/checkpoints/LATEST" ]]; then
       "$BIN" train --config "$config" --data "$data" --out "$run" "${budget[@]}"
     fi
-    echo "{\"train_s\": $(( $(date +%s) - start ))}" > "$run/timing.json"
     for steps in 1 10; do
       report="$OUT/eval_${task}_${modality}_${steps}.json"
       [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "sim:$task" --episodes "$EPISODES" \
@@ -47,10 +45,12 @@ print("| task | observation | steps | success | 95% CI | latency p50 | training 
 print("|---|---|---|---|---|---|---|")
 for t in tasks:
     for m in ["point_cloud", "image"]:
-        timing = json.loads((out / f"{t}_{m}" / "timing.json").read_text())
+        # Seconds of training, from the run's own metrics (the last line's elapsed time).
+        lines = (out / f"{t}_{m}" / "metrics.jsonl").read_text().split("\n")
+        train_s = json.loads([l for l in lines if l.strip()][-1])["time"]
         for s in [1, 10]:
             r = json.loads((out / f"eval_{t}_{m}_{s}.json").read_text())
             lo, hi = r["success_ci95"]
             print(f"| {t} | {m} | {s} | {100 * r['success_rate']:.0f}% | {100 * lo:.0f}-{100 * hi:.0f}% | "
-                  f"{r['latency_ms']['median']:.1f} ms | {timing['train_s']} s |")
+                  f"{r['latency_ms']['median']:.1f} ms | {train_s:.0f} s |")
 PY
