@@ -56,11 +56,20 @@ fn start_with(execution: Execution, perturbed: bool) -> (u16, Arc<AtomicBool>, A
         config,
         normalizer,
     };
+    serve(policy, execution, 2)
+}
+
+/// `policy` behind a server on a free loopback port, answering with `steps` steps.
+fn serve(
+    policy: Policy,
+    execution: Execution,
+    steps: usize,
+) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
     let server = Arc::new(PolicyServer::new(
         policy,
-        device,
+        Device::flex(),
         ServerConfig {
-            steps: 2,
+            steps,
             execution,
             max_message_bytes: 1 << 16,
             n_points: 20,
@@ -309,21 +318,7 @@ fn image_policies_are_served_and_validated() {
         config,
         normalizer,
     };
-    let server = Arc::new(PolicyServer::new(
-        policy,
-        device,
-        ServerConfig {
-            steps: 1,
-            execution: Execution::Chunk,
-            max_message_bytes: 1 << 16,
-            n_points: 20,
-        },
-    ));
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let port = listener.local_addr().unwrap().port();
-    let stop = Arc::new(AtomicBool::new(false));
-    let (s, st) = (server.clone(), stop.clone());
-    std::thread::spawn(move || s.serve(listener, st));
+    let (port, stop, _server) = serve(policy, Execution::Chunk, 1);
 
     let (mut ws, meta) = connect(port);
     let obs_meta = map_get(&meta, "observation");

@@ -627,19 +627,15 @@ impl Config {
             ));
         }
         let objective = self.objective.build();
-        let steps_err = |key: &str, e: Error| match e {
-            Error::Config { reason, .. } => Error::config(key, reason),
-            other => other,
-        };
         for &n in &t.eval_steps {
             positive("train.eval_steps", n)?;
             objective
                 .check_steps(n)
-                .map_err(|e| steps_err("train.eval_steps", e))?;
+                .map_err(|r| Error::config("train.eval_steps", r))?;
         }
         objective
             .check_steps(p.num_inference_steps)
-            .map_err(|e| steps_err("policy.num_inference_steps", e))?;
+            .map_err(|r| Error::config("policy.num_inference_steps", r))?;
         if t.eval_every > 0 && t.eval_env.is_none() {
             return Err(Error::config(
                 "train.eval_env",

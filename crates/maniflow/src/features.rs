@@ -267,6 +267,20 @@ impl Features {
                     format!("dimensions must be positive, got {:?}", f.shape),
                 ));
             }
+            let elements = f
+                .shape
+                .iter()
+                .try_fold(1usize, |acc, d| acc.checked_mul(*d.max(&1)));
+            if elements.is_none_or(|n| n > 1 << 26) {
+                return Err(Error::config(
+                    key("shape"),
+                    format!(
+                        "{:?} exceeds the limit of {} values per frame",
+                        f.shape,
+                        1u64 << 26
+                    ),
+                ));
+            }
             if f.shape.iter().any(|d| *d > 1 << 20) {
                 return Err(Error::config(
                     key("shape"),
@@ -415,6 +429,10 @@ mod tests {
         assert!(ld.check_frame_shape(&[5]).is_err());
         for (bad, key) in [
             ("[features.a]\nkind = \"low_dim\"\nshape = [0]\n", "features.a.shape"),
+            (
+                "[features.cam]\nkind = \"rgb\"\nshape = [1000000, 1000000, 3]\n",
+                "features.cam.shape",
+            ),
             (
                 "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 4]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n",
                 "features.pc.shape",

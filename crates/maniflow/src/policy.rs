@@ -187,15 +187,15 @@ impl Policy {
         let p = &self.config.policy;
         let mut batch: Option<usize> = None;
         for f in self.features().iter() {
-            let frame = self.input_frame_shape(f);
+            // The frame as a request must send it (point clouds with the data's channels).
+            let want = Feature {
+                shape: self.input_frame_shape(f),
+                ..f.clone()
+            };
             let expected = || {
-                let mut want = Feature {
-                    shape: frame.clone(),
-                    ..f.clone()
-                }
-                .shape_text();
-                want.insert_str(1, &format!("batch, >= n_obs_steps = {}, ", p.n_obs_steps));
-                want
+                let mut text = want.shape_text();
+                text.insert_str(1, &format!("batch, >= n_obs_steps = {}, ", p.n_obs_steps));
+                text
             };
             let t = obs.get(&f.name).ok_or_else(|| Error::Shape {
                 name: f.name.clone(),
@@ -203,16 +203,18 @@ impl Policy {
                 got: vec![],
             })?;
             let sh = &t.shape;
-            let ok_frame = sh.len() == frame.len() + 2
-                && Feature {
-                    shape: frame.clone(),
-                    ..f.clone()
-                }
-                .check_frame_shape(&sh[2..])
-                .is_ok();
+            let ok_frame =
+                sh.len() == want.shape.len() + 2 && want.check_frame_shape(&sh[2..]).is_ok();
             if !ok_frame || sh[1] < p.n_obs_steps || sh[0] == 0 || batch.is_some_and(|b| b != sh[0])
             {
                 return Err(shape_err(&f.name, expected(), sh));
+            }
+            if sh.iter().product::<usize>() != t.data.len() {
+                return Err(Error::Shape {
+                    name: f.name.clone(),
+                    expected: format!("{} values for its shape", sh.iter().product::<usize>()),
+                    got: vec![t.data.len()],
+                });
             }
             batch = Some(sh[0]);
             if let Some(v) = t.data.iter().find(|v| !v.is_finite()) {
@@ -299,7 +301,8 @@ impl Policy {
     ) -> Result<Prediction> {
         let p = &self.config.policy;
         let inputs = self.preprocess(obs, device)?;
-        let b = self.check_observation(obs)?;
+        // `preprocess` checked the observation: every input is `[batch, n_obs_steps, ...]`.
+        let b = inputs.values().next().map_or(0, |t| t.dims()[0]);
         let expected = vec![b, p.horizon, p.action_dim];
         let x0 = match noise {
             Some(n) if n.shape != expected => {
@@ -327,7 +330,9 @@ impl Policy {
             }
         };
         let objective = self.config.objective.build();
-        objective.check_steps(steps)?;
+        objective
+            .check_steps(steps)
+            .map_err(|r| Error::config("steps", r))?;
         let ctx_tokens = self.net.encode(&inputs);
         let ctx = self.net.model.embed_context(ctx_tokens, None);
         let x = objective.sample(&self.net.model, &ctx, x0.to_tensor(device), steps);

@@ -33,6 +33,7 @@ pub fn load_acting_policy(
         .objective
         .build()
         .check_steps(steps)
+        .map_err(|r| Error::config("steps", r))
         .with_context(|| format!("--steps {steps} with the objective of {}", dir.display()))?;
     Ok((policy, steps))
 }

@@ -478,16 +478,18 @@ impl ReplayBuffer {
                 "<i8",
                 &ends,
             )?;
-            for (key, arr) in arrays {
-                if arr.shape.first() != Some(&total) {
-                    return Err(dataset_err(
+            let frames = |key: &str, shape: &[usize]| -> Result<()> {
+                if shape.first() == Some(&total) {
+                    Ok(())
+                } else {
+                    Err(dataset_err(
                         path,
-                        format!(
-                            "array `{key}` has shape {:?}, expected {total} frames",
-                            arr.shape
-                        ),
-                    ));
+                        format!("array `{key}` has shape {shape:?}, expected {total} frames"),
+                    ))
                 }
+            };
+            for (key, arr) in arrays {
+                frames(key, &arr.shape)?;
                 write_array(
                     &store,
                     &tmp,
@@ -498,15 +500,7 @@ impl ReplayBuffer {
                 )?;
             }
             for (key, arr) in images {
-                if arr.shape.first() != Some(&total) {
-                    return Err(dataset_err(
-                        path,
-                        format!(
-                            "image array `{key}` has shape {:?}, expected {total} frames",
-                            arr.shape
-                        ),
-                    ));
-                }
+                frames(key, &arr.shape)?;
                 write_array(
                     &store,
                     &tmp,

@@ -6,7 +6,7 @@
 //! average velocity from t1 = min(t + dt, 1) over dt, extrapolates to x1_hat = x_t1 + (1 - t1) v1,
 //! and the online network at (x_t, t, dt) regresses (x1_hat - x_t) / (1 - t).
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 
@@ -15,7 +15,8 @@ use serde::{Deserialize, Serialize};
 use super::sampling::{euler_sample, DtMode};
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::{
-    lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings, ObjectiveSpec,
+    column, interpolate, lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
+    ObjectiveSpec,
 };
 use crate::config::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
@@ -133,15 +134,6 @@ pub struct ConsistencyFlowObjective {
     pub cfg: ConsistencyFlowConfig,
     flow_t: TimeSampler,
     ct_t: TimeSampler,
-}
-
-/// `(1 - t) x0 + t x1` with t broadcast over `[batch, horizon, action_dim]`.
-fn interpolate(x0: Tensor<3>, x1: Tensor<3>, t: Tensor<3>) -> Tensor<3> {
-    x0 * (t.clone().neg() + 1.0) + x1 * t
-}
-
-fn column(values: &[f32], device: &Device) -> Tensor<1> {
-    Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), device)
 }
 
 impl ConsistencyFlowObjective {
@@ -325,6 +317,7 @@ mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
     use burn::module::Module;
+    use burn::tensor::Device;
 
     #[test]
     fn consistency_target_matches_hand_computation() {

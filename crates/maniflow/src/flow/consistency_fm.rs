@@ -18,7 +18,10 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
-use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use super::{
+    column, interpolate, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
+    ObjectiveSpec,
+};
 use crate::config::{finite, positive};
 use crate::error::{Error, Result};
 use crate::nn::ditx::{Ditx, EmbeddedContext};
@@ -118,13 +121,10 @@ impl Objective for ConsistencyFmObjective {
         let delta = self.cfg.delta as f32;
         let r: Vec<f32> = t.iter().map(|t| (t + delta).min(1.0)).collect();
         let s: Vec<f32> = t.iter().map(|&t| self.segment_end(t)).collect();
-        let col = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [b]), &plain);
+        let col = |v: &[f32]| column(v, &plain);
         let x1 = inputs.actions.inner().to_device(&plain);
         let x0 = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
-        let at = |v: &[f32]| {
-            let c = col(v).reshape([b, 1, 1]);
-            x0.clone() * (c.clone().neg() + 1.0) + x1.clone() * c
-        };
+        let at = |v: &[f32]| interpolate(x0.clone(), x1.clone(), col(v).reshape([b, 1, 1]));
         let (x_t, x_r, x_s) = (at(&t), at(&r), at(&s));
         let zeros = Tensor::<1>::zeros([b], &plain);
         // EMA side, no gradient: f at r (or the exact segment end at and past the boundary).

@@ -13,6 +13,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use super::sampling::CachedNetwork;
 use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
 use crate::config::positive;
 use crate::error::{Error, Result};
@@ -202,31 +203,25 @@ impl Objective for DdimObjective {
         }
     }
 
-    fn check_steps(&self, steps: usize) -> Result<()> {
-        self.steps_error(steps).map_or(Ok(()), Err)
+    fn check_steps(&self, steps: usize) -> std::result::Result<(), String> {
+        let t = self.cfg.num_train_timesteps;
+        if steps == 0 || steps > t {
+            return Err(format!(
+                "DDIM samples with 1 to objective.num_train_timesteps = {t} steps, got {steps}"
+            ));
+        }
+        Ok(())
     }
 
     /// DDIM (eta = 0) from `x0` ~ N(0, I) over [`DdimObjective::timesteps`].
     fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
-        let b = x0.dims()[0];
-        let device = x0.device();
         let ts = self.timesteps(steps);
         let ratio = self.cfg.num_train_timesteps / ts.len();
+        let mut net_at = CachedNetwork::new(net, ctx);
         let mut x = x0;
-        let mut cached_kv = None;
         for &k in &ts {
-            let c = net.condition(
-                Tensor::full([b], k as f64 / self.cfg.num_train_timesteps as f64, &device),
-                Tensor::zeros([b], &device),
-                ctx,
-            );
-            let out = if net.context_depends_on_time() {
-                let kv = net.context_kv(ctx, &c);
-                net.forward_cached(x.clone(), c, &kv)
-            } else {
-                let kv = cached_kv.get_or_insert_with(|| net.context_kv(ctx, &c));
-                net.forward_cached(x.clone(), c, kv)
-            };
+            let t = k as f64 / self.cfg.num_train_timesteps as f64;
+            let out = net_at.forward(x.clone(), t, 0.0);
             let at = self.alpha_bar(k);
             // set_alpha_to_one: the step before k = 0 is the clean chunk.
             let ap = if k >= ratio {
@@ -248,20 +243,6 @@ impl Objective for DdimObjective {
             x = a_hat * ap.sqrt() + e_hat * (1.0 - ap).sqrt();
         }
         x
-    }
-}
-
-impl DdimObjective {
-    fn steps_error(&self, steps: usize) -> Option<Error> {
-        let t = self.cfg.num_train_timesteps;
-        (steps == 0 || steps > t).then(|| {
-            Error::config(
-                "steps",
-                format!(
-                    "DDIM samples with 1 to objective.num_train_timesteps = {t} steps, got {steps}"
-                ),
-            )
-        })
     }
 }
 
@@ -310,7 +291,7 @@ mod tests {
         assert_eq!(obj.timesteps(1), vec![0]);
         assert_eq!(obj.timesteps(1000).len(), 100);
         assert!(obj.check_steps(100).is_ok());
-        let e = obj.check_steps(101).unwrap_err().to_string();
+        let e = obj.check_steps(101).unwrap_err();
         assert!(
             e.contains("num_train_timesteps = 100") && e.contains("101"),
             "{e}"

@@ -10,7 +10,10 @@ use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
-use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use super::{
+    column, interpolate, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
+    ObjectiveSpec,
+};
 use crate::error::{Error, Result};
 use crate::nn::ditx::{Ditx, EmbeddedContext};
 
@@ -120,9 +123,8 @@ impl Objective for FlowMatchingObjective {
         let (noise, t) = self.draw(inputs.seed, b, h * a);
         let x1 = inputs.actions.inner().to_device(&plain);
         let x0 = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
-        let t = Tensor::<1>::from_data(TensorData::new(t, [b]), &plain);
-        let t3 = t.clone().reshape([b, 1, 1]);
-        let x_t = x0.clone() * (t3.clone().neg() + 1.0) + x1.clone() * t3;
+        let t = column(&t, &plain);
+        let x_t = interpolate(x0.clone(), x1.clone(), t.clone().reshape([b, 1, 1]));
         let target = x1 - x0;
         let pred = inputs.online.forward(
             lift(x_t, &device),

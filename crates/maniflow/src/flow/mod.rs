@@ -169,11 +169,12 @@ pub trait Objective: std::fmt::Debug + Send + Sync {
         true
     }
 
-    /// Refuses a step count the sampler cannot use, with the reason (checked before sampling by
-    /// `Policy::predict`, so eval, serve and predict all refuse it).
-    fn check_steps(&self, steps: usize) -> Result<()> {
+    /// Refuses a step count the sampler cannot use, saying why (the caller names the key or
+    /// flag: `Policy::predict`, the CLI before evaluating or serving, and config validation for
+    /// `policy.num_inference_steps` and `train.eval_steps`).
+    fn check_steps(&self, steps: usize) -> std::result::Result<(), String> {
         if steps == 0 {
-            return Err(crate::error::Error::config("steps", "must be at least 1"));
+            return Err("must be at least 1".into());
         }
         Ok(())
     }
@@ -194,6 +195,20 @@ pub trait ObjectiveSpec: Objective + Sized + 'static {
     type Settings: ObjectiveSettings;
     /// Builds the objective.
     fn new(settings: &Self::Settings) -> Self;
+}
+
+/// `(1 - t) x0 + t x1` with t broadcast over `[batch, horizon, action_dim]` (the straight path
+/// from noise x0 to actions x1 that every flow objective trains on).
+pub(crate) fn interpolate(x0: Tensor<3>, x1: Tensor<3>, t: Tensor<3>) -> Tensor<3> {
+    x0 * (t.clone().neg() + 1.0) + x1 * t
+}
+
+/// A `[len]` tensor of `values` on `device`.
+pub(crate) fn column(values: &[f32], device: &Device) -> Tensor<1> {
+    Tensor::from_data(
+        burn::tensor::TensorData::new(values.to_vec(), [values.len()]),
+        device,
+    )
 }
 
 /// Moves a plain tensor onto `device`'s autodiff graph when it has one (as a constant leaf).

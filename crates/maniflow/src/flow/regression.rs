@@ -5,6 +5,7 @@
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
+use super::sampling::CachedNetwork;
 use super::{LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
 use crate::error::Result;
 use crate::nn::ditx::{Ditx, EmbeddedContext};
@@ -31,11 +32,8 @@ impl RegressionObjective {
     /// - ctx: embedded context of batch `b` -> `[b, horizon, action_dim]`
     pub fn predict(net: &Ditx, ctx: &EmbeddedContext, action_dim: usize) -> Tensor<3> {
         let b = ctx.vis.dims()[0];
-        let device = ctx.vis.device();
-        let zeros = Tensor::<1>::zeros([b], &device);
-        let c = net.condition(zeros.clone(), zeros, ctx);
-        let kv = net.context_kv(ctx, &c);
-        net.forward_cached(Tensor::zeros([b, net.horizon, action_dim], &device), c, &kv)
+        let x = Tensor::zeros([b, net.horizon, action_dim], &ctx.vis.device());
+        CachedNetwork::new(net, ctx).forward(x, 0.0, 0.0)
     }
 }
 

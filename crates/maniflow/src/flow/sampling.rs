@@ -45,27 +45,51 @@ pub fn euler_sample_with(
     steps: usize,
     step_input: impl Fn(f64, f64) -> f64,
 ) -> Tensor<3> {
-    let b = x0.dims()[0];
-    let device = x0.device();
     let dt = 1.0 / steps as f64;
+    let mut net_at = CachedNetwork::new(net, ctx);
     let mut x = x0;
-    let mut cached_kv = None;
     for i in 0..steps {
         let t_i = i as f64 / steps as f64;
-        let dt_in = step_input(t_i, dt);
-        let c = net.condition(
-            Tensor::full([b], t_i, &device),
-            Tensor::full([b], dt_in, &device),
-            ctx,
-        );
-        let v = if net.context_depends_on_time() {
-            let kv = net.context_kv(ctx, &c);
-            net.forward_cached(x.clone(), c, &kv)
-        } else {
-            let kv = cached_kv.get_or_insert_with(|| net.context_kv(ctx, &c));
-            net.forward_cached(x.clone(), c, kv)
-        };
+        let v = net_at.forward(x.clone(), t_i, step_input(t_i, dt));
         x = x + v * dt;
     }
     x
+}
+
+/// The network's output for one observation at any (x, t, step input) during sampling, with the
+/// cross-attention keys/values of the context computed once (unless the context depends on t,
+/// with `pre_norm_modality`). Every sampler (Euler, DDIM) goes through it.
+pub struct CachedNetwork<'a> {
+    net: &'a Ditx,
+    ctx: &'a EmbeddedContext,
+    kv: Option<Vec<crate::nn::attention::CrossKv>>,
+}
+
+impl<'a> CachedNetwork<'a> {
+    /// Nothing is computed until the first call.
+    pub fn new(net: &'a Ditx, ctx: &'a EmbeddedContext) -> Self {
+        Self { net, ctx, kv: None }
+    }
+
+    /// The network at `x` with time `t` and step input `step` for every row.
+    ///
+    /// # Shapes
+    /// - x: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
+    pub fn forward(&mut self, x: Tensor<3>, t: f64, step: f64) -> Tensor<3> {
+        let b = x.dims()[0];
+        let device = x.device();
+        let c = self.net.condition(
+            Tensor::full([b], t, &device),
+            Tensor::full([b], step, &device),
+            self.ctx,
+        );
+        if self.net.context_depends_on_time() {
+            let kv = self.net.context_kv(self.ctx, &c);
+            self.net.forward_cached(x, c, &kv)
+        } else {
+            let (net, ctx) = (self.net, self.ctx);
+            let kv = self.kv.get_or_insert_with(|| net.context_kv(ctx, &c));
+            net.forward_cached(x, c, kv)
+        }
+    }
 }

@@ -16,14 +16,15 @@
 //! target, the two-half-step target is the flow map of the model itself, whose optimum can stay
 //! multimodal at one step.
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
 use super::{
-    lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings, ObjectiveSpec,
+    column, interpolate, lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
+    ObjectiveSpec,
 };
 use crate::config::{finite, unit_interval};
 use crate::error::{Error, Result};
@@ -89,10 +90,6 @@ pub struct ShortcutObjective {
     cfg: ShortcutConfig,
 }
 
-fn column(values: &[f32], device: &Device) -> Tensor<1> {
-    Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), device)
-}
-
 impl ShortcutObjective {
     /// Number of self-consistency rows in a batch of `batch`.
     pub fn bootstrap_rows(&self, batch: usize) -> usize {
@@ -145,7 +142,7 @@ impl ShortcutObjective {
         let x0 = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), [b, h, a]), &device);
         let t = column(&draws.t, &device);
         let t3 = t.clone().reshape([b, 1, 1]);
-        let x_t = x0.clone() * (t3.clone().neg() + 1.0) + actions.clone() * t3;
+        let x_t = interpolate(x0.clone(), actions.clone(), t3);
         let mut targets = Vec::new();
         if nf > 0 {
             targets.push(actions.narrow(0, 0, nf) - x0.narrow(0, 0, nf));
@@ -219,16 +216,12 @@ impl Objective for ShortcutObjective {
     }
 
     /// The trained step sizes are 1, 1/2, ..., 1/T: a step count must be a power of two up to T.
-    fn check_steps(&self, steps: usize) -> Result<()> {
+    fn check_steps(&self, steps: usize) -> std::result::Result<(), String> {
         let t = self.cfg.denoise_timesteps;
         if steps == 0 || !steps.is_power_of_two() || steps > t {
-            return Err(Error::config(
-                "steps",
-                format!(
-                    "a shortcut model samples with a power of two of steps up to \
-                     objective.denoise_timesteps = {t} (the step sizes it was trained on), got \
-                     {steps}"
-                ),
+            return Err(format!(
+                "a shortcut model samples with a power of two of steps up to \
+                 objective.denoise_timesteps = {t} (the step sizes it was trained on), got {steps}"
             ));
         }
         Ok(())
@@ -249,6 +242,7 @@ impl ObjectiveSpec for ShortcutObjective {
 mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
+    use burn::tensor::Device;
 
     #[test]
     fn draws_put_steps_on_powers_of_two_and_t_on_their_grid() {
@@ -260,7 +254,7 @@ mod tests {
         // Step counts: powers of two up to T only.
         assert!(obj.check_steps(1).is_ok() && obj.check_steps(8).is_ok());
         for bad in [0, 3, 10, 16] {
-            let e = obj.check_steps(bad).unwrap_err().to_string();
+            let e = obj.check_steps(bad).unwrap_err();
             assert!(
                 e.contains("power of two") && e.contains(&bad.to_string()),
                 "{e}"
