@@ -61,7 +61,7 @@ pub fn view_for(policy: &maniflow::Policy) -> SimView {
         None => SimView::Cloud {
             rgb: features
                 .point_cloud()
-                .is_some_and(|pc| policy.input_frame_shape(pc).last() == Some(&6)),
+                .is_some_and(|pc| policy.input_feature(pc).channels() == 6),
         },
     }
 }

@@ -14,7 +14,7 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::Message;
 
-use maniflow::features::{Feature, FeatureKind};
+use maniflow::features::FeatureKind;
 use maniflow::rollout::EnvObs;
 use maniflow::weights::HostTensor;
 use maniflow::Policy;
@@ -104,7 +104,8 @@ impl PolicyServer {
             .iter()
             .map(|f| {
                 let mut shape: Vec<Value> = p
-                    .input_frame_shape(f)
+                    .input_feature(f)
+                    .shape
                     .iter()
                     .map(|&d| (d as i64).into())
                     .collect();
@@ -302,10 +303,7 @@ impl PolicyServer {
         let mut frames: Vec<EnvObs> = Vec::new();
         let mut form: Option<(usize, String)> = None;
         for f in policy.features().iter() {
-            let want = Feature {
-                shape: policy.input_frame_shape(f),
-                ..f.clone()
-            };
+            let want = policy.input_feature(f);
             let arr = NdArray::from_value(
                 wire::get(&req, &f.name).ok_or_else(|| WireError::Missing(f.name.clone()))?,
                 &f.name,

@@ -166,18 +166,16 @@ impl Policy {
         Features::from_config(&self.config)
     }
 
-    /// The frame shape a request or environment must send for `feature`: point clouds with the
-    /// channel count of the training data (the normaliser's), which may exceed the model's.
-    pub fn input_frame_shape(&self, feature: &Feature) -> Vec<usize> {
-        let mut shape = feature.shape.clone();
-        if feature.kind == FeatureKind::PointCloud {
-            if let Ok(n) = self.normalizer.get(&feature.name) {
-                *shape
-                    .last_mut()
-                    .expect("point cloud frames are [points, channels]") = n.channels();
+    /// `feature` as a request or environment must send it: point clouds with the channel
+    /// count of the training data (the normaliser's), which may exceed the model's.
+    pub fn input_feature(&self, feature: &Feature) -> Feature {
+        let mut f = feature.clone();
+        if f.kind == FeatureKind::PointCloud {
+            if let (Ok(n), Some(c)) = (self.normalizer.get(&f.name), f.shape.last_mut()) {
+                *c = n.channels();
             }
         }
-        shape
+        f
     }
 
     /// Checks an observation batch against the declared features and the normaliser: every
@@ -188,10 +186,7 @@ impl Policy {
         let mut batch: Option<usize> = None;
         for f in self.features().iter() {
             // The frame as a request must send it (point clouds with the data's channels).
-            let want = Feature {
-                shape: self.input_frame_shape(f),
-                ..f.clone()
-            };
+            let want = self.input_feature(f);
             let expected = || {
                 let mut text = want.shape_text();
                 text.insert_str(1, &format!("batch, >= n_obs_steps = {}, ", p.n_obs_steps));

@@ -9,7 +9,7 @@ use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::features::{Feature, FeatureKind};
+use crate::features::FeatureKind;
 use crate::policy::{Observation, Policy};
 use crate::weights::HostTensor;
 
@@ -225,10 +225,7 @@ pub fn check_compatible(spec: &EnvSpec, policy: &Policy) -> Result<()> {
     let p = &policy.config.policy;
     let mut problems = Vec::new();
     for f in policy.features().iter() {
-        let want = Feature {
-            shape: policy.input_frame_shape(f),
-            ..f.clone()
-        };
+        let want = policy.input_feature(f);
         match spec.feature(&f.name) {
             None => problems.push(format!("`{}`: the env does not produce it", f.name)),
             Some(e) if e.kind != f.kind || want.check_frame_shape(&e.shape).is_err() => problems

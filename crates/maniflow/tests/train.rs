@@ -437,7 +437,7 @@ fn declared_features_drive_data_policy_and_checkpoint() {
     assert_eq!(pred.action.shape, vec![1, 3, 2]);
     let e = policy
         .predict(
-            &Observation::from_features([("cloud", cloud)]),
+            &Observation::from_features([("cloud", cloud.clone())]),
             None,
             2,
             0,
@@ -446,6 +446,25 @@ fn declared_features_drive_data_policy_and_checkpoint() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("proprio") && e.contains("missing"), "{e}");
+    // A tensor whose values do not fill its shape is an error, not a slice panic.
+    let short = HostTensor {
+        shape: vec![1, 2, 3],
+        data: vec![0.0; 5],
+    };
+    let e = policy
+        .predict(
+            &Observation::from_features([("cloud", cloud), ("proprio", short)]),
+            None,
+            2,
+            0,
+            &device,
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("proprio") && e.contains("values for its shape"),
+        "{e}"
+    );
 }
 
 /// A small image dataset: a bright square moves towards the image centre; the action is its
