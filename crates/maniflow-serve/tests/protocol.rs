@@ -51,11 +51,7 @@ fn start_with(execution: Execution, perturbed: bool) -> (u16, Arc<AtomicBool>, A
         net =
             maniflow::weights::load_into(net, &tensors, std::path::Path::new("perturbed")).unwrap();
     }
-    let policy = Policy {
-        net,
-        config,
-        normalizer,
-    };
+    let policy = Policy::new(config, normalizer, net);
     serve(policy, execution, 2)
 }
 
@@ -313,11 +309,8 @@ fn image_policies_are_served_and_validated() {
     let mut normalizer = Normalizer::default();
     normalizer.keys.insert("agent_pos".into(), identity(3));
     normalizer.keys.insert("action".into(), identity(2));
-    let policy = Policy {
-        net: PolicyNet::new(&config, &device),
-        config,
-        normalizer,
-    };
+    let net = PolicyNet::new(&config, &device);
+    let policy = Policy::new(config, normalizer, net);
     let (port, stop, _server) = serve(policy, Execution::Chunk, 1);
 
     let (mut ws, meta) = connect(port);

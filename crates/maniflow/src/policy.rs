@@ -2,6 +2,7 @@
 //! holds all four, so a checkpoint alone is enough to act.
 
 use std::collections::BTreeMap;
+use std::sync::{Arc, OnceLock};
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -14,8 +15,10 @@ use crate::data::loader::preprocess_points;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
 use crate::features::{keys, Feature, FeatureKind, Features};
+use crate::flow::CachedNetwork;
 use crate::nn::ditx::Ditx;
 use crate::nn::image_encoder::ImageEncoder;
+use crate::nn::inference::{InferencePath, PolicyEngine};
 use crate::nn::pointnet::ObsEncoder;
 use crate::weights::HostTensor;
 
@@ -142,6 +145,10 @@ pub struct Prediction {
 }
 
 /// A policy ready to act: the network on a plain (non-autodiff) device, its normaliser and config.
+///
+/// On the CPU, DiT-X runs on the inference engine ([`crate::nn::inference`]) built from the
+/// network on first use (see [`Policy::with_inference`]); the network is read-only after
+/// construction so that the engine never goes stale.
 #[derive(Debug, Clone)]
 pub struct Policy {
     /// The config that produced it.
@@ -149,7 +156,12 @@ pub struct Policy {
     /// Normaliser fitted on its training data.
     pub normalizer: Normalizer,
     /// Network (the EMA weights when loaded from a checkpoint).
-    pub net: PolicyNet,
+    net: PolicyNet,
+    /// How DiT-X runs on the CPU.
+    inference: InferencePath,
+    /// The engine built from `net` for `inference` once needed (`None`: the engine does not
+    /// compute this network), shared by clones: `net` never changes.
+    engine: Arc<OnceLock<Option<PolicyEngine>>>,
 }
 
 fn shape_err(name: &str, expected: String, got: &[usize]) -> Error {
@@ -161,6 +173,55 @@ fn shape_err(name: &str, expected: String, got: &[usize]) -> Error {
 }
 
 impl Policy {
+    /// A policy from its config, normaliser and network; on the CPU it runs DiT-X on the f32
+    /// inference engine.
+    pub fn new(config: Config, normalizer: Normalizer, net: PolicyNet) -> Self {
+        Self {
+            config,
+            normalizer,
+            net,
+            inference: InferencePath::default(),
+            engine: Arc::new(OnceLock::new()),
+        }
+    }
+
+    /// The same policy with DiT-X running on `path` on the CPU (Burn's own ops, or the engine
+    /// with f32 or bfloat16 weights).
+    pub fn with_inference(self, path: InferencePath) -> Self {
+        Self {
+            inference: path,
+            engine: Arc::new(OnceLock::new()),
+            ..self
+        }
+    }
+
+    /// How DiT-X runs on the CPU.
+    pub fn inference(&self) -> InferencePath {
+        self.inference
+    }
+
+    /// The network.
+    pub fn net(&self) -> &PolicyNet {
+        &self.net
+    }
+
+    /// The network, for a caller that keeps it (the policy's engine is dropped).
+    pub fn into_net(self) -> PolicyNet {
+        self.net
+    }
+
+    /// The inference engine on `device`: on the CPU unless the policy runs on Burn's ops or
+    /// the engine does not compute its network (built on the first call).
+    pub fn engine(&self, device: &Device) -> Option<&PolicyEngine> {
+        let precision = self.inference.precision()?;
+        if *device != Device::flex() {
+            return None;
+        }
+        self.engine
+            .get_or_init(|| PolicyEngine::new(&self.net, precision))
+            .as_ref()
+    }
+
     /// The observation features this policy reads.
     pub fn features(&self) -> Features {
         Features::from_config(&self.config)
@@ -328,9 +389,17 @@ impl Policy {
         objective
             .check_steps(steps)
             .map_err(|r| Error::config("steps", r))?;
-        let ctx_tokens = self.net.encode(&inputs);
-        let ctx = self.net.model.embed_context(ctx_tokens, None);
-        let x = objective.sample(&self.net.model, &ctx, x0.to_tensor(device), steps);
+        let x0 = x0.to_tensor(device);
+        let x = match self.engine(device) {
+            Some(engine) => {
+                let ctx = engine.context(&self.net, &inputs);
+                objective.sample(&mut CachedNetwork::on_engine(&engine.ditx, ctx), x0, steps)
+            }
+            None => {
+                let ctx = self.net.model.embed_context(self.net.encode(&inputs), None);
+                objective.sample(&mut CachedNetwork::new(&self.net.model, &ctx), x0, steps)
+            }
+        };
         let mut pred = HostTensor::from_tensor(&x);
         self.normalizer
             .get(keys::ACTION)?

@@ -262,11 +262,7 @@ pub fn policy_from_state_dict(
             reason: format!("point-cloud normaliser has {pc} channels, config needs {want}"),
         });
     }
-    Ok(Policy {
-        config: config.clone(),
-        normalizer,
-        net,
-    })
+    Ok(Policy::new(config.clone(), normalizer, net))
 }
 
 #[cfg(test)]

@@ -103,6 +103,40 @@ fn tiny_policy_learns_saves_loads_and_acts() {
         .unwrap();
     assert_eq!(a, again);
     assert_eq!(a.action.shape, vec![1, 3, 2]);
+    // The CPU inference engine (the default) computes what Burn's ops compute; its bfloat16
+    // weights stay within a percent of the action range. At 1 and at 10 steps.
+    use maniflow::nn::inference::InferencePath;
+    for steps in [1, 10] {
+        let act = |path| {
+            policy
+                .clone()
+                .with_inference(path)
+                .predict(&obs, Some(&noise), steps, 0, &device)
+                .unwrap()
+                .action_pred
+                .data
+        };
+        let (engine, burn, bf16) = (
+            act(InferencePath::Engine),
+            act(InferencePath::Burn),
+            act(InferencePath::EngineBf16),
+        );
+        let max_diff = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max)
+        };
+        let range = burn.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-3);
+        assert!(
+            max_diff(&engine, &burn) < 1e-4 * range.max(1.0),
+            "{steps} steps: engine {engine:?} vs burn {burn:?}"
+        );
+        assert!(
+            max_diff(&bf16, &burn) < 1e-2 * range,
+            "{steps} steps: bf16 {bf16:?} vs burn {burn:?}"
+        );
+    }
     // Issue 10, class 5: NaN noise, NaN weights or a degenerate normaliser never yield an action.
     let mut nan_noise = noise.clone();
     nan_noise.data[3] = f32::NAN;
@@ -110,12 +144,13 @@ fn tiny_policy_learns_saves_loads_and_acts() {
         .predict(&obs, Some(&nan_noise), 1, 0, &device)
         .unwrap_err();
     assert!(e.to_string().contains("noise"), "{e}");
-    let mut broken = policy.clone();
-    let mut w = maniflow::weights::collect(&broken.net);
+    let mut w = maniflow::weights::collect(policy.net());
     for t in w.values_mut() {
         t.data.iter_mut().for_each(|x| *x = f32::NAN);
     }
-    broken.net = maniflow::weights::load_into(broken.net, &w, Path::new("nan")).unwrap();
+    let net =
+        maniflow::weights::load_into(policy.clone().into_net(), &w, Path::new("nan")).unwrap();
+    let broken = maniflow::Policy::new(policy.config.clone(), policy.normalizer.clone(), net);
     let e = broken
         .predict(&obs, Some(&noise), 1, 0, &device)
         .unwrap_err();
@@ -551,7 +586,7 @@ fn image_policy_trains_saves_loads_and_acts() {
     assert!(losses(&out).iter().all(|(_, l)| l.is_finite()));
     let device = Device::flex();
     let policy = checkpoint::load_policy(&out, &device).unwrap();
-    assert!(policy.net.image_encoder.is_some() && policy.net.obs_encoder.is_none());
+    assert!(policy.net().image_encoder.is_some() && policy.net().obs_encoder.is_none());
     let buf = ReplayBuffer::open_with_images(&data, &["state"], &["img"]).unwrap();
     let frames = [3usize, 4];
     let image: Vec<f32> = frames

@@ -34,9 +34,69 @@ pub struct Args {
     /// Write the results as JSON here.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
+    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
+    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
+    pub inference: maniflow::nn::inference::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: String,
+}
+
+/// Sums `data` with 16 independent partial sums (so that it streams at full speed).
+fn stream_sum(data: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    for c in data.chunks_exact(16) {
+        for i in 0..16 {
+            acc[i] += c[i];
+        }
+    }
+    acc.iter().sum()
+}
+
+/// Read bandwidth in GB/s of `threads` threads each streaming its share of a `bytes`-long
+/// buffer (median of 5 passes after one warm-up pass).
+fn read_bandwidth(bytes: usize, threads: usize) -> f64 {
+    let data: Vec<f32> = (0..bytes / 4).map(|i| (i % 7) as f32).collect();
+    let share = data.len().div_ceil(threads);
+    let mut times = Vec::new();
+    let mut sink = 0.0;
+    for pass in 0..6 {
+        let t0 = Instant::now();
+        sink += std::thread::scope(|s| {
+            let handles: Vec<_> = data
+                .chunks(share)
+                .map(|c| s.spawn(move || stream_sum(c)))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or(0.0))
+                .sum::<f32>()
+        });
+        if pass > 0 {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    std::hint::black_box(sink);
+    bytes as f64 / stats(times).0 / 1e9
+}
+
+/// Peak resident memory of this process in MiB since start or the last [`reset_peak_rss`]
+/// (Linux `VmHWM`; `None` elsewhere).
+fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+/// Restarts the peak-memory count at the current resident size (Linux).
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+fn mib(v: Option<f64>) -> String {
+    v.map_or("-".into(), |m| format!("{m:.0} MiB"))
 }
 
 fn stats(mut xs: Vec<f64>) -> (f64, f64) {
@@ -71,11 +131,31 @@ pub fn run(args: Args) -> Result<()> {
         .unwrap_or(1);
     let mut results = Vec::new();
     println!(
-        "device {}, {threads} hardware threads, features: x86-v4={} mimalloc={}",
+        "device {}, {threads} hardware threads, features: x86-v4={} mimalloc={}, engine SIMD {:?}, inference {}",
         args.device,
         cfg!(feature = "x86-v4"),
-        cfg!(feature = "mimalloc")
+        cfg!(feature = "mimalloc"),
+        maniflow::nn::inference::kernels::Simd::detect(),
+        args.inference,
     );
+    let workers = rayon::current_num_threads();
+    let bandwidth = [
+        (32usize << 20, 1),
+        (32 << 20, workers),
+        (1 << 30, 1),
+        (1 << 30, workers),
+    ]
+    .map(|(bytes, n)| {
+        let gbs = read_bandwidth(bytes, n);
+        println!(
+            "memory read bandwidth, {} MiB buffer, {n} thread(s): {gbs:.1} GB/s",
+            bytes >> 20
+        );
+        serde_json::json!({"buffer_mib": bytes >> 20, "threads": n, "gb_per_s": gbs})
+    });
+    // Main-memory bandwidth with every worker: the bound of a step whose weights do not fit in
+    // the caches.
+    let dram_gbs = bandwidth[3]["gb_per_s"].as_f64().unwrap_or(f64::NAN);
     for name in &args.configs {
         let cfg = Config::load(
             name,
@@ -104,6 +184,7 @@ pub fn run(args: Args) -> Result<()> {
                 .collect(),
             action: rand_vec(b * p.horizon * p.action_dim),
         };
+        reset_peak_rss();
         let mut state = TrainState::new(&cfg, &device);
         let n_params = burn::module::Module::num_params(&state.online);
         // Warm-up steps (allocations, kernel selection), then timed steps.
@@ -117,10 +198,14 @@ pub fn run(args: Args) -> Result<()> {
             train_times.push(t0.elapsed().as_secs_f64());
         }
         let (train_med, train_p90) = stats(train_times);
+        let train_rss = peak_rss_mib();
         println!(
-            "{name}: {n_params} parameters; training step (batch {b}): median {:.3} s, p90 {:.3} s",
-            train_med, train_p90
+            "{name}: {n_params} parameters; training step (batch {b}): median {:.3} s, p90 {:.3} s, peak RSS {}",
+            train_med, train_p90, mib(train_rss)
         );
+        let ema = state.ema.clone();
+        drop(state);
+        reset_peak_rss();
 
         let mut normalizer = Normalizer::default();
         for f in features.iter() {
@@ -131,11 +216,7 @@ pub fn run(args: Args) -> Result<()> {
         normalizer
             .keys
             .insert(keys::ACTION.into(), identity_normalizer(p.action_dim));
-        let policy = Policy {
-            config: cfg.clone(),
-            normalizer,
-            net: state.ema.clone(),
-        };
+        let policy = Policy::new(cfg.clone(), normalizer, ema).with_inference(args.inference);
         // One observation of every feature (point clouds of exactly `fps_points` points).
         let obs = Observation::from_features(features.iter().map(|f| {
             let mut shape = vec![1, p.n_obs_steps];
@@ -163,14 +244,43 @@ pub fn run(args: Args) -> Result<()> {
             );
             infer.push(serde_json::json!({"steps": steps, "median_ms": med, "p90_ms": p90}));
         }
+        let infer_rss = peak_rss_mib();
+        // The roofline of one sampling step: the weights it reads, at the measured bandwidth.
+        let step_bytes = policy.engine(&device).map(|e| e.ditx.step_weight_bytes());
+        let per_step_ms = match (infer.first(), infer.last()) {
+            (Some(a), Some(z)) if z["steps"].as_u64() > a["steps"].as_u64() => {
+                let (n0, n1) = (a["steps"].as_f64(), z["steps"].as_f64());
+                let (t0, t1) = (a["median_ms"].as_f64(), z["median_ms"].as_f64());
+                match (n0, n1, t0, t1) {
+                    (Some(n0), Some(n1), Some(t0), Some(t1)) => Some((t1 - t0) / (n1 - n0)),
+                    _ => None,
+                }
+            }
+            _ => None,
+        };
+        let roofline = step_bytes.map(|bytes| {
+            let bound_ms = bytes as f64 / (dram_gbs * 1e9) * 1e3;
+            let achieved = per_step_ms.map(|ms| bytes as f64 / (ms * 1e-3) / 1e9);
+            println!(
+                "{name}: one sampling step reads {:.1} MB of weights: bound {bound_ms:.2} ms at {dram_gbs:.1} GB/s; measured {} per step ({} GB/s); peak RSS {}",
+                bytes as f64 / 1e6,
+                per_step_ms.map_or("-".into(), |ms| format!("{ms:.2} ms")),
+                achieved.map_or("-".into(), |g| format!("{g:.1}")),
+                mib(infer_rss),
+            );
+            serde_json::json!({"step_weight_bytes": bytes, "bound_ms": bound_ms,
+                "per_step_ms": per_step_ms, "achieved_gb_per_s": achieved})
+        });
         results.push(serde_json::json!({
             "config": name, "parameters": n_params, "train_batch": b,
             "train_step_median_s": train_med, "train_step_p90_s": train_p90, "inference": infer,
+            "train_peak_rss_mib": train_rss, "inference_peak_rss_mib": infer_rss,
+            "inference_path": args.inference.to_string(), "roofline": roofline,
         }));
     }
     if let Some(out) = &args.out {
-        let doc =
-            serde_json::json!({"device": args.device, "threads": threads, "results": results});
+        let doc = serde_json::json!({"device": args.device, "threads": threads,
+            "bandwidth": bandwidth, "results": results});
         std::fs::write(out, serde_json::to_string_pretty(&doc)?)?;
         println!("wrote {}", out.display());
     }

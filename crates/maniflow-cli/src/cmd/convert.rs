@@ -46,8 +46,8 @@ pub fn run(args: Args) -> Result<()> {
         &args.out,
         &cfg,
         &policy.normalizer,
-        &policy.net,
-        &policy.net,
+        policy.net(),
+        policy.net(),
         &BTreeMap::new(),
         &state,
     )?;

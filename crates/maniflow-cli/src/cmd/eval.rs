@@ -29,6 +29,10 @@ pub struct Args {
     /// JSON report.
     #[arg(long)]
     pub out: PathBuf,
+    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
+    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
+    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
+    pub inference: maniflow::nn::inference::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -63,7 +67,8 @@ pub fn run_eval(
 /// project's MetaWorld client against it.
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
     let device = crate::device::parse(&args.device)?;
-    let (policy, steps) = super::load_acting_policy(&args.checkpoint, args.steps, &device)?;
+    let (policy, steps) =
+        super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
     let evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
     let report = evaluator.run(task, args.episodes, args.seed, &args.out, false)?;
     println!(
@@ -85,7 +90,8 @@ pub fn run(args: Args) -> Result<()> {
     let device = crate::device::parse(&args.device)?;
     // Resolve the environment before loading anything, so a typo fails fast.
     crate::envs::make(&args.env, crate::envs::SimView::Cloud { rgb: false })?;
-    let (policy, steps) = super::load_acting_policy(&args.checkpoint, args.steps, &device)?;
+    let (policy, steps) =
+        super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
     let settings = EvalSettings {
         episodes: args.episodes,
         seed: args.seed,

@@ -12,20 +12,24 @@ pub mod sim;
 pub mod train;
 
 use anyhow::Context;
+use maniflow::nn::inference::InferencePath;
 use maniflow::train::checkpoint;
 use maniflow::{Error, Policy};
 
 /// The acting (EMA) policy of a checkpoint or run folder, and the Euler step count to use:
-/// `steps`, or the checkpoint's `policy.num_inference_steps`.
+/// `steps`, or the checkpoint's `policy.num_inference_steps`; DiT-X runs on `inference` on the
+/// CPU.
 pub fn load_acting_policy(
     path: &std::path::Path,
     steps: Option<usize>,
+    inference: InferencePath,
     device: &burn::tensor::Device,
 ) -> anyhow::Result<(Policy, usize)> {
     let dir = checkpoint::resolve(path)?;
     let policy = checkpoint::load(&dir)?
         .policy(device)
-        .with_context(|| format!("loading {}", dir.display()))?;
+        .with_context(|| format!("loading {}", dir.display()))?
+        .with_inference(inference);
     let steps = steps.unwrap_or(policy.config.policy.num_inference_steps);
     // Refuse a step count the checkpoint's objective cannot sample with before anything runs.
     policy

@@ -30,6 +30,10 @@ pub struct Args {
     /// Output file: `action_pred` [B, horizon, action_dim] and `action` [B, n_action_steps, action_dim].
     #[arg(long)]
     pub out: PathBuf,
+    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
+    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
+    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
+    pub inference: maniflow::nn::inference::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -59,7 +63,8 @@ pub fn run(args: Args) -> Result<()> {
     let dir = checkpoint::resolve(&args.checkpoint)?;
     let policy = checkpoint::load(&dir)?
         .policy(&device)
-        .with_context(|| format!("loading {}", dir.display()))?;
+        .with_context(|| format!("loading {}", dir.display()))?
+        .with_inference(args.inference);
     let (mut obs, _) = read_safetensors(&args.obs)?;
     let mut features = BTreeMap::new();
     for f in policy.features().iter() {

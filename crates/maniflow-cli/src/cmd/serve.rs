@@ -36,6 +36,10 @@ pub struct Args {
     /// Largest accepted request, in MiB.
     #[arg(long, default_value_t = 64)]
     pub max_message_mib: usize,
+    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
+    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
+    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
+    pub inference: maniflow::nn::inference::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -50,7 +54,8 @@ pub fn build(args: &Args) -> Result<PolicyServer> {
         "ensemble" => Execution::Ensemble { k: args.ensemble_k },
         other => bail!("unknown --execution `{other}` (expected chunk or ensemble)"),
     };
-    let (policy, steps) = super::load_acting_policy(&args.checkpoint, args.steps, &device)?;
+    let (policy, steps) =
+        super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
     let cfg = ServerConfig {
         steps,
         execution,

@@ -14,13 +14,14 @@ use serde::{Deserialize, Serialize};
 
 use super::sampling::{euler_sample, DtMode};
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
+use super::CachedNetwork;
 use super::{
     column, interpolate, lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
     ObjectiveSpec,
 };
 use crate::config::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
-use crate::nn::ditx::{Ditx, EmbeddedContext};
+use crate::nn::ditx::Ditx;
 
 /// Settings of the ManiFlow objective (`[objective]` with `kind = "maniflow"`, SPEC section 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -299,8 +300,8 @@ impl Objective for ConsistencyFlowObjective {
         self.loss_parts(pred, lift(target, &device), draws.n_flow)
     }
 
-    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
-        euler_sample(net, ctx, x0, steps, self.cfg.dt_mode)
+    fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
+        euler_sample(net, x0, steps, self.cfg.dt_mode)
     }
 }
 

@@ -18,13 +18,13 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
+use super::CachedNetwork;
 use super::{
     column, interpolate, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
     ObjectiveSpec,
 };
 use crate::config::{finite, positive};
 use crate::error::{Error, Result};
-use crate::nn::ditx::{Ditx, EmbeddedContext};
 
 /// Settings of Consistency Flow Matching (`[objective]` with `kind = "consistency_fm"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -183,8 +183,8 @@ impl Objective for ConsistencyFmObjective {
         }
     }
 
-    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
-        euler_sample_with(net, ctx, x0, steps, |_, _| 0.0)
+    fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
+        euler_sample_with(net, x0, steps, |_, _| 0.0)
     }
 }
 

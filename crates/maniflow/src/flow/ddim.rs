@@ -13,11 +13,10 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::sampling::CachedNetwork;
+use super::CachedNetwork;
 use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
 use crate::config::positive;
 use crate::error::{Error, Result};
-use crate::nn::ditx::{Ditx, EmbeddedContext};
 
 /// The beta schedule of the forward process.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -214,14 +213,13 @@ impl Objective for DdimObjective {
     }
 
     /// DDIM (eta = 0) from `x0` ~ N(0, I) over [`DdimObjective::timesteps`].
-    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
+    fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         let ts = self.timesteps(steps);
         let ratio = self.cfg.num_train_timesteps / ts.len();
-        let mut net_at = CachedNetwork::new(net, ctx);
         let mut x = x0;
         for &k in &ts {
             let t = k as f64 / self.cfg.num_train_timesteps as f64;
-            let out = net_at.forward(x.clone(), t, 0.0);
+            let out = net.forward(x.clone(), t, 0.0);
             let at = self.alpha_bar(k);
             // set_alpha_to_one: the step before k = 0 is the clean chunk.
             let ap = if k >= ratio {
@@ -309,7 +307,7 @@ mod tests {
         let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
         let x0 = Tensor::<3>::from_data(TensorData::new(vec![0.3f32, 3.0], [1, 1, 2]), &device);
         let got = obj
-            .sample(&net, &ctx, x0, 1)
+            .sample(&mut CachedNetwork::new(&net, &ctx), x0, 1)
             .into_data()
             .try_to_vec::<f32>()
             .unwrap();

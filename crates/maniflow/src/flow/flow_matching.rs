@@ -10,12 +10,12 @@ use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
+use super::CachedNetwork;
 use super::{
     column, interpolate, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
     ObjectiveSpec,
 };
 use crate::error::{Error, Result};
-use crate::nn::ditx::{Ditx, EmbeddedContext};
 
 /// Settings of flow matching (`[objective]` with `kind = "flow"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -142,8 +142,8 @@ impl Objective for FlowMatchingObjective {
         }
     }
 
-    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
-        euler_sample_with(net, ctx, x0, steps, |_, _| 0.0)
+    fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
+        euler_sample_with(net, x0, steps, |_, _| 0.0)
     }
 }
 
@@ -202,7 +202,7 @@ mod tests {
         let x0 = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0], [1, 1, 2]), &device);
         for steps in [1, 4] {
             let x = obj
-                .sample(&net, &ctx, x0.clone(), steps)
+                .sample(&mut CachedNetwork::new(&net, &ctx), x0.clone(), steps)
                 .into_data()
                 .try_to_vec::<f32>()
                 .unwrap();

@@ -25,11 +25,11 @@ use serde::Serialize;
 pub use consistency_flow::{ConsistencyFlowConfig, ConsistencyFlowObjective};
 pub use registry::ObjectiveConfig;
 pub use regression::{RegressionConfig, RegressionObjective};
-pub use sampling::{euler_sample, DtMode};
+pub use sampling::{euler_sample, CachedNetwork, DtMode};
 pub use time_sampler::{TimeSampler, TimeSamplerKind};
 
 use crate::error::Result;
-use crate::nn::ditx::{Ditx, EmbeddedContext};
+use crate::nn::ditx::Ditx;
 
 /// One named part of a training loss: the mean over `count` elements.
 #[derive(Debug, Clone)]
@@ -161,7 +161,7 @@ pub trait Objective: std::fmt::Debug + Send + Sync {
     /// # Shapes
     /// - ctx: embedded context of batch `b`, x0: `[b, horizon, action_dim]` ->
     ///   `[b, horizon, action_dim]` (normalised actions)
-    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3>;
+    fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3>;
 
     /// Whether [`Objective::sample`] reads the noise and the step count (a regression baseline
     /// does not).

@@ -5,7 +5,7 @@
 use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
-use super::sampling::CachedNetwork;
+use super::CachedNetwork;
 use super::{LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
 use crate::error::Result;
 use crate::nn::ditx::{Ditx, EmbeddedContext};
@@ -33,7 +33,15 @@ impl RegressionObjective {
     pub fn predict(net: &Ditx, ctx: &EmbeddedContext, action_dim: usize) -> Tensor<3> {
         let b = ctx.vis.dims()[0];
         let x = Tensor::zeros([b, net.horizon, action_dim], &ctx.vis.device());
-        CachedNetwork::new(net, ctx).forward(x, 0.0, 0.0)
+        Self::head(&mut CachedNetwork::new(net, ctx), x)
+    }
+
+    /// The network's output at t = 0, step input 0 and a zero input `x` (the regressed chunk).
+    ///
+    /// # Shapes
+    /// - x: zeros `[b, horizon, action_dim]` -> `[b, horizon, action_dim]`
+    fn head(net: &mut CachedNetwork<'_>, x: Tensor<3>) -> Tensor<3> {
+        net.forward(x, 0.0, 0.0)
     }
 }
 
@@ -61,8 +69,8 @@ impl Objective for RegressionObjective {
     }
 
     /// The regressed chunk; `x0` only gives the shape, `steps` is ignored.
-    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, _steps: usize) -> Tensor<3> {
-        Self::predict(net, ctx, x0.dims()[2])
+    fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, _steps: usize) -> Tensor<3> {
+        Self::head(net, x0.zeros_like())
     }
 
     fn is_generative(&self) -> bool {

@@ -1,9 +1,11 @@
 //! Euler integration of the learned velocity field from noise (t = 0) to actions (t = 1).
 
-use burn::tensor::Tensor;
+use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use crate::nn::attention::CrossKv;
 use crate::nn::ditx::{Ditx, EmbeddedContext};
+use crate::nn::inference::{DitxEngine, HostContext};
 
 /// How the step size dt is shown to the network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -21,13 +23,12 @@ pub enum DtMode {
 /// # Shapes
 /// - x0: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
 pub fn euler_sample(
-    net: &Ditx,
-    ctx: &EmbeddedContext,
+    net: &mut CachedNetwork<'_>,
     x0: Tensor<3>,
     steps: usize,
     dt_mode: DtMode,
 ) -> Tensor<3> {
-    euler_sample_with(net, ctx, x0, steps, |t_i, dt| match dt_mode {
+    euler_sample_with(net, x0, steps, |t_i, dt| match dt_mode {
         DtMode::Relative => dt,
         DtMode::Absolute => t_i + dt,
     })
@@ -39,36 +40,56 @@ pub fn euler_sample(
 /// # Shapes
 /// - x0: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
 pub fn euler_sample_with(
-    net: &Ditx,
-    ctx: &EmbeddedContext,
+    net: &mut CachedNetwork<'_>,
     x0: Tensor<3>,
     steps: usize,
     step_input: impl Fn(f64, f64) -> f64,
 ) -> Tensor<3> {
     let dt = 1.0 / steps as f64;
-    let mut net_at = CachedNetwork::new(net, ctx);
     let mut x = x0;
     for i in 0..steps {
         let t_i = i as f64 / steps as f64;
-        let v = net_at.forward(x.clone(), t_i, step_input(t_i, dt));
+        let v = net.forward(x.clone(), t_i, step_input(t_i, dt));
         x = x + v * dt;
     }
     x
 }
 
-/// The network's output for one observation at any (x, t, step input) during sampling, with the
-/// cross-attention keys/values of the context computed once (unless the context depends on t,
-/// with `pre_norm_modality`). Every sampler (Euler, DDIM) goes through it.
+/// The network's output for one observation at any (x, t, step input) during sampling: what
+/// every sampler (Euler, DDIM, the regression head) calls. The observation's context is
+/// prepared once: on Burn, the cross-attention keys/values are computed at the first call
+/// (unless the context depends on t, with `pre_norm_modality`); on the CPU inference engine, the
+/// whole context was computed before sampling.
 pub struct CachedNetwork<'a> {
-    net: &'a Ditx,
-    ctx: &'a EmbeddedContext,
-    kv: Option<Vec<crate::nn::attention::CrossKv>>,
+    inner: Inner<'a>,
+}
+
+enum Inner<'a> {
+    Burn {
+        net: &'a Ditx,
+        ctx: &'a EmbeddedContext,
+        kv: Option<Vec<CrossKv>>,
+    },
+    Engine {
+        engine: &'a DitxEngine,
+        ctx: HostContext,
+    },
 }
 
 impl<'a> CachedNetwork<'a> {
-    /// Nothing is computed until the first call.
+    /// DiT-X on Burn's ops with an embedded context; nothing is computed until the first call.
     pub fn new(net: &'a Ditx, ctx: &'a EmbeddedContext) -> Self {
-        Self { net, ctx, kv: None }
+        Self {
+            inner: Inner::Burn { net, ctx, kv: None },
+        }
+    }
+
+    /// DiT-X on the CPU inference engine with an observation's context
+    /// ([`crate::nn::inference::PolicyEngine::context`]).
+    pub fn on_engine(engine: &'a DitxEngine, ctx: HostContext) -> Self {
+        Self {
+            inner: Inner::Engine { engine, ctx },
+        }
     }
 
     /// The network at `x` with time `t` and step input `step` for every row.
@@ -76,20 +97,28 @@ impl<'a> CachedNetwork<'a> {
     /// # Shapes
     /// - x: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
     pub fn forward(&mut self, x: Tensor<3>, t: f64, step: f64) -> Tensor<3> {
-        let b = x.dims()[0];
+        let dims = x.dims();
         let device = x.device();
-        let c = self.net.condition(
-            Tensor::full([b], t, &device),
-            Tensor::full([b], step, &device),
-            self.ctx,
-        );
-        if self.net.context_depends_on_time() {
-            let kv = self.net.context_kv(self.ctx, &c);
-            self.net.forward_cached(x, c, &kv)
-        } else {
-            let (net, ctx) = (self.net, self.ctx);
-            let kv = self.kv.get_or_insert_with(|| net.context_kv(ctx, &c));
-            net.forward_cached(x, c, kv)
+        match &mut self.inner {
+            Inner::Engine { engine, ctx } => {
+                let x = crate::weights::HostTensor::from_tensor(&x).data;
+                let v = engine.velocity(&x, t, step, ctx);
+                Tensor::from_data(TensorData::new(v, dims), &device)
+            }
+            Inner::Burn { net, ctx, kv } => {
+                let c = net.condition(
+                    Tensor::full([dims[0]], t, &device),
+                    Tensor::full([dims[0]], step, &device),
+                    ctx,
+                );
+                if net.context_depends_on_time() {
+                    let kv = net.context_kv(ctx, &c);
+                    net.forward_cached(x, c, &kv)
+                } else {
+                    let kv = kv.get_or_insert_with(|| net.context_kv(ctx, &c));
+                    net.forward_cached(x, c, kv)
+                }
+            }
         }
     }
 }

@@ -22,13 +22,14 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
+use super::CachedNetwork;
 use super::{
     column, interpolate, lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
     ObjectiveSpec,
 };
 use crate::config::{finite, unit_interval};
 use crate::error::{Error, Result};
-use crate::nn::ditx::{Ditx, EmbeddedContext};
+use crate::nn::ditx::Ditx;
 
 /// Settings of the shortcut objective (`[objective]` with `kind = "shortcut"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -211,8 +212,8 @@ impl Objective for ShortcutObjective {
         )
     }
 
-    fn sample(&self, net: &Ditx, ctx: &EmbeddedContext, x0: Tensor<3>, steps: usize) -> Tensor<3> {
-        euler_sample_with(net, ctx, x0, steps, |_, dt| dt)
+    fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
+        euler_sample_with(net, x0, steps, |_, dt| dt)
     }
 
     /// The trained step sizes are 1, 1/2, ..., 1/T: a step count must be a power of two up to T.
@@ -312,7 +313,7 @@ mod tests {
         let x0 = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0], [1, 1, 2]), &device);
         for steps in [1, 2, 8] {
             let x = obj
-                .sample(&teacher, &ctx, x0.clone(), steps)
+                .sample(&mut CachedNetwork::new(&teacher, &ctx), x0.clone(), steps)
                 .into_data()
                 .try_to_vec::<f32>()
                 .unwrap();

@@ -9,6 +9,7 @@ pub mod attention;
 pub mod ditx;
 pub mod embedding;
 pub mod image_encoder;
+pub mod inference;
 pub mod pointnet;
 pub mod resnet;
 

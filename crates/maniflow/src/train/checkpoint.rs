@@ -244,11 +244,11 @@ impl Checkpoint {
             &self.ema,
             &self.path.join("ema.safetensors"),
         )?;
-        Ok(Policy {
-            config: self.config.clone(),
-            normalizer: self.normalizer.clone(),
+        Ok(Policy::new(
+            self.config.clone(),
+            self.normalizer.clone(),
             net,
-        })
+        ))
     }
 }
 

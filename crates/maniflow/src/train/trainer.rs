@@ -660,11 +660,7 @@ pub fn train(
         }
         if let Some(evaluate) = opts.evaluator.as_mut() {
             if t.eval_every > 0 && (epoch_done && completed % t.eval_every == 0 || stopping) {
-                let policy = Policy {
-                    config: cfg.clone(),
-                    normalizer: normalizer.clone(),
-                    net: state.ema.clone(),
-                };
+                let policy = Policy::new(cfg.clone(), normalizer.clone(), state.ema.clone());
                 for &n in &t.eval_steps {
                     let rate = evaluate(&policy, n)?;
                     writer.write(&MetricsLine {

@@ -1,0 +1,826 @@
+//! A CPU inference engine for DiT-X: the velocity network's forward pass over weights taken out
+//! of the Burn module once and packed for streaming, used by every sampler (Euler, DDIM, the
+//! regression head) when a policy acts on the CPU.
+//!
+//! Batch-1 sampling multiplies a handful of action tokens by every weight matrix of the network,
+//! so its time is the time to read the weights. The engine reads each weight once per step
+//! ([`kernels::PackedLinear`]), optionally from bfloat16 copies (half the bytes), and computes
+//! what depends only on the step schedule once: with the observation path off (`global_cond`),
+//! the time condition and every block's nine AdaLN-Zero modulation vectors depend only on
+//! (t, step input), so they are cached per policy and a step reads the attention and MLP weights
+//! only. The cross-attention keys/values of the context come from Burn ([`Ditx::context_kv`]),
+//! once per observation.
+//!
+//! It computes exactly what [`Ditx::forward_cached`] computes (the tests compare the two), in a
+//! different summation order: f32 results agree to about 1e-6.
+
+pub mod kernels;
+pub mod pointnet;
+pub mod team;
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use burn::module::Param;
+use burn::nn::Linear;
+use burn::tensor::Tensor;
+
+use self::kernels::{
+    gelu_tanh, layer_norm_rows, mish, rms_norm_rows, silu, softmax, PackedLinear, WeightPrecision,
+};
+use self::team::{Team, TeamPool};
+use super::attention::CrossKv;
+use super::ditx::Ditx;
+use super::embedding::TimestepEncoder;
+use super::Mlp;
+use crate::policy::{FeatureTensors, PolicyNet};
+
+/// How a policy runs DiT-X on the CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum InferencePath {
+    /// The engine with f32 weights (the default): Burn's results up to summation order.
+    #[default]
+    Engine,
+    /// The engine with bfloat16 weights: half the bytes per step, about 3 significant digits.
+    EngineBf16,
+    /// Burn's own tensor ops (as training computes the network).
+    Burn,
+}
+
+impl InferencePath {
+    /// The names `--inference` takes.
+    pub const NAMES: &'static str = "engine, engine-bf16, burn";
+
+    /// The engine's weight precision, or `None` for Burn's ops.
+    pub fn precision(self) -> Option<WeightPrecision> {
+        match self {
+            InferencePath::Engine => Some(WeightPrecision::F32),
+            InferencePath::EngineBf16 => Some(WeightPrecision::Bf16),
+            InferencePath::Burn => None,
+        }
+    }
+}
+
+impl std::str::FromStr for InferencePath {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "engine" => Ok(InferencePath::Engine),
+            "engine-bf16" => Ok(InferencePath::EngineBf16),
+            "burn" => Ok(InferencePath::Burn),
+            other => Err(format!(
+                "unknown inference path `{other}` (expected one of {})",
+                Self::NAMES
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for InferencePath {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            InferencePath::Engine => "engine",
+            InferencePath::EngineBf16 => "engine-bf16",
+            InferencePath::Burn => "burn",
+        })
+    }
+}
+
+pub(crate) fn host<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    crate::weights::HostTensor::from_tensor(t).data
+}
+
+pub(crate) fn pack(layer: &Linear, precision: WeightPrecision) -> PackedLinear {
+    let [d_in, d_out] = layer.weight.dims();
+    PackedLinear::new(
+        &host(&layer.weight.val()),
+        d_in,
+        d_out,
+        layer.bias.as_ref().map(|b| host(&b.val())),
+        precision,
+    )
+}
+
+pub(crate) fn param1(p: &Param<Tensor<1>>) -> Vec<f32> {
+    host(&p.val())
+}
+
+/// A two-layer MLP with an activation between its layers.
+#[derive(Debug, Clone)]
+struct HostMlp {
+    fc1: PackedLinear,
+    fc2: PackedLinear,
+}
+
+impl HostMlp {
+    fn new(mlp: &Mlp, precision: WeightPrecision) -> Self {
+        Self {
+            fc1: pack(&mlp.fc1, precision),
+            fc2: pack(&mlp.fc2, precision),
+        }
+    }
+
+    fn forward(&self, x: &[f32], rows: usize, act: fn(&mut [f32]), team: &Team) -> Vec<f32> {
+        let h = self.fc1.forward_team_then(x, rows, team, act);
+        self.fc2.forward_team(&h, rows, team)
+    }
+
+    fn weight_bytes(&self) -> usize {
+        self.fc1.weight_bytes() + self.fc2.weight_bytes()
+    }
+}
+
+/// A LayerNorm's affine parameters.
+#[derive(Debug, Clone)]
+pub(crate) struct Affine {
+    gamma: Vec<f32>,
+    beta: Option<Vec<f32>>,
+}
+
+/// One DiT-X block's weights.
+#[derive(Debug, Clone)]
+struct Block {
+    in_proj: PackedLinear,
+    out_proj: PackedLinear,
+    q: PackedLinear,
+    q_norm: Option<Affine>,
+    kv: PackedLinear,
+    k_norm: Option<Affine>,
+    proj: PackedLinear,
+    mlp: HostMlp,
+    adaln: PackedLinear,
+}
+
+/// The context of one observation as the engine reads it: every block's cross-attention keys
+/// and values, and the observation part of the condition.
+#[derive(Debug, Clone)]
+pub struct HostContext {
+    /// Per block: keys and values, each `[batch, heads, context_len, head_dim]`.
+    kv: Vec<(Vec<f32>, Vec<f32>)>,
+    /// Context tokens per batch row.
+    len: usize,
+    /// Batch rows.
+    batch: usize,
+    /// Observation part of the condition (`global_cond`), `[batch, width]`.
+    global: Option<Vec<f32>>,
+}
+
+/// The engine of a whole policy: DiT-X, and the point-cloud encoder where the policy has one
+/// (an image policy's ResNet runs on Burn's ops and hands its tokens over).
+#[derive(Debug)]
+pub struct PolicyEngine {
+    /// The velocity network.
+    pub ditx: DitxEngine,
+    obs: Option<pointnet::HostObsEncoder>,
+}
+
+impl PolicyEngine {
+    /// Packs the weights of `net`, or `None` when the engine does not compute this network
+    /// ([`DitxEngine::supports`]).
+    pub fn new(net: &PolicyNet, precision: WeightPrecision) -> Option<Self> {
+        DitxEngine::supports(&net.model).then(|| Self {
+            ditx: DitxEngine::new(&net.model, precision),
+            obs: match (&net.obs_encoder, &net.image_encoder) {
+                (Some(enc), None) => Some(pointnet::HostObsEncoder::new(enc, precision)),
+                _ => None,
+            },
+        })
+    }
+
+    /// One observation's context: the encoder's tokens, embedded, and every block's
+    /// cross-attention keys/values.
+    ///
+    /// # Shapes
+    /// - inputs: preprocessed features ([`FeatureTensors`]), batch `b`
+    pub fn context(&self, net: &PolicyNet, inputs: &FeatureTensors) -> HostContext {
+        let Some(enc) = &self.obs else {
+            let tokens = net.encode(inputs);
+            let [b, len, _] = tokens.dims();
+            return self.ditx.context(&host(&tokens), b, len);
+        };
+        let (points, state) = (&inputs[&enc.inputs.0], &inputs[&enc.inputs.1]);
+        let [b, steps, frame] = points.dims();
+        let n_in = frame / enc.point_channels();
+        let len = steps * enc.tokens_per_step(n_in);
+        let (points, state) = (host(points), host(state));
+        let buffer = enc
+            .buffer_len(b * steps, n_in)
+            .max(self.ditx.context_buffer_len(b, len));
+        TeamPool::global().run(buffer, |team| {
+            let (tokens, _) = enc.tokens(&points, &state, b, steps, team);
+            let ctx = self.ditx.context_from_tokens(&tokens, b, len, team);
+            team.is_leader().then_some(ctx)
+        })
+    }
+}
+
+/// Modulation vectors of every block, `[n_layer, rows, 9 width]`, for the rows they were
+/// computed for (one row serves every batch row when they do not depend on the observation).
+type Modulations = Arc<(usize, Vec<f32>)>;
+
+/// Most (t, step input) pairs whose modulation vectors a policy keeps (a few step schedules).
+const MODULATION_CACHE: usize = 1024;
+
+/// DiT-X's forward pass on the CPU over packed weights (see the module documentation).
+#[derive(Debug)]
+pub struct DitxEngine {
+    width: usize,
+    n_head: usize,
+    horizon: usize,
+    action_dim: usize,
+    time_dim: usize,
+    precision: WeightPrecision,
+    input_emb: PackedLinear,
+    /// `[horizon, width]`.
+    pos_emb: Vec<f32>,
+    context_emb: PackedLinear,
+    /// `[max_context_len, width]`.
+    context_pos_emb: Vec<f32>,
+    /// `global_cond` and its (observation steps, tokens per step).
+    global_cond: Option<(PackedLinear, (usize, usize))>,
+    time_encoders: [HostMlp; 2],
+    time_adaptor: PackedLinear,
+    blocks: Vec<Block>,
+    final_gamma: Vec<f32>,
+    final_eps: f32,
+    final_mlp: HostMlp,
+    has_global: bool,
+    /// Widest output of any layer (sizes the threads' shared buffers).
+    max_d_out: usize,
+    modulations: Mutex<HashMap<(u64, u64), Modulations>>,
+}
+
+fn time_mlp(enc: &TimestepEncoder, precision: WeightPrecision) -> HostMlp {
+    HostMlp {
+        fc1: pack(&enc.fc1, precision),
+        fc2: pack(&enc.fc2, precision),
+    }
+}
+
+impl DitxEngine {
+    /// Copies and packs the weights of `net` (`precision` says how they are stored).
+    pub fn new(net: &Ditx, precision: WeightPrecision) -> Self {
+        let width = net.timestep_target_t_adaptor.weight.dims()[1];
+        let blocks = net
+            .blocks
+            .iter()
+            .map(|b| Block {
+                in_proj: pack(&b.self_attn.in_proj, precision),
+                out_proj: pack(&b.self_attn.out_proj, precision),
+                q: pack(&b.cross_attn.q, precision),
+                q_norm: b.cross_attn.q_norm.as_ref().map(|n| Affine {
+                    gamma: param1(&n.gamma),
+                    beta: n.beta.as_ref().map(param1),
+                }),
+                kv: pack(&b.cross_attn.kv, precision),
+                k_norm: b.cross_attn.k_norm.as_ref().map(|n| Affine {
+                    gamma: param1(&n.gamma),
+                    beta: n.beta.as_ref().map(param1),
+                }),
+                proj: pack(&b.cross_attn.proj, precision),
+                mlp: HostMlp::new(&b.mlp, precision),
+                adaln: pack(&b.adaln_modulation, precision),
+            })
+            .collect::<Vec<Block>>();
+        let max_d_out = blocks
+            .iter()
+            .flat_map(|b| [&b.in_proj, &b.q, &b.kv, &b.mlp.fc1, &b.mlp.fc2, &b.adaln])
+            .map(|l| l.d_out())
+            .chain([
+                4 * net.flow_timestep_encoder.dim,
+                4 * width,
+                net.horizon * width,
+            ])
+            .max()
+            .unwrap_or(width);
+        Self {
+            max_d_out,
+            width,
+            n_head: net.blocks.first().map_or(1, |b| b.self_attn.n_head),
+            horizon: net.horizon,
+            action_dim: net.input_emb.weight.dims()[0],
+            time_dim: net.flow_timestep_encoder.dim,
+            precision,
+            input_emb: pack(&net.input_emb, precision),
+            pos_emb: host(&net.pos_emb.val()),
+            context_emb: pack(&net.vis_cond_obs_emb, precision),
+            context_pos_emb: host(&net.vis_cond_pos_embed.val()),
+            global_cond: net
+                .global_cond
+                .as_ref()
+                .zip(net.global_layout)
+                .map(|(l, layout)| (pack(l, precision), layout)),
+            time_encoders: [
+                time_mlp(&net.flow_timestep_encoder, precision),
+                time_mlp(&net.flow_target_t_encoder, precision),
+            ],
+            time_adaptor: pack(&net.timestep_target_t_adaptor, precision),
+            blocks,
+            final_gamma: param1(&net.final_layer.norm_final.gamma),
+            final_eps: net.final_layer.norm_final.epsilon as f32,
+            final_mlp: HostMlp::new(&net.final_layer.ffn_final, precision),
+            has_global: net.global_cond.is_some(),
+            modulations: Mutex::new(HashMap::new()),
+        }
+    }
+
+    /// Whether the engine computes this network: not with `pre_norm_modality`, whose context
+    /// keys/values depend on t (those run on Burn's ops).
+    pub fn supports(net: &Ditx) -> bool {
+        !net.context_depends_on_time()
+    }
+
+    /// The largest `rows x width` a context of `batch x len` tokens gathers.
+    pub fn context_buffer_len(&self, batch: usize, len: usize) -> usize {
+        batch * len * 2 * self.width
+    }
+
+    /// Everything sampling needs from one observation's context tokens: the embedded tokens'
+    /// cross-attention keys/values of every block and the observation part of the condition
+    /// (as [`Ditx::embed_context`] then [`Ditx::context_kv`], without language tokens).
+    ///
+    /// # Shapes
+    /// - tokens: `[batch, len, token_dim]`
+    pub fn context_from_tokens(
+        &self,
+        tokens: &[f32],
+        batch: usize,
+        len: usize,
+        team: &Team,
+    ) -> HostContext {
+        let (w, hd) = (self.width, self.width / self.n_head);
+        let token_dim = self.context_emb.d_in();
+        let global = self.global_cond.as_ref().map(|(layer, (steps, per_step))| {
+            let pooled: Vec<f32> = (0..batch)
+                .flat_map(|b| {
+                    (0..*steps).flat_map(move |s| {
+                        let tok = (b * len + s * per_step + per_step - 1) * token_dim;
+                        tokens[tok..tok + token_dim].iter().copied()
+                    })
+                })
+                .collect();
+            layer.forward_team(&pooled, batch, team)
+        });
+        let mut vis = self.context_emb.forward_team(tokens, batch * len, team);
+        for (r, row) in vis.chunks_exact_mut(w).enumerate() {
+            for (v, p) in row.iter_mut().zip(&self.context_pos_emb[(r % len) * w..]) {
+                *v += p;
+            }
+        }
+        let kv = self
+            .blocks
+            .iter()
+            .map(|block| {
+                let kv = block.kv.forward_team(&vis, batch * len, team);
+                // [batch, len, (k | v), heads, head_dim] -> k, v: [batch, heads, len, head_dim]
+                let mut k = vec![0f32; batch * len * w];
+                let mut v = vec![0f32; batch * len * w];
+                for b in 0..batch {
+                    for i in 0..len {
+                        let row = &kv[(b * len + i) * 2 * w..][..2 * w];
+                        for head in 0..self.n_head {
+                            let dst = ((b * self.n_head + head) * len + i) * hd;
+                            k[dst..dst + hd].copy_from_slice(&row[head * hd..][..hd]);
+                            v[dst..dst + hd].copy_from_slice(&row[w + head * hd..][..hd]);
+                        }
+                    }
+                }
+                if let Some(norm) = &block.k_norm {
+                    self.head_norm(&mut k, norm);
+                }
+                (k, v)
+            })
+            .collect();
+        HostContext {
+            kv,
+            len,
+            batch,
+            global,
+        }
+    }
+
+    /// As [`DitxEngine::context_from_tokens`], on the engine's threads.
+    pub fn context(&self, tokens: &[f32], batch: usize, len: usize) -> HostContext {
+        TeamPool::global().run(self.context_buffer_len(batch, len), |team| {
+            let ctx = self.context_from_tokens(tokens, batch, len, team);
+            team.is_leader().then_some(ctx)
+        })
+    }
+
+    /// Batch rows and context tokens of a context.
+    pub fn context_shape(ctx: &HostContext) -> (usize, usize) {
+        (ctx.batch, ctx.len)
+    }
+
+    /// How the weights are stored.
+    pub fn precision(&self) -> WeightPrecision {
+        self.precision
+    }
+
+    /// Bytes of weights one sampling step reads once the modulation vectors are cached (the
+    /// action-token path: embedding, self-attention, cross-attention queries and output, MLPs,
+    /// output head).
+    pub fn step_weight_bytes(&self) -> usize {
+        let blocks: usize = self
+            .blocks
+            .iter()
+            .map(|b| {
+                b.in_proj.weight_bytes()
+                    + b.out_proj.weight_bytes()
+                    + b.q.weight_bytes()
+                    + b.proj.weight_bytes()
+                    + b.mlp.weight_bytes()
+            })
+            .sum();
+        blocks + self.input_emb.weight_bytes() + self.final_mlp.weight_bytes()
+    }
+
+    /// One observation's context from Burn's cross-attention keys/values
+    /// ([`Ditx::context_kv`]) and observation condition (for checking the engine against Burn).
+    pub fn context_from_burn(&self, kv: &[CrossKv], global: Option<&Tensor<2>>) -> HostContext {
+        let [batch, _, len, _] = kv.first().map_or([0; 4], |kv| kv.k.dims());
+        HostContext {
+            kv: kv.iter().map(|kv| (host(&kv.k), host(&kv.v))).collect(),
+            len,
+            batch,
+            global: global.map(host),
+        }
+    }
+
+    /// The time condition c for one (t, step input), `[width]`.
+    fn time_condition(&self, t: f64, step: f64, team: &Team) -> Vec<f32> {
+        let emb = |x: f64, enc: &HostMlp| {
+            let half = self.time_dim / 2;
+            let step = (10000f64).ln() / (half as f64 - 1.0);
+            let x = x as f32;
+            let args: Vec<f32> = (0..half)
+                .map(|i| x * (-(i as f64) * step).exp() as f32)
+                .collect();
+            let sincos: Vec<f32> = args
+                .iter()
+                .map(|a| a.sin())
+                .chain(args.iter().map(|a| a.cos()))
+                .collect();
+            enc.forward(&sincos, 1, mish, team)
+        };
+        let mut both = emb(t, &self.time_encoders[0]);
+        both.extend(emb(step, &self.time_encoders[1]));
+        self.time_adaptor.forward_team(&both, 1, team)
+    }
+
+    /// Every block's modulation vectors at (t, step input) for this context: one row, or one
+    /// per batch row with the observation part of the condition.
+    fn compute_modulations(
+        &self,
+        t: f64,
+        step: f64,
+        ctx: &HostContext,
+        team: &Team,
+    ) -> Modulations {
+        let c = self.time_condition(t, step, team);
+        let (mut c, rows) = match &ctx.global {
+            Some(global) => (
+                global
+                    .chunks_exact(self.width)
+                    .flat_map(|g| g.iter().zip(&c).map(|(g, c)| g + c))
+                    .collect(),
+                ctx.batch,
+            ),
+            None => (c, 1),
+        };
+        silu(&mut c);
+        let mut all = Vec::with_capacity(self.blocks.len() * rows * 9 * self.width);
+        for b in &self.blocks {
+            all.extend(b.adaln.forward_team(&c, rows, team));
+        }
+        Arc::new((rows, all))
+    }
+
+    fn lock_cache(&self) -> std::sync::MutexGuard<'_, HashMap<(u64, u64), Modulations>> {
+        // The cache holds only values computed from the weights: a panic elsewhere cannot leave
+        // it inconsistent.
+        self.modulations
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+
+    /// The velocity `v(x, t, step | context)`.
+    ///
+    /// # Shapes
+    /// - x: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
+    pub fn velocity(&self, x: &[f32], t: f64, step: f64, ctx: &HostContext) -> Vec<f32> {
+        let hz = self.horizon;
+        let batch = ctx.batch;
+        assert!(
+            !self.has_global || ctx.global.is_some(),
+            "a DiT-X with global_cond needs the context's observation condition"
+        );
+        assert_eq!(
+            x.len(),
+            batch * hz * self.action_dim,
+            "x is not [batch, horizon, action_dim]"
+        );
+        let rows = batch * hz;
+        // Without the observation path, the modulation vectors depend on (t, step) only.
+        let key = (t.to_bits(), step.to_bits());
+        let cached = match ctx.global {
+            None => self.lock_cache().get(&key).cloned(),
+            Some(_) => None,
+        };
+        let buffer = rows.max(batch) * self.max_d_out;
+        let (v, mods) = TeamPool::global().run(buffer, |team| {
+            let mods = match &cached {
+                Some(m) => m.clone(),
+                None => self.compute_modulations(t, step, ctx, team),
+            };
+            let v = self.forward_on(x, &mods, ctx, team);
+            team.is_leader().then_some((v, mods))
+        });
+        if cached.is_none() && ctx.global.is_none() {
+            let mut cache = self.lock_cache();
+            if cache.len() >= MODULATION_CACHE {
+                cache.clear();
+            }
+            cache.insert(key, mods);
+        }
+        v
+    }
+
+    /// One thread's part of the forward pass with the modulation vectors `mods`.
+    fn forward_on(
+        &self,
+        x: &[f32],
+        mods: &Modulations,
+        ctx: &HostContext,
+        team: &Team,
+    ) -> Vec<f32> {
+        let (w, hz, batch) = (self.width, self.horizon, ctx.batch);
+        let rows = batch * hz;
+        let (mod_rows, mods) = (mods.0, &mods.1);
+        // Modulation chunk `k` (shift, scale, gate x self-attention, cross-attention, MLP) of
+        // block `l` for token row `r`.
+        let chunk = |l: usize, r: usize, k: usize| -> &[f32] {
+            let b = if mod_rows == 1 { 0 } else { r / hz };
+            &mods[((l * mod_rows + b) * 9 + k) * w..][..w]
+        };
+        let mut h = self.input_emb.forward_team(x, rows, team);
+        for (r, row) in h.chunks_exact_mut(w).enumerate() {
+            for (v, p) in row.iter_mut().zip(&self.pos_emb[(r % hz) * w..]) {
+                *v += p;
+            }
+        }
+        let modulate = |h: &[f32], l: usize, k: usize| -> Vec<f32> {
+            let mut a = h.to_vec();
+            layer_norm_rows(&mut a, w, 1e-6);
+            for (r, row) in a.chunks_exact_mut(w).enumerate() {
+                let (shift, scale) = (chunk(l, r, k), chunk(l, r, k + 1));
+                for ((v, sh), sc) in row.iter_mut().zip(shift).zip(scale) {
+                    *v = *v * (1.0 + sc) + sh;
+                }
+            }
+            a
+        };
+        let add_gated = |h: &mut [f32], y: &[f32], l: usize, k: usize| {
+            for (r, (row, y)) in h.chunks_exact_mut(w).zip(y.chunks_exact(w)).enumerate() {
+                for ((v, y), g) in row.iter_mut().zip(y).zip(chunk(l, r, k)) {
+                    *v += g * y;
+                }
+            }
+        };
+        for (l, block) in self.blocks.iter().enumerate() {
+            let a = modulate(&h, l, 0);
+            let qkv = block.in_proj.forward_team(&a, rows, team);
+            let att = self.self_attention(&qkv, batch);
+            add_gated(&mut h, &block.out_proj.forward_team(&att, rows, team), l, 2);
+
+            let a = modulate(&h, l, 3);
+            let mut q = block.q.forward_team(&a, rows, team);
+            if let Some(norm) = &block.q_norm {
+                self.head_norm(&mut q, norm);
+            }
+            let (k, v) = &ctx.kv[l];
+            let att = self.cross_attention(&q, k, v, batch, ctx.len);
+            add_gated(&mut h, &block.proj.forward_team(&att, rows, team), l, 5);
+
+            let a = modulate(&h, l, 6);
+            add_gated(&mut h, &block.mlp.forward(&a, rows, gelu_tanh, team), l, 8);
+        }
+        rms_norm_rows(&mut h, &self.final_gamma, self.final_eps);
+        self.final_mlp.forward(&h, rows, gelu_tanh, team)
+    }
+
+    /// Per-head LayerNorm of queries `[rows, width]` (eps 1e-5, as `CrossAttention`'s).
+    fn head_norm(&self, q: &mut [f32], norm: &Affine) {
+        let hd = self.width / self.n_head;
+        for head in q.chunks_exact_mut(hd) {
+            layer_norm_rows(head, hd, 1e-5);
+            for (i, v) in head.iter_mut().enumerate() {
+                *v = *v * norm.gamma[i] + norm.beta.as_ref().map_or(0.0, |b| b[i]);
+            }
+        }
+    }
+
+    /// Self-attention of the action tokens from fused q/k/v rows `[batch * horizon, 3 width]`,
+    /// heads merged back: `[batch * horizon, width]`.
+    fn self_attention(&self, qkv: &[f32], batch: usize) -> Vec<f32> {
+        let (w, hz) = (self.width, self.horizon);
+        let hd = w / self.n_head;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let mut out = vec![0f32; batch * hz * w];
+        let mut p = vec![0f32; hz];
+        for b in 0..batch {
+            for head in 0..self.n_head {
+                let at = |i: usize, part: usize| {
+                    &qkv[(b * hz + i) * 3 * w + part * w + head * hd..][..hd]
+                };
+                for i in 0..hz {
+                    let q = at(i, 0);
+                    for (j, p) in p.iter_mut().enumerate() {
+                        *p = dot(q, at(j, 1)) * scale;
+                    }
+                    softmax(&mut p);
+                    let o = &mut out[(b * hz + i) * w + head * hd..][..hd];
+                    for (j, p) in p.iter().enumerate() {
+                        axpy(*p, at(j, 2), o);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Cross-attention of queries `[batch * horizon, width]` to keys/values `[batch, heads,
+    /// len, head_dim]`, heads merged back: `[batch * horizon, width]`.
+    fn cross_attention(
+        &self,
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        batch: usize,
+        len: usize,
+    ) -> Vec<f32> {
+        let (w, hz) = (self.width, self.horizon);
+        let hd = w / self.n_head;
+        let scale = 1.0 / (hd as f32).sqrt();
+        let mut out = vec![0f32; batch * hz * w];
+        let mut p = vec![0f32; len];
+        for b in 0..batch {
+            for head in 0..self.n_head {
+                let base = (b * self.n_head + head) * len * hd;
+                let (k, v) = (&k[base..base + len * hd], &v[base..base + len * hd]);
+                for i in 0..hz {
+                    let q = &q[(b * hz + i) * w + head * hd..][..hd];
+                    for (p, k) in p.iter_mut().zip(k.chunks_exact(hd)) {
+                        *p = dot(q, k) * scale;
+                    }
+                    softmax(&mut p);
+                    let o = &mut out[(b * hz + i) * w + head * hd..][..hd];
+                    for (p, v) in p.iter().zip(v.chunks_exact(hd)) {
+                        axpy(*p, v, o);
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
+/// Dot product over 16 independent partial sums (so that it vectorises).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 16];
+    let (ca, cb) = (a.chunks_exact(16), b.chunks_exact(16));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(a, b)| a * b)
+        .sum();
+    for (a, b) in ca.zip(cb) {
+        for i in 0..16 {
+            acc[i] += a[i] * b[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+fn axpy(a: f32, x: &[f32], y: &mut [f32]) {
+    for (y, x) in y.iter_mut().zip(x) {
+        *y += a * x;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::DitxConfig;
+    use burn::module::Module;
+    use burn::tensor::{Device, Distribution};
+
+    fn net(cfg: &DitxConfig, global: bool, seed: u64) -> Ditx {
+        net_with(cfg, global, seed, 0.1)
+    }
+
+    fn net_with(cfg: &DitxConfig, global: bool, seed: u64, std: f64) -> Ditx {
+        let device = Device::flex();
+        let mut net = Ditx::new(cfg, 3, 4, 10, 12, &device);
+        if global {
+            net = net.with_global_cond(2, 6, 10, &device);
+        }
+        net.map(&mut crate::weights::tests_support::Perturb { std, seed })
+    }
+
+    /// The engine and Burn's cached forward pass on the same inputs, batch 2.
+    fn compare(net: &Ditx, precision: WeightPrecision) -> (f32, f32) {
+        let device = Device::flex();
+        let engine = DitxEngine::new(net, precision);
+        let x = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &device);
+        let vis = Tensor::<3>::random([2, 12, 10], Distribution::Normal(0.0, 1.0), &device);
+        let ctx = net.embed_context(vis.clone(), None);
+        let (t, step) = (0.3, 0.5);
+        let c = net.condition(
+            Tensor::full([2], t, &device),
+            Tensor::full([2], step, &device),
+            &ctx,
+        );
+        let kv = net.context_kv(&ctx, &c);
+        let want = host(&net.forward_cached(x.clone(), c, &kv));
+        // The engine's own context from the tokens, against Burn's.
+        let host_ctx = engine.context(&host(&vis), 2, 12);
+        let burn_ctx = engine.context_from_burn(&kv, ctx.global.as_ref());
+        let pairs = || {
+            host_ctx
+                .kv
+                .iter()
+                .zip(&burn_ctx.kv)
+                .flat_map(|(a, b)| a.0.iter().zip(&b.0).chain(a.1.iter().zip(&b.1)))
+                .chain(
+                    host_ctx
+                        .global
+                        .iter()
+                        .flatten()
+                        .zip(burn_ctx.global.iter().flatten()),
+                )
+        };
+        let ctx_err = pairs().map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        let ctx_size = pairs().map(|(_, b)| b.abs()).fold(0.0, f32::max);
+        if precision == WeightPrecision::F32 {
+            assert!(
+                ctx_err < 1e-5 * ctx_size.max(1.0),
+                "context from tokens: {ctx_err}"
+            );
+        }
+        let got = engine.velocity(&host(&x), t, step, &host_ctx);
+        // Twice: the second call reads the cached modulation vectors.
+        assert_eq!(got, engine.velocity(&host(&x), t, step, &host_ctx));
+        let err = want
+            .iter()
+            .zip(&got)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        let size = want.iter().map(|v| v.abs()).fold(0.0, f32::max);
+        (err, size)
+    }
+
+    fn cfg() -> DitxConfig {
+        DitxConfig {
+            n_layer: 2,
+            n_head: 2,
+            n_emb: 80,
+            time_embed_dim: 8,
+            ..DitxConfig::default()
+        }
+    }
+
+    #[test]
+    fn engine_equals_burn_forward() {
+        let (err, size) = compare(&net(&cfg(), false, 3), WeightPrecision::F32);
+        assert!(
+            size > 1e-2,
+            "the perturbed network should not be near zero: {size}"
+        );
+        assert!(err < 1e-5 * size.max(1.0), "{err} (output size {size})");
+    }
+
+    #[test]
+    fn engine_equals_burn_forward_with_qk_norm_bias_and_global_cond() {
+        let cfg = DitxConfig {
+            qk_norm: true,
+            qkv_bias: true,
+            ..cfg()
+        };
+        let (err, size) = compare(&net(&cfg, true, 4), WeightPrecision::F32);
+        assert!(size > 1e-2, "{size}");
+        assert!(err < 1e-5 * size.max(1.0), "{err} (output size {size})");
+    }
+
+    #[test]
+    fn bf16_weights_stay_close_to_f32() {
+        // Weights of the size of a trained network's (a network perturbed by 0.3 everywhere is
+        // chaotic enough that any rounding changes its output by tens of percent).
+        let (err, size) = compare(&net_with(&cfg(), false, 5, 0.05), WeightPrecision::Bf16);
+        // bf16 keeps 8 mantissa bits: measured below 0.5% of the output over 30 networks.
+        assert!(err > 0.0, "bf16 gave the f32 result exactly");
+        assert!(err < 2e-2 * size, "{err} (output size {size})");
+    }
+}

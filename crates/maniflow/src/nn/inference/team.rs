@@ -1,0 +1,199 @@
+//! The engine's threads: one forward pass runs on every thread of a small pool at once, each
+//! computing its share of the columns of every linear layer and meeting the others at a spinning
+//! barrier after it. One wake-up per pass instead of one per layer: waking a sleeping worker
+//! costs tens of microseconds, as long as a small layer takes.
+
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
+use std::sync::{Mutex, OnceLock};
+
+/// A barrier whose waiters spin (then yield) instead of sleeping.
+#[derive(Debug)]
+struct SpinBarrier {
+    n: usize,
+    count: AtomicUsize,
+    generation: AtomicUsize,
+}
+
+impl SpinBarrier {
+    fn new(n: usize) -> Self {
+        Self {
+            n,
+            count: AtomicUsize::new(0),
+            generation: AtomicUsize::new(0),
+        }
+    }
+
+    fn wait(&self) {
+        let generation = self.generation.load(Ordering::Acquire);
+        if self.count.fetch_add(1, Ordering::AcqRel) + 1 == self.n {
+            self.count.store(0, Ordering::Relaxed);
+            self.generation.fetch_add(1, Ordering::Release);
+            return;
+        }
+        let mut spins = 0u32;
+        while self.generation.load(Ordering::Acquire) == generation {
+            if spins < 1 << 14 {
+                std::hint::spin_loop();
+                spins += 1;
+            } else {
+                std::thread::yield_now();
+            }
+        }
+    }
+}
+
+/// What the threads of one pass share: the barrier and two output buffers used in turn (a
+/// thread writes one layer's output while a slower one may still read the previous layer's).
+#[derive(Debug)]
+struct Shared {
+    barrier: SpinBarrier,
+    buffers: [Vec<AtomicU32>; 2],
+}
+
+/// One thread's view of a pass: its index among `n` threads and the shared buffers.
+#[derive(Debug)]
+pub struct Team<'a> {
+    tid: usize,
+    n: usize,
+    shared: &'a Shared,
+    turn: Cell<usize>,
+}
+
+impl Team<'_> {
+    /// This thread's share `[start, end)` of `items` work items.
+    pub fn share(&self, items: usize) -> (usize, usize) {
+        (items * self.tid / self.n, items * (self.tid + 1) / self.n)
+    }
+
+    /// Whether this is the thread whose result the pass returns.
+    pub fn is_leader(&self) -> bool {
+        self.tid == 0
+    }
+
+    /// Number of threads.
+    pub fn size(&self) -> usize {
+        self.n
+    }
+
+    /// Gathers a `len`-long result that every thread fills a part of through `fill(put)`:
+    /// `put(i, v)` sets element `i`. Every thread gets the whole result.
+    pub fn gather(&self, len: usize, fill: impl FnOnce(&mut dyn FnMut(usize, f32))) -> Vec<f32> {
+        if self.n == 1 {
+            let mut out = vec![0f32; len];
+            fill(&mut |i, v| out[i] = v);
+            return out;
+        }
+        let turn = self.turn.get();
+        self.turn.set(turn ^ 1);
+        let buf = &self.shared.buffers[turn][..len];
+        fill(&mut |i, v| buf[i].store(v.to_bits(), Ordering::Relaxed));
+        self.shared.barrier.wait();
+        buf.iter()
+            .map(|a| f32::from_bits(a.load(Ordering::Relaxed)))
+            .collect()
+    }
+}
+
+/// A pool of threads that run passes together, one pass at a time.
+#[derive(Debug)]
+pub struct TeamPool {
+    pool: Option<rayon::ThreadPool>,
+    threads: usize,
+    /// Passes run one after another: two passes interleaved on the threads would wait on each
+    /// other's barriers.
+    exclusive: Mutex<()>,
+}
+
+impl TeamPool {
+    /// The process-wide pool, with as many threads as Rayon's global pool
+    /// (`RAYON_NUM_THREADS`, else one per hardware thread).
+    pub fn global() -> &'static TeamPool {
+        static POOL: OnceLock<TeamPool> = OnceLock::new();
+        POOL.get_or_init(|| TeamPool::new(rayon::current_num_threads()))
+    }
+
+    /// A pool of `threads` threads (1: passes run on the caller).
+    pub fn new(threads: usize) -> Self {
+        let threads = threads.max(1);
+        let pool = (threads > 1)
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .thread_name(|i| format!("maniflow-engine-{i}"))
+                    .build()
+                    .ok()
+            })
+            .flatten();
+        Self {
+            threads: if pool.is_some() { threads } else { 1 },
+            pool,
+            exclusive: Mutex::new(()),
+        }
+    }
+
+    /// Runs `pass` on every thread with buffers of `buffer_len` elements, and returns the
+    /// leader's result.
+    pub fn run<T: Send>(&self, buffer_len: usize, pass: impl Fn(&Team) -> Option<T> + Sync) -> T {
+        let n = self.threads;
+        let shared = Shared {
+            barrier: SpinBarrier::new(n),
+            buffers: [0, 1].map(|_| {
+                (0..if n > 1 { buffer_len } else { 0 })
+                    .map(|_| AtomicU32::new(0))
+                    .collect()
+            }),
+        };
+        let team = |tid| Team {
+            tid,
+            n,
+            shared: &shared,
+            turn: Cell::new(0),
+        };
+        let result = match &self.pool {
+            None => pass(&team(0)),
+            Some(pool) => {
+                // The lock guards no data: a panicked pass leaves nothing to repair.
+                let _one_at_a_time = self
+                    .exclusive
+                    .lock()
+                    .unwrap_or_else(|poisoned| poisoned.into_inner());
+                pool.broadcast(|ctx| pass(&team(ctx.index())))
+                    .into_iter()
+                    .flatten()
+                    .next()
+            }
+        };
+        result.expect("the leader thread returns the pass's result")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_thread_sees_every_part_of_a_gathered_result() {
+        for threads in [1, 2, 3] {
+            let pool = TeamPool::new(threads);
+            let sums = pool.run(100, |team| {
+                let mut total = 0.0;
+                // Several rounds, so the buffers are reused in turn.
+                for round in 0..5 {
+                    let (a, b) = team.share(100);
+                    let v = team.gather(100, |put| {
+                        for i in a..b {
+                            put(i, (i * round) as f32);
+                        }
+                    });
+                    total += v.iter().sum::<f32>();
+                }
+                team.is_leader().then_some(total)
+            });
+            let want: f32 = (0..5)
+                .map(|r| (0..100).map(|i| (i * r) as f32).sum::<f32>())
+                .sum();
+            assert_eq!(sums, want, "{threads} threads");
+        }
+    }
+}
