@@ -392,7 +392,8 @@ impl Policy {
         let x0 = x0.to_tensor(device);
         let x = match self.engine(device) {
             Some(engine) => {
-                let ctx = engine.context(&self.net, &inputs);
+                let calls = if objective.is_generative() { steps } else { 1 };
+                let ctx = engine.context(&self.net, &inputs, calls);
                 objective.sample(&mut CachedNetwork::on_engine(&engine.ditx, ctx), x0, steps)
             }
             None => {

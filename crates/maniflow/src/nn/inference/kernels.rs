@@ -110,14 +110,10 @@ impl PackedLinear {
     /// # Shapes
     /// - x: `[rows, d_in]` -> `[rows, d_out]`
     pub fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let panels = 0..self.d_out.div_ceil(PANEL);
+        let part = self.panels(x, rows, 0..self.d_in, panels.clone(), |_| {});
         let mut y = vec![0f32; rows * self.d_out];
-        self.panels_into(
-            x,
-            rows,
-            0..self.d_out.div_ceil(PANEL),
-            |_| {},
-            &mut |i, v| y[i] = v,
-        );
+        self.place(&part, rows, panels, &mut y);
         y
     }
 
@@ -128,7 +124,7 @@ impl PackedLinear {
     }
 
     /// As [`PackedLinear::forward_team`], with the activation `act` applied to each thread's
-    /// share of the output before it is gathered.
+    /// share of the output before it is exchanged.
     pub fn forward_team_then(
         &self,
         x: &[f32],
@@ -136,46 +132,74 @@ impl PackedLinear {
         team: &Team,
         act: fn(&mut [f32]),
     ) -> Vec<f32> {
-        let (p0, p1) = team.share(self.d_out.div_ceil(PANEL));
-        team.gather(rows * self.d_out, |put| {
-            self.panels_into(x, rows, p0..p1, act, put)
-        })
+        self.forward_team_part(x, rows, 0..self.d_in, 0..self.d_out, team, act)
     }
 
-    /// Computes the output columns of `panels`, applies `act`, and hands each value with its
-    /// index in the `[rows, d_out]` result to `put`.
-    fn panels_into(
+    /// `y = x[:, ks] W[ks, :] + b` for the output columns `cols` (rounded out to whole panels;
+    /// the other columns of the `[rows, d_out]` result are zero), shared among the threads of
+    /// `team`.
+    pub fn forward_team_part(
         &self,
         x: &[f32],
         rows: usize,
+        ks: std::ops::Range<usize>,
+        cols: std::ops::Range<usize>,
+        team: &Team,
+        act: fn(&mut [f32]),
+    ) -> Vec<f32> {
+        let first = cols.start / PANEL;
+        let n_panels = cols.end.div_ceil(PANEL).saturating_sub(first);
+        let (p0, p1) = team.share(n_panels);
+        let mine = self.panels(x, rows, ks, first + p0..first + p1, act);
+        let mut y = vec![0f32; rows * self.d_out];
+        team.exchange(mine, |tid, part| {
+            let (q0, q1) = team.share_of(tid, n_panels);
+            self.place(part, rows, first + q0..first + q1, &mut y);
+        });
+        y
+    }
+
+    /// The output columns of `panels` over the input rows `ks`, with bias and `act`, panel
+    /// after panel: `[panels, rows, PANEL]`.
+    fn panels(
+        &self,
+        x: &[f32],
+        rows: usize,
+        ks: std::ops::Range<usize>,
         panels: std::ops::Range<usize>,
         act: fn(&mut [f32]),
-        put: &mut dyn FnMut(usize, f32),
-    ) {
+    ) -> Vec<f32> {
         assert_eq!(x.len(), rows * self.d_in, "input is not [rows, d_in]");
         let simd = Simd::detect();
         let d_in = self.d_in;
-        let mut tmp = vec![0f32; rows * PANEL];
-        for p in panels {
+        let mut part = vec![0f32; panels.len() * rows * PANEL];
+        for (p, out) in panels.zip(part.chunks_exact_mut(rows * PANEL)) {
             let span = p * d_in * PANEL..(p + 1) * d_in * PANEL;
             match &self.panels {
-                Panels::F32(w) => simd.panel(x, rows, d_in, &w[span], &mut tmp),
-                Panels::Bf16(w) => simd.panel(x, rows, d_in, &w[span], &mut tmp),
+                Panels::F32(w) => simd.panel(x, rows, d_in, ks.clone(), &w[span], out),
+                Panels::Bf16(w) => simd.panel(x, rows, d_in, ks.clone(), &w[span], out),
             }
             let c0 = p * PANEL;
             let cols = PANEL.min(self.d_out - c0);
             if let Some(bias) = &self.bias {
-                for row in tmp.chunks_exact_mut(PANEL) {
+                for row in out.chunks_exact_mut(PANEL) {
                     for (v, b) in row.iter_mut().zip(&bias[c0..c0 + cols]) {
                         *v += b;
                     }
                 }
             }
-            act(&mut tmp);
-            for r in 0..rows {
-                for c in 0..cols {
-                    put(r * self.d_out + c0 + c, tmp[r * PANEL + c]);
-                }
+            act(out);
+        }
+        part
+    }
+
+    /// Copies the panel-major output of `panels` into the row-major result `y` `[rows, d_out]`.
+    fn place(&self, part: &[f32], rows: usize, panels: std::ops::Range<usize>, y: &mut [f32]) {
+        for (p, block) in panels.zip(part.chunks_exact(rows * PANEL)) {
+            let c0 = p * PANEL;
+            let cols = PANEL.min(self.d_out - c0);
+            for (r, src) in block.chunks_exact(PANEL).enumerate() {
+                y[r * self.d_out + c0..][..cols].copy_from_slice(&src[..cols]);
             }
         }
     }
@@ -221,22 +245,31 @@ impl MulAdd for Unfused {
     }
 }
 
-/// `R` rows of `x` times one panel, accumulated in registers.
+/// `R` rows of `x` times rows `ks` of one panel, added to `out` (the accumulators stay in
+/// registers over the block).
 #[inline(always)]
 fn panel_rows<W: Weight, M: MulAdd, const R: usize>(
     x: &[f32],
     d_in: usize,
+    ks: std::ops::Range<usize>,
     panel: &[W],
     out: &mut [f32],
 ) {
     let mut acc = [[0f32; PANEL]; R];
-    for (k, w) in panel.chunks_exact(PANEL).enumerate().take(d_in) {
+    for (r, acc) in acc.iter_mut().enumerate() {
+        acc.copy_from_slice(&out[r * PANEL..(r + 1) * PANEL]);
+    }
+    let k0 = ks.start;
+    for (k, w) in panel[k0 * PANEL..ks.end * PANEL]
+        .chunks_exact(PANEL)
+        .enumerate()
+    {
         let mut wf = [0f32; PANEL];
         for (f, w) in wf.iter_mut().zip(w) {
             *f = w.widen();
         }
         for (r, acc) in acc.iter_mut().enumerate() {
-            let xv = x[r * d_in + k];
+            let xv = x[r * d_in + k0 + k];
             for (a, w) in acc.iter_mut().zip(&wf) {
                 *a = M::mul_add(xv, *w, *a);
             }
@@ -247,26 +280,44 @@ fn panel_rows<W: Weight, M: MulAdd, const R: usize>(
     }
 }
 
-/// All rows of `x` times one panel, [`ROWS`] rows per pass.
+/// Input rows of a panel block that stay in the L1 cache (128 x 64 f32 = 32 KiB) while every
+/// row group passes over it.
+const K_BLOCK: usize = 128;
+
+/// All rows of `x` times one panel, [`ROWS`] rows per pass; with more rows than one pass, the
+/// panel is taken in blocks of [`K_BLOCK`] input rows so that every pass reads it from L1.
 #[inline(always)]
 fn panel_all<W: Weight, M: MulAdd>(
     x: &[f32],
     rows: usize,
     d_in: usize,
+    k_range: std::ops::Range<usize>,
     panel: &[W],
     out: &mut [f32],
 ) {
-    let mut r = 0;
-    while r < rows {
-        let n = ROWS.min(rows - r);
-        let (x, out) = (&x[r * d_in..], &mut out[r * PANEL..]);
-        match n {
-            4 => panel_rows::<W, M, 4>(x, d_in, panel, out),
-            3 => panel_rows::<W, M, 3>(x, d_in, panel, out),
-            2 => panel_rows::<W, M, 2>(x, d_in, panel, out),
-            _ => panel_rows::<W, M, 1>(x, d_in, panel, out),
+    out[..rows * PANEL].fill(0.0);
+    let k_block = if rows > ROWS {
+        K_BLOCK
+    } else {
+        k_range.len().max(1)
+    };
+    let mut k0 = k_range.start;
+    while k0 < k_range.end {
+        let ks = k0..(k0 + k_block).min(k_range.end);
+        let mut r = 0;
+        while r < rows {
+            let n = ROWS.min(rows - r);
+            let (x, out) = (&x[r * d_in..], &mut out[r * PANEL..]);
+            let ks = ks.clone();
+            match n {
+                4 => panel_rows::<W, M, 4>(x, d_in, ks, panel, out),
+                3 => panel_rows::<W, M, 3>(x, d_in, ks, panel, out),
+                2 => panel_rows::<W, M, 2>(x, d_in, ks, panel, out),
+                _ => panel_rows::<W, M, 1>(x, d_in, ks, panel, out),
+            }
+            r += n;
         }
-        r += n;
+        k0 = ks.end;
     }
 }
 
@@ -276,16 +327,24 @@ unsafe fn panel_avx512<W: Weight>(
     x: &[f32],
     rows: usize,
     d_in: usize,
+    ks: std::ops::Range<usize>,
     panel: &[W],
     out: &mut [f32],
 ) {
-    panel_all::<W, Fused>(x, rows, d_in, panel, out)
+    panel_all::<W, Fused>(x, rows, d_in, ks, panel, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn panel_avx2<W: Weight>(x: &[f32], rows: usize, d_in: usize, panel: &[W], out: &mut [f32]) {
-    panel_all::<W, Fused>(x, rows, d_in, panel, out)
+unsafe fn panel_avx2<W: Weight>(
+    x: &[f32],
+    rows: usize,
+    d_in: usize,
+    ks: std::ops::Range<usize>,
+    panel: &[W],
+    out: &mut [f32],
+) {
+    panel_all::<W, Fused>(x, rows, d_in, ks, panel, out)
 }
 
 /// The instruction set the kernels run with, detected once.
@@ -330,15 +389,29 @@ impl Simd {
         })
     }
 
-    fn panel<W: Weight>(self, x: &[f32], rows: usize, d_in: usize, panel: &[W], out: &mut [f32]) {
-        assert!(x.len() >= rows * d_in && panel.len() >= d_in * PANEL && out.len() >= rows * PANEL);
+    /// `out [rows, PANEL] = x[:, ks] panel[ks, :]` for `x` `[rows, d_in]`.
+    fn panel<W: Weight>(
+        self,
+        x: &[f32],
+        rows: usize,
+        d_in: usize,
+        ks: std::ops::Range<usize>,
+        panel: &[W],
+        out: &mut [f32],
+    ) {
+        assert!(
+            x.len() >= rows * d_in
+                && ks.end <= d_in
+                && panel.len() >= d_in * PANEL
+                && out.len() >= rows * PANEL
+        );
         match self {
             // SAFETY: `detect` picked these only where the CPU has the features they enable.
             #[cfg(target_arch = "x86_64")]
-            Simd::Avx512 => unsafe { panel_avx512(x, rows, d_in, panel, out) },
+            Simd::Avx512 => unsafe { panel_avx512(x, rows, d_in, ks, panel, out) },
             #[cfg(target_arch = "x86_64")]
-            Simd::Avx2 => unsafe { panel_avx2(x, rows, d_in, panel, out) },
-            _ => panel_all::<W, Unfused>(x, rows, d_in, panel, out),
+            Simd::Avx2 => unsafe { panel_avx2(x, rows, d_in, ks, panel, out) },
+            _ => panel_all::<W, Unfused>(x, rows, d_in, ks, panel, out),
         }
     }
 }
@@ -469,8 +542,9 @@ mod tests {
 
     #[test]
     fn packed_linear_matches_a_naive_matmul_for_ragged_shapes() {
-        // Widths that are not multiples of the panel, and row counts around the 4-row pass.
-        for &(d_in, d_out) in &[(1, 1), (7, 65), (70, 130), (33, 64)] {
+        // Widths that are not multiples of the panel, row counts around the 4-row pass, and an
+        // input width of several K blocks.
+        for &(d_in, d_out) in &[(1, 1), (7, 65), (70, 130), (33, 64), (300, 70)] {
             for rows in [1, 3, 4, 5, 9] {
                 let w = values(d_in * d_out, 1);
                 let b = values(d_out, 2);
@@ -483,7 +557,9 @@ mod tests {
                     .zip(&got)
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0, f32::max);
-                assert!(err < 1e-5, "{d_in}x{d_out}, {rows} rows: {err}");
+                // f32 rounding of sums of d_in products of values in [-1, 1].
+                let tol = 1e-5 * (d_in as f32).sqrt().max(1.0);
+                assert!(err < tol, "{d_in}x{d_out}, {rows} rows: {err}");
                 let no_bias = PackedLinear::new(&w, d_in, d_out, None, WeightPrecision::F32)
                     .forward(&x, rows);
                 let want = naive(&w, None, &x, rows, d_in, d_out);
@@ -492,7 +568,7 @@ mod tests {
                     .zip(&no_bias)
                     .map(|(a, b)| (a - b).abs())
                     .fold(0.0, f32::max);
-                assert!(err < 1e-5, "{d_in}x{d_out}, {rows} rows, no bias: {err}");
+                assert!(err < tol, "{d_in}x{d_out}, {rows} rows, no bias: {err}");
             }
         }
     }
@@ -534,7 +610,7 @@ mod tests {
         };
         let run = |simd: Simd| {
             let mut out = vec![0f32; rows * PANEL];
-            simd.panel(&x, rows, d_in, &panels[..d_in * PANEL], &mut out);
+            simd.panel(&x, rows, d_in, 0..d_in, &panels[..d_in * PANEL], &mut out);
             out
         };
         let portable = run(Simd::Portable);

@@ -147,6 +147,9 @@ struct Block {
     q_norm: Option<Affine>,
     kv: PackedLinear,
     k_norm: Option<Affine>,
+    /// Attention through the weights (no `k_norm`): `Wk^T` (width -> width, no bias) and `Wv`
+    /// (width -> width, with the value bias).
+    through: Option<(PackedLinear, PackedLinear)>,
     proj: PackedLinear,
     mlp: HostMlp,
     adaln: PackedLinear,
@@ -156,8 +159,13 @@ struct Block {
 /// and values, and the observation part of the condition.
 #[derive(Debug, Clone)]
 pub struct HostContext {
-    /// Per block: keys and values, each `[batch, heads, context_len, head_dim]`.
+    /// Per block: keys and values, each `[batch, heads, context_len, head_dim]` (empty when
+    /// attending through the weights).
     kv: Vec<(Vec<f32>, Vec<f32>)>,
+    /// The embedded tokens `X` of a batch-1 context as two linear layers, `X^T` (width ->
+    /// len) and `X` (len -> width), when attending through the weights: the scores are
+    /// `(q Wk^T) X^T` and the output `(P X) Wv`, with no keys or values computed.
+    tokens: Option<(PackedLinear, PackedLinear)>,
     /// Context tokens per batch row.
     len: usize,
     /// Batch rows.
@@ -188,28 +196,25 @@ impl PolicyEngine {
         })
     }
 
-    /// One observation's context: the encoder's tokens, embedded, and every block's
-    /// cross-attention keys/values.
+    /// One observation's context for sampling with `steps` network calls
+    /// ([`DitxEngine::context_from_tokens`]).
     ///
     /// # Shapes
     /// - inputs: preprocessed features ([`FeatureTensors`]), batch `b`
-    pub fn context(&self, net: &PolicyNet, inputs: &FeatureTensors) -> HostContext {
+    pub fn context(&self, net: &PolicyNet, inputs: &FeatureTensors, steps: usize) -> HostContext {
         let Some(enc) = &self.obs else {
             let tokens = net.encode(inputs);
             let [b, len, _] = tokens.dims();
-            return self.ditx.context(&host(&tokens), b, len);
+            return self.ditx.context(&host(&tokens), b, len, steps);
         };
         let (points, state) = (&inputs[&enc.inputs.0], &inputs[&enc.inputs.1]);
         let [b, steps, frame] = points.dims();
         let n_in = frame / enc.point_channels();
         let len = steps * enc.tokens_per_step(n_in);
         let (points, state) = (host(points), host(state));
-        let buffer = enc
-            .buffer_len(b * steps, n_in)
-            .max(self.ditx.context_buffer_len(b, len));
-        TeamPool::global().run(buffer, |team| {
+        TeamPool::global().run(|team| {
             let (tokens, _) = enc.tokens(&points, &state, b, steps, team);
-            let ctx = self.ditx.context_from_tokens(&tokens, b, len, team);
+            let ctx = self.ditx.context_from_tokens(&tokens, b, len, steps, team);
             team.is_leader().then_some(ctx)
         })
     }
@@ -246,10 +251,38 @@ pub struct DitxEngine {
     final_eps: f32,
     final_mlp: HostMlp,
     has_global: bool,
-    /// Widest output of any layer (sizes the threads' shared buffers).
-    max_d_out: usize,
     modulations: Mutex<HashMap<(u64, u64), Modulations>>,
 }
+
+/// `Wk^T` and `Wv` of a fused key/value projection `[width, 2 width]` (keys first).
+fn through_weights(kv: &Linear, precision: WeightPrecision) -> (PackedLinear, PackedLinear) {
+    let [w, two_w] = kv.weight.dims();
+    let weight = host(&kv.weight.val());
+    let k_t: Vec<f32> = (0..two_w / 2)
+        .flat_map(|j| (0..w).map(move |c| (j, c)))
+        .map(|(j, c)| weight[c * two_w + j])
+        .collect();
+    let v: Vec<f32> = (0..w)
+        .flat_map(|c| {
+            weight[c * two_w + two_w / 2..(c + 1) * two_w]
+                .iter()
+                .copied()
+        })
+        .collect();
+    let v_bias = kv
+        .bias
+        .as_ref()
+        .map(|b| host(&b.val())[two_w / 2..].to_vec());
+    (
+        PackedLinear::new(&k_t, two_w / 2, w, None, precision),
+        PackedLinear::new(&v, w, two_w / 2, v_bias, precision),
+    )
+}
+
+/// Sampling steps per context token below which attending through the weights costs less than
+/// computing the keys and values of every token once (measured on the project's 2-core Xeon:
+/// with 128 tokens, 1 and 2 steps are faster through the weights, 3 and more with keys/values).
+const THROUGH_WEIGHTS_TOKENS_PER_STEP: usize = 48;
 
 fn time_mlp(enc: &TimestepEncoder, precision: WeightPrecision) -> HostMlp {
     HostMlp {
@@ -278,24 +311,17 @@ impl DitxEngine {
                     gamma: param1(&n.gamma),
                     beta: n.beta.as_ref().map(param1),
                 }),
+                through: b
+                    .cross_attn
+                    .k_norm
+                    .is_none()
+                    .then(|| through_weights(&b.cross_attn.kv, precision)),
                 proj: pack(&b.cross_attn.proj, precision),
                 mlp: HostMlp::new(&b.mlp, precision),
                 adaln: pack(&b.adaln_modulation, precision),
             })
             .collect::<Vec<Block>>();
-        let max_d_out = blocks
-            .iter()
-            .flat_map(|b| [&b.in_proj, &b.q, &b.kv, &b.mlp.fc1, &b.mlp.fc2, &b.adaln])
-            .map(|l| l.d_out())
-            .chain([
-                4 * net.flow_timestep_encoder.dim,
-                4 * width,
-                net.horizon * width,
-            ])
-            .max()
-            .unwrap_or(width);
         Self {
-            max_d_out,
             width,
             n_head: net.blocks.first().map_or(1, |b| b.self_attn.n_head),
             horizon: net.horizon,
@@ -331,14 +357,11 @@ impl DitxEngine {
         !net.context_depends_on_time()
     }
 
-    /// The largest `rows x width` a context of `batch x len` tokens gathers.
-    pub fn context_buffer_len(&self, batch: usize, len: usize) -> usize {
-        batch * len * 2 * self.width
-    }
-
-    /// Everything sampling needs from one observation's context tokens: the embedded tokens'
-    /// cross-attention keys/values of every block and the observation part of the condition
-    /// (as [`Ditx::embed_context`] then [`Ditx::context_kv`], without language tokens).
+    /// Everything sampling with `steps` network calls needs from one observation's context
+    /// tokens: the observation part of the condition, and either the embedded tokens' keys and
+    /// values of every block (as [`Ditx::embed_context`] then [`Ditx::context_kv`], without
+    /// language tokens) or, for few steps at batch 1, the embedded tokens themselves to attend
+    /// through the weights.
     ///
     /// # Shapes
     /// - tokens: `[batch, len, token_dim]`
@@ -347,6 +370,7 @@ impl DitxEngine {
         tokens: &[f32],
         batch: usize,
         len: usize,
+        steps: usize,
         team: &Team,
     ) -> HostContext {
         let (w, hd) = (self.width, self.width / self.n_head);
@@ -367,6 +391,24 @@ impl DitxEngine {
             for (v, p) in row.iter_mut().zip(&self.context_pos_emb[(r % len) * w..]) {
                 *v += p;
             }
+        }
+        let through = batch == 1
+            && steps * THROUGH_WEIGHTS_TOKENS_PER_STEP <= len
+            && self.blocks.iter().all(|b| b.through.is_some());
+        if through {
+            let x_t: Vec<f32> = (0..w)
+                .flat_map(|c| vis.iter().skip(c).step_by(w).copied())
+                .collect();
+            let as_linear = |m: &[f32], d_in, d_out| {
+                PackedLinear::new(m, d_in, d_out, None, WeightPrecision::F32)
+            };
+            return HostContext {
+                kv: Vec::new(),
+                tokens: Some((as_linear(&x_t, w, len), as_linear(&vis, len, w))),
+                len,
+                batch,
+                global,
+            };
         }
         let kv = self
             .blocks
@@ -394,6 +436,7 @@ impl DitxEngine {
             .collect();
         HostContext {
             kv,
+            tokens: None,
             len,
             batch,
             global,
@@ -401,9 +444,9 @@ impl DitxEngine {
     }
 
     /// As [`DitxEngine::context_from_tokens`], on the engine's threads.
-    pub fn context(&self, tokens: &[f32], batch: usize, len: usize) -> HostContext {
-        TeamPool::global().run(self.context_buffer_len(batch, len), |team| {
-            let ctx = self.context_from_tokens(tokens, batch, len, team);
+    pub fn context(&self, tokens: &[f32], batch: usize, len: usize, steps: usize) -> HostContext {
+        TeamPool::global().run(|team| {
+            let ctx = self.context_from_tokens(tokens, batch, len, steps, team);
             team.is_leader().then_some(ctx)
         })
     }
@@ -442,6 +485,7 @@ impl DitxEngine {
         let [batch, _, len, _] = kv.first().map_or([0; 4], |kv| kv.k.dims());
         HostContext {
             kv: kv.iter().map(|kv| (host(&kv.k), host(&kv.v))).collect(),
+            tokens: None,
             len,
             batch,
             global: global.map(host),
@@ -521,15 +565,13 @@ impl DitxEngine {
             batch * hz * self.action_dim,
             "x is not [batch, horizon, action_dim]"
         );
-        let rows = batch * hz;
         // Without the observation path, the modulation vectors depend on (t, step) only.
         let key = (t.to_bits(), step.to_bits());
         let cached = match ctx.global {
             None => self.lock_cache().get(&key).cloned(),
             Some(_) => None,
         };
-        let buffer = rows.max(batch) * self.max_d_out;
-        let (v, mods) = TeamPool::global().run(buffer, |team| {
+        let (v, mods) = TeamPool::global().run(|team| {
             let mods = match &cached {
                 Some(m) => m.clone(),
                 None => self.compute_modulations(t, step, ctx, team),
@@ -599,8 +641,15 @@ impl DitxEngine {
             if let Some(norm) = &block.q_norm {
                 self.head_norm(&mut q, norm);
             }
-            let (k, v) = &ctx.kv[l];
-            let att = self.cross_attention(&q, k, v, batch, ctx.len);
+            let att = match (&ctx.tokens, &block.through) {
+                (Some((x_t, x)), Some((k_t, v))) => {
+                    self.attend_through_weights(&q, k_t, v, x_t, x, team)
+                }
+                _ => {
+                    let (k, v) = &ctx.kv[l];
+                    self.cross_attention(&q, k, v, batch, ctx.len)
+                }
+            };
             add_gated(&mut h, &block.proj.forward_team(&att, rows, team), l, 5);
 
             let a = modulate(&h, l, 6);
@@ -619,6 +668,52 @@ impl DitxEngine {
                 *v = *v * norm.gamma[i] + norm.beta.as_ref().map_or(0.0, |b| b[i]);
             }
         }
+    }
+
+    /// Cross-attention of batch-1 queries `[horizon, width]` without keys or values: per head,
+    /// scores `(q_h Wk_h^T) X^T / sqrt(head_dim)` and output `(P_h X) Wv_h + bv_h` (the key bias
+    /// shifts every score of a query alike, which the softmax ignores). Heads merged back:
+    /// `[horizon, width]`.
+    fn attend_through_weights(
+        &self,
+        q: &[f32],
+        k_t: &PackedLinear,
+        v: &PackedLinear,
+        x_t: &PackedLinear,
+        x: &PackedLinear,
+        team: &Team,
+    ) -> Vec<f32> {
+        let (w, hz) = (self.width, self.horizon);
+        let hd = w / self.n_head;
+        let heads = 0..self.n_head;
+        let qk: Vec<f32> = heads
+            .clone()
+            .flat_map(|h| k_t.forward_team_part(q, hz, h * hd..(h + 1) * hd, 0..w, team, |_| {}))
+            .collect();
+        let mut p = x_t.forward_team(&qk, self.n_head * hz, team);
+        let scale = 1.0 / (hd as f32).sqrt();
+        for row in p.chunks_exact_mut(x_t.d_out()) {
+            row.iter_mut().for_each(|s| *s *= scale);
+            softmax(row);
+        }
+        let px = x.forward_team(&p, self.n_head * hz, team);
+        let mut out = vec![0f32; hz * w];
+        for h in heads {
+            let cols = h * hd..(h + 1) * hd;
+            let y = v.forward_team_part(
+                &px[h * hz * w..(h + 1) * hz * w],
+                hz,
+                0..w,
+                cols.clone(),
+                team,
+                |_| {},
+            );
+            for i in 0..hz {
+                out[i * w + cols.start..i * w + cols.end]
+                    .copy_from_slice(&y[i * w + cols.start..i * w + cols.end]);
+            }
+        }
+        out
     }
 
     /// Self-attention of the action tokens from fused q/k/v rows `[batch * horizon, 3 width]`,
@@ -717,36 +812,56 @@ mod tests {
     use burn::module::Module;
     use burn::tensor::{Device, Distribution};
 
+    /// Context tokens: enough for one step through the weights.
+    const LEN: usize = THROUGH_WEIGHTS_TOKENS_PER_STEP;
+
     fn net(cfg: &DitxConfig, global: bool, seed: u64) -> Ditx {
         net_with(cfg, global, seed, 0.1)
     }
 
     fn net_with(cfg: &DitxConfig, global: bool, seed: u64, std: f64) -> Ditx {
         let device = Device::flex();
-        let mut net = Ditx::new(cfg, 3, 4, 10, 12, &device);
+        let mut net = Ditx::new(cfg, 3, 4, 10, LEN, &device);
         if global {
-            net = net.with_global_cond(2, 6, 10, &device);
+            net = net.with_global_cond(2, LEN / 2, 10, &device);
         }
         net.map(&mut crate::weights::tests_support::Perturb { std, seed })
     }
 
-    /// The engine and Burn's cached forward pass on the same inputs, batch 2.
+    /// The engine and Burn's cached forward pass on the same inputs, batch 2 (keys and values
+    /// computed once).
     fn compare(net: &Ditx, precision: WeightPrecision) -> (f32, f32) {
+        compare_with(net, precision, 2, 10)
+    }
+
+    /// As [`compare`] for `batch` rows and a context prepared for `steps` calls (1 row and few
+    /// steps: attention through the weights).
+    fn compare_with(
+        net: &Ditx,
+        precision: WeightPrecision,
+        batch: usize,
+        steps: usize,
+    ) -> (f32, f32) {
         let device = Device::flex();
         let engine = DitxEngine::new(net, precision);
-        let x = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &device);
-        let vis = Tensor::<3>::random([2, 12, 10], Distribution::Normal(0.0, 1.0), &device);
+        let x = Tensor::<3>::random([batch, 4, 3], Distribution::Normal(0.0, 1.0), &device);
+        let vis = Tensor::<3>::random([batch, LEN, 10], Distribution::Normal(0.0, 1.0), &device);
         let ctx = net.embed_context(vis.clone(), None);
         let (t, step) = (0.3, 0.5);
         let c = net.condition(
-            Tensor::full([2], t, &device),
-            Tensor::full([2], step, &device),
+            Tensor::full([batch], t, &device),
+            Tensor::full([batch], step, &device),
             &ctx,
         );
         let kv = net.context_kv(&ctx, &c);
         let want = host(&net.forward_cached(x.clone(), c, &kv));
         // The engine's own context from the tokens, against Burn's.
-        let host_ctx = engine.context(&host(&vis), 2, 12);
+        let host_ctx = engine.context(&host(&vis), batch, LEN, steps);
+        assert_eq!(
+            host_ctx.tokens.is_some(),
+            batch == 1 && steps == 1 && !net.blocks.iter().any(|b| b.cross_attn.k_norm.is_some()),
+            "attention through the weights exactly for batch 1, few steps, no k_norm"
+        );
         let burn_ctx = engine.context_from_burn(&kv, ctx.global.as_ref());
         let pairs = || {
             host_ctx
@@ -764,7 +879,7 @@ mod tests {
         };
         let ctx_err = pairs().map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
         let ctx_size = pairs().map(|(_, b)| b.abs()).fold(0.0, f32::max);
-        if precision == WeightPrecision::F32 {
+        if precision == WeightPrecision::F32 && host_ctx.tokens.is_none() {
             assert!(
                 ctx_err < 1e-5 * ctx_size.max(1.0),
                 "context from tokens: {ctx_err}"
@@ -811,6 +926,24 @@ mod tests {
         };
         let (err, size) = compare(&net(&cfg, true, 4), WeightPrecision::F32);
         assert!(size > 1e-2, "{size}");
+        assert!(err < 1e-5 * size.max(1.0), "{err} (output size {size})");
+    }
+
+    #[test]
+    fn attention_through_the_weights_equals_burn_forward() {
+        let cfg = DitxConfig {
+            qkv_bias: true,
+            ..cfg()
+        };
+        let (err, size) = compare_with(&net(&cfg, false, 6), WeightPrecision::F32, 1, 1);
+        assert!(size > 1e-2, "{size}");
+        assert!(err < 1e-5 * size.max(1.0), "{err} (output size {size})");
+        // With k_norm the keys must be computed: the engine falls back to them.
+        let cfg = DitxConfig {
+            qk_norm: true,
+            ..cfg
+        };
+        let (err, size) = compare_with(&net(&cfg, true, 7), WeightPrecision::F32, 1, 1);
         assert!(err < 1e-5 * size.max(1.0), "{err} (output size {size})");
     }
 

@@ -73,16 +73,6 @@ impl HostObsEncoder {
         n_in.min(self.context_points) + usize::from(self.global_token)
     }
 
-    /// The largest `rows x width` the encoder gathers for `frames` frames of `points` points.
-    pub fn buffer_len(&self, frames: usize, points: usize) -> usize {
-        self.stages
-            .iter()
-            .map(|s| frames * points * s.linear.d_out())
-            .chain(self.state_mlp.iter().map(|l| frames * l.d_out()))
-            .max()
-            .unwrap_or(0)
-    }
-
     /// Context tokens from preprocessed inputs.
     ///
     /// # Shapes
@@ -190,7 +180,7 @@ mod tests {
             let want = host(&enc.forward(points.clone(), state.clone()));
             let host_enc = HostObsEncoder::new(&enc, WeightPrecision::F32);
             let (p, s) = (host(&points), host(&state));
-            let (got, width) = TeamPool::global().run(host_enc.buffer_len(4, n_in), |team| {
+            let (got, width) = TeamPool::global().run(|team| {
                 let out = host_enc.tokens(&p, &s, 2, 2, team);
                 team.is_leader().then_some(out)
             });

@@ -4,8 +4,8 @@
 //! costs tens of microseconds, as long as a small layer takes.
 
 use std::cell::Cell;
-use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
-use std::sync::{Mutex, OnceLock};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, OnceLock, RwLock};
 
 /// A barrier whose waiters spin (then yield) instead of sleeping.
 #[derive(Debug)]
@@ -43,12 +43,13 @@ impl SpinBarrier {
     }
 }
 
-/// What the threads of one pass share: the barrier and two output buffers used in turn (a
-/// thread writes one layer's output while a slower one may still read the previous layer's).
+/// What the threads of one pass share: the barrier, and per thread two slots for its part of a
+/// result, used in turn (a thread writes its part of one layer's output while a slower one may
+/// still read the previous layer's).
 #[derive(Debug)]
 struct Shared {
     barrier: SpinBarrier,
-    buffers: [Vec<AtomicU32>; 2],
+    slots: Vec<[RwLock<Vec<f32>>; 2]>,
 }
 
 /// One thread's view of a pass: its index among `n` threads and the shared buffers.
@@ -63,7 +64,12 @@ pub struct Team<'a> {
 impl Team<'_> {
     /// This thread's share `[start, end)` of `items` work items.
     pub fn share(&self, items: usize) -> (usize, usize) {
-        (items * self.tid / self.n, items * (self.tid + 1) / self.n)
+        self.share_of(self.tid, items)
+    }
+
+    /// Thread `tid`'s share `[start, end)` of `items` work items.
+    pub fn share_of(&self, tid: usize, items: usize) -> (usize, usize) {
+        (items * tid / self.n, items * (tid + 1) / self.n)
     }
 
     /// Whether this is the thread whose result the pass returns.
@@ -71,27 +77,27 @@ impl Team<'_> {
         self.tid == 0
     }
 
-    /// Number of threads.
-    pub fn size(&self) -> usize {
-        self.n
-    }
-
-    /// Gathers a `len`-long result that every thread fills a part of through `fill(put)`:
-    /// `put(i, v)` sets element `i`. Every thread gets the whole result.
-    pub fn gather(&self, len: usize, fill: impl FnOnce(&mut dyn FnMut(usize, f32))) -> Vec<f32> {
+    /// Hands this thread's part of a result to the others and calls `read(tid, part)` with
+    /// every thread's part (its own included), once all have handed theirs.
+    pub fn exchange(&self, mine: Vec<f32>, mut read: impl FnMut(usize, &[f32])) {
         if self.n == 1 {
-            let mut out = vec![0f32; len];
-            fill(&mut |i, v| out[i] = v);
-            return out;
+            return read(0, &mine);
         }
         let turn = self.turn.get();
         self.turn.set(turn ^ 1);
-        let buf = &self.shared.buffers[turn][..len];
-        fill(&mut |i, v| buf[i].store(v.to_bits(), Ordering::Relaxed));
+        let write = |slot: &RwLock<Vec<f32>>| {
+            *slot
+                .write()
+                .unwrap_or_else(|poisoned| poisoned.into_inner()) = mine;
+        };
+        write(&self.shared.slots[self.tid][turn]);
         self.shared.barrier.wait();
-        buf.iter()
-            .map(|a| f32::from_bits(a.load(Ordering::Relaxed)))
-            .collect()
+        for (tid, slots) in self.shared.slots.iter().enumerate() {
+            let part = slots[turn]
+                .read()
+                .unwrap_or_else(|poisoned| poisoned.into_inner());
+            read(tid, &part);
+        }
     }
 }
 
@@ -132,17 +138,14 @@ impl TeamPool {
         }
     }
 
-    /// Runs `pass` on every thread with buffers of `buffer_len` elements, and returns the
-    /// leader's result.
-    pub fn run<T: Send>(&self, buffer_len: usize, pass: impl Fn(&Team) -> Option<T> + Sync) -> T {
+    /// Runs `pass` on every thread and returns the leader's result.
+    pub fn run<T: Send>(&self, pass: impl Fn(&Team) -> Option<T> + Sync) -> T {
         let n = self.threads;
         let shared = Shared {
             barrier: SpinBarrier::new(n),
-            buffers: [0, 1].map(|_| {
-                (0..if n > 1 { buffer_len } else { 0 })
-                    .map(|_| AtomicU32::new(0))
-                    .collect()
-            }),
+            slots: (0..n)
+                .map(|_| [RwLock::new(Vec::new()), RwLock::new(Vec::new())])
+                .collect(),
         };
         let team = |tid| Team {
             tid,
@@ -173,18 +176,19 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_thread_sees_every_part_of_a_gathered_result() {
+    fn every_thread_sees_every_part_of_an_exchanged_result() {
         for threads in [1, 2, 3] {
             let pool = TeamPool::new(threads);
-            let sums = pool.run(100, |team| {
+            let sums = pool.run(|team| {
                 let mut total = 0.0;
-                // Several rounds, so the buffers are reused in turn.
+                // Several rounds, so the slots are reused in turn.
                 for round in 0..5 {
                     let (a, b) = team.share(100);
-                    let v = team.gather(100, |put| {
-                        for i in a..b {
-                            put(i, (i * round) as f32);
-                        }
+                    let mine: Vec<f32> = (a..b).map(|i| (i * round) as f32).collect();
+                    let mut v = vec![0f32; 100];
+                    team.exchange(mine, |tid, part| {
+                        let (a, _) = team.share_of(tid, 100);
+                        v[a..a + part.len()].copy_from_slice(part);
                     });
                     total += v.iter().sum::<f32>();
                 }
