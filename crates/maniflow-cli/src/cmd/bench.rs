@@ -1,6 +1,9 @@
-//! `maniflow bench`: wall time of one training step (encode, EMA teacher, forward, backward,
-//! AdamW, EMA update) and of batch-1 inference (`Policy::predict`: preprocessing, encoding and N
-//! Euler steps with cached cross-attention keys/values), on random data of the config's shapes.
+//! `maniflow bench`: wall time of batch-1 inference (`Policy::predict`: preprocessing, encoding
+//! and N sampling steps, on the inference path `--inference` picks) and of one training step
+//! (encode, EMA teacher, forward, backward, AdamW, EMA update), on random data of the config's
+//! shapes; the machine's memory read bandwidth, the bytes of weights one sampling step reads and
+//! the time of one step against that bound (the roofline); peak resident memory of inference
+//! (measured before any training) and of training.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -31,6 +34,10 @@ pub struct Args {
     /// Euler step counts to measure.
     #[arg(long, value_delimiter = ',', default_value = "1,2,10")]
     pub steps: Vec<usize>,
+    /// Pause between inference calls, in ms, as a robot's control loop leaves between them
+    /// (0: back to back; with a pause, idle worker threads have gone to sleep by the next call).
+    #[arg(long, default_value_t = 0)]
+    pub period_ms: u64,
     /// Write the results as JSON here.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -184,28 +191,10 @@ pub fn run(args: Args) -> Result<()> {
                 .collect(),
             action: rand_vec(b * p.horizon * p.action_dim),
         };
+        // Inference first, in a process that has not trained: its peak RSS is the policy's.
         reset_peak_rss();
-        let mut state = TrainState::new(&cfg, &device);
-        let n_params = burn::module::Module::num_params(&state.online);
-        // Warm-up steps (allocations, kernel selection), then timed steps.
-        for i in 0..2 {
-            state.step(&batch, i, 1e-4);
-        }
-        let mut train_times = Vec::new();
-        for i in 0..args.train_iters {
-            let t0 = Instant::now();
-            state.step(&batch, 2 + i, 1e-4);
-            train_times.push(t0.elapsed().as_secs_f64());
-        }
-        let (train_med, train_p90) = stats(train_times);
-        let train_rss = peak_rss_mib();
-        println!(
-            "{name}: {n_params} parameters; training step (batch {b}): median {:.3} s, p90 {:.3} s, peak RSS {}",
-            train_med, train_p90, mib(train_rss)
-        );
-        let ema = state.ema.clone();
-        drop(state);
-        reset_peak_rss();
+        let net = maniflow::policy::PolicyNet::new(&cfg, &device);
+        let n_params = burn::module::Module::num_params(&net);
 
         let mut normalizer = Normalizer::default();
         for f in features.iter() {
@@ -216,7 +205,7 @@ pub fn run(args: Args) -> Result<()> {
         normalizer
             .keys
             .insert(keys::ACTION.into(), identity_normalizer(p.action_dim));
-        let policy = Policy::new(cfg.clone(), normalizer, ema).with_inference(args.inference);
+        let policy = Policy::new(cfg.clone(), normalizer, net).with_inference(args.inference);
         // One observation of every feature (point clouds of exactly `fps_points` points).
         let obs = Observation::from_features(features.iter().map(|f| {
             let mut shape = vec![1, p.n_obs_steps];
@@ -234,6 +223,7 @@ pub fn run(args: Args) -> Result<()> {
             }
             let mut times = Vec::new();
             for i in 0..args.infer_iters {
+                std::thread::sleep(std::time::Duration::from_millis(args.period_ms));
                 let t0 = Instant::now();
                 policy.predict(&obs, None, steps, i as u64, &device)?;
                 times.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -245,18 +235,26 @@ pub fn run(args: Args) -> Result<()> {
             infer.push(serde_json::json!({"steps": steps, "median_ms": med, "p90_ms": p90}));
         }
         let infer_rss = peak_rss_mib();
-        // The roofline of one sampling step: the weights it reads, at the measured bandwidth.
-        let step_bytes = policy.engine(&device).map(|e| e.ditx.step_weight_bytes());
-        let per_step_ms = match (infer.first(), infer.last()) {
-            (Some(a), Some(z)) if z["steps"].as_u64() > a["steps"].as_u64() => {
-                let (n0, n1) = (a["steps"].as_f64(), z["steps"].as_f64());
-                let (t0, t1) = (a["median_ms"].as_f64(), z["median_ms"].as_f64());
-                match (n0, n1, t0, t1) {
-                    (Some(n0), Some(n1), Some(t0), Some(t1)) => Some((t1 - t0) / (n1 - n0)),
-                    _ => None,
+        // The roofline of one sampling step: the weights it reads, at the measured bandwidth,
+        // against the median time of one engine step (keys/values precomputed, modulation
+        // vectors cached: a step of a 10-step call).
+        let engine = policy.engine(&device);
+        let step_bytes = engine.map(|e| e.ditx.step_weight_bytes());
+        let per_step_ms = match engine {
+            Some(engine) => {
+                let ctx = engine.context(policy.net(), &policy.preprocess(&obs, &device)?, 10);
+                let x = rand_vec(p.horizon * p.action_dim);
+                let mut times = Vec::new();
+                for i in 0..args.infer_iters + 3 {
+                    let t0 = Instant::now();
+                    std::hint::black_box(engine.ditx.velocity(&x, 0.1, 0.1, &ctx));
+                    if i >= 3 {
+                        times.push(t0.elapsed().as_secs_f64() * 1e3);
+                    }
                 }
+                Some(stats(times).0)
             }
-            _ => None,
+            None => None,
         };
         let roofline = step_bytes.map(|bytes| {
             let bound_ms = bytes as f64 / (dram_gbs * 1e9) * 1e3;
@@ -271,6 +269,25 @@ pub fn run(args: Args) -> Result<()> {
             serde_json::json!({"step_weight_bytes": bytes, "bound_ms": bound_ms,
                 "per_step_ms": per_step_ms, "achieved_gb_per_s": achieved})
         });
+        drop(policy);
+        reset_peak_rss();
+        let mut state = TrainState::new(&cfg, &device);
+        // Warm-up steps (allocations, kernel selection), then timed steps.
+        for i in 0..2 {
+            state.step(&batch, i, 1e-4);
+        }
+        let mut train_times = Vec::new();
+        for i in 0..args.train_iters {
+            let t0 = Instant::now();
+            state.step(&batch, 2 + i, 1e-4);
+            train_times.push(t0.elapsed().as_secs_f64());
+        }
+        let (train_med, train_p90) = stats(train_times);
+        let train_rss = peak_rss_mib();
+        println!(
+            "{name}: {n_params} parameters; training step (batch {b}): median {:.3} s, p90 {:.3} s, peak RSS {}",
+            train_med, train_p90, mib(train_rss)
+        );
         results.push(serde_json::json!({
             "config": name, "parameters": n_params, "train_batch": b,
             "train_step_median_s": train_med, "train_step_p90_s": train_p90, "inference": infer,

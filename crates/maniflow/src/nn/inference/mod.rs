@@ -212,7 +212,7 @@ impl PolicyEngine {
         let n_in = frame / enc.point_channels();
         let len = steps * enc.tokens_per_step(n_in);
         let (points, state) = (host(points), host(state));
-        TeamPool::global().run(|team| {
+        TeamPool::global().run(self.ditx.solo, |team| {
             let (tokens, _) = enc.tokens(&points, &state, b, steps, team);
             let ctx = self.ditx.context_from_tokens(&tokens, b, len, steps, team);
             team.is_leader().then_some(ctx)
@@ -223,6 +223,11 @@ impl PolicyEngine {
 /// Modulation vectors of every block, `[n_layer, rows, 9 width]`, for the rows they were
 /// computed for (one row serves every batch row when they do not depend on the observation).
 type Modulations = Arc<(usize, Vec<f32>)>;
+
+/// Bytes of weights per sampling step below which a pass runs on one thread (measured on the
+/// project's 2-core Xeon: the 0.7 MB `sim` network is fastest alone, the 15 MB `small` one on
+/// both cores).
+const TEAM_MIN_STEP_BYTES: usize = 4 << 20;
 
 /// Most (t, step input) pairs whose modulation vectors a policy keeps (a few step schedules).
 const MODULATION_CACHE: usize = 1024;
@@ -251,6 +256,9 @@ pub struct DitxEngine {
     final_eps: f32,
     final_mlp: HostMlp,
     has_global: bool,
+    /// Whether passes run on the calling thread alone: a network this small gains nothing from
+    /// a second thread and loses the time to wake and meet it.
+    solo: bool,
     modulations: Mutex<HashMap<(u64, u64), Modulations>>,
 }
 
@@ -321,7 +329,8 @@ impl DitxEngine {
                 adaln: pack(&b.adaln_modulation, precision),
             })
             .collect::<Vec<Block>>();
-        Self {
+        let mut engine = Self {
+            solo: false,
             width,
             n_head: net.blocks.first().map_or(1, |b| b.self_attn.n_head),
             horizon: net.horizon,
@@ -348,7 +357,9 @@ impl DitxEngine {
             final_mlp: HostMlp::new(&net.final_layer.ffn_final, precision),
             has_global: net.global_cond.is_some(),
             modulations: Mutex::new(HashMap::new()),
-        }
+        };
+        engine.solo = engine.step_weight_bytes() < TEAM_MIN_STEP_BYTES;
+        engine
     }
 
     /// Whether the engine computes this network: not with `pre_norm_modality`, whose context
@@ -445,7 +456,7 @@ impl DitxEngine {
 
     /// As [`DitxEngine::context_from_tokens`], on the engine's threads.
     pub fn context(&self, tokens: &[f32], batch: usize, len: usize, steps: usize) -> HostContext {
-        TeamPool::global().run(|team| {
+        TeamPool::global().run(self.solo, |team| {
             let ctx = self.context_from_tokens(tokens, batch, len, steps, team);
             team.is_leader().then_some(ctx)
         })
@@ -571,7 +582,7 @@ impl DitxEngine {
             None => self.lock_cache().get(&key).cloned(),
             Some(_) => None,
         };
-        let (v, mods) = TeamPool::global().run(|team| {
+        let (v, mods) = TeamPool::global().run(self.solo, |team| {
             let mods = match &cached {
                 Some(m) => m.clone(),
                 None => self.compute_modulations(t, step, ctx, team),
@@ -843,7 +854,9 @@ mod tests {
         steps: usize,
     ) -> (f32, f32) {
         let device = Device::flex();
-        let engine = DitxEngine::new(net, precision);
+        let mut engine = DitxEngine::new(net, precision);
+        // The test networks are small enough to run alone: make them run on the whole team.
+        engine.solo = false;
         let x = Tensor::<3>::random([batch, 4, 3], Distribution::Normal(0.0, 1.0), &device);
         let vis = Tensor::<3>::random([batch, LEN, 10], Distribution::Normal(0.0, 1.0), &device);
         let ctx = net.embed_context(vis.clone(), None);

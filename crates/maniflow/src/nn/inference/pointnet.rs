@@ -180,7 +180,7 @@ mod tests {
             let want = host(&enc.forward(points.clone(), state.clone()));
             let host_enc = HostObsEncoder::new(&enc, WeightPrecision::F32);
             let (p, s) = (host(&points), host(&state));
-            let (got, width) = TeamPool::global().run(|team| {
+            let (got, width) = TeamPool::global().run(false, |team| {
                 let out = host_enc.tokens(&p, &s, 2, 2, team);
                 team.is_leader().then_some(out)
             });

@@ -7,6 +7,11 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, OnceLock, RwLock};
 
+/// Spins (`pause`, about 40 ns each on this CPU) before a waiter yields its core: short, because
+/// the scheduler may have put both threads of a pass on one core for a while (after the caller
+/// kept the other busy), where a long spin only delays the thread being waited for.
+const SPINS_BEFORE_YIELD: u32 = 256;
+
 /// A barrier whose waiters spin (then yield) instead of sleeping.
 #[derive(Debug)]
 struct SpinBarrier {
@@ -33,7 +38,7 @@ impl SpinBarrier {
         }
         let mut spins = 0u32;
         while self.generation.load(Ordering::Acquire) == generation {
-            if spins < 1 << 14 {
+            if spins < SPINS_BEFORE_YIELD {
                 std::hint::spin_loop();
                 spins += 1;
             } else {
@@ -101,27 +106,49 @@ impl Team<'_> {
     }
 }
 
+/// Where a pool's threads come from.
+#[derive(Debug)]
+enum Threads {
+    /// Passes run on the calling thread alone.
+    Caller,
+    /// Rayon's global pool, which Burn's ops use too: no extra threads compete for the cores
+    /// (a spinning barrier waits badly for a thread the scheduler has put aside).
+    Global,
+    /// A pool of its own.
+    Own(rayon::ThreadPool),
+}
+
 /// A pool of threads that run passes together, one pass at a time.
 #[derive(Debug)]
 pub struct TeamPool {
-    pool: Option<rayon::ThreadPool>,
-    threads: usize,
+    threads: Threads,
+    size: usize,
     /// Passes run one after another: two passes interleaved on the threads would wait on each
     /// other's barriers.
     exclusive: Mutex<()>,
 }
 
 impl TeamPool {
-    /// The process-wide pool, with as many threads as Rayon's global pool
-    /// (`RAYON_NUM_THREADS`, else one per hardware thread).
+    /// The process-wide pool: the threads of Rayon's global pool (`RAYON_NUM_THREADS`, else one
+    /// per hardware thread).
     pub fn global() -> &'static TeamPool {
         static POOL: OnceLock<TeamPool> = OnceLock::new();
-        POOL.get_or_init(|| TeamPool::new(rayon::current_num_threads()))
+        POOL.get_or_init(|| {
+            let size = rayon::current_num_threads();
+            TeamPool {
+                threads: if size > 1 {
+                    Threads::Global
+                } else {
+                    Threads::Caller
+                },
+                size,
+                exclusive: Mutex::new(()),
+            }
+        })
     }
 
-    /// A pool of `threads` threads (1: passes run on the caller).
+    /// A pool of `threads` threads of its own (1: passes run on the caller).
     pub fn new(threads: usize) -> Self {
-        let threads = threads.max(1);
         let pool = (threads > 1)
             .then(|| {
                 rayon::ThreadPoolBuilder::new()
@@ -131,16 +158,32 @@ impl TeamPool {
                     .ok()
             })
             .flatten();
-        Self {
-            threads: if pool.is_some() { threads } else { 1 },
-            pool,
-            exclusive: Mutex::new(()),
+        match pool {
+            Some(pool) => Self {
+                threads: Threads::Own(pool),
+                size: threads,
+                exclusive: Mutex::new(()),
+            },
+            None => Self {
+                threads: Threads::Caller,
+                size: 1,
+                exclusive: Mutex::new(()),
+            },
         }
     }
 
-    /// Runs `pass` on every thread and returns the leader's result.
-    pub fn run<T: Send>(&self, pass: impl Fn(&Team) -> Option<T> + Sync) -> T {
-        let n = self.threads;
+    /// Runs `pass` on every thread and returns the leader's result; with `solo`, on the caller
+    /// alone. Called from a thread of the pool itself (a pass inside a Rayon job), it runs on
+    /// that thread alone too: waiting for the pool's other threads from inside it could wait for
+    /// ever.
+    pub fn run<T: Send>(&self, solo: bool, pass: impl Fn(&Team) -> Option<T> + Sync) -> T {
+        let inside = solo
+            || match &self.threads {
+                Threads::Caller => true,
+                Threads::Global => rayon::current_thread_index().is_some(),
+                Threads::Own(pool) => pool.current_thread_index().is_some(),
+            };
+        let n = if inside { 1 } else { self.size };
         let shared = Shared {
             barrier: SpinBarrier::new(n),
             slots: (0..n)
@@ -153,19 +196,19 @@ impl TeamPool {
             shared: &shared,
             turn: Cell::new(0),
         };
-        let result = match &self.pool {
-            None => pass(&team(0)),
-            Some(pool) => {
-                // The lock guards no data: a panicked pass leaves nothing to repair.
-                let _one_at_a_time = self
-                    .exclusive
-                    .lock()
-                    .unwrap_or_else(|poisoned| poisoned.into_inner());
-                pool.broadcast(|ctx| pass(&team(ctx.index())))
-                    .into_iter()
-                    .flatten()
-                    .next()
-            }
+        let result = if n == 1 {
+            pass(&team(0))
+        } else {
+            // The lock guards no data: a panicked pass leaves nothing to repair.
+            let _one_at_a_time = self
+                .exclusive
+                .lock()
+                .unwrap_or_else(|poisoned| poisoned.into_inner());
+            let results = match &self.threads {
+                Threads::Own(pool) => pool.broadcast(|ctx| pass(&team(ctx.index()))),
+                _ => rayon::broadcast(|ctx| pass(&team(ctx.index()))),
+            };
+            results.into_iter().flatten().next()
         };
         result.expect("the leader thread returns the pass's result")
     }
@@ -179,7 +222,7 @@ mod tests {
     fn every_thread_sees_every_part_of_an_exchanged_result() {
         for threads in [1, 2, 3] {
             let pool = TeamPool::new(threads);
-            let sums = pool.run(|team| {
+            let sums = pool.run(false, |team| {
                 let mut total = 0.0;
                 // Several rounds, so the slots are reused in turn.
                 for round in 0..5 {
