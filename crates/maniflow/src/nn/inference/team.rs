@@ -7,10 +7,11 @@ use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, OnceLock, RwLock};
 
-/// Spins (`pause`, about 40 ns each on this CPU) before a waiter yields its core: short, because
-/// the scheduler may have put both threads of a pass on one core for a while (after the caller
-/// kept the other busy), where a long spin only delays the thread being waited for.
-const SPINS_BEFORE_YIELD: u32 = 256;
+/// Spins (`pause`) between two offers of a waiter to yield its core: the scheduler may have put
+/// both threads of a pass on one core for a while (after the caller kept the other core busy),
+/// where spinning without yielding only delays the thread being waited for; yielding at every
+/// turn instead costs a system call per turn.
+const SPINS_PER_YIELD: u32 = 256;
 
 /// A barrier whose waiters spin (then yield) instead of sleeping.
 #[derive(Debug)]
@@ -38,11 +39,11 @@ impl SpinBarrier {
         }
         let mut spins = 0u32;
         while self.generation.load(Ordering::Acquire) == generation {
-            if spins < SPINS_BEFORE_YIELD {
-                std::hint::spin_loop();
-                spins += 1;
-            } else {
+            spins += 1;
+            if spins.is_multiple_of(SPINS_PER_YIELD) {
                 std::thread::yield_now();
+            } else {
+                std::hint::spin_loop();
             }
         }
     }
