@@ -49,7 +49,31 @@ enum Command {
     Bench(cmd::bench::Args),
 }
 
+/// Keeps glibc's allocator from returning the training step's large buffers to the system after
+/// every step (and faulting them back in at the next): buffers up to 256 MiB come from the heap,
+/// which grows in 256 MiB steps and is trimmed only past 1 GiB free. Measured on the `small`
+/// training step: 15% faster, peak RSS +5% (docs/BENCHMARKS.md); mimalloc, when built in, does
+/// its own.
+#[cfg(all(target_os = "linux", target_env = "gnu", not(feature = "mimalloc")))]
+fn tune_allocator() {
+    for (param, value) in [
+        (libc::M_MMAP_THRESHOLD, 256 << 20),
+        (libc::M_TOP_PAD, 256 << 20),
+        (libc::M_TRIM_THRESHOLD, 1 << 30),
+    ] {
+        // SAFETY: mallopt only sets allocator parameters; it is called before any other thread
+        // exists. A refused value leaves glibc's default in place, which is only slower.
+        unsafe {
+            libc::mallopt(param, value);
+        }
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu", not(feature = "mimalloc"))))]
+fn tune_allocator() {}
+
 fn main() {
+    tune_allocator();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Quickstart(a) => cmd::quickstart::run(a),
