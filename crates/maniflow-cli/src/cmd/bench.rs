@@ -235,6 +235,11 @@ pub fn run(args: Args) -> Result<()> {
             infer.push(serde_json::json!({"steps": steps, "median_ms": med, "p90_ms": p90}));
         }
         let infer_rss = peak_rss_mib();
+        println!(
+            "{name}: inference ({}) peak RSS {}",
+            args.inference,
+            mib(infer_rss)
+        );
         // The roofline of one sampling step: the weights it reads, at the measured bandwidth,
         // against the median time of one engine step (keys/values precomputed, modulation
         // vectors cached: a step of a 10-step call).
@@ -260,11 +265,10 @@ pub fn run(args: Args) -> Result<()> {
             let bound_ms = bytes as f64 / (dram_gbs * 1e9) * 1e3;
             let achieved = per_step_ms.map(|ms| bytes as f64 / (ms * 1e-3) / 1e9);
             println!(
-                "{name}: one sampling step reads {:.1} MB of weights: bound {bound_ms:.2} ms at {dram_gbs:.1} GB/s; measured {} per step ({} GB/s); peak RSS {}",
+                "{name}: one sampling step reads {:.1} MB of weights: bound {bound_ms:.2} ms at {dram_gbs:.1} GB/s; measured {} per step ({} GB/s)",
                 bytes as f64 / 1e6,
                 per_step_ms.map_or("-".into(), |ms| format!("{ms:.2} ms")),
                 achieved.map_or("-".into(), |g| format!("{g:.1}")),
-                mib(infer_rss),
             );
             serde_json::json!({"step_weight_bytes": bytes, "bound_ms": bound_ms,
                 "per_step_ms": per_step_ms, "achieved_gb_per_s": achieved})

@@ -741,15 +741,8 @@ impl DitxEngine {
                     &qkv[(b * hz + i) * 3 * w + part * w + head * hd..][..hd]
                 };
                 for i in 0..hz {
-                    let q = at(i, 0);
-                    for (j, p) in p.iter_mut().enumerate() {
-                        *p = dot(q, at(j, 1)) * scale;
-                    }
-                    softmax(&mut p);
                     let o = &mut out[(b * hz + i) * w + head * hd..][..hd];
-                    for (j, p) in p.iter().enumerate() {
-                        axpy(*p, at(j, 2), o);
-                    }
+                    attend(at(i, 0), |j| at(j, 1), |j| at(j, 2), scale, &mut p, o);
                 }
             }
         }
@@ -777,18 +770,34 @@ impl DitxEngine {
                 let (k, v) = (&k[base..base + len * hd], &v[base..base + len * hd]);
                 for i in 0..hz {
                     let q = &q[(b * hz + i) * w + head * hd..][..hd];
-                    for (p, k) in p.iter_mut().zip(k.chunks_exact(hd)) {
-                        *p = dot(q, k) * scale;
-                    }
-                    softmax(&mut p);
                     let o = &mut out[(b * hz + i) * w + head * hd..][..hd];
-                    for (p, v) in p.iter().zip(v.chunks_exact(hd)) {
-                        axpy(*p, v, o);
-                    }
+                    let (key, value) = (
+                        |j: usize| &k[j * hd..(j + 1) * hd],
+                        |j: usize| &v[j * hd..(j + 1) * hd],
+                    );
+                    attend(q, key, value, scale, &mut p, o);
                 }
             }
         }
         out
+    }
+}
+
+/// `o = sum_j softmax_j(scale q . key(j)) value(j)` over the `p.len()` keys (`p` is scratch).
+fn attend<'a>(
+    q: &[f32],
+    key: impl Fn(usize) -> &'a [f32],
+    value: impl Fn(usize) -> &'a [f32],
+    scale: f32,
+    p: &mut [f32],
+    o: &mut [f32],
+) {
+    for (j, p) in p.iter_mut().enumerate() {
+        *p = dot(q, key(j)) * scale;
+    }
+    softmax(p);
+    for (j, p) in p.iter().enumerate() {
+        axpy(*p, value(j), o);
     }
 }
 
