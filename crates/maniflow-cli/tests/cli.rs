@@ -506,3 +506,53 @@ fn sim_demos_train_eval_smoke() {
     assert!(e.contains("agent_pos") && e.contains("action_dim"), "{e}");
     assert!(!dir.path().join("r2.json").exists());
 }
+
+#[test]
+fn a_bad_device_is_refused_with_the_command_line_before_anything_runs() {
+    // Issue 10, CLI edges: `--device` is one typed argument of every command that takes it, so a
+    // bad name is a usage error (exit code 2) naming the flag, before any file is read.
+    for cmd in [
+        vec![
+            "predict",
+            "--checkpoint",
+            "nowhere",
+            "--obs",
+            "nowhere.safetensors",
+            "--out",
+            "x",
+        ],
+        vec![
+            "eval",
+            "--checkpoint",
+            "nowhere",
+            "--env",
+            "sim:push",
+            "--out",
+            "x",
+        ],
+        vec!["serve", "--checkpoint", "nowhere"],
+        vec![
+            "train",
+            "--config",
+            "tiny",
+            "--data",
+            "nowhere.zarr",
+            "--out",
+            "x",
+        ],
+        vec!["bench", "--configs", "tiny"],
+        vec!["quickstart", "--out", "x"],
+    ] {
+        let mut args = cmd.clone();
+        args.extend(["--device", "tpu"]);
+        let out = maniflow(&args);
+        let text = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {text}");
+        assert!(
+            text.contains("--device") && text.contains("unknown device `tpu`"),
+            "{args:?}: {text}"
+        );
+    }
+    let text = fails(&["bench", "--configs", "tiny", "--device", "cuda:1"]);
+    assert!(text.contains("--features cuda"), "{text}");
+}

@@ -47,7 +47,7 @@ pub struct Args {
     pub inference: maniflow::nn::inference::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
-    pub device: String,
+    pub device: crate::device::DeviceArg,
 }
 
 /// Sums `data` with 16 independent partial sums (so that it streams at full speed).
@@ -132,7 +132,7 @@ pub fn run(args: Args) -> Result<()> {
         !args.steps.is_empty() && !args.steps.contains(&0),
         "--steps must list Euler step counts of at least 1, e.g. 1,2,10"
     );
-    let device = crate::device::parse(&args.device)?;
+    let device = args.device.device.clone();
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -300,7 +300,7 @@ pub fn run(args: Args) -> Result<()> {
         }));
     }
     if let Some(out) = &args.out {
-        let doc = serde_json::json!({"device": args.device, "threads": threads,
+        let doc = serde_json::json!({"device": args.device.name, "threads": threads,
             "bandwidth": bandwidth, "results": results});
         std::fs::write(out, serde_json::to_string_pretty(&doc)?)?;
         println!("wrote {}", out.display());

@@ -35,7 +35,7 @@ pub struct Args {
     pub inference: maniflow::nn::inference::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
-    pub device: String,
+    pub device: crate::device::DeviceArg,
 }
 
 /// Evaluates `policy` in `env_name` and prints one line per episode when `verbose`.
@@ -66,7 +66,7 @@ pub fn run_eval(
 /// `eval --env metaworld:<task>`: serves the checkpoint on a free loopback port and runs the
 /// project's MetaWorld client against it.
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
-    let device = crate::device::parse(&args.device)?;
+    let device = args.device.device.clone();
     let (policy, steps) =
         super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
     let evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
@@ -87,7 +87,7 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(task) = args.env.strip_prefix("metaworld:") {
         return run_metaworld(&args, task);
     }
-    let device = crate::device::parse(&args.device)?;
+    let device = args.device.device.clone();
     // Resolve the environment before loading anything, so a typo fails fast.
     crate::envs::make(&args.env, crate::envs::SimView::Cloud { rgb: false })?;
     let (policy, steps) =

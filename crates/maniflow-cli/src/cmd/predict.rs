@@ -36,7 +36,7 @@ pub struct Args {
     pub inference: maniflow::nn::inference::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
-    pub device: String,
+    pub device: crate::device::DeviceArg,
 }
 
 fn take(
@@ -59,7 +59,7 @@ fn take(
 /// Runs `maniflow predict`.
 pub fn run(args: Args) -> Result<()> {
     anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
-    let device = crate::device::parse(&args.device)?;
+    let device = args.device.device.clone();
     let dir = checkpoint::resolve(&args.checkpoint)?;
     let policy = checkpoint::load(&dir)?
         .policy(&device)

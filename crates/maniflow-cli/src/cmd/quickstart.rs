@@ -29,7 +29,7 @@ pub struct Args {
     pub set: Vec<String>,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
-    pub device: String,
+    pub device: crate::device::DeviceArg,
     /// What the policies observe: `point_cloud` (config `sim`) or `image` (84 x 84 RGB camera,
     /// ResNet-18 encoder, config `sim_image`).
     #[arg(long, value_enum, default_value_t = super::sim::Modality::PointCloud)]
@@ -91,7 +91,7 @@ fn train_run(
 /// Runs `maniflow quickstart`.
 pub fn run(args: Args) -> Result<()> {
     let started = Instant::now();
-    let device = crate::device::parse(&args.device)?;
+    let device = args.device.device.clone();
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let mut datasets = Vec::new();

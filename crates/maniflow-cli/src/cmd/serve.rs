@@ -42,13 +42,13 @@ pub struct Args {
     pub inference: maniflow::nn::inference::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
-    pub device: String,
+    pub device: crate::device::DeviceArg,
 }
 
 /// Builds the server for `args` (shared with `eval --env metaworld:...`).
 pub fn build(args: &Args) -> Result<PolicyServer> {
     anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
-    let device = crate::device::parse(&args.device)?;
+    let device = args.device.device.clone();
     let execution = match args.execution.as_str() {
         "chunk" => Execution::Chunk,
         "ensemble" => Execution::Ensemble { k: args.ensemble_k },

@@ -31,7 +31,7 @@ pub struct Args {
     pub resume: bool,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
-    pub device: String,
+    pub device: crate::device::DeviceArg,
     /// Train one run per seed (`train.seed`), in `--out/seed_N`, then write `--out/summary.json`
     /// with the protocol scores' mean and std over seeds, e.g. `--seeds 0,1,2`.
     #[arg(long)]
@@ -215,7 +215,7 @@ pub fn run(args: Args) -> Result<()> {
             anyhow::bail!("no dataset: pass --data PATH or set data.path in the config")
         }
     };
-    let device = crate::device::parse(&args.device)?;
+    let device = args.device.device.clone();
     let Some(seeds) = parse_seeds(args.seeds.as_deref())? else {
         let scores = train_one(&cfg, &data, &args.out, args.resume, &device)?;
         print_scores(&scores);
