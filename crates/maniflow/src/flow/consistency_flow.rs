@@ -8,11 +8,11 @@
 
 use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
 
 use serde::{Deserialize, Serialize};
 
 use super::sampling::{euler_sample, DtMode};
+use super::standard_normal;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::CachedNetwork;
 use super::{
@@ -169,9 +169,7 @@ impl ConsistencyFlowObjective {
         );
         let mut dt = vec![0.0f32; n_flow];
         dt.extend((n_flow..batch).map(|_| rng.random::<f32>()));
-        let noise = (0..batch * chunk_len)
-            .map(|_| StandardNormal.sample(rng))
-            .collect();
+        let noise = standard_normal(rng, batch * chunk_len);
         ObjectiveDraws {
             noise,
             t,

@@ -14,10 +14,10 @@
 
 use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
+use super::standard_normal;
 use super::CachedNetwork;
 use super::{
     column, interpolate, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
@@ -91,9 +91,7 @@ impl ConsistencyFmObjective {
     pub fn draw(&self, seed: u64, batch: usize, chunk_len: usize) -> (Vec<f32>, Vec<f32>) {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let t = (0..batch).map(|_| rng.random::<f32>()).collect();
-        let noise = (0..batch * chunk_len)
-            .map(|_| StandardNormal.sample(&mut rng))
-            .collect();
+        let noise = standard_normal(&mut rng, batch * chunk_len);
         (noise, t)
     }
 

@@ -10,11 +10,13 @@
 
 use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+use super::standard_normal;
 use super::CachedNetwork;
-use super::{lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use super::{
+    column, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec,
+};
 use crate::config::positive;
 use crate::error::{Error, Result};
 
@@ -150,9 +152,7 @@ impl DdimObjective {
         let k = (0..batch)
             .map(|_| rng.random_range(0..self.cfg.num_train_timesteps))
             .collect();
-        let noise = (0..batch * chunk_len)
-            .map(|_| StandardNormal.sample(&mut rng))
-            .collect();
+        let noise = standard_normal(&mut rng, batch * chunk_len);
         (noise, k)
     }
 }
@@ -175,8 +175,7 @@ impl Objective for DdimObjective {
         let clean = inputs.actions.inner().to_device(&plain);
         let e = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
         let col = |f: &dyn Fn(usize) -> f64| {
-            let v: Vec<f32> = k.iter().map(|&k| f(k) as f32).collect();
-            Tensor::<1>::from_data(TensorData::new(v, [b]), &plain)
+            column(&k.iter().map(|&k| f(k) as f32).collect::<Vec<_>>(), &plain)
         };
         let sa = col(&|k| self.alpha_bar(k).sqrt()).reshape([b, 1, 1]);
         let sn = col(&|k| (1.0 - self.alpha_bar(k)).sqrt()).reshape([b, 1, 1]);

@@ -5,10 +5,10 @@
 
 use burn::tensor::{Tensor, TensorData};
 use rand::SeedableRng;
-use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
+use super::standard_normal;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::CachedNetwork;
 use super::{
@@ -99,9 +99,7 @@ impl FlowMatchingObjective {
             .into_iter()
             .map(|x| x as f32)
             .collect();
-        let noise = (0..batch * chunk_len)
-            .map(|_| StandardNormal.sample(&mut rng))
-            .collect();
+        let noise = standard_normal(&mut rng, batch * chunk_len);
         (noise, t)
     }
 }

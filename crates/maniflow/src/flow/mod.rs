@@ -203,6 +203,14 @@ pub(crate) fn interpolate(x0: Tensor<3>, x1: Tensor<3>, t: Tensor<3>) -> Tensor<
     x0 * (t.clone().neg() + 1.0) + x1 * t
 }
 
+/// `n` draws of N(0, 1) from `rng`, in order (every objective's noise).
+pub(crate) fn standard_normal<R: rand::Rng + ?Sized>(rng: &mut R, n: usize) -> Vec<f32> {
+    use rand_distr::Distribution;
+    (0..n)
+        .map(|_| rand_distr::StandardNormal.sample(rng))
+        .collect()
+}
+
 /// A `[len]` tensor of `values` on `device`.
 pub(crate) fn column(values: &[f32], device: &Device) -> Tensor<1> {
     Tensor::from_data(

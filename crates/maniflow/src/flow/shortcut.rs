@@ -18,10 +18,10 @@
 
 use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::sampling::euler_sample_with;
+use super::standard_normal;
 use super::CachedNetwork;
 use super::{
     column, interpolate, lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
@@ -117,9 +117,7 @@ impl ShortcutObjective {
             t.push(rng.random_range(0..sections) as f32 / sections as f32);
             step.push(1.0 / sections as f32);
         }
-        let noise = (0..batch * chunk_len)
-            .map(|_| StandardNormal.sample(&mut rng))
-            .collect();
+        let noise = standard_normal(&mut rng, batch * chunk_len);
         ShortcutDraws {
             noise,
             t,

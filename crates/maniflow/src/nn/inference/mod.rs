@@ -8,8 +8,9 @@
 //! what depends only on the step schedule once: with the observation path off (`global_cond`),
 //! the time condition and every block's nine AdaLN-Zero modulation vectors depend only on
 //! (t, step input), so they are cached per policy and a step reads the attention and MLP weights
-//! only. The cross-attention keys/values of the context come from Burn ([`Ditx::context_kv`]),
-//! once per observation.
+//! only. The context (encoder tokens, their embedding, every block's cross-attention keys and
+//! values) is computed once per observation; for 1-2 steps at batch 1 the keys and values are
+//! skipped and cross-attention goes through the weights ([`DitxEngine::context_from_tokens`]).
 //!
 //! It computes exactly what [`Ditx::forward_cached`] computes (the tests compare the two), in a
 //! different summation order: f32 results agree to about 1e-6.
@@ -29,7 +30,6 @@ use self::kernels::{
     gelu_tanh, layer_norm_rows, mish, rms_norm_rows, silu, softmax, PackedLinear, WeightPrecision,
 };
 use self::team::{Team, TeamPool};
-use super::attention::CrossKv;
 use super::ditx::Ditx;
 use super::embedding::TimestepEncoder;
 use super::Mlp;
@@ -240,7 +240,6 @@ pub struct DitxEngine {
     horizon: usize,
     action_dim: usize,
     time_dim: usize,
-    precision: WeightPrecision,
     input_emb: PackedLinear,
     /// `[horizon, width]`.
     pos_emb: Vec<f32>,
@@ -336,7 +335,6 @@ impl DitxEngine {
             horizon: net.horizon,
             action_dim: net.input_emb.weight.dims()[0],
             time_dim: net.flow_timestep_encoder.dim,
-            precision,
             input_emb: pack(&net.input_emb, precision),
             pos_emb: host(&net.pos_emb.val()),
             context_emb: pack(&net.vis_cond_obs_emb, precision),
@@ -462,16 +460,6 @@ impl DitxEngine {
         })
     }
 
-    /// Batch rows and context tokens of a context.
-    pub fn context_shape(ctx: &HostContext) -> (usize, usize) {
-        (ctx.batch, ctx.len)
-    }
-
-    /// How the weights are stored.
-    pub fn precision(&self) -> WeightPrecision {
-        self.precision
-    }
-
     /// Bytes of weights one sampling step reads once the modulation vectors are cached (the
     /// action-token path: embedding, self-attention, cross-attention queries and output, MLPs,
     /// output head).
@@ -492,7 +480,12 @@ impl DitxEngine {
 
     /// One observation's context from Burn's cross-attention keys/values
     /// ([`Ditx::context_kv`]) and observation condition (for checking the engine against Burn).
-    pub fn context_from_burn(&self, kv: &[CrossKv], global: Option<&Tensor<2>>) -> HostContext {
+    #[cfg(test)]
+    pub fn context_from_burn(
+        &self,
+        kv: &[super::attention::CrossKv],
+        global: Option<&Tensor<2>>,
+    ) -> HostContext {
         let [batch, _, len, _] = kv.first().map_or([0; 4], |kv| kv.k.dims());
         HostContext {
             kv: kv.iter().map(|kv| (host(&kv.k), host(&kv.v))).collect(),
