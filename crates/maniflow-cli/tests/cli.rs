@@ -234,8 +234,12 @@ fn synth_train_predict_and_bad_inputs() {
 #[test]
 fn converted_reference_predicts_like_pytorch() {
     let dir = tempfile::tempdir().unwrap();
-    for case in ["xyz", "rgb"] {
-        let fx = fixture(case);
+    for case in ["xyz", "rgb", "dp3"] {
+        let fx = match case {
+            // The authors' DP3 (U-Net + pooled PointNet + DDIM), issue 9.
+            "dp3" => fixture("../parity_dp3/film"),
+            _ => fixture(case),
+        };
         let ckpt = dir.path().join(format!("ref_{case}"));
         ok(&[
             "convert-reference",

@@ -11,6 +11,7 @@ use crate::error::{Error, Result};
 use crate::features::{keys, FeatureKind, FeatureSpec, Features};
 pub use crate::flow::{DtMode, ObjectiveConfig, TimeSamplerKind};
 pub use crate::nn::image_encoder::{ImageEncoderConfig, ImageTokens};
+pub use crate::nn::unet::UnetConfig;
 
 /// The whole configuration of a run; serialised into every checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -29,8 +30,10 @@ pub struct Config {
     pub encoder: EncoderConfig,
     /// Image encoder (ResNet-18 with GroupNorm) and its augmentation, for rgb features.
     pub image_encoder: ImageEncoderConfig,
-    /// DiT-X velocity network.
+    /// DiT-X velocity network (`policy.network = "ditx"`).
     pub model: DitxConfig,
+    /// DP3's conditional U-Net (`policy.network = "unet"`).
+    pub unet: UnetConfig,
     /// Training objective: `kind` (one of [`ObjectiveConfig::KINDS`], default `maniflow`) and
     /// that kind's settings.
     pub objective: ObjectiveConfig,
@@ -49,6 +52,7 @@ impl Default for Config {
             encoder: EncoderConfig::default(),
             image_encoder: ImageEncoderConfig::default(),
             model: DitxConfig::default(),
+            unet: UnetConfig::default(),
             objective: ObjectiveConfig::default(),
             data: DataConfig::default(),
             train: TrainConfig::default(),
@@ -79,6 +83,20 @@ pub struct PolicyConfig {
     pub point_channels: Option<usize>,
     /// Default number of Euler steps at inference.
     pub num_inference_steps: usize,
+    /// The network the objective trains: `ditx` (ManiFlow's DiT-X, `[model]`) or `unet`
+    /// (DP3's conditional U-Net, `[unet]`).
+    pub network: Network,
+}
+
+/// Which trunk a policy uses (`policy.network`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Network {
+    /// DiT-X with cross-attention to the context tokens (the paper).
+    #[default]
+    Ditx,
+    /// DP3's conditional 1-D U-Net with FiLM on the flattened context (the DP3 baseline).
+    Unet,
 }
 
 impl Default for PolicyConfig {
@@ -91,6 +109,7 @@ impl Default for PolicyConfig {
             agent_pos_dim: None,
             point_channels: None,
             num_inference_steps: 10,
+            network: Network::Ditx,
         }
     }
 }
@@ -116,7 +135,8 @@ pub enum FinalNorm {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EncoderConfig {
-    /// Point tokens per observation step; clouds with more points are reduced by FPS.
+    /// Point tokens per observation step; clouds with more points are reduced by FPS. With
+    /// `pointwise = false`, the points pooled into the step's one token.
     pub context_points: usize,
     /// Width of each point feature.
     pub output_dim: usize,
@@ -140,6 +160,10 @@ pub struct EncoderConfig {
     /// chosen by FPS change order and position from frame to frame; the pooled token does not
     /// (see docs/BENCHMARKS.md, MetaWorld diagnosis).
     pub global_points: usize,
+    /// Every point is a token (ManiFlow, the default); `false` is DP3's encoder: the PointNet
+    /// features of the step's `context_points` points are max-pooled, then projected, into one
+    /// token per step.
+    pub pointwise: bool,
 }
 
 impl Default for EncoderConfig {
@@ -154,13 +178,18 @@ impl Default for EncoderConfig {
             crop_min: None,
             crop_max: None,
             global_points: 0,
+            pointwise: true,
         }
     }
 }
 
 impl EncoderConfig {
-    /// Context tokens per observation step: the point tokens, plus the pooled one if enabled.
+    /// Context tokens per observation step: the point tokens, plus the pooled one if enabled
+    /// (one pooled token alone when not `pointwise`).
     pub fn tokens_per_step(&self) -> usize {
+        if !self.pointwise {
+            return 1;
+        }
         self.context_points + usize::from(self.global_points > 0)
     }
 
@@ -389,6 +418,14 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("dexart", include_str!("../../../configs/dexart.toml")),
     ("robotwin1", include_str!("../../../configs/robotwin1.toml")),
     ("robotwin2", include_str!("../../../configs/robotwin2.toml")),
+    (
+        "dp3_metaworld",
+        include_str!("../../../configs/dp3_metaworld.toml"),
+    ),
+    (
+        "dp3_metaworld_cpu",
+        include_str!("../../../configs/dp3_metaworld_cpu.toml"),
+    ),
 ];
 
 impl Config {
@@ -549,6 +586,16 @@ impl Config {
                 ))
             }
         }
+        if !e.pointwise && e.global_points > 0 {
+            return Err(Error::config(
+                "encoder.global_points",
+                "must be 0 with encoder.pointwise = false (that encoder is already one pooled \
+                 token per step)",
+            ));
+        }
+        if p.network == Network::Unet {
+            self.check_unet()?;
+        }
         let m = &self.model;
         positive("model.n_layer", m.n_layer)?;
         positive("model.n_head", m.n_head)?;
@@ -647,6 +694,43 @@ impl Config {
 }
 
 impl Config {
+    /// The U-Net trunk's constraints: its own settings, a global feature of bounded size, no
+    /// language tokens, and an objective that does not feed a step input it lacks.
+    fn check_unet(&self) -> Result<()> {
+        self.unet.validate(self.policy.horizon)?;
+        let (len, width) = self.context_layout();
+        let global = len * width;
+        if global > 1 << 16 {
+            return Err(Error::config(
+                "policy.network",
+                format!(
+                    "the U-Net flattens the {len} context tokens of width {width} into one \
+                     global feature of {global} values (limit 65536); use a pooled encoder \
+                     (encoder.pointwise = false, as DP3)"
+                ),
+            ));
+        }
+        if self.model.lang_feature_dim.is_some() {
+            return Err(Error::config(
+                "model.lang_feature_dim",
+                "language tokens need DiT-X (policy.network = \"ditx\")",
+            ));
+        }
+        let objective = self.objective.build();
+        if objective.reads_step_input() {
+            return Err(Error::config(
+                "objective.kind",
+                format!(
+                    "`{}` feeds the network a step size, which the U-Net has no input for; \
+                     with policy.network = \"unet\" use ddim, flow, consistency_fm or \
+                     regression",
+                    objective.kind()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     /// `(context tokens, token width)` the encoder parts give DiT-X: the point-cloud encoder's
     /// `n_obs_steps * tokens_per_step` tokens of `token_dim`, or the image encoder's layout.
     pub fn context_layout(&self) -> (usize, usize) {

@@ -9,7 +9,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::Config;
+use crate::config::{Config, Network};
 use crate::data::image::preprocess_image;
 use crate::data::loader::preprocess_points;
 use crate::data::Normalizer;
@@ -20,6 +20,8 @@ use crate::nn::ditx::Ditx;
 use crate::nn::image_encoder::ImageEncoder;
 use crate::nn::inference::{InferencePath, PolicyEngine};
 use crate::nn::pointnet::ObsEncoder;
+use crate::nn::trunk::Trunk;
+use crate::nn::unet::ConditionalUnet1d;
 use crate::weights::HostTensor;
 
 /// Network inputs: every observation feature, normalised and preprocessed, as
@@ -40,8 +42,10 @@ pub struct PolicyNet {
     pub obs_encoder: Option<ObsEncoder>,
     /// ResNet-18 image encoder (+ proprioception), for image policies.
     pub image_encoder: Option<ImageEncoder>,
-    /// DiT-X velocity network.
-    pub model: Ditx,
+    /// DiT-X velocity network (`policy.network = "ditx"`).
+    pub model: Option<Ditx>,
+    /// DP3's conditional U-Net (`policy.network = "unet"`).
+    pub unet: Option<ConditionalUnet1d>,
 }
 
 impl PolicyNet {
@@ -65,28 +69,52 @@ impl PolicyNet {
                 )),
             ),
         };
-        let net = Ditx::new(
-            &cfg.model,
-            p.action_dim,
-            p.horizon,
-            token_dim,
-            context_len,
-            device,
-        );
-        let model = if cfg.model.global_cond {
-            net.with_global_cond(
-                p.n_obs_steps,
-                cfg.encoder.tokens_per_step(),
-                token_dim,
-                device,
-            )
-        } else {
-            net
+        let (model, unet) = match p.network {
+            Network::Ditx => {
+                let net = Ditx::new(
+                    &cfg.model,
+                    p.action_dim,
+                    p.horizon,
+                    token_dim,
+                    context_len,
+                    device,
+                );
+                let net = if cfg.model.global_cond {
+                    net.with_global_cond(
+                        p.n_obs_steps,
+                        cfg.encoder.tokens_per_step(),
+                        token_dim,
+                        device,
+                    )
+                } else {
+                    net
+                };
+                (Some(net), None)
+            }
+            Network::Unet => (
+                None,
+                Some(ConditionalUnet1d::new(
+                    &cfg.unet,
+                    p.action_dim,
+                    context_len * token_dim,
+                    device,
+                )),
+            ),
         };
         Self {
             obs_encoder,
             image_encoder,
             model,
+            unet,
+        }
+    }
+
+    /// The velocity / noise network the objective trains.
+    pub fn trunk(&self) -> Trunk<'_> {
+        match (&self.model, &self.unet) {
+            (Some(net), _) => Trunk::Ditx(net),
+            (None, Some(net)) => Trunk::Unet(net),
+            (None, None) => unreachable!("PolicyNet::new builds one trunk"),
         }
     }
 
@@ -397,8 +425,9 @@ impl Policy {
                 objective.sample(&mut CachedNetwork::on_engine(&engine.ditx, ctx), x0, steps)
             }
             None => {
-                let ctx = self.net.model.embed_context(self.net.encode(&inputs), None);
-                objective.sample(&mut CachedNetwork::new(&self.net.model, &ctx), x0, steps)
+                let context = self.net.encode(&inputs);
+                let mut net = CachedNetwork::from_tokens(self.net.trunk(), context);
+                objective.sample(&mut net, x0, steps)
             }
         };
         let mut pred = HostTensor::from_tensor(&x);

@@ -22,13 +22,16 @@
 //!
 //! Every other name is kept. Rank-2 tensors (linear weights) are transposed, since Burn stores
 //! `[in, out]`.
+//!
+//! The authors' `DP3` policy (`policy.network = "unet"`) has the same encoder names (with
+//! `encoder.pointwise = false`); its U-Net `model.*` goes through [`map_unet_name`].
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::tensor::Device;
 
-use crate::config::Config;
+use crate::config::{Config, Network};
 use crate::data::{ChannelNormalizer, Normalizer};
 use crate::error::{Error, Result};
 use crate::features::{keys, FeatureKind, Features};
@@ -105,6 +108,82 @@ pub fn map_name(name: &str) -> Option<String> {
     // Norm layers: weight/bias -> gamma/beta.
     let n = out.len();
     if n >= 2 && (out[n - 2].ends_with("norm") || out[n - 2] == "norm_final") {
+        match out[n - 1].as_str() {
+            "weight" => out[n - 1] = "gamma".into(),
+            "bias" => out[n - 1] = "beta".into(),
+            _ => {}
+        }
+    }
+    Some(out.join("."))
+}
+
+/// Renames one key of the authors' `ConditionalUnet1D` (`model.*` of their `DP3` policy) to
+/// the U-Net of a `policy.network = "unet"` policy; `None` for other keys.
+///
+/// | PyTorch (`model.` prefix) | maniflow (`unet.` prefix) |
+/// |---|---|
+/// | `diffusion_step_encoder.{1,3}.*` | `diffusion_step_encoder.{fc1,fc2}.*` |
+/// | `{down,up}_modules.{i}.{0,1}.*` | `{down,up}_modules.{i}.{res1,res2}.*` |
+/// | `down_modules.{i}.2.conv.*` / `up_modules.{i}.2.conv.*` | `down_modules.{i}.downsample.*` / `up_modules.{i}.upsample.*` |
+/// | `*.blocks.{j}.block.0.*` / `*.blocks.{j}.block.1.{weight,bias}` | `*.blocks.{j}.conv.*` / `*.blocks.{j}.norm.{gamma,beta}` |
+/// | `*.cond_encoder.1.*` | `*.cond_encoder.*` |
+/// | `final_conv.0.block.{0,1}.*` / `final_conv.1.*` | `final_block.{conv,norm}.*` / `final_conv.*` |
+pub fn map_unet_name(name: &str) -> Option<String> {
+    let rest = name.strip_prefix("model.")?;
+    let parts: Vec<&str> = rest.split('.').collect();
+    let mut out: Vec<String> = vec!["unet".into()];
+    let mut i = 0;
+    while i < parts.len() {
+        let p = parts[i];
+        let next = parts.get(i + 1).copied();
+        match (p, next) {
+            ("diffusion_step_encoder", Some(k)) => {
+                out.push(p.into());
+                out.push(if k == "1" { "fc1".into() } else { "fc2".into() });
+                i += 2;
+            }
+            ("down_modules" | "up_modules", Some(level)) => {
+                out.push(p.into());
+                out.push(level.into());
+                match parts.get(i + 2).copied() {
+                    Some("0") => out.push("res1".into()),
+                    Some("1") => out.push("res2".into()),
+                    Some("2") if p == "down_modules" => out.push("downsample".into()),
+                    Some("2") => out.push("upsample".into()),
+                    _ => return None,
+                }
+                // `Downsample1d` / `Upsample1d` wrap their convolution as `.conv`.
+                i += if parts.get(i + 2) == Some(&"2") { 4 } else { 3 };
+            }
+            ("block", Some(k)) => {
+                out.push(if k == "0" {
+                    "conv".into()
+                } else {
+                    "norm".into()
+                });
+                i += 2;
+            }
+            ("cond_encoder", Some("1")) => {
+                out.push(p.into());
+                i += 2;
+            }
+            ("final_conv", Some("0")) => {
+                out.push("final_block".into());
+                // `final_conv.0.block.{0,1}` is the block's conv / norm.
+                i += 2;
+            }
+            ("final_conv", Some("1")) => {
+                out.push("final_conv".into());
+                i += 2;
+            }
+            _ => {
+                out.push(p.into());
+                i += 1;
+            }
+        }
+    }
+    let n = out.len();
+    if out[n - 2] == "norm" {
         match out[n - 1].as_str() {
             "weight" => out[n - 1] = "gamma".into(),
             "bias" => out[n - 1] = "beta".into(),
@@ -197,6 +276,7 @@ pub fn policy_from_state_dict(
         .of_kind(FeatureKind::Rgb)
         .map(|f| f.name.clone())
         .collect();
+    let unet = config.policy.network == Network::Unet;
     let mut mapped = BTreeMap::new();
     for (name, t) in sd {
         if name.ends_with("_dummy_variable") {
@@ -208,6 +288,11 @@ pub fn policy_from_state_dict(
                 reason: format!(
                     "`{name}`: not a parameter of a ResNet-18 image encoder with cameras {cameras:?}"
                 ),
+            })?
+        } else if unet && name.starts_with("model.") {
+            map_unet_name(name).ok_or_else(|| Error::TensorFile {
+                path: source.to_path_buf(),
+                reason: format!("`{name}`: not a parameter of DP3's ConditionalUnet1D"),
             })?
         } else {
             let Some(new) = map_name(name) else { continue };
@@ -268,6 +353,49 @@ pub fn policy_from_state_dict(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn unet_names_map_as_documented() {
+        for (torch, ours) in [
+            (
+                "model.diffusion_step_encoder.3.bias",
+                "unet.diffusion_step_encoder.fc2.bias",
+            ),
+            (
+                "model.down_modules.1.0.blocks.1.block.0.weight",
+                "unet.down_modules.1.res1.blocks.1.conv.weight",
+            ),
+            (
+                "model.up_modules.0.1.blocks.0.block.1.bias",
+                "unet.up_modules.0.res2.blocks.0.norm.beta",
+            ),
+            (
+                "model.down_modules.0.2.conv.weight",
+                "unet.down_modules.0.downsample.weight",
+            ),
+            (
+                "model.up_modules.1.2.conv.bias",
+                "unet.up_modules.1.upsample.bias",
+            ),
+            (
+                "model.mid_modules.1.cond_encoder.1.weight",
+                "unet.mid_modules.1.cond_encoder.weight",
+            ),
+            (
+                "model.up_modules.0.0.residual_conv.weight",
+                "unet.up_modules.0.res1.residual_conv.weight",
+            ),
+            (
+                "model.final_conv.0.block.1.weight",
+                "unet.final_block.norm.gamma",
+            ),
+            ("model.final_conv.1.bias", "unet.final_conv.bias"),
+        ] {
+            assert_eq!(map_unet_name(torch).as_deref(), Some(ours), "{torch}");
+        }
+        assert_eq!(map_unet_name("model.down_modules.0.7.x"), None);
+        assert_eq!(map_unet_name("obs_encoder.state_mlp.0.weight"), None);
+    }
 
     #[test]
     fn names_map_as_documented() {

@@ -48,7 +48,13 @@ fn compare_with_reference(
 }
 
 fn check_case(case: &str) -> f32 {
-    let dir = fixture(case);
+    check_case_in(&fixture(""), case)
+}
+
+/// [`compare_with_reference`] on the fixture in `root/case` (state dict, observation, noise and
+/// expected outputs of the reference).
+fn check_case_in(root: &Path, case: &str) -> f32 {
+    let dir = root.join(case);
     let device = Device::flex();
     let config = Config::load(dir.join("config.toml").to_str().unwrap(), &[]).unwrap();
     let (sd, _) = read_safetensors(&dir.join("state_dict.safetensors")).unwrap();
@@ -132,4 +138,12 @@ fn image_policy_matches_reference() {
     let (expected, _) = read_safetensors(&dir.join("expected.safetensors")).unwrap();
     let obs = Observation::from_features(obs);
     compare_with_reference("image", &policy, &obs, &noise["noise"], &expected);
+}
+
+/// Issue 9: the authors' DP3 policy (max-pooled PointNet encoder, ConditionalUnet1D with FiLM,
+/// DDIM with `prediction_type = "sample"`) matches to 1e-4 at 1, 2 and 10 DDIM steps.
+#[test]
+fn dp3_policy_matches_reference() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity_dp3");
+    check_case_in(&dir, "film");
 }

@@ -668,3 +668,80 @@ fn image_policy_trains_saves_loads_and_acts() {
     .to_string();
     assert!(e.contains("wrist"), "{e}");
 }
+
+/// Issue 9: DP3 (its pooled PointNet encoder, the conditional U-Net and the DDIM objective)
+/// trains on the same loop, round-trips through a checkpoint and acts; the U-Net refuses an
+/// objective that feeds it a step size.
+#[test]
+fn dp3_policy_trains_saves_loads_and_acts() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let out = dir.path().join("dp3");
+    let dp3: Vec<String> = [
+        "train.epochs=30",
+        "policy.network=\"unet\"",
+        "encoder.pointwise=false",
+        "unet.down_dims=[16, 32]",
+        "unet.diffusion_step_embed_dim=16",
+        "objective.kind=\"ddim\"",
+        "objective.prediction=\"sample\"",
+    ]
+    .map(String::from)
+    .to_vec();
+    let cfg = Config::load("tiny", &dp3).unwrap();
+    let summary = train(&cfg, &mut options(&data, &out, false), &mut |_| {}).unwrap();
+    let l = losses(&out);
+    let first: f64 = l[..5].iter().map(|x| x.1).sum::<f64>() / 5.0;
+    let last: f64 = l[l.len() - 5..].iter().map(|x| x.1).sum::<f64>() / 5.0;
+    eprintln!(
+        "dp3: {} steps, loss {first:.4} -> {last:.4}",
+        summary.final_step
+    );
+    assert!(last < 0.5 * first, "loss {first} -> {last}");
+
+    let device = Device::flex();
+    let policy = checkpoint::load_policy(&checkpoint::resolve(&out).unwrap(), &device).unwrap();
+    assert!(policy.net().unet.is_some() && policy.net().model.is_none());
+    assert!(
+        policy.engine(&device).is_none(),
+        "the U-Net runs on Burn's ops"
+    );
+    let buf = ReplayBuffer::open(&data, &[]).unwrap();
+    let (pc, st) = (buf.get("point_cloud").unwrap(), buf.get("state").unwrap());
+    let obs = Observation::from_features([
+        (
+            "point_cloud",
+            HostTensor::new(vec![1, 2, 48, 3], [pc.frame(1), pc.frame(2)].concat()),
+        ),
+        (
+            "agent_pos",
+            HostTensor::new(vec![1, 2, 3], [st.frame(1), st.frame(2)].concat()),
+        ),
+    ]);
+    let a = policy.predict(&obs, None, 10, 7, &device).unwrap();
+    let again = checkpoint::load_policy(&out, &device)
+        .unwrap()
+        .predict(&obs, None, 10, 7, &device)
+        .unwrap();
+    assert_eq!(a, again);
+    assert_eq!(a.action.shape, vec![1, 3, 2]);
+    // The executed actions (frames 2..5, after observations 1 and 2) are near the recorded ones.
+    let act = buf.get("action").unwrap();
+    let got = &a.action.data;
+    let err: f32 = (0..3)
+        .flat_map(|i| (0..2).map(move |c| (i, c)))
+        .map(|(i, c)| (got[i * 2 + c] - act.frame(2 + i)[c]).abs())
+        .fold(0.0, f32::max);
+    let span = act.data.iter().fold(0f32, |m, v| m.max(v.abs()));
+    eprintln!("dp3: max |action error| {err:.3} (largest |action| {span:.3})");
+    assert!(err < 0.5 * span, "{err} vs range {span}");
+
+    let mut bad = dp3.clone();
+    bad.retain(|s| !s.starts_with("objective."));
+    let e = Config::load("tiny", &bad).unwrap_err().to_string();
+    assert!(
+        e.contains("objective.kind") && e.contains("step size"),
+        "{e}"
+    );
+}

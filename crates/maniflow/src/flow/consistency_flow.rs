@@ -21,7 +21,7 @@ use super::{
 };
 use crate::config::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
-use crate::nn::ditx::Ditx;
+use crate::nn::trunk::Trunk;
 
 /// Settings of the ManiFlow objective (`[objective]` with `kind = "maniflow"`, SPEC section 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -195,7 +195,7 @@ impl ConsistencyFlowObjective {
     /// Returns `(x_t, t, dt_input, target)`, all on the plain device.
     pub fn inputs_and_targets(
         &self,
-        teacher: &Ditx,
+        teacher: Trunk<'_>,
         teacher_ctx: Tensor<3>,
         actions: Tensor<3>,
         draws: &ObjectiveDraws,
@@ -340,7 +340,8 @@ mod tests {
             &device,
         );
         let ctx = Tensor::<3>::zeros([2, 1, 3], &device);
-        let (x_t, t, dt_in, target) = obj.inputs_and_targets(&teacher, ctx, actions, &draws);
+        let (x_t, t, dt_in, target) =
+            obj.inputs_and_targets(Trunk::Ditx(&teacher), ctx, actions, &draws);
         let x_t = x_t.into_data().try_to_vec::<f32>().unwrap();
         let target = target.into_data().try_to_vec::<f32>().unwrap();
         // Flow row: x_t = 0.7 x0 + 0.3 x1, target x1 - x0.

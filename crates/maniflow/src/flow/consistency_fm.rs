@@ -181,6 +181,10 @@ impl Objective for ConsistencyFmObjective {
         }
     }
 
+    fn reads_step_input(&self) -> bool {
+        false
+    }
+
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         euler_sample_with(net, x0, steps, |_, _| 0.0)
     }
@@ -200,6 +204,7 @@ impl ObjectiveSpec for ConsistencyFmObjective {
 mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
+    use crate::nn::trunk::Trunk;
     use burn::tensor::Device;
 
     #[test]
@@ -239,8 +244,8 @@ mod tests {
             want += (d as f64).powi(2) / 4.0;
         }
         let parts = obj.loss(LossInputs {
-            online: &net,
-            teacher: &net,
+            online: Trunk::Ditx(&net),
+            teacher: Trunk::Ditx(&net),
             context: Tensor::zeros([2, 1, 3], &device),
             actions,
             seed: 9,

@@ -211,6 +211,10 @@ impl Objective for DdimObjective {
         Ok(())
     }
 
+    fn reads_step_input(&self) -> bool {
+        false
+    }
+
     /// DDIM (eta = 0) from `x0` ~ N(0, I) over [`DdimObjective::timesteps`].
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         let ts = self.timesteps(steps);
@@ -266,6 +270,7 @@ impl ObjectiveSpec for DdimObjective {
 mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
+    use crate::nn::trunk::Trunk;
     use burn::tensor::Device;
 
     #[test]
@@ -325,8 +330,8 @@ mod tests {
             .sum::<f64>()
             / 4.0;
         let parts = obj.loss(LossInputs {
-            online: &net,
-            teacher: &net,
+            online: Trunk::Ditx(&net),
+            teacher: Trunk::Ditx(&net),
             context: Tensor::zeros([2, 1, 3], &device),
             actions,
             seed: 5,

@@ -29,7 +29,7 @@ pub use sampling::{euler_sample, CachedNetwork, DtMode};
 pub use time_sampler::{TimeSampler, TimeSamplerKind};
 
 use crate::error::Result;
-use crate::nn::ditx::Ditx;
+use crate::nn::trunk::Trunk;
 
 /// One named part of a training loss: the mean over `count` elements.
 #[derive(Debug, Clone)]
@@ -131,9 +131,9 @@ pub fn two_part_mse(
 #[derive(Debug)]
 pub struct LossInputs<'a> {
     /// The online velocity network, on the training device (autodiff while training).
-    pub online: &'a Ditx,
+    pub online: Trunk<'a>,
     /// A frozen network for targets (the EMA network), on the plain device.
-    pub teacher: &'a Ditx,
+    pub teacher: Trunk<'a>,
     /// Context tokens from the online encoder, `[batch, context_len, token_dim]`, on the
     /// training device (gradients flow into the encoder through them).
     pub context: Tensor<3>,
@@ -166,6 +166,13 @@ pub trait Objective: std::fmt::Debug + Send + Sync {
     /// Whether [`Objective::sample`] reads the noise and the step count (a regression baseline
     /// does not).
     fn is_generative(&self) -> bool {
+        true
+    }
+
+    /// Whether the network's step input (dt, or the shortcut's step size) carries information
+    /// in this objective; a trunk without one (DP3's U-Net) can only train objectives that
+    /// answer `false`.
+    fn reads_step_input(&self) -> bool {
         true
     }
 

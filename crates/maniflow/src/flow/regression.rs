@@ -8,7 +8,6 @@ use serde::{Deserialize, Serialize};
 use super::CachedNetwork;
 use super::{LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
 use crate::error::Result;
-use crate::nn::ditx::{Ditx, EmbeddedContext};
 
 /// Settings of the regression baseline (`[objective]` with `kind = "regression"`): none.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -26,16 +25,6 @@ impl ObjectiveSettings for RegressionConfig {
 pub struct RegressionObjective;
 
 impl RegressionObjective {
-    /// The chunk predicted from context tokens.
-    ///
-    /// # Shapes
-    /// - ctx: embedded context of batch `b` -> `[b, horizon, action_dim]`
-    pub fn predict(net: &Ditx, ctx: &EmbeddedContext, action_dim: usize) -> Tensor<3> {
-        let b = ctx.vis.dims()[0];
-        let x = Tensor::zeros([b, net.horizon, action_dim], &ctx.vis.device());
-        Self::head(&mut CachedNetwork::new(net, ctx), x)
-    }
-
     /// The network's output at t = 0, step input 0 and a zero input `x` (the regressed chunk).
     ///
     /// # Shapes
@@ -57,8 +46,11 @@ impl Objective for RegressionObjective {
     /// MSE of the predicted chunk to the actions (no random draws, no teacher).
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
         let [b, h, a] = inputs.actions.dims();
-        let ctx = inputs.online.embed_context(inputs.context, None);
-        let pred = Self::predict(inputs.online, &ctx, a);
+        let x = inputs.actions.zeros_like();
+        let pred = Self::head(
+            &mut CachedNetwork::from_tokens(inputs.online, inputs.context),
+            x,
+        );
         LossParts {
             parts: vec![LossPart {
                 name: "mse",
@@ -74,6 +66,10 @@ impl Objective for RegressionObjective {
     }
 
     fn is_generative(&self) -> bool {
+        false
+    }
+
+    fn reads_step_input(&self) -> bool {
         false
     }
 }

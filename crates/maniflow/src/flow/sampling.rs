@@ -6,6 +6,8 @@ use serde::{Deserialize, Serialize};
 use crate::nn::attention::CrossKv;
 use crate::nn::ditx::{Ditx, EmbeddedContext};
 use crate::nn::inference::{DitxEngine, HostContext};
+use crate::nn::trunk::Trunk;
+use crate::nn::unet::{flatten_context, ConditionalUnet1d};
 
 /// How the step size dt is shown to the network.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -57,9 +59,9 @@ pub fn euler_sample_with(
 
 /// The network's output for one observation at any (x, t, step input) during sampling: what
 /// every sampler (Euler, DDIM, the regression head) calls. The observation's context is
-/// prepared once: on Burn, the cross-attention keys/values are computed at the first call
-/// (unless the context depends on t, with `pre_norm_modality`); on the CPU inference engine, the
-/// whole context was computed before sampling.
+/// prepared once: on Burn, DiT-X's cross-attention keys/values are computed at the first call
+/// (unless the context depends on t, with `pre_norm_modality`) and the U-Net's global feature
+/// before it; on the CPU inference engine, the whole context was computed before sampling.
 pub struct CachedNetwork<'a> {
     inner: Inner<'a>,
 }
@@ -67,8 +69,12 @@ pub struct CachedNetwork<'a> {
 enum Inner<'a> {
     Burn {
         net: &'a Ditx,
-        ctx: &'a EmbeddedContext,
+        ctx: Box<EmbeddedContext>,
         kv: Option<Vec<CrossKv>>,
+    },
+    Unet {
+        net: &'a ConditionalUnet1d,
+        global: Tensor<2>,
     },
     Engine {
         engine: &'a DitxEngine,
@@ -78,9 +84,29 @@ enum Inner<'a> {
 
 impl<'a> CachedNetwork<'a> {
     /// DiT-X on Burn's ops with an embedded context; nothing is computed until the first call.
-    pub fn new(net: &'a Ditx, ctx: &'a EmbeddedContext) -> Self {
+    pub fn new(net: &'a Ditx, ctx: &EmbeddedContext) -> Self {
         Self {
-            inner: Inner::Burn { net, ctx, kv: None },
+            inner: Inner::Burn {
+                net,
+                ctx: Box::new(ctx.clone()),
+                kv: None,
+            },
+        }
+    }
+
+    /// Either trunk on Burn's ops, from an observation's context tokens.
+    ///
+    /// # Shapes
+    /// - context: `[batch, tokens, token_dim]` (the encoder's output)
+    pub fn from_tokens(trunk: Trunk<'a>, context: Tensor<3>) -> Self {
+        match trunk {
+            Trunk::Ditx(net) => Self::new(net, &net.embed_context(context, None)),
+            Trunk::Unet(net) => Self {
+                inner: Inner::Unet {
+                    net,
+                    global: flatten_context(context),
+                },
+            },
         }
     }
 
@@ -104,6 +130,10 @@ impl<'a> CachedNetwork<'a> {
                 let x = crate::weights::HostTensor::from_tensor(&x).data;
                 let v = engine.velocity(&x, t, step, ctx);
                 Tensor::from_data(TensorData::new(v, dims), &device)
+            }
+            Inner::Unet { net, global } => {
+                let cond = net.condition(Tensor::full([dims[0]], t, &device), global.clone());
+                net.forward_cond(x, &cond)
             }
             Inner::Burn { net, ctx, kv } => {
                 let c = net.condition(

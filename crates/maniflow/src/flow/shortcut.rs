@@ -29,7 +29,7 @@ use super::{
 };
 use crate::config::{finite, unit_interval};
 use crate::error::{Error, Result};
-use crate::nn::ditx::Ditx;
+use crate::nn::trunk::Trunk;
 
 /// Settings of the shortcut objective (`[objective]` with `kind = "shortcut"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -130,7 +130,7 @@ impl ShortcutObjective {
     /// device: `(x_t, t, step, target)`.
     pub fn inputs_and_targets(
         &self,
-        teacher: &Ditx,
+        teacher: Trunk<'_>,
         teacher_ctx: Tensor<3>,
         actions: Tensor<3>,
         draws: &ShortcutDraws,
@@ -294,7 +294,8 @@ mod tests {
             &device,
         );
         let ctx = Tensor::<3>::zeros([2, 1, 3], &device);
-        let (x_t, _t, step, target) = obj.inputs_and_targets(&teacher, ctx, actions, &draws);
+        let (x_t, _t, step, target) =
+            obj.inputs_and_targets(Trunk::Ditx(&teacher), ctx, actions, &draws);
         let x_t = x_t.into_data().try_to_vec::<f32>().unwrap();
         let target = target.into_data().try_to_vec::<f32>().unwrap();
         // Flow row: x_t = 0.75 x0 + 0.25 x1; target x1 - x0.

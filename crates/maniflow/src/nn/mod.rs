@@ -1,5 +1,5 @@
 //! Neural-network building blocks: the DiT-X velocity network (SPEC section 3), its attention
-//! layers and embeddings, the DP3-style point-cloud encoder (SPEC section 4), and the
+//! layers and embeddings, DP3's conditional U-Net (a second trunk, [`trunk::Trunk`]), the DP3-style point-cloud encoder (SPEC section 4), and the
 //! ResNet-18 image encoder of the authors' image policies.
 //!
 //! Parameter names follow the authors' PyTorch module tree where it can, so that the name map
@@ -12,6 +12,8 @@ pub mod image_encoder;
 pub mod inference;
 pub mod pointnet;
 pub mod resnet;
+pub mod trunk;
+pub mod unet;
 
 use burn::module::Param;
 use burn::nn::{Initializer, Linear, LinearConfig};

@@ -79,10 +79,32 @@ impl PointNet {
     /// # Shapes
     /// - points: `[frames, points, channels]` -> `[frames, points, output_dim]`
     pub fn forward(&self, points: Tensor<3>) -> Tensor<3> {
+        self.project(self.features(points))
+    }
+
+    /// DP3's global feature (`pointwise = False` in the reference): the stages, the max over
+    /// the points, then the projection.
+    ///
+    /// # Shapes
+    /// - points: `[frames, points, channels]` -> `[frames, 1, output_dim]`
+    pub fn forward_pooled(&self, points: Tensor<3>) -> Tensor<3> {
+        self.project(self.features(points).max_dim(1))
+    }
+
+    /// The MLP stages alone.
+    ///
+    /// # Shapes
+    /// - points: `[frames, points, channels]` -> `[frames, points, last stage width]`
+    fn features(&self, points: Tensor<3>) -> Tensor<3> {
         let mut x = points;
         for stage in &self.stages {
             x = stage.forward(x);
         }
+        x
+    }
+
+    /// The final projection and its norm.
+    fn project(&self, x: Tensor<3>) -> Tensor<3> {
         let x = self.final_projection.forward(x);
         match &self.final_norm {
             Some(norm) => norm.forward(x),
@@ -110,6 +132,9 @@ pub struct ObsEncoder {
     /// Channels per point it reads (3 or 6).
     #[module(skip)]
     pub point_channels: usize,
+    /// One token per point; `false`: one max-pooled token per step (DP3's encoder).
+    #[module(skip)]
+    pub pointwise: bool,
 }
 
 impl ObsEncoder {
@@ -130,6 +155,7 @@ impl ObsEncoder {
             global_token: cfg.global_points > 0,
             inputs: (points.name.clone(), state.name.clone()),
             point_channels,
+            pointwise: cfg.pointwise,
         }
     }
 
@@ -155,21 +181,27 @@ impl ObsEncoder {
     /// - agent_pos: `[batch, n_obs_steps, agent_pos_dim]` (normalised)
     /// - output: `[batch, n_obs_steps * tokens, output_dim + state_width]` with `tokens =
     ///   min(points, context_points)` (+ 1 token pooled over all points, last in each step, with
-    ///   `global_token`)
+    ///   `global_token`), or `tokens = 1` (DP3's pooled feature) when not `pointwise`
     pub fn forward(&self, points: Tensor<4>, agent_pos: Tensor<3>) -> Tensor<3> {
         let [b, to, n_in, ch] = points.dims();
-        let all = self.extractor.forward(points.reshape([b * to, n_in, ch])); // [b*to, n_in, f]
-        let mut n = n_in.min(self.context_points);
-        let mut pn = if n < n_in {
-            all.clone().narrow(1, 0, n)
+        let points = points.reshape([b * to, n_in, ch]);
+        let (pn, n) = if self.pointwise {
+            let all = self.extractor.forward(points); // [b*to, n_in, f]
+            let mut n = n_in.min(self.context_points);
+            let mut pn = if n < n_in {
+                all.clone().narrow(1, 0, n)
+            } else {
+                all.clone()
+            };
+            if self.global_token {
+                let pooled = all.max_dim(1); // [b*to, 1, f]
+                pn = Tensor::cat(vec![pn, pooled], 1);
+                n += 1;
+            }
+            (pn, n)
         } else {
-            all.clone()
+            (self.extractor.forward_pooled(points), 1)
         };
-        if self.global_token {
-            let pooled = all.max_dim(1); // [b*to, 1, f]
-            pn = Tensor::cat(vec![pn, pooled], 1);
-            n += 1;
-        }
         let d = agent_pos.dims()[2];
         let mut s = agent_pos.reshape([b * to, d]);
         let last = self.state_mlp.len() - 1;
@@ -278,6 +310,37 @@ mod tests {
         );
         let pooled = out.narrow(2, 3, 1).reshape([4, 1, 8]);
         assert!((pooled - feats.max_dim(1)).abs().max().into_scalar::<f32>() < 1e-6);
+    }
+
+    #[test]
+    fn pooled_encoder_is_dp3s_global_feature() {
+        let device = Device::flex();
+        let cfg = EncoderConfig {
+            output_dim: 8,
+            state_mlp: vec![4, 4],
+            pointwise: false,
+            ..EncoderConfig::default()
+        };
+        let (pc, st) = features(3, 5);
+        let enc = ObsEncoder::new(&pc, &st, &cfg, &device);
+        let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
+        let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);
+        let out = enc.forward(pts.clone(), pos);
+        assert_eq!(out.dims(), [2, 2, 12], "one token per step");
+        // Max over the points before the projection (and its LayerNorm), as DP3 does.
+        let mut x = pts.clone().reshape([4, 7, 3]);
+        for stage in &enc.extractor.stages {
+            x = stage.forward(x);
+        }
+        let x = enc.extractor.final_projection.forward(x.max_dim(1));
+        let want = enc.extractor.final_norm.as_ref().unwrap().forward(x);
+        let got = out.clone().narrow(2, 0, 8).reshape([4, 1, 8]);
+        assert!((got - want).abs().max().into_scalar::<f32>() < 1e-6);
+        // Permuting the points changes nothing.
+        let perm = Tensor::<4>::cat(vec![pts.clone().narrow(2, 3, 4), pts.narrow(2, 0, 3)], 2);
+        let again = enc.forward(perm, Tensor::<3>::zeros([2, 2, 5], &device));
+        let d = (again.narrow(2, 0, 8) - out.narrow(2, 0, 8)).abs().max();
+        assert!(d.into_scalar::<f32>() < 1e-6);
     }
 
     #[test]

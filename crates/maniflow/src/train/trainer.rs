@@ -24,6 +24,7 @@ use crate::data::loader::mix;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
 use crate::flow::{LossInputs, LossParts, Objective};
+use crate::nn::trunk::Trunk;
 use crate::policy::{FeatureTensors, Policy, PolicyNet};
 use crate::weights::load_into;
 
@@ -169,7 +170,7 @@ fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (FeatureTensors, T
 /// Loss of one batch. `online` may be on the autodiff device (training) or plain (validation).
 fn batch_loss(
     online: &PolicyNet,
-    teacher: &crate::nn::ditx::Ditx,
+    teacher: Trunk<'_>,
     objective: &dyn Objective,
     batch: &Batch,
     cfg: &Config,
@@ -178,7 +179,7 @@ fn batch_loss(
 ) -> LossParts {
     let (inputs, actions) = batch_tensors(batch, cfg, device);
     objective.loss(LossInputs {
-        online: &online.model,
+        online: online.trunk(),
         teacher,
         context: online.encode(&inputs),
         actions,
@@ -263,10 +264,10 @@ impl TrainState {
         self.ad.seed(mix(t.seed, step as u64, 2));
         let frozen;
         let teacher = if t.use_ema {
-            &self.ema.model
+            self.ema.trunk()
         } else {
             frozen = self.online.valid();
-            &frozen.model
+            frozen.trunk()
         };
         let loss = batch_loss(
             &self.online,
@@ -304,7 +305,7 @@ impl TrainState {
 
 fn validation_loss(
     online: &PolicyNet,
-    teacher: &crate::nn::ditx::Ditx,
+    teacher: Trunk<'_>,
     objective: &dyn Objective,
     data: &TrainingData,
     cfg: &Config,
@@ -637,7 +638,7 @@ pub fn train(
         if epoch_done && completed % t.val_every == 0 || stopping {
             if let Some(v) = validation_loss(
                 &state.online,
-                &state.ema.model,
+                state.ema.trunk(),
                 objective.as_ref(),
                 &data,
                 cfg,

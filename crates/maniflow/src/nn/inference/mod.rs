@@ -185,10 +185,12 @@ pub struct PolicyEngine {
 
 impl PolicyEngine {
     /// Packs the weights of `net`, or `None` when the engine does not compute this network
-    /// ([`DitxEngine::supports`]).
+    /// (DP3's U-Net or its pooled point encoder, and what [`DitxEngine::supports`] refuses).
     pub fn new(net: &PolicyNet, precision: WeightPrecision) -> Option<Self> {
-        DitxEngine::supports(&net.model).then(|| Self {
-            ditx: DitxEngine::new(&net.model, precision),
+        let model = net.model.as_ref()?;
+        let pooled = net.obs_encoder.as_ref().is_some_and(|e| !e.pointwise);
+        (DitxEngine::supports(model) && !pooled).then(|| Self {
+            ditx: DitxEngine::new(model, precision),
             obs: match (&net.obs_encoder, &net.image_encoder) {
                 (Some(enc), None) => Some(pointnet::HostObsEncoder::new(enc, precision)),
                 _ => None,
