@@ -2,7 +2,11 @@
 of one observation step, measuring the per-request latency on the client.
 
     python -m maniflow_envs.loadtest --port 8000 --clients 4 --requests 200 \
-        [--points 512] [--channels 3] [--agent-dim 9] [--out LOAD.json]
+        [--points 512] [--channels 3] [--agent-dim 9] [--processes P] [--out LOAD.json]
+
+The clients are threads of P processes (default 1): with many clients in one Python process,
+the interpreter lock delays each thread's handling of its reply, which then counts as server
+latency; several processes, as several robots would be, measure the server more closely.
 
 Prints and writes median / p99 / max latency (ms), requests per second and errors.
 """
@@ -11,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import threading
 import time
 
@@ -28,9 +33,38 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=512)
     p.add_argument("--channels", type=int, default=3)
     p.add_argument("--agent-dim", type=int, default=9)
+    p.add_argument("--processes", type=int, default=1)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
 
+    procs = max(1, min(a.processes, a.clients))
+    start = time.perf_counter()
+    if procs == 1:
+        latencies, errors = run_clients(a, list(range(a.clients)))
+    else:
+        groups = [list(range(i, a.clients, procs)) for i in range(procs)]
+        with multiprocessing.get_context("spawn").Pool(procs) as pool:
+            results = pool.starmap(run_clients, [(a, g) for g in groups])
+        latencies = [x for lat, _ in results for x in lat]
+        errors = [e for _, err in results for e in err]
+    wall = time.perf_counter() - start
+    lat = np.array(latencies) if latencies else np.zeros(1)
+    report = {
+        "clients": a.clients, "processes": procs, "requests": len(latencies), "errors": errors,
+        "wall_s": wall,
+        "requests_per_s": len(latencies) / wall if wall > 0 else 0.0,
+        "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
+                       "max": float(lat.max()), "mean": float(lat.mean())},
+    }
+    print(json.dumps(report, indent=1))
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(report, f, indent=1)
+    return 0 if not errors else 1
+
+
+def run_clients(a, ids: list[int]) -> tuple[list[float], list[str]]:
+    """Clients `ids` as threads of this process; their latencies (ms) and errors."""
     latencies: list[float] = []
     errors: list[str] = []
     lock = threading.Lock()
@@ -52,25 +86,12 @@ def main(argv=None) -> int:
             with lock:
                 errors.append(f"client {k}: {e}")
 
-    start = time.perf_counter()
-    threads = [threading.Thread(target=worker, args=(k,)) for k in range(a.clients)]
+    threads = [threading.Thread(target=worker, args=(k,)) for k in ids]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    wall = time.perf_counter() - start
-    lat = np.array(latencies) if latencies else np.zeros(1)
-    report = {
-        "clients": a.clients, "requests": len(latencies), "errors": errors, "wall_s": wall,
-        "requests_per_s": len(latencies) / wall if wall > 0 else 0.0,
-        "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
-                       "max": float(lat.max()), "mean": float(lat.mean())},
-    }
-    print(json.dumps(report, indent=1))
-    if a.out:
-        with open(a.out, "w") as f:
-            json.dump(report, f, indent=1)
-    return 0 if not errors else 1
+    return latencies, errors
 
 
 if __name__ == "__main__":

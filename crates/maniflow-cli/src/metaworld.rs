@@ -33,10 +33,9 @@ impl MetaWorldEvaluator {
     pub fn start(policy: Policy, steps: usize, device: Device) -> Result<Self> {
         let image_size = image_size_of(&policy)?;
         let cfg = ServerConfig {
-            steps,
-            execution: Execution::Chunk,
             max_message_bytes: 64 << 20,
             n_points: POINTS,
+            ..ServerConfig::new(steps, Execution::Chunk)
         };
         let server = Arc::new(PolicyServer::new(policy, device, cfg));
         let listener = TcpListener::bind("127.0.0.1:0").context("binding a loopback port")?;

@@ -560,3 +560,54 @@ fn a_bad_device_is_refused_with_the_command_line_before_anything_runs() {
     let text = fails(&["bench", "--configs", "tiny", "--device", "cuda:1"]);
     assert!(text.contains("--features cuda"), "{text}");
 }
+
+/// Issue 10: `maniflow serve` stops on SIGTERM (exit 0, a summary line) instead of dying
+/// mid-request; bad server limits are refused before anything starts.
+#[test]
+fn serve_stops_cleanly_on_sigterm() {
+    use std::io::{BufRead, BufReader, Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let fx = fixture("xyz");
+    let ckpt = dir.path().join("ref");
+    ok(&[
+        "convert-reference",
+        "--state-dict",
+        s(&fx.join("state_dict.safetensors")),
+        "--config",
+        s(&fx.join("config.toml")),
+        "--out",
+        s(&ckpt),
+    ]);
+    let e = fails(&["serve", "--checkpoint", s(&ckpt), "--max-batch", "0"]);
+    assert!(e.contains("--max-batch"), "{e}");
+    let e = fails(&["serve", "--checkpoint", s(&ckpt), "--idle-timeout-s", "nan"]);
+    assert!(e.contains("--idle-timeout-s"), "{e}");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_maniflow"))
+        .args(["serve", "--checkpoint", s(&ckpt), "--port", "0"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let port: u16 = line
+        .split("ws://127.0.0.1:")
+        .nth(1)
+        .and_then(|r| r.split('/').next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no port in {line:?}"));
+    let mut health = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    health
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut answer = String::new();
+    health.read_to_string(&mut answer).unwrap();
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
+    // SAFETY: sending a signal to our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let status = child.wait().unwrap();
+    let mut rest = String::new();
+    out.read_to_string(&mut rest).unwrap();
+    assert!(status.success(), "serve exited with {status:?}: {rest}");
+    assert!(rest.contains("stopped: 0 requests served"), "{rest}");
+}

@@ -1,11 +1,15 @@
-//! The WebSocket policy server: one thread per connection, the policy shared behind a mutex,
-//! `GET /healthz` on the same port, metadata frame on connect, request/response, and a text frame
-//! plus close code 1011 for a request it cannot serve (the server itself keeps running).
+//! The WebSocket policy server. Connection threads (at most `max_connections`) decode
+//! requests and keep each client's observation history; one inference thread runs the
+//! requests that arrive within a short window as one batch ([`crate::batcher`]). `GET /healthz`
+//! and `GET /metrics` (Prometheus text) answer on the same port. A malformed request gets a
+//! text frame and close code 1011; a full queue or connection table gets a "busy" answer;
+//! silent connections are closed after a timeout; [`PolicyServer::serve`] returns after the
+//! stop flag is set and the open connections have finished their requests.
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
 
 use burn::tensor::Device;
@@ -14,13 +18,21 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::Message;
 
-use maniflow::features::FeatureKind;
+use maniflow::features::{Feature, FeatureKind};
 use maniflow::rollout::EnvObs;
 use maniflow::weights::HostTensor;
 use maniflow::Policy;
 
+use crate::batcher::{BatchConfig, Batcher, SubmitError};
+use crate::metrics::Metrics;
 use crate::session::{Execution, Session};
 use crate::wire::{self, NdArray, WireError};
+
+/// How often an idle connection thread wakes up to check the stop flag and its idle time.
+const POLL: Duration = Duration::from_millis(100);
+/// File descriptors kept free for the listener, health checks and the process's own files when
+/// the connection cap is derived from the descriptor limit.
+const RESERVED_FDS: usize = 16;
 
 /// Server settings.
 #[derive(Debug, Clone)]
@@ -33,28 +45,68 @@ pub struct ServerConfig {
     pub max_message_bytes: usize,
     /// Points per cloud the clients send (reported in the metadata; -1: any).
     pub n_points: i64,
+    /// Dynamic batching of inference.
+    pub batch: BatchConfig,
+    /// Most open WebSocket connections (also capped by the process's descriptor limit); more
+    /// are answered with HTTP 503.
+    pub max_connections: usize,
+    /// Time a new connection has to complete its HTTP / WebSocket handshake.
+    pub handshake_timeout: Duration,
+    /// A connection without a request for this long is closed (close code 1001).
+    pub idle_timeout: Duration,
 }
 
-/// Counters for monitoring and tests.
-#[derive(Debug, Default)]
-pub struct Stats {
-    /// Requests answered with actions.
-    pub served: AtomicUsize,
-    /// Requests refused (malformed).
-    pub refused: AtomicUsize,
-    /// Connections accepted.
-    pub connections: AtomicUsize,
+impl ServerConfig {
+    /// Settings with the default limits: 16 MiB requests, batches of up to 64 requests within
+    /// 2 ms, 256 connections, a 10 s handshake and a 10 min idle timeout.
+    pub fn new(steps: usize, execution: Execution) -> Self {
+        Self {
+            steps,
+            execution,
+            max_message_bytes: 16 << 20,
+            n_points: -1,
+            batch: BatchConfig::default(),
+            max_connections: 256,
+            handshake_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(600),
+        }
+    }
+}
+
+/// What a request must hold, from the served policy (kept beside it so that decoding needs no
+/// lock on the policy while a batch runs).
+#[derive(Debug, Clone)]
+struct Schema {
+    /// Every feature as a request sends it ([`Policy::input_feature`]).
+    features: Vec<Feature>,
+    n_obs_steps: usize,
+    action_dim: usize,
+}
+
+impl Schema {
+    fn of(policy: &Policy) -> Self {
+        Self {
+            features: policy
+                .features()
+                .iter()
+                .map(|f| policy.input_feature(f))
+                .collect(),
+            n_obs_steps: policy.config.policy.n_obs_steps,
+            action_dim: policy.config.policy.action_dim,
+        }
+    }
 }
 
 /// A policy behind the openpi protocol.
 pub struct PolicyServer {
-    policy: Arc<Mutex<Policy>>,
-    device: Device,
+    policy: Arc<RwLock<Policy>>,
+    schema: RwLock<Schema>,
     cfg: ServerConfig,
     /// Euler steps per inference (starts as `cfg.steps`; see [`PolicyServer::swap`]).
-    steps: AtomicUsize,
-    /// Counters.
-    pub stats: Arc<Stats>,
+    steps: Arc<AtomicUsize>,
+    batcher: Batcher,
+    /// Counters (also on `GET /metrics`).
+    pub stats: Arc<Metrics>,
 }
 
 /// Why a request could not be served.
@@ -64,19 +116,31 @@ enum RequestError {
     Wire(#[from] WireError),
     #[error("{0}")]
     Shape(String),
-    #[error("inference failed: {0}")]
-    Policy(#[from] maniflow::Error),
+    #[error(transparent)]
+    Submit(#[from] SubmitError),
 }
 
 impl PolicyServer {
-    /// Wraps a policy.
+    /// Wraps a policy and starts its inference thread.
     pub fn new(policy: Policy, device: Device, cfg: ServerConfig) -> Self {
-        Self {
-            policy: Arc::new(Mutex::new(policy)),
+        let schema = RwLock::new(Schema::of(&policy));
+        let policy = Arc::new(RwLock::new(policy));
+        let steps = Arc::new(AtomicUsize::new(cfg.steps));
+        let stats = Arc::new(Metrics::default());
+        let batcher = Batcher::start(
+            policy.clone(),
+            steps.clone(),
             device,
-            steps: AtomicUsize::new(cfg.steps),
+            cfg.batch,
+            stats.clone(),
+        );
+        Self {
+            policy,
+            schema,
             cfg,
-            stats: Arc::new(Stats::default()),
+            steps,
+            batcher,
+            stats,
         }
     }
 
@@ -84,14 +148,15 @@ impl PolicyServer {
     /// in their metadata). Periodic evaluation during training swaps in each new EMA policy
     /// instead of restarting the server.
     pub fn swap(&self, policy: Policy, steps: usize) {
-        let mut p = self.policy.lock().unwrap_or_else(|e| e.into_inner());
+        let mut p = self.policy.write().unwrap_or_else(|e| e.into_inner());
+        *self.schema.write().unwrap_or_else(|e| e.into_inner()) = Schema::of(&policy);
         *p = policy;
         self.steps.store(steps, Ordering::Relaxed);
     }
 
     /// The metadata frame sent on connect.
     pub fn metadata(&self) -> Value {
-        let p = self.policy.lock().unwrap_or_else(|e| e.into_inner());
+        let p = self.policy.read().unwrap_or_else(|e| e.into_inner());
         let c = &p.config.policy;
         let n_out = match self.cfg.execution {
             Execution::Chunk => c.executed_actions(),
@@ -141,45 +206,86 @@ impl PolicyServer {
         ])
     }
 
-    /// Serves connections from `listener` until `stop` is set (checked between connections).
+    /// Serves connections from `listener` until `stop` is set, then lets the open connections
+    /// finish the request they are in (each closes with code 1001 at its next idle poll) and
+    /// returns once they are closed (at most 30 s after the stop).
     pub fn serve(self: Arc<Self>, listener: TcpListener, stop: Arc<AtomicBool>) {
         listener
             .set_nonblocking(true)
             .expect("non-blocking listener");
+        let cap = self.cfg.max_connections.min(descriptor_budget());
         while !stop.load(Ordering::Relaxed) {
             match listener.accept() {
                 Ok((stream, _)) => {
-                    let me = self.clone();
+                    let _ = stream.set_nonblocking(false);
+                    let _ = stream.set_nodelay(true);
+                    if self.stats.active.load(Ordering::SeqCst) >= cap {
+                        self.refuse_connection(stream, cap);
+                        continue;
+                    }
+                    self.stats.active.fetch_add(1, Ordering::SeqCst);
+                    let (me, stop) = (self.clone(), stop.clone());
                     // A thread that cannot be created (resource limits) drops this connection;
                     // the server keeps accepting.
                     if std::thread::Builder::new()
                         .name("maniflow-conn".into())
-                        .spawn(move || me.handle(stream))
+                        .spawn(move || {
+                            me.handle(stream, &stop);
+                            me.stats.active.fetch_sub(1, Ordering::SeqCst);
+                        })
                         .is_err()
                     {
+                        self.stats.active.fetch_sub(1, Ordering::SeqCst);
                         std::thread::sleep(Duration::from_millis(20));
                     }
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    std::thread::sleep(Duration::from_millis(5))
+                    std::thread::sleep(Duration::from_millis(2))
                 }
+                // Out of descriptors or another transient failure: wait, keep serving.
                 Err(_) => std::thread::sleep(Duration::from_millis(20)),
             }
         }
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while self.stats.active.load(Ordering::SeqCst) > 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(10));
+        }
     }
 
-    fn handle(&self, stream: TcpStream) {
-        let _ = stream.set_nonblocking(false);
-        let _ = stream.set_nodelay(true);
-        if self.answer_health(&stream) {
+    /// Over the connection cap: health and metrics requests are still answered; anything else
+    /// gets HTTP 503.
+    fn refuse_connection(&self, stream: TcpStream, cap: usize) {
+        let _ = stream.set_write_timeout(Some(Duration::from_millis(500)));
+        if self.answer_http(&stream, Duration::from_millis(200)) {
+            return;
+        }
+        self.stats.busy.fetch_add(1, Ordering::Relaxed);
+        let body = format!("maniflow server busy: {cap} connections open (the limit)\n");
+        let mut s = &stream;
+        let _ = s.write_all(
+            format!(
+                "HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain\r\n\
+                 content-length: {}\r\nretry-after: 1\r\nconnection: close\r\n\r\n{body}",
+                body.len()
+            )
+            .as_bytes(),
+        );
+    }
+
+    fn handle(&self, stream: TcpStream, stop: &AtomicBool) {
+        let timeout = self.cfg.handshake_timeout;
+        let _ = stream.set_write_timeout(Some(timeout));
+        if self.answer_http(&stream, timeout.min(Duration::from_secs(2))) {
             return;
         }
         let ws_cfg = WebSocketConfig::default()
             .max_message_size(Some(self.cfg.max_message_bytes))
             .max_frame_size(Some(self.cfg.max_message_bytes));
+        let _ = stream.set_read_timeout(Some(timeout));
         let Ok(mut ws) = tungstenite::accept_with_config(stream, Some(ws_cfg)) else {
             return;
         };
+        let _ = ws.get_ref().set_read_timeout(Some(POLL));
         self.stats.connections.fetch_add(1, Ordering::Relaxed);
         if ws
             .send(Message::Binary(wire::pack(&self.metadata()).into()))
@@ -187,18 +293,30 @@ impl PolicyServer {
         {
             return;
         }
-        let n_obs = self
-            .policy
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .config
-            .policy
-            .n_obs_steps;
+        let n_obs = self.schema().n_obs_steps;
         let mut session = Session::new(n_obs);
         let mut prev_total: Option<f64> = None;
+        let mut last_request = Instant::now();
         loop {
             let msg = match ws.read() {
                 Ok(m) => m,
+                Err(tungstenite::Error::Io(e))
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) =>
+                {
+                    if stop.load(Ordering::Relaxed) {
+                        close(&mut ws, CloseCode::Away, "server shutting down");
+                        return;
+                    }
+                    if last_request.elapsed() >= self.cfg.idle_timeout {
+                        self.stats.idle_closed.fetch_add(1, Ordering::Relaxed);
+                        close(&mut ws, CloseCode::Away, "idle timeout");
+                        return;
+                    }
+                    continue;
+                }
                 Err(tungstenite::Error::Capacity(e)) => {
                     self.refuse(
                         &mut ws,
@@ -212,6 +330,7 @@ impl PolicyServer {
                 Err(_) => return,
             };
             let started = Instant::now();
+            last_request = started;
             let bytes = match msg {
                 Message::Binary(b) => b,
                 Message::Text(_) => {
@@ -235,7 +354,16 @@ impl PolicyServer {
                         return;
                     }
                     self.stats.served.fetch_add(1, Ordering::Relaxed);
+                    self.stats.latency(started.elapsed());
                     prev_total = Some(started.elapsed().as_secs_f64() * 1e3);
+                }
+                Err(RequestError::Submit(e @ SubmitError::Busy { .. })) => {
+                    // Back-pressure: the client may retry on this connection.
+                    self.stats.busy.fetch_add(1, Ordering::Relaxed);
+                    let text = format!("maniflow server error: {e}");
+                    if ws.send(Message::Text(text.into())).is_err() {
+                        return;
+                    }
                 }
                 Err(e) => {
                     self.refuse(&mut ws, &e.to_string());
@@ -245,24 +373,28 @@ impl PolicyServer {
         }
     }
 
+    fn schema(&self) -> Schema {
+        self.schema
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
     fn refuse(&self, ws: &mut tungstenite::WebSocket<TcpStream>, message: &str) {
         self.stats.refused.fetch_add(1, Ordering::Relaxed);
         let _ = ws.send(Message::Text(
             format!("maniflow server error: {message}").into(),
         ));
-        let _ = ws.close(Some(CloseFrame {
-            code: CloseCode::Error,
-            reason: "request error".into(),
-        }));
-        let _ = ws.flush();
+        close(ws, CloseCode::Error, "request error");
     }
 
-    /// Answers `GET /healthz` (without a WebSocket upgrade) and returns true if it did.
-    fn answer_health(&self, stream: &TcpStream) -> bool {
+    /// Answers `GET /healthz` and `GET /metrics` (without a WebSocket upgrade) and returns
+    /// true if it did. Waits at most `wait` for the request head.
+    fn answer_http(&self, stream: &TcpStream, wait: Duration) -> bool {
         let mut buf = [0u8; 1024];
-        let _ = stream.set_read_timeout(Some(Duration::from_secs(10)));
+        let _ = stream.set_read_timeout(Some(wait));
         // The request line may arrive in several TCP segments: peek until the end of the
-        // headers (or a full buffer, or 2 s) before deciding what the request is.
+        // headers (or a full buffer, or `wait`) before deciding what the request is.
         let started = Instant::now();
         let mut n = 0;
         loop {
@@ -272,29 +404,42 @@ impl PolicyServer {
             }
             let head = &buf[..n];
             let complete = head.windows(4).any(|w| w == b"\r\n\r\n");
-            if complete || n == buf.len() || started.elapsed() > Duration::from_secs(2) {
+            if complete || n == buf.len() || started.elapsed() > wait {
                 break;
             }
-            std::thread::sleep(Duration::from_millis(5));
+            std::thread::sleep(Duration::from_millis(2));
         }
-        let _ = stream.set_read_timeout(None);
         let head = String::from_utf8_lossy(&buf[..n]).to_ascii_lowercase();
-        if head.starts_with("get /healthz") && !head.contains("upgrade: websocket") {
-            let mut s = stream;
-            let mut sink = vec![0u8; n];
-            let _ = s.read(&mut sink);
-            let _ = s.write_all(b"HTTP/1.1 200 OK\r\ncontent-type: text/plain\r\ncontent-length: 3\r\nconnection: close\r\n\r\nOK\n");
-            return true;
+        if head.contains("upgrade: websocket") {
+            return false;
         }
-        false
+        let (status, body) = if head.starts_with("get /healthz") {
+            ("200 OK", "OK\n".to_string())
+        } else if head.starts_with("get /metrics") {
+            ("200 OK", self.stats.render())
+        } else {
+            return false;
+        };
+        let mut s = stream;
+        let mut sink = vec![0u8; n];
+        let _ = s.read(&mut sink);
+        let _ = s.write_all(
+            format!(
+                "HTTP/1.1 {status}\r\ncontent-type: text/plain; version=0.0.4\r\n\
+                 content-length: {}\r\nconnection: close\r\n\r\n{body}",
+                body.len()
+            )
+            .as_bytes(),
+        );
+        true
     }
 
-    /// Decodes one observation step, updates the session, runs the policy.
+    /// Decodes one observation step, updates the session, runs the policy (batched with the
+    /// other connections' requests).
     fn infer(&self, bytes: &[u8], session: &mut Session) -> Result<(Value, f64), RequestError> {
         let req = wire::parse_request(bytes)?;
-        let policy = self.policy.lock().unwrap_or_else(|e| e.into_inner());
-        let c = &policy.config.policy;
-        let n_obs = c.n_obs_steps;
+        let schema = self.schema();
+        let n_obs = schema.n_obs_steps;
         // Two request forms: one frame per feature (e.g. `[points, C]`, `[D]`), appended to
         // this connection's history; or the whole history (`[n_obs_steps, ...]` per feature,
         // oldest first), which replaces it. A client that plays a chunk open-loop must send the
@@ -302,13 +447,13 @@ impl PolicyServer {
         // and the one-frame form only sees the frames of consecutive requests.
         let mut frames: Vec<EnvObs> = Vec::new();
         let mut form: Option<(usize, String)> = None;
-        for f in policy.features().iter() {
-            let want = policy.input_feature(f);
+        for want in &schema.features {
+            let name = &want.name;
             let arr = NdArray::from_value(
-                wire::get(&req, &f.name).ok_or_else(|| WireError::Missing(f.name.clone()))?,
-                &f.name,
+                wire::get(&req, name).ok_or_else(|| WireError::Missing(name.clone()))?,
+                name,
             )?;
-            let data = arr.to_f32(&f.name)?;
+            let data = arr.to_f32(name)?;
             let (n, frame) = if want.check_frame_shape(&arr.shape).is_ok() {
                 (1, arr.shape.clone())
             } else if arr.shape.len() == want.shape.len() + 1
@@ -320,9 +465,8 @@ impl PolicyServer {
                 let mut history = want.shape_text();
                 history.insert_str(1, &format!("{n_obs}, "));
                 return Err(RequestError::Shape(format!(
-                    "`{}` has shape {:?}; expected one frame {} or the whole history {history} \
-                     (oldest first)",
-                    f.name,
+                    "`{name}` has shape {:?}; expected one frame {} or the whole history \
+                     {history} (oldest first)",
                     arr.shape,
                     want.shape_text()
                 )));
@@ -330,21 +474,20 @@ impl PolicyServer {
             match &form {
                 Some((m, other)) if *m != n => {
                     return Err(RequestError::Shape(format!(
-                        "`{}` sends {n} frame(s) but `{other}` {m}; send one frame of every \
-                         feature or the whole history of every feature",
-                        f.name
+                        "`{name}` sends {n} frame(s) but `{other}` {m}; send one frame of every \
+                         feature or the whole history of every feature"
                     )))
                 }
                 Some(_) => {}
                 None => {
-                    form = Some((n, f.name.clone()));
+                    form = Some((n, name.clone()));
                     frames = vec![EnvObs::default(); n];
                 }
             }
             let len: usize = frame.iter().product();
             for (i, obs) in frames.iter_mut().enumerate() {
                 obs.features.insert(
-                    f.name.clone(),
+                    name.clone(),
                     HostTensor::new(frame.clone(), data[i * len..(i + 1) * len].to_vec()),
                 );
             }
@@ -367,22 +510,16 @@ impl PolicyServer {
         let t0 = Instant::now();
         let input = session.history.to_observation();
         let seed = session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17);
-        let pred = policy.predict(
-            &input,
-            None,
-            self.steps.load(Ordering::Relaxed),
-            seed,
-            &self.device,
-        )?;
+        let pred = self.batcher.predict(input, seed)?;
         let infer_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let a = c.action_dim;
+        let a = schema.action_dim;
         let value = match self.cfg.execution {
             Execution::Chunk => {
                 session.step += pred.action.shape[1] as u64;
                 wire::f32_array(&pred.action.shape[1..], &pred.action.data)
             }
             Execution::Ensemble { k } => {
-                let start = c.n_obs_steps - 1;
+                let start = n_obs - 1;
                 let chunk: Vec<Vec<f32>> = pred
                     .action_pred
                     .data
@@ -401,4 +538,31 @@ impl PolicyServer {
         };
         Ok((value, infer_ms))
     }
+}
+
+/// Sends a close frame with `code` and flushes (errors ignored: the peer may be gone).
+fn close(ws: &mut tungstenite::WebSocket<TcpStream>, code: CloseCode, reason: &str) {
+    let _ = ws.close(Some(CloseFrame {
+        code,
+        reason: reason.to_string().into(),
+    }));
+    let _ = ws.flush();
+}
+
+/// Connections the process's open-file limit leaves room for (`RLIMIT_NOFILE` minus a
+/// reserve); unbounded where the limit cannot be read.
+fn descriptor_budget() -> usize {
+    #[cfg(unix)]
+    {
+        let mut lim = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        // SAFETY: getrlimit writes into the struct we pass and reads nothing else.
+        if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) } == 0 {
+            let soft = usize::try_from(lim.rlim_cur).unwrap_or(usize::MAX);
+            return soft.saturating_sub(RESERVED_FDS).max(1);
+        }
+    }
+    usize::MAX
 }

@@ -1,6 +1,7 @@
 //! The server end to end over loopback: metadata frame, request/response with `server_timing`,
 //! per-connection history, errors as a text frame + close 1011 without taking the server down,
-//! oversized requests, `GET /healthz`, several clients at once.
+//! oversized requests, `GET /healthz` and `/metrics`, several clients at once in shared batches,
+//! the connection cap, the idle timeout and the graceful stop.
 
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
@@ -34,6 +35,46 @@ fn start(execution: Execution) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
 /// value so that actions depend on the observation history (a fresh network predicts exactly 0
 /// whatever it sees).
 fn start_with(execution: Execution, perturbed: bool) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
+    serve(tiny_policy(perturbed), execution, 2)
+}
+
+/// `policy` behind a server on a free loopback port, answering with `steps` steps.
+fn serve(
+    policy: Policy,
+    execution: Execution,
+    steps: usize,
+) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
+    let cfg = ServerConfig {
+        max_message_bytes: 1 << 16,
+        n_points: 20,
+        ..ServerConfig::new(steps, execution)
+    };
+    let (port, stop, server, _) = serve_with(policy, cfg);
+    (port, stop, server)
+}
+
+/// `policy` behind a server with settings `cfg`; also the thread running `serve`.
+fn serve_with(
+    policy: Policy,
+    cfg: ServerConfig,
+) -> (
+    u16,
+    Arc<AtomicBool>,
+    Arc<PolicyServer>,
+    std::thread::JoinHandle<()>,
+) {
+    let server = Arc::new(PolicyServer::new(policy, Device::flex(), cfg));
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (s, st) = (server.clone(), stop.clone());
+    let thread = std::thread::spawn(move || s.serve(listener, st));
+    (port, stop, server, thread)
+}
+
+/// The tiny policy with identity normalisers; with `perturbed`, every weight set to a
+/// non-trivial value.
+fn tiny_policy(perturbed: bool) -> Policy {
     let device = Device::flex();
     let config = Config::load("tiny", &[]).unwrap();
     let mut normalizer = Normalizer::default();
@@ -51,32 +92,126 @@ fn start_with(execution: Execution, perturbed: bool) -> (u16, Arc<AtomicBool>, A
         net =
             maniflow::weights::load_into(net, &tensors, std::path::Path::new("perturbed")).unwrap();
     }
-    let policy = Policy::new(config, normalizer, net);
-    serve(policy, execution, 2)
+    Policy::new(config, normalizer, net)
 }
 
-/// `policy` behind a server on a free loopback port, answering with `steps` steps.
-fn serve(
-    policy: Policy,
-    execution: Execution,
-    steps: usize,
-) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
-    let server = Arc::new(PolicyServer::new(
-        policy,
-        Device::flex(),
-        ServerConfig {
-            steps,
-            execution,
-            max_message_bytes: 1 << 16,
-            n_points: 20,
+/// One request of client `c` at step `i`: a cloud and a state that differ by client and step.
+fn client_obs(c: usize, i: usize) -> Vec<u8> {
+    let pc: Vec<f32> = (0..60)
+        .map(|k| ((k * 7 + c * 13 + i * 3) % 11) as f32 * 0.05)
+        .collect();
+    let ap: Vec<f32> = (0..3).map(|k| 0.1 * (c + k + i) as f32).collect();
+    wire::pack(&Value::Map(vec![
+        ("point_cloud".into(), wire::f32_array(&[20, 3], &pc)),
+        ("agent_pos".into(), wire::f32_array(&[3], &ap)),
+    ]))
+}
+
+/// The replies of client `c` to its 4 requests, each as the f32 actions.
+fn client_run(port: u16, c: usize) -> Vec<Vec<f32>> {
+    let (mut ws, _) = connect(port);
+    (0..4)
+        .map(|i| {
+            ws.send(Message::Binary(client_obs(c, i).into())).unwrap();
+            let r = reply(&mut ws).unwrap();
+            let a = NdArray::from_value(map_get(&r, "actions"), "actions").unwrap();
+            a.to_f32("actions").unwrap()
+        })
+        .collect()
+}
+
+/// HTTP GET `path` on the server; the whole response.
+fn http_get(port: u16, path: &str) -> String {
+    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes())
+        .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
+}
+
+/// Issue 10: concurrent clients are served in shared batches, and each gets the actions it
+/// would get alone (its own history and noise).
+#[test]
+fn concurrent_clients_are_batched_and_get_their_own_actions() {
+    let cfg = ServerConfig {
+        n_points: 20,
+        batch: maniflow_serve::BatchConfig {
+            // Long enough that the 6 clients' requests always meet in one batch.
+            window: std::time::Duration::from_millis(300),
+            ..Default::default()
         },
-    ));
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let port = listener.local_addr().unwrap().port();
-    let stop = Arc::new(AtomicBool::new(false));
-    let (s, st) = (server.clone(), stop.clone());
-    std::thread::spawn(move || s.serve(listener, st));
-    (port, stop, server)
+        ..ServerConfig::new(2, Execution::Chunk)
+    };
+    let (port, stop, server, _) = serve_with(tiny_policy(true), cfg.clone());
+    let handles: Vec<_> = (0..6)
+        .map(|c| std::thread::spawn(move || client_run(port, c)))
+        .collect();
+    let together: Vec<Vec<Vec<f32>>> = handles.into_iter().map(|h| h.join().unwrap()).collect();
+    let metrics = http_get(port, "/metrics");
+    stop.store(true, Ordering::Relaxed);
+    assert_eq!(server.stats.served.load(Ordering::Relaxed), 24);
+    let batches: usize = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("maniflow_batch_size_count "))
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(batches < 24, "24 requests in {batches} passes:\n{metrics}");
+    // Each client alone, on a fresh server.
+    let (port, stop, _, _) = serve_with(tiny_policy(true), cfg);
+    for (c, got) in together.iter().enumerate() {
+        let alone = client_run(port, c);
+        for (a, b) in got.iter().flatten().zip(alone.iter().flatten()) {
+            assert!((a - b).abs() < 1e-4, "client {c}: {a} batched vs {b} alone");
+        }
+        assert_ne!(got, &together[(c + 1) % 6], "clients see different actions");
+    }
+    stop.store(true, Ordering::Relaxed);
+}
+
+/// Issue 10: a connection beyond the cap gets HTTP 503 while health and metrics still answer;
+/// a silent connection is closed after the idle timeout; on stop, `serve` returns after its
+/// connections have closed.
+#[test]
+fn connection_cap_idle_timeout_and_graceful_stop() {
+    let cfg = ServerConfig {
+        n_points: 20,
+        max_connections: 2,
+        idle_timeout: std::time::Duration::from_millis(400),
+        ..ServerConfig::new(1, Execution::Chunk)
+    };
+    let (port, stop, server, thread) = serve_with(tiny_policy(true), cfg);
+    let (mut a, _) = connect(port);
+    let (_b, _) = connect(port);
+    match tungstenite::connect(format!("ws://127.0.0.1:{port}/")) {
+        Err(tungstenite::Error::Http(r)) => assert_eq!(r.status(), 503),
+        other => panic!("a third connection must be refused with 503, got {other:?}"),
+    }
+    assert!(http_get(port, "/healthz").starts_with("HTTP/1.1 200"));
+    let metrics = http_get(port, "/metrics");
+    assert!(metrics.contains("maniflow_busy_total 1\n"), "{metrics}");
+    assert!(
+        metrics.contains("maniflow_connections_open 2\n"),
+        "{metrics}"
+    );
+    // `a` keeps working; `b` stays silent and is closed (code 1001) after 400 ms.
+    a.send(Message::Binary(client_obs(0, 0).into())).unwrap();
+    assert!(reply(&mut a).is_ok());
+    std::thread::sleep(std::time::Duration::from_millis(900));
+    assert!(server.stats.idle_closed.load(Ordering::Relaxed) >= 1);
+    // Stop: serve returns once the connections are gone.
+    let (mut c, _) = connect(port);
+    c.send(Message::Binary(client_obs(1, 0).into())).unwrap();
+    stop.store(true, Ordering::Relaxed);
+    assert!(reply(&mut c).is_ok(), "the request in flight is answered");
+    let started = std::time::Instant::now();
+    thread.join().unwrap();
+    assert!(started.elapsed() < std::time::Duration::from_secs(5));
+    match c.read() {
+        Ok(Message::Close(Some(f))) => assert_eq!(u16::from(f.code), 1001),
+        other => panic!("expected a close frame 1001, got {other:?}"),
+    }
 }
 
 type Ws = tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>;

@@ -2,7 +2,7 @@
 
 use std::net::TcpListener;
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
@@ -33,9 +33,28 @@ pub struct Args {
     /// Points per cloud the clients send, for the metadata (-1: any).
     #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
     pub points: i64,
-    /// Largest accepted request, in MiB.
-    #[arg(long, default_value_t = 64)]
+    /// Largest accepted request, in MiB (a 100k-point xyz+rgb float64 history is 9.6 MiB).
+    #[arg(long, default_value_t = 16)]
     pub max_message_mib: usize,
+    /// Most requests of different clients run as one batched forward pass.
+    #[arg(long, default_value_t = 64)]
+    pub max_batch: usize,
+    /// How long a request waits for others to batch with, in milliseconds.
+    #[arg(long, default_value_t = 2.0)]
+    pub batch_window_ms: f64,
+    /// Most requests waiting for inference; beyond it a request is answered "busy".
+    #[arg(long, default_value_t = 256)]
+    pub max_queue: usize,
+    /// Inference threads, each running its own batches, for a policy small enough to run on
+    /// one thread (0: one per core); larger policies use one thread, which uses every core.
+    #[arg(long, default_value_t = 1)]
+    pub inference_workers: usize,
+    /// Most open connections (further ones get HTTP 503); also capped by `ulimit -n`.
+    #[arg(long, default_value_t = 256)]
+    pub max_connections: usize,
+    /// Seconds a connection may stay silent before the server closes it.
+    #[arg(long, default_value_t = 600.0)]
+    pub idle_timeout_s: f64,
     /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
     /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
     #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
@@ -56,25 +75,76 @@ pub fn build(args: &Args) -> Result<PolicyServer> {
     };
     let (policy, steps) =
         super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
+    anyhow::ensure!(args.max_batch >= 1, "--max-batch must be at least 1");
+    anyhow::ensure!(args.max_queue >= 1, "--max-queue must be at least 1");
+    anyhow::ensure!(
+        args.max_connections >= 1,
+        "--max-connections must be at least 1"
+    );
+    anyhow::ensure!(
+        args.max_message_mib >= 1 && args.max_message_mib <= 4096,
+        "--max-message-mib must be in [1, 4096]"
+    );
+    let seconds = |flag: &str, v: f64, max: f64| -> Result<std::time::Duration> {
+        anyhow::ensure!(
+            v.is_finite() && v > 0.0 && v <= max,
+            "{flag} must be in (0, {max}], got {v}"
+        );
+        Ok(std::time::Duration::from_secs_f64(v))
+    };
     let cfg = ServerConfig {
-        steps,
-        execution,
         max_message_bytes: args.max_message_mib << 20,
         n_points: args.points,
+        batch: maniflow_serve::BatchConfig {
+            max_batch: args.max_batch,
+            window: seconds("--batch-window-ms", args.batch_window_ms / 1e3, 1.0)?,
+            max_queue: args.max_queue,
+            workers: args.inference_workers,
+        },
+        max_connections: args.max_connections,
+        idle_timeout: seconds("--idle-timeout-s", args.idle_timeout_s, 86_400.0)?,
+        ..ServerConfig::new(steps, execution)
     };
     Ok(PolicyServer::new(policy, device, cfg))
 }
 
-/// Runs `maniflow serve` until killed.
+/// Set by SIGTERM / SIGINT.
+static SIGNALLED: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    SIGNALLED.store(true, Ordering::SeqCst);
+}
+
+/// Runs `maniflow serve` until SIGTERM or SIGINT, then finishes the requests in flight.
 pub fn run(args: Args) -> Result<()> {
     let server = Arc::new(build(&args)?);
     let listener = TcpListener::bind((args.host.as_str(), args.port))
         .with_context(|| format!("binding {}:{}", args.host, args.port))?;
     let addr = listener.local_addr()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+    }
+    let watch = stop.clone();
+    std::thread::spawn(move || {
+        while !SIGNALLED.load(Ordering::SeqCst) {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+        watch.store(true, Ordering::SeqCst);
+    });
     println!(
-        "serving {} on ws://{addr}/ (health: http://{addr}/healthz)",
+        "serving {} on ws://{addr}/ (health: http://{addr}/healthz, metrics: \
+         http://{addr}/metrics)",
         args.checkpoint.display()
     );
-    server.serve(listener, Arc::new(AtomicBool::new(false)));
+    server.clone().serve(listener, stop);
+    println!(
+        "stopped: {} requests served, {} refused, {} busy",
+        server.stats.served.load(Ordering::Relaxed),
+        server.stats.refused.load(Ordering::Relaxed),
+        server.stats.busy.load(Ordering::Relaxed)
+    );
     Ok(())
 }

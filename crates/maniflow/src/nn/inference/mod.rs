@@ -362,6 +362,12 @@ impl DitxEngine {
         engine
     }
 
+    /// Whether every pass runs on the calling thread alone (a network under 4 MB of weights per
+    /// step): several passes may then run side by side on different threads.
+    pub fn is_single_threaded(&self) -> bool {
+        self.solo
+    }
+
     /// Whether the engine computes this network: not with `pre_norm_modality`, whose context
     /// keys/values depend on t (those run on Burn's ops).
     pub fn supports(net: &Ditx) -> bool {
