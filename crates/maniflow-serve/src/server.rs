@@ -453,7 +453,7 @@ impl PolicyServer {
                 wire::get(&req, name).ok_or_else(|| WireError::Missing(name.clone()))?,
                 name,
             )?;
-            let data = arr.to_f32(name)?;
+            // The shape is checked before the values are converted (a wrong shape costs nothing).
             let (n, frame) = if want.check_frame_shape(&arr.shape).is_ok() {
                 (1, arr.shape.clone())
             } else if arr.shape.len() == want.shape.len() + 1
@@ -471,6 +471,7 @@ impl PolicyServer {
                     want.shape_text()
                 )));
             };
+            let data = arr.to_f32(name)?;
             match &form {
                 Some((m, other)) if *m != n => {
                     return Err(RequestError::Shape(format!(

@@ -26,15 +26,15 @@ pub enum WireError {
     },
 }
 
-/// A numpy array received on the wire.
+/// A numpy array received on the wire, borrowing the bytes of the decoded request.
 #[derive(Debug, Clone, PartialEq)]
-pub struct NdArray {
+pub struct NdArray<'a> {
     /// numpy dtype string, e.g. `<f4`.
     pub dtype: String,
     /// Shape.
     pub shape: Vec<usize>,
-    /// Raw C-order bytes.
-    pub data: Vec<u8>,
+    /// Raw C-order bytes (owned only for plain msgpack numbers and lists).
+    pub data: std::borrow::Cow<'a, [u8]>,
 }
 
 fn key_is(k: &Value, name: &str) -> bool {
@@ -49,10 +49,10 @@ fn field<'a>(map: &'a [(Value, Value)], name: &str) -> Option<&'a Value> {
     map.iter().find(|(k, _)| key_is(k, name)).map(|(_, v)| v)
 }
 
-impl NdArray {
+impl<'a> NdArray<'a> {
     /// Reads an encoded array or numpy scalar (`key` is used in errors). Plain msgpack numbers
     /// and lists of numbers are accepted too.
-    pub fn from_value(v: &Value, key: &str) -> Result<Self, WireError> {
+    pub fn from_value(v: &'a Value, key: &str) -> Result<Self, WireError> {
         let bad = |reason: String| WireError::BadArray {
             key: key.to_string(),
             reason,
@@ -64,7 +64,7 @@ impl NdArray {
                     .ok_or_else(|| bad("array without a string dtype".into()))?
                     .to_string();
                 let data = match field(m, "data") {
-                    Some(Value::Binary(b)) => b.clone(),
+                    Some(Value::Binary(b)) => std::borrow::Cow::Borrowed(b.as_slice()),
                     _ => return Err(bad("array without bin data".into())),
                 };
                 let shape = match field(m, "shape") {
@@ -104,7 +104,7 @@ impl NdArray {
                 Ok(Self {
                     dtype: "<f8".into(),
                     shape: vec![],
-                    data: x.to_le_bytes().to_vec(),
+                    data: x.to_le_bytes().to_vec().into(),
                 })
             }
             Value::Array(items) => {
@@ -116,7 +116,11 @@ impl NdArray {
                 Ok(Self {
                     dtype: "<f8".into(),
                     shape: vec![vals.len()],
-                    data: vals.iter().flat_map(|v| v.to_le_bytes()).collect(),
+                    data: vals
+                        .iter()
+                        .flat_map(|v| v.to_le_bytes())
+                        .collect::<Vec<u8>>()
+                        .into(),
                 })
             }
             other => Err(bad(format!("expected a numpy array, got {}", kind(other)))),
@@ -212,8 +216,84 @@ pub fn f32_array(shape: &[usize], data: &[f32]) -> Value {
     ])
 }
 
+/// Most msgpack values in one request. A decoded value costs about 40 bytes whatever its size
+/// on the wire, so a frame of one-byte integers would cost 40x its size; numpy arrays are one
+/// value each, and a real request holds a few dozen.
+pub const MAX_VALUES: usize = 1 << 20;
+
+/// Walks the msgpack structure of `bytes` without decoding it: refuses more than `max_values`
+/// values, or containers that declare more values than the bytes could hold, before anything is
+/// allocated.
+pub fn check_value_count(bytes: &[u8], max_values: usize) -> Result<(), WireError> {
+    let bad = |m: String| WireError::NotMsgpack(m);
+    let (mut pos, mut pending, mut seen) = (0usize, 1usize, 0usize);
+    let be = |b: &[u8]| b.iter().fold(0usize, |acc, &x| (acc << 8) | x as usize);
+    while pending > 0 {
+        pending -= 1;
+        seen += 1;
+        if seen > max_values {
+            return Err(bad(format!(
+                "more than {max_values} msgpack values; send large data as numpy arrays"
+            )));
+        }
+        let Some(&m) = bytes.get(pos) else {
+            return Err(bad("truncated".into()));
+        };
+        pos += 1;
+        // (bytes of a length field, bytes of payload, values contained, extra type byte)
+        let take = |pos: &mut usize, n: usize| -> Result<usize, WireError> {
+            let field = bytes
+                .get(*pos..*pos + n)
+                .ok_or_else(|| bad("truncated".into()))?;
+            *pos += n;
+            Ok(be(field))
+        };
+        let (payload, children) = match m {
+            0x00..=0x7f | 0xe0..=0xff | 0xc0 | 0xc2 | 0xc3 => (0, 0),
+            0x80..=0x8f => (0, 2 * (m & 0x0f) as usize),
+            0x90..=0x9f => (0, (m & 0x0f) as usize),
+            0xa0..=0xbf => ((m & 0x1f) as usize, 0),
+            0xc4 | 0xd9 => (take(&mut pos, 1)?, 0),
+            0xc5 | 0xda => (take(&mut pos, 2)?, 0),
+            0xc6 | 0xdb => (take(&mut pos, 4)?, 0),
+            0xc7 => (take(&mut pos, 1)? + 1, 0),
+            0xc8 => (take(&mut pos, 2)? + 1, 0),
+            0xc9 => (take(&mut pos, 4)? + 1, 0),
+            0xca => (4, 0),
+            0xcb => (8, 0),
+            0xcc | 0xd0 => (1, 0),
+            0xcd | 0xd1 => (2, 0),
+            0xce | 0xd2 => (4, 0),
+            0xcf | 0xd3 => (8, 0),
+            0xd4 => (2, 0),
+            0xd5 => (3, 0),
+            0xd6 => (5, 0),
+            0xd7 => (9, 0),
+            0xd8 => (17, 0),
+            0xdc => (0, take(&mut pos, 2)?),
+            0xdd => (0, take(&mut pos, 4)?),
+            0xde => (0, 2 * take(&mut pos, 2)?),
+            0xdf => (0, 2 * take(&mut pos, 4)?),
+            0xc1 => return Err(bad("reserved marker 0xc1".into())),
+        };
+        pos = pos
+            .checked_add(payload)
+            .filter(|&p| p <= bytes.len())
+            .ok_or_else(|| bad("truncated".into()))?;
+        pending = pending.saturating_add(children);
+        if pending > bytes.len() - pos {
+            return Err(bad(format!(
+                "declares {pending} more values than its {} remaining bytes can hold",
+                bytes.len() - pos
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Parses a request: a msgpack map with string keys.
 pub fn parse_request(bytes: &[u8]) -> Result<Vec<(String, Value)>, WireError> {
+    check_value_count(bytes, MAX_VALUES)?;
     let mut rd = bytes;
     let v = rmpv::decode::read_value(&mut rd).map_err(|e| WireError::NotMsgpack(e.to_string()))?;
     if !rd.is_empty() {
@@ -227,7 +307,7 @@ pub fn parse_request(bytes: &[u8]) -> Result<Vec<(String, Value)>, WireError> {
             .into_iter()
             .map(|(k, v)| {
                 k.as_str()
-                    .map(|s| (s.to_string(), v.clone()))
+                    .map(|s| (s.to_string(), v))
                     .ok_or(WireError::NotAMap)
             })
             .collect(),
@@ -311,7 +391,8 @@ mod tests {
             ("|b1", vec![1, 0], vec![1.0, 0.0]),
         ];
         for (dtype, data, want) in cases {
-            let arr = NdArray::from_value(&nd(dtype, &[2], data), "x").unwrap();
+            let value = nd(dtype, &[2], data);
+            let arr = NdArray::from_value(&value, "x").unwrap();
             assert_eq!(arr.to_f32("x").unwrap(), want, "{dtype}");
         }
     }
@@ -330,6 +411,33 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("`agent_pos`") && e.contains("<c8"), "{e}");
+    }
+
+    #[test]
+    fn value_counts_are_checked_before_decoding() {
+        let req = pack(&Value::Map(vec![
+            ("agent_pos".into(), Value::Array(vec![Value::from(1); 10])),
+            ("x".into(), f32_array(&[2], &[1.0, 2.0])),
+        ]));
+        // 1 map + 2 keys + 1 list + 10 numbers + the array's 4 keys and 4 values and 1 shape
+        // element, and its map: 24 values.
+        assert!(check_value_count(&req, 24).is_ok());
+        let e = check_value_count(&req, 23).unwrap_err().to_string();
+        assert!(e.contains("more than 23 msgpack values"), "{e}");
+        // A list header claiming 2^32 - 1 elements in 5 bytes.
+        let e = parse_request(&[0x81, 0xa1, b'a', 0xdd, 0xff, 0xff, 0xff, 0xff])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("more values than"), "{e}");
+        assert!(check_value_count(&req[..req.len() - 3], 1 << 20)
+            .unwrap_err()
+            .to_string()
+            .contains("truncated"));
+        // Every prefix is refused or accepted without a panic.
+        for n in 0..req.len() {
+            let _ = parse_request(&req[..n]);
+        }
+        assert!(parse_request(&req).is_ok());
     }
 
     #[test]
