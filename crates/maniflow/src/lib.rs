@@ -29,6 +29,7 @@ pub mod flow;
 pub mod nn;
 pub mod policy;
 pub mod reference;
+pub mod rng;
 pub mod rollout;
 pub mod train;
 pub mod weights;

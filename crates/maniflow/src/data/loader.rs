@@ -21,6 +21,7 @@ use super::sampler::{split_episodes, SequenceSampler, Window};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::features::{keys, Feature, FeatureKind, Features};
+use crate::rng::{stream_seed, Stream};
 
 /// A batch of normalised samples, flattened in C order.
 #[derive(Debug, Clone, PartialEq)]
@@ -349,19 +350,21 @@ impl TrainingData {
     pub fn train_batch(&self, epoch: usize, index: usize) -> Batch {
         let mut order: Vec<usize> = (0..self.train.len()).collect();
         let seed = self.cfg.train.seed;
-        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(mix(
+        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(stream_seed(
             seed,
+            Stream::Shuffle,
             epoch as u64,
-            0x5eed,
+            0,
         )));
         let bs = self.cfg.train.batch_size.min(order.len());
         let chosen: Vec<&Window> = order[index * bs..(index + 1) * bs]
             .iter()
             .map(|&i| &self.train.windows[i])
             .collect();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(mix(seed, epoch as u64, index as u64 + 1));
-        let mut aug =
-            rand::rngs::StdRng::seed_from_u64(mix(seed ^ 0x1a6e, epoch as u64, index as u64 + 1));
+        let (e, i) = (epoch as u64, index as u64);
+        let mut rng =
+            rand::rngs::StdRng::seed_from_u64(stream_seed(seed, Stream::ProprioMask, e, i));
+        let mut aug = rand::rngs::StdRng::seed_from_u64(stream_seed(seed, Stream::Augment, e, i));
         self.assemble(&chosen, Some((&mut rng, &mut aug)))
     }
 
@@ -371,16 +374,6 @@ impl TrainingData {
         let all: Vec<&Window> = self.val.windows.iter().collect();
         all.chunks(bs).map(|c| self.assemble(c, None)).collect()
     }
-}
-
-/// Mixes three integers into one seed (SplitMix64 finaliser).
-pub fn mix(a: u64, b: u64, c: u64) -> u64 {
-    let mut z = a.wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        ^ b.rotate_left(21)
-        ^ c.rotate_left(42).wrapping_add(0xD1B5_4A32_D192_ED03);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
 }
 
 /// Background producer of training batches, in step order from a starting step.

@@ -20,12 +20,12 @@ use super::metrics::{self, MetricsLine, MetricsWriter};
 use super::plot::plot_losses;
 use super::schedule::cosine_with_warmup;
 use crate::config::Config;
-use crate::data::loader::mix;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
 use crate::flow::{LossInputs, LossParts, Objective};
 use crate::nn::trunk::Trunk;
 use crate::policy::{FeatureTensors, Policy, PolicyNet};
+use crate::rng::{stream_seed, Stream};
 use crate::weights::load_into;
 
 /// Closed-loop evaluation of a policy during training with the given number of Euler steps:
@@ -227,7 +227,7 @@ impl TrainState {
     pub fn new(cfg: &Config, device: &Device) -> Self {
         let t = &cfg.train;
         let ad = device.clone().inner().autodiff();
-        ad.seed(t.seed);
+        ad.seed(stream_seed(t.seed, Stream::WeightInit, 0, 0));
         let online = PolicyNet::new(cfg, &ad);
         let ema = online.valid();
         Self {
@@ -261,7 +261,8 @@ impl TrainState {
     /// Phase 1: the loss of `batch` as global step `step` and its gradients.
     pub fn gradients(&self, batch: &Batch, step: usize) -> StepGradients {
         let t = &self.cfg.train;
-        self.ad.seed(mix(t.seed, step as u64, 2));
+        self.ad
+            .seed(stream_seed(t.seed, Stream::Dropout, step as u64, 0));
         let frozen;
         let teacher = if t.use_ema {
             self.ema.trunk()
@@ -275,7 +276,7 @@ impl TrainState {
             self.objective.as_ref(),
             batch,
             &self.cfg,
-            mix(t.seed, step as u64, 1),
+            stream_seed(t.seed, Stream::Objective, step as u64, 0),
             &self.ad,
         );
         let backward = loss.total().backward();
@@ -325,7 +326,7 @@ fn validation_loss(
             objective,
             b,
             cfg,
-            mix(cfg.train.seed, 0x7a1, i as u64),
+            stream_seed(cfg.train.seed, Stream::Validation, i as u64, 0),
             device,
         );
         total += parts.values().iter().map(|(_, v)| v).sum::<f64>() * b.size as f64;
