@@ -1,8 +1,9 @@
 //! Dynamic batching: connection threads hand their observation to the inference threads, which
 //! run every request that arrives within a short window (or until a batch fills) as one
-//! batched forward pass and hand each connection its own rows back. One inference thread by
-//! default; a policy whose passes run on one thread (a small DiT-X on the CPU engine) may get
-//! more ([`BatchConfig::workers`]), each forming its own batches.
+//! batched forward pass and hand each connection its own rows back. A policy whose passes run
+//! on one thread (a small DiT-X on the CPU engine) gets one inference thread per core by
+//! default ([`BatchConfig::workers`]), each forming its own batches; any other policy gets one,
+//! which runs on every core itself.
 //!
 //! Each request's noise is drawn from its own seed exactly as a batch-1 `Policy::predict`
 //! draws it, so a reply does not depend on which other requests shared its batch (up to the
@@ -33,10 +34,8 @@ pub struct BatchConfig {
     pub window: Duration,
     /// Most requests waiting for the inference thread; beyond it a request is refused as busy.
     pub max_queue: usize,
-    /// Inference threads for a policy whose passes run on one thread (0: one per core); other
-    /// policies use one, which runs on every core itself. More than one pays off when the
-    /// clients do not share the server's cores (on the project's 2-core machine, with the
-    /// load-test clients beside the server, one is faster).
+    /// Inference threads for a policy whose passes run on one thread (0, the default: one per
+    /// core); other policies use one, which runs on every core itself.
     pub workers: usize,
 }
 
@@ -46,7 +45,7 @@ impl Default for BatchConfig {
             max_batch: 64,
             window: Duration::from_millis(2),
             max_queue: 256,
-            workers: 1,
+            workers: 0,
         }
     }
 }

@@ -47,7 +47,7 @@ pub struct Args {
     pub max_queue: usize,
     /// Inference threads, each running its own batches, for a policy small enough to run on
     /// one thread (0: one per core); larger policies use one thread, which uses every core.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 0)]
     pub inference_workers: usize,
     /// Most open connections (further ones get HTTP 503); also capped by `ulimit -n`.
     #[arg(long, default_value_t = 256)]
