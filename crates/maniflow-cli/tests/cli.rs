@@ -39,6 +39,19 @@ fn fixture(case: &str) -> PathBuf {
         .join(case)
 }
 
+/// Converts the reference fixture in `fx` into a checkpoint at `out`.
+fn convert_fixture(fx: &Path, out: &Path) {
+    ok(&[
+        "convert-reference",
+        "--state-dict",
+        s(&fx.join("state_dict.safetensors")),
+        "--config",
+        s(&fx.join("config.toml")),
+        "--out",
+        s(out),
+    ]);
+}
+
 fn write_tensors(path: &Path, tensors: &[(&str, HostTensor)]) {
     let map = tensors
         .iter()
@@ -241,15 +254,7 @@ fn converted_reference_predicts_like_pytorch() {
             _ => fixture(case),
         };
         let ckpt = dir.path().join(format!("ref_{case}"));
-        ok(&[
-            "convert-reference",
-            "--state-dict",
-            s(&fx.join("state_dict.safetensors")),
-            "--config",
-            s(&fx.join("config.toml")),
-            "--out",
-            s(&ckpt),
-        ]);
+        convert_fixture(&fx, &ckpt);
         let (expected, _) = read_safetensors(&fx.join("expected.safetensors")).unwrap();
         for steps in ["1", "10"] {
             let out = dir.path().join(format!("{case}_{steps}.safetensors"));
@@ -487,15 +492,7 @@ fn sim_demos_train_eval_smoke() {
     assert!(e.contains("push"), "{e}");
     let fx = fixture("xyz");
     let other = dir.path().join("ref");
-    ok(&[
-        "convert-reference",
-        "--state-dict",
-        s(&fx.join("state_dict.safetensors")),
-        "--config",
-        s(&fx.join("config.toml")),
-        "--out",
-        s(&other),
-    ]);
+    convert_fixture(&fx, &other);
     let e = fails(&[
         "eval",
         "--checkpoint",
@@ -569,15 +566,7 @@ fn serve_stops_cleanly_on_sigterm() {
     let dir = tempfile::tempdir().unwrap();
     let fx = fixture("xyz");
     let ckpt = dir.path().join("ref");
-    ok(&[
-        "convert-reference",
-        "--state-dict",
-        s(&fx.join("state_dict.safetensors")),
-        "--config",
-        s(&fx.join("config.toml")),
-        "--out",
-        s(&ckpt),
-    ]);
+    convert_fixture(&fx, &ckpt);
     let e = fails(&["serve", "--checkpoint", s(&ckpt), "--max-batch", "0"]);
     assert!(e.contains("--max-batch"), "{e}");
     let e = fails(&["serve", "--checkpoint", s(&ckpt), "--idle-timeout-s", "nan"]);
