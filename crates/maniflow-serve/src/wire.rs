@@ -449,7 +449,14 @@ mod tests {
         let e = NdArray::from_value(&nd("<c8", &[1], vec![0; 8]), "agent_pos")
             .unwrap_err()
             .to_string();
-        assert!(e.contains("unsupported dtype"), "{e}");
+        assert!(
+            e.contains("`agent_pos`") && e.contains("unsupported dtype `<c8`"),
+            "{e}"
+        );
+        let e = NdArray::from_value(&Value::from("x"), "image")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`image`") && e.contains("a string"), "{e}");
         assert!(matches!(
             parse_request(b"\x82\xa1"),
             Err(WireError::NotMsgpack(_))

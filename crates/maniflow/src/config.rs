@@ -233,7 +233,8 @@ pub struct DitxConfig {
     /// cross-attention can tell tokens apart from the first step (an option, see
     /// docs/BENCHMARKS.md, MetaWorld diagnosis).
     pub context_init: ContextInit,
-    /// Also feed the pooled observation token of each step (`encoder.global_points`) into the
+    /// Also feed the pooled observation token of each step (`encoder.global_points`, or the
+    /// one token of DP3's pooled encoder, `encoder.pointwise = false`) into the
     /// condition c of every block, FiLM-style as DP3 conditions its U-Net, instead of only as
     /// one context token among many (an option, see docs/BENCHMARKS.md, MetaWorld diagnosis).
     pub global_cond: bool,
@@ -619,10 +620,11 @@ impl Config {
             return Err(Error::config("model.mlp_ratio", "must be positive"));
         }
         unit_interval("model.p_drop_attn", m.p_drop_attn, false)?;
-        if m.global_cond && e.global_points == 0 {
+        if m.global_cond && e.pointwise && e.global_points == 0 {
             return Err(Error::config(
                 "model.global_cond",
-                "needs a pooled token: set encoder.global_points (e.g. 512)",
+                "needs a pooled token: set encoder.global_points (e.g. 512), or use DP3's pooled \
+                 encoder (encoder.pointwise = false)",
             ));
         }
         let d = &self.data;

@@ -81,3 +81,40 @@ impl ObjectiveSpec for RegressionObjective {
         RegressionObjective
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::flow::test_nets::constant_velocity_net;
+    use crate::nn::trunk::Trunk;
+    use burn::tensor::Device;
+
+    #[test]
+    fn loss_is_the_mse_to_the_actions_and_sampling_ignores_noise_and_steps() {
+        let device = Device::flex();
+        let net = constant_velocity_net([0.5, -1.0], &device);
+        let actions = Tensor::<3>::from_floats([[[1.5, 0.0]], [[0.5, -2.0]]], &device);
+        let parts = RegressionObjective.loss(LossInputs {
+            online: Trunk::Ditx(&net),
+            teacher: Trunk::Ditx(&net),
+            context: Tensor::zeros([2, 1, 3], &device),
+            actions,
+            seed: 0,
+        });
+        // Errors (1, 1), (0, 1): mean of the squares over 4 values = 3 / 4.
+        let values = parts.values();
+        assert_eq!(values.len(), 1);
+        assert!((values[0].1 - 0.75).abs() < 1e-6, "{values:?}");
+        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
+        for (noise, steps) in [(3.0f32, 1), (-7.0, 10)] {
+            let x0 = Tensor::<3>::from_floats([[[noise, noise]]], &device);
+            let a = RegressionObjective
+                .sample(&mut CachedNetwork::new(&net, &ctx), x0, steps)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            assert_eq!(a, vec![0.5, -1.0]);
+        }
+        assert!(!RegressionObjective.is_generative());
+    }
+}

@@ -152,3 +152,57 @@ impl<'a> CachedNetwork<'a> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::flow::test_nets::constant_velocity_net;
+    use burn::tensor::Device;
+
+    #[test]
+    fn euler_integrates_a_constant_velocity_exactly_and_shows_each_step_its_input() {
+        let device = Device::flex();
+        let net = constant_velocity_net([0.5, -2.0], &device);
+        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
+        let x0 = Tensor::<3>::from_floats([[[1.0, 1.0]]], &device);
+        for steps in [1, 2, 10] {
+            let x = euler_sample(
+                &mut CachedNetwork::new(&net, &ctx),
+                x0.clone(),
+                steps,
+                DtMode::Relative,
+            );
+            let x = x.into_data().try_to_vec::<f32>().unwrap();
+            assert!(
+                (x[0] - 1.5).abs() < 1e-6 && (x[1] + 1.0).abs() < 1e-6,
+                "{steps}: {x:?}"
+            );
+        }
+        // The times and step sizes the network is asked at: t_i = i / N, dt = 1 / N; in
+        // absolute mode the step input is t_i + dt.
+        let seen = std::cell::RefCell::new(Vec::new());
+        euler_sample_with(
+            &mut CachedNetwork::new(&net, &ctx),
+            x0.clone(),
+            4,
+            |t, dt| {
+                seen.borrow_mut().push((t, dt));
+                0.0
+            },
+        );
+        assert_eq!(
+            seen.into_inner(),
+            vec![(0.0, 0.25), (0.25, 0.25), (0.5, 0.25), (0.75, 0.25)]
+        );
+        let absolute = euler_sample(
+            &mut CachedNetwork::new(&net, &ctx),
+            x0.clone(),
+            4,
+            DtMode::Absolute,
+        );
+        let relative = euler_sample(&mut CachedNetwork::new(&net, &ctx), x0, 4, DtMode::Relative);
+        // A constant network ignores its step input: both modes land on the same point.
+        let d = (absolute - relative).abs().max().into_scalar::<f32>();
+        assert!(d < 1e-6);
+    }
+}

@@ -247,14 +247,34 @@ mod tests {
     }
 
     #[test]
-    fn mode_and_cosmap_match_numerical_moments() {
+    fn mode_and_cosmap_match_independent_moments() {
         use std::f64::consts::PI;
-        let s = 1.29;
-        let (mean, var) =
-            integrate(|u| (1.0 - u - s * ((PI / 2.0 * u).cos().powi(2) - 1.0 + u)).clamp(0.0, 1.0));
-        check(TimeSampler::Mode { s }, mean, var);
-        let (mean, var) = integrate(|u| (1.0 - 1.0 / ((PI / 2.0 * u).tan() + 1.0)).clamp(0.0, 1.0));
+        // Cosmap (SD3): the density pi(t) = 2 / (pi - 2 pi t + 2 pi t^2) on [0, 1], integrated
+        // directly (not through the sampler's transform of u).
+        let k = 200_000;
+        let grid = |g: &dyn Fn(f64) -> f64| {
+            (0..k).map(|i| g((i as f64 + 0.5) / k as f64)).sum::<f64>() / k as f64
+        };
+        let density = |t: f64| 2.0 / (PI - 2.0 * PI * t + 2.0 * PI * t * t);
+        assert!(
+            (grid(&density) - 1.0).abs() < 1e-6,
+            "the density integrates to 1"
+        );
+        let mean = grid(&|t| t * density(t));
+        let var = grid(&|t| (t - mean).powi(2) * density(t));
         check(TimeSampler::Cosmap, mean, var);
+        // Mode sampling is symmetric about 1/2 (f(1 - u) = 1 - f(u)), so its mean is 1/2 for
+        // every s; s = 0 is the uniform distribution, s > 0 puts more mass near the middle
+        // (variance below 1/12), s < 0 near the ends.
+        check(TimeSampler::Mode { s: 0.0 }, 0.5, 1.0 / 12.0);
+        for (s, below) in [(1.29, true), (-0.5, false)] {
+            let (m, v) = moments(TimeSampler::Mode { s }, 200_000);
+            assert!(
+                (m - 0.5).abs() < 5.0 * (v / 200_000.0).sqrt(),
+                "s {s}: mean {m}"
+            );
+            assert_eq!(v < 1.0 / 12.0, below, "s {s}: variance {v}");
+        }
     }
 
     /// Acklam's rational approximation of the standard normal quantile (|error| < 1.2e-9).
