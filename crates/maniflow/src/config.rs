@@ -987,6 +987,26 @@ mod tests {
     }
 
     #[test]
+    fn global_cond_needs_a_pooled_token() {
+        let load = |sets: &[&str]| {
+            let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+            Config::load("metaworld_cpu", &sets)
+        };
+        let e = load(&["encoder.global_points=0"]).unwrap_err().to_string();
+        assert!(e.contains("model.global_cond"), "{e}");
+        // DP3's pooled encoder is one pooled token per step: global_cond takes it.
+        let c = load(&[
+            "encoder.global_points=0",
+            "encoder.pointwise=false",
+            "encoder.context_points=512",
+        ])
+        .unwrap();
+        assert_eq!(c.encoder.tokens_per_step(), 1);
+        let e = load(&["encoder.pointwise=false"]).unwrap_err().to_string();
+        assert!(e.contains("encoder.global_points"), "{e}");
+    }
+
+    #[test]
     fn unknown_key_is_rejected_with_its_name() {
         let err = Config::from_toml_str("[model]\nn_layers = 3\n", "x.toml", &[]).unwrap_err();
         let msg = err.to_string();
