@@ -558,6 +558,104 @@ fn a_bad_device_is_refused_with_the_command_line_before_anything_runs() {
     assert!(text.contains("--features cuda"), "{text}");
 }
 
+/// Issue 10: the connection cap follows the open-file limit. Under `ulimit -n 48` the server
+/// holds at most 48 - 16 = 32 connections whatever `--max-connections` says: the 33rd upgrade
+/// gets HTTP 503, `/healthz` still answers at the cap, and a slot frees when a client leaves.
+#[test]
+fn serve_caps_connections_at_the_open_file_limit() {
+    use std::io::{BufRead, BufReader, Read, Write};
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ref");
+    convert_fixture(&fixture("xyz"), &ckpt);
+    let mut child = Command::new("sh")
+        .args([
+            "-c",
+            "ulimit -n 48 && exec \"$0\" serve --checkpoint \"$1\" --port 0 --max-connections 1000",
+            env!("CARGO_BIN_EXE_maniflow"),
+            s(&ckpt),
+        ])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut child = KillOnDrop(child);
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let port: u16 = line
+        .split("ws://127.0.0.1:")
+        .nth(1)
+        .and_then(|r| r.split('/').next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no port in {line:?}"));
+    // A WebSocket upgrade by hand; returns the socket and the status line of the answer.
+    let upgrade = || {
+        let mut c = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+        c.set_read_timeout(Some(std::time::Duration::from_secs(10)))
+            .unwrap();
+        c.write_all(
+            b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
+              Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
+        )
+        .unwrap();
+        let mut head = Vec::new();
+        let mut byte = [0u8; 1];
+        while !head.ends_with(b"\r\n\r\n") && c.read(&mut byte).is_ok_and(|n| n == 1) {
+            head.push(byte[0]);
+        }
+        let status = String::from_utf8_lossy(&head)
+            .lines()
+            .next()
+            .unwrap_or("")
+            .to_string();
+        (c, status)
+    };
+    let mut open = Vec::new();
+    for i in 0..32 {
+        let (c, status) = upgrade();
+        assert!(status.contains(" 101 "), "connection {i}: {status:?}");
+        open.push(c);
+    }
+    let (_, status) = upgrade();
+    assert!(status.contains(" 503 "), "past the cap: {status:?}");
+    let mut health = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    health
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut answer = String::new();
+    health.read_to_string(&mut answer).unwrap();
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
+    drop(open.pop());
+    let started = std::time::Instant::now();
+    loop {
+        let (c, status) = upgrade();
+        if status.contains(" 101 ") {
+            drop(c);
+            break;
+        }
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(5),
+            "no slot freed: {status:?}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    drop(open);
+    // SAFETY: sending a signal to our own child process.
+    unsafe { libc::kill(child.0.id() as i32, libc::SIGTERM) };
+    let status = child.0.wait().unwrap();
+    assert!(status.success(), "serve exited with {status:?}");
+}
+
+/// A child process killed when the test ends, passed or failed (a failing assertion must not
+/// leave a server running).
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// Issue 10: `maniflow serve` stops on SIGTERM (exit 0, a summary line) instead of dying
 /// mid-request; bad server limits are refused before anything starts.
 #[test]

@@ -274,6 +274,7 @@ impl PolicyServer {
 
     fn handle(&self, stream: TcpStream, stop: &AtomicBool) {
         let timeout = self.cfg.handshake_timeout;
+        let deadline = Instant::now() + timeout;
         let _ = stream.set_write_timeout(Some(timeout));
         if self.answer_http(&stream, timeout.min(Duration::from_secs(2))) {
             return;
@@ -281,11 +282,15 @@ impl PolicyServer {
         let ws_cfg = WebSocketConfig::default()
             .max_message_size(Some(self.cfg.max_message_bytes))
             .max_frame_size(Some(self.cfg.max_message_bytes));
-        let _ = stream.set_read_timeout(Some(timeout));
-        let Ok(mut ws) = tungstenite::accept_with_config(stream, Some(ws_cfg)) else {
+        let conn = Connection {
+            tcp: stream,
+            handshake_deadline: Some(deadline),
+        };
+        let Ok(mut ws) = tungstenite::accept_with_config(conn, Some(ws_cfg)) else {
             return;
         };
-        let _ = ws.get_ref().set_read_timeout(Some(POLL));
+        ws.get_mut().handshake_deadline = None;
+        let _ = ws.get_ref().tcp.set_read_timeout(Some(POLL));
         self.stats.connections.fetch_add(1, Ordering::Relaxed);
         if ws
             .send(Message::Binary(wire::pack(&self.metadata()).into()))
@@ -380,7 +385,7 @@ impl PolicyServer {
             .clone()
     }
 
-    fn refuse(&self, ws: &mut tungstenite::WebSocket<TcpStream>, message: &str) {
+    fn refuse(&self, ws: &mut tungstenite::WebSocket<Connection>, message: &str) {
         self.stats.refused.fetch_add(1, Ordering::Relaxed);
         let _ = ws.send(Message::Text(
             format!("maniflow server error: {message}").into(),
@@ -542,12 +547,47 @@ impl PolicyServer {
 }
 
 /// Sends a close frame with `code` and flushes (errors ignored: the peer may be gone).
-fn close(ws: &mut tungstenite::WebSocket<TcpStream>, code: CloseCode, reason: &str) {
+fn close(ws: &mut tungstenite::WebSocket<Connection>, code: CloseCode, reason: &str) {
     let _ = ws.close(Some(CloseFrame {
         code,
         reason: reason.to_string().into(),
     }));
     let _ = ws.flush();
+}
+
+/// A client's socket, with an overall deadline on the WebSocket handshake: until the handshake
+/// is done, every read waits at most until the deadline and fails after it, so a client that
+/// sends its handshake a byte at a time cannot hold a connection past `handshake_timeout`.
+struct Connection {
+    tcp: TcpStream,
+    /// Set during the handshake, `None` after it.
+    handshake_deadline: Option<Instant>,
+}
+
+impl Read for Connection {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        if let Some(deadline) = self.handshake_deadline {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    "the WebSocket handshake took longer than the handshake timeout",
+                ));
+            }
+            self.tcp.set_read_timeout(Some(left))?;
+        }
+        self.tcp.read(buf)
+    }
+}
+
+impl Write for Connection {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.tcp.write(buf)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.tcp.flush()
+    }
 }
 
 /// Connections the process's open-file limit leaves room for (`RLIMIT_NOFILE` minus a

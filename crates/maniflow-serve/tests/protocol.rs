@@ -214,6 +214,60 @@ fn connection_cap_idle_timeout_and_graceful_stop() {
     }
 }
 
+/// Issue 10: the handshake timeout bounds the whole handshake. A silent socket and a client
+/// that sends its upgrade request a few bytes at a time (each read well within the timeout) are
+/// both dropped once `handshake_timeout` has passed, and a proper client still connects.
+#[test]
+fn slow_or_silent_handshakes_are_dropped_at_the_handshake_timeout() {
+    use std::time::{Duration, Instant};
+    let cfg = ServerConfig {
+        n_points: 20,
+        handshake_timeout: Duration::from_millis(500),
+        ..ServerConfig::new(1, Execution::Chunk)
+    };
+    let (port, stop, server, thread) = serve_with(tiny_policy(false), cfg);
+    let active = || server.stats.active.load(Ordering::SeqCst);
+    let _silent = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    let mut slow = TcpStream::connect(("127.0.0.1", port)).unwrap();
+    slow.write_all(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\n")
+        .unwrap();
+    let started = Instant::now();
+    let wait_until = |limit: Duration, what: &str, done: &dyn Fn() -> bool| {
+        while !done() {
+            assert!(started.elapsed() < limit, "{what}");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    wait_until(Duration::from_secs(2), "both connections accepted", &|| {
+        active() == 2
+    });
+    // One header line every 100 ms: no single read waits anywhere near the timeout.
+    let mut dropped_after = None;
+    for i in 0..40 {
+        std::thread::sleep(Duration::from_millis(100));
+        let _ = slow.write_all(format!("X-Pad-{i}: a\r\n").as_bytes());
+        if active() == 0 {
+            dropped_after = Some(started.elapsed());
+            break;
+        }
+    }
+    let after = dropped_after.expect("a slow handshake held its connection past 4 s");
+    assert!(
+        after < Duration::from_millis(1500),
+        "dropped only after {after:?}"
+    );
+    // The slow client sees the connection closed.
+    slow.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+    let mut buf = [0u8; 64];
+    assert!(matches!(slow.read(&mut buf), Ok(0) | Err(_)));
+    let (mut ws, _) = connect(port);
+    ws.send(Message::Binary(client_obs(0, 0).into())).unwrap();
+    assert!(reply(&mut ws).is_ok());
+    drop(ws);
+    stop.store(true, Ordering::Relaxed);
+    thread.join().unwrap();
+}
+
 type Ws = tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>;
 
 fn connect(port: u16) -> (Ws, Value) {
