@@ -203,6 +203,7 @@ impl Objective for DdimObjective {
 
     fn check_steps(&self, steps: usize) -> std::result::Result<(), String> {
         let t = self.cfg.num_train_timesteps;
+        super::within_step_limit(steps)?;
         if steps == 0 || steps > t {
             return Err(format!(
                 "DDIM samples with 1 to objective.num_train_timesteps = {t} steps, got {steps}"

@@ -183,8 +183,22 @@ pub trait Objective: std::fmt::Debug + Send + Sync {
         if steps == 0 {
             return Err("must be at least 1".into());
         }
-        Ok(())
+        within_step_limit(steps)
     }
+}
+
+/// The most integration steps any sampler accepts (the paper samples with 1 to 10; DP3's DDIM
+/// with 10 of 100): a larger count is a mistake that would run for hours, not a setting.
+pub const MAX_SAMPLING_STEPS: usize = 10_000;
+
+/// Refuses more than [`MAX_SAMPLING_STEPS`]; every [`Objective::check_steps`] applies it.
+pub fn within_step_limit(steps: usize) -> std::result::Result<(), String> {
+    if steps > MAX_SAMPLING_STEPS {
+        return Err(format!(
+            "{steps} exceeds the limit of {MAX_SAMPLING_STEPS} integration steps"
+        ));
+    }
+    Ok(())
 }
 
 /// The settings table of one objective kind: parsed from `[objective]` (unknown keys rejected)

@@ -69,3 +69,24 @@ impl ObjectiveConfig {
         }
     }
 }
+
+#[cfg(test)]
+mod step_limit_tests {
+    use super::*;
+    use crate::flow::MAX_SAMPLING_STEPS;
+
+    /// Issue 10: a step count past the limit is refused by every objective (a mistyped
+    /// `--steps 1000000000000` ran for ever), and one step stays accepted.
+    #[test]
+    fn every_objective_refuses_more_than_the_step_limit() {
+        for kind in ObjectiveConfig::KINDS {
+            let cfg: ObjectiveConfig = toml::from_str(&format!("kind = \"{kind}\"")).unwrap();
+            let objective = cfg.build();
+            assert!(objective.check_steps(1).is_ok(), "{kind}");
+            for steps in [MAX_SAMPLING_STEPS + 1, 1 << 40] {
+                let e = objective.check_steps(steps).unwrap_err();
+                assert!(e.contains("limit of 10000"), "{kind}: {e}");
+            }
+        }
+    }
+}

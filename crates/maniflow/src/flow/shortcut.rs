@@ -216,6 +216,7 @@ impl Objective for ShortcutObjective {
 
     /// The trained step sizes are 1, 1/2, ..., 1/T: a step count must be a power of two up to T.
     fn check_steps(&self, steps: usize) -> std::result::Result<(), String> {
+        super::within_step_limit(steps)?;
         let t = self.cfg.denoise_timesteps;
         if steps == 0 || !steps.is_power_of_two() || steps > t {
             return Err(format!(
