@@ -12,6 +12,7 @@ pub mod consistency_flow;
 pub mod consistency_fm;
 pub mod ddim;
 pub mod flow_matching;
+pub mod meanflow;
 pub mod registry;
 pub mod regression;
 pub mod sampling;

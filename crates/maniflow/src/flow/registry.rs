@@ -52,6 +52,8 @@ objectives! {
     Ddim = "ddim" => super::ddim::DdimObjective,
     /// Baseline: Consistency Flow Matching (multi-segment velocity consistency).
     ConsistencyFm = "consistency_fm" => super::consistency_fm::ConsistencyFmObjective,
+    /// One-step objective: MeanFlow's average velocity over an interval (JVP target).
+    Meanflow = "meanflow" => super::meanflow::MeanFlowObjective,
 }
 
 impl Default for ObjectiveConfig {

@@ -10,6 +10,9 @@ use burn::tensor::{Device, Tensor};
 use super::{linear, Init};
 
 /// Splits `[batch, tokens, heads * head_dim]` into `[batch, heads, tokens, head_dim]`.
+/// Epsilon of the optional query / key LayerNorms (`qk_norm`).
+pub(crate) const QK_NORM_EPS: f64 = 1e-5;
+
 fn split_heads(x: Tensor<3>, n_head: usize) -> Tensor<4> {
     let [b, n, w] = x.dims();
     x.reshape([b, n, n_head, w / n_head]).swap_dims(1, 2)
@@ -122,7 +125,7 @@ impl CrossAttention {
         let norm = || {
             qk_norm.then(|| {
                 LayerNormConfig::new(head_dim)
-                    .with_epsilon(1e-5)
+                    .with_epsilon(QK_NORM_EPS)
                     .init(device)
             })
         };

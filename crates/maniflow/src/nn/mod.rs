@@ -10,6 +10,7 @@ pub mod ditx;
 pub mod embedding;
 pub mod image_encoder;
 pub mod inference;
+pub mod jvp;
 pub mod pointnet;
 pub mod resnet;
 pub mod trunk;
