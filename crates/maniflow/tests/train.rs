@@ -745,3 +745,76 @@ fn dp3_policy_trains_saves_loads_and_acts() {
         "{e}"
     );
 }
+
+/// Issue 9: a tiny MeanFlow policy trains (loss falls), saves, loads and acts near the recorded
+/// actions at 1, 2 and 10 steps alike; MeanFlow on the U-Net (no step input) is refused naming
+/// `objective.kind`.
+#[test]
+fn meanflow_policy_trains_saves_loads_and_acts() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let out = dir.path().join("meanflow");
+    let sets: Vec<String> = [
+        "train.epochs=80",
+        "objective.kind=\"meanflow\"",
+        "objective.weight_power=0.0",
+    ]
+    .map(String::from)
+    .to_vec();
+    let cfg = Config::load("tiny", &sets).unwrap();
+    train(&cfg, &mut options(&data, &out, false), &mut |_| {}).unwrap();
+    let l = losses(&out);
+    let first: f64 = l[..5].iter().map(|x| x.1).sum::<f64>() / 5.0;
+    let last: f64 = l[l.len() - 5..].iter().map(|x| x.1).sum::<f64>() / 5.0;
+    eprintln!("meanflow: loss {first:.4} -> {last:.4}");
+    // Plain squared error (weight_power = 0): at this tiny budget MeanFlow's adaptive weight
+    // (p = 1) learns far slower (error 0.028 against 0.004 at 1 step after 80 epochs).
+    assert!(last < 0.2 * first, "loss {first} -> {last}");
+
+    let device = Device::flex();
+    let policy = checkpoint::load_policy(&checkpoint::resolve(&out).unwrap(), &device).unwrap();
+    assert_eq!(policy.config.objective.kind(), "meanflow");
+    let buf = ReplayBuffer::open(&data, &[]).unwrap();
+    let (pc, st) = (buf.get("point_cloud").unwrap(), buf.get("state").unwrap());
+    let obs = Observation::from_features([
+        (
+            "point_cloud",
+            HostTensor::new(vec![1, 2, 48, 3], [pc.frame(1), pc.frame(2)].concat()),
+        ),
+        (
+            "agent_pos",
+            HostTensor::new(vec![1, 2, 3], [st.frame(1), st.frame(2)].concat()),
+        ),
+    ]);
+    let act = buf.get("action").unwrap();
+    let span = act.data.iter().fold(0f32, |m, v| m.max(v.abs()));
+    for steps in [1, 2, 10] {
+        let a = policy.predict(&obs, None, steps, 7, &device).unwrap();
+        let again = checkpoint::load_policy(&out, &device)
+            .unwrap()
+            .predict(&obs, None, steps, 7, &device)
+            .unwrap();
+        assert_eq!(a, again);
+        let err: f32 = (0..3)
+            .flat_map(|i| (0..2).map(move |c| (i, c)))
+            .map(|(i, c)| (a.action.data[i * 2 + c] - act.frame(2 + i)[c]).abs())
+            .fold(0.0, f32::max);
+        eprintln!(
+            "meanflow: max |action error| at {steps} steps {err:.3} (largest |action| {span:.3})"
+        );
+        assert!(err < 0.25 * span, "{steps} steps: {err} vs range {span}");
+    }
+
+    let mut unet = sets.clone();
+    unet.extend(
+        [
+            "policy.network=\"unet\"",
+            "encoder.pointwise=false",
+            "unet.down_dims=[16, 32]",
+        ]
+        .map(String::from),
+    );
+    let e = Config::load("tiny", &unet).unwrap_err().to_string();
+    assert!(e.contains("objective.kind"), "{e}");
+}

@@ -236,13 +236,15 @@ impl Objective for MeanFlowObjective {
         let plain = device.clone().inner();
         let [b, h, a] = inputs.actions.dims();
         let draws = self.draw(inputs.seed, b, h * a);
+        // The online network's current weights, off the autodiff graph.
         let frozen = match inputs.online {
-            Trunk::Ditx(net) => Some(net.valid()),
-            Trunk::Unet(_) => None,
+            Trunk::Ditx(net) => net.valid(),
+            Trunk::Unet(_) => {
+                unreachable!("config validation refuses MeanFlow on a network without a step input")
+            }
         };
-        let net = frozen.as_ref().map_or(inputs.teacher, Trunk::Ditx);
         let (x_t, t, s, target) = self.inputs_and_targets(
-            net,
+            Trunk::Ditx(&frozen),
             inputs.context.clone().detach().inner(),
             inputs.actions.inner().to_device(&plain),
             &draws,
