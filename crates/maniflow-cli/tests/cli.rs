@@ -563,30 +563,18 @@ fn a_bad_device_is_refused_with_the_command_line_before_anything_runs() {
 /// gets HTTP 503, `/healthz` still answers at the cap, and a slot frees when a client leaves.
 #[test]
 fn serve_caps_connections_at_the_open_file_limit() {
-    use std::io::{BufRead, BufReader, Read, Write};
+    use std::io::{Read, Write};
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("ref");
     convert_fixture(&fixture("xyz"), &ckpt);
-    let mut child = Command::new("sh")
-        .args([
-            "-c",
-            "ulimit -n 48 && exec \"$0\" serve --checkpoint \"$1\" --port 0 --max-connections 1000",
-            env!("CARGO_BIN_EXE_maniflow"),
-            s(&ckpt),
-        ])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut child = KillOnDrop(child);
-    let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    let port: u16 = line
-        .split("ws://127.0.0.1:")
-        .nth(1)
-        .and_then(|r| r.split('/').next())
-        .and_then(|p| p.parse().ok())
-        .unwrap_or_else(|| panic!("no port in {line:?}"));
+    let mut cmd = Command::new("sh");
+    cmd.args([
+        "-c",
+        "ulimit -n 48 && exec \"$0\" serve --checkpoint \"$1\" --port 0 --max-connections 1000",
+        env!("CARGO_BIN_EXE_maniflow"),
+        s(&ckpt),
+    ]);
+    let (mut child, port, _out) = start_server(cmd);
     // A WebSocket upgrade by hand; returns the socket and the status line of the answer.
     let upgrade = || {
         let mut c = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
@@ -649,6 +637,30 @@ fn serve_caps_connections_at_the_open_file_limit() {
 /// leave a server running).
 struct KillOnDrop(std::process::Child);
 
+/// Starts `cmd` (a `maniflow serve` on port 0) and reads the port from its first line; also
+/// the rest of its standard output.
+fn start_server(
+    mut cmd: Command,
+) -> (
+    KillOnDrop,
+    u16,
+    std::io::BufReader<std::process::ChildStdout>,
+) {
+    use std::io::BufRead;
+    let mut child = cmd.stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+    let child = KillOnDrop(child);
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    let port: u16 = line
+        .split("ws://127.0.0.1:")
+        .nth(1)
+        .and_then(|r| r.split('/').next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no port in {line:?}"));
+    (child, port, out)
+}
+
 impl Drop for KillOnDrop {
     fn drop(&mut self) {
         let _ = self.0.kill();
@@ -660,7 +672,7 @@ impl Drop for KillOnDrop {
 /// mid-request; bad server limits are refused before anything starts.
 #[test]
 fn serve_stops_cleanly_on_sigterm() {
-    use std::io::{BufRead, BufReader, Read, Write};
+    use std::io::{Read, Write};
     let dir = tempfile::tempdir().unwrap();
     let fx = fixture("xyz");
     let ckpt = dir.path().join("ref");
@@ -669,20 +681,9 @@ fn serve_stops_cleanly_on_sigterm() {
     assert!(e.contains("--max-batch"), "{e}");
     let e = fails(&["serve", "--checkpoint", s(&ckpt), "--idle-timeout-s", "nan"]);
     assert!(e.contains("--idle-timeout-s"), "{e}");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_maniflow"))
-        .args(["serve", "--checkpoint", s(&ckpt), "--port", "0"])
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
-    let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    let port: u16 = line
-        .split("ws://127.0.0.1:")
-        .nth(1)
-        .and_then(|r| r.split('/').next())
-        .and_then(|p| p.parse().ok())
-        .unwrap_or_else(|| panic!("no port in {line:?}"));
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_maniflow"));
+    cmd.args(["serve", "--checkpoint", s(&ckpt), "--port", "0"]);
+    let (mut child, port, mut out) = start_server(cmd);
     let mut health = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
     health
         .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
@@ -691,8 +692,8 @@ fn serve_stops_cleanly_on_sigterm() {
     health.read_to_string(&mut answer).unwrap();
     assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
     // SAFETY: sending a signal to our own child process.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
-    let status = child.wait().unwrap();
+    unsafe { libc::kill(child.0.id() as i32, libc::SIGTERM) };
+    let status = child.0.wait().unwrap();
     let mut rest = String::new();
     out.read_to_string(&mut rest).unwrap();
     assert!(status.success(), "serve exited with {status:?}: {rest}");

@@ -13,13 +13,13 @@ use super::{linear, Init};
 /// Epsilon of the optional query / key LayerNorms (`qk_norm`).
 pub(crate) const QK_NORM_EPS: f64 = 1e-5;
 
-fn split_heads(x: Tensor<3>, n_head: usize) -> Tensor<4> {
+pub(crate) fn split_heads(x: Tensor<3>, n_head: usize) -> Tensor<4> {
     let [b, n, w] = x.dims();
     x.reshape([b, n, n_head, w / n_head]).swap_dims(1, 2)
 }
 
 /// Inverse of [`split_heads`].
-fn merge_heads(x: Tensor<4>) -> Tensor<3> {
+pub(crate) fn merge_heads(x: Tensor<4>) -> Tensor<3> {
     let [b, h, n, d] = x.dims();
     x.swap_dims(1, 2).reshape([b, n, h * d])
 }

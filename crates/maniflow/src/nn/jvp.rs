@@ -13,7 +13,7 @@ use burn::nn::{LayerNorm, Linear, RmsNorm};
 use burn::tensor::activation::{sigmoid, softmax, softplus};
 use burn::tensor::Tensor;
 
-use super::attention::{CrossAttention, SelfAttention, QK_NORM_EPS};
+use super::attention::{merge_heads, split_heads, CrossAttention, SelfAttention, QK_NORM_EPS};
 use super::ditx::{AdaptiveLayerNorm, Ditx, DitxBlock};
 use super::embedding::TimestepEncoder;
 use super::Mlp;
@@ -124,16 +124,6 @@ fn rms_norm<const D: usize>(norm: &RmsNorm, x: Dual<D>) -> Dual<D> {
 fn modulate(x: Dual<3>, shift: Dual<3>, scale: Dual<3>) -> Dual<3> {
     let scale = Dual::new(scale.value + 1.0, scale.tangent);
     layer_norm_plain(x, 1e-6).mul(scale).add(shift)
-}
-
-fn split_heads(x: Tensor<3>, n_head: usize) -> Tensor<4> {
-    let [b, n, w] = x.dims();
-    x.reshape([b, n, n_head, w / n_head]).swap_dims(1, 2)
-}
-
-fn merge_heads(x: Tensor<4>) -> Tensor<3> {
-    let [b, h, n, d] = x.dims();
-    x.swap_dims(1, 2).reshape([b, n, h * d])
 }
 
 /// `softmax(q k^T / sqrt(d)) v` and its derivative; `P' = P (S' - sum(P S'))`.
