@@ -9,7 +9,7 @@
 # seeds).
 #
 # Usage: scripts/objectives_table.sh [OUT_DIR]
-# Env:   TASK=avoid DEMOS=150 EPOCHS=40 EPISODES=50 SEEDS="0" KINDS="maniflow flow ..."
+# Env:   TASK=avoid DEMOS=150 EPOCHS=40 EPISODES=50 SEEDS="0" KINDS="maniflow meanflow flow ..."
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${1:-$ROOT/runs/objectives}"
@@ -18,7 +18,7 @@ DEMOS="${DEMOS:-150}"
 EPOCHS="${EPOCHS:-40}"
 EPISODES="${EPISODES:-50}"
 SEEDS="${SEEDS:-0}"
-KINDS="${KINDS:-maniflow flow consistency_fm shortcut ddim regression}"
+KINDS="${KINDS:-maniflow meanflow flow consistency_fm shortcut ddim regression}"
 BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
 [[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
 mkdir -p "$OUT"
