@@ -13,18 +13,22 @@ use super::{linear, Init};
 /// # Shapes
 /// - x: `[batch]` -> `[batch, dim]`
 pub fn sinusoidal_embedding(x: Tensor<1>, dim: usize) -> Tensor<2> {
-    let half = dim / 2;
-    let device = x.device();
-    let step = (10000f64).ln() / (half as f64 - 1.0);
-    let freqs: Vec<f32> = (0..half)
-        .map(|i| (-(i as f64) * step).exp() as f32)
-        .collect();
-    let freqs = Tensor::<1>::from_floats(freqs.as_slice(), &device).unsqueeze_dim::<2>(0); // [1, half]
+    let freqs = sinusoidal_freqs(dim, &x.device());
     let args = x.unsqueeze_dim::<2>(1) * freqs; // [batch, half]
     Tensor::cat(vec![args.clone().sin(), args.cos()], 1)
 }
 
 /// `sinusoidal(dim) -> Linear(dim -> 4 dim) -> Mish -> Linear(4 dim -> width)`.
+/// The frequencies `10000^(-i / (half - 1))` of [`sinusoidal_embedding`], `[1, dim / 2]`.
+pub(crate) fn sinusoidal_freqs(dim: usize, device: &Device) -> Tensor<2> {
+    let half = dim / 2;
+    let step = (10000f64).ln() / (half as f64 - 1.0);
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(i as f64) * step).exp() as f32)
+        .collect();
+    Tensor::<1>::from_floats(freqs.as_slice(), device).unsqueeze_dim::<2>(0)
+}
+
 #[derive(Module, Debug)]
 pub struct TimestepEncoder {
     /// First linear layer (PyTorch index 1 of the Sequential).

@@ -15,7 +15,7 @@ use burn::tensor::Tensor;
 
 use super::attention::{merge_heads, split_heads, CrossAttention, SelfAttention, QK_NORM_EPS};
 use super::ditx::{AdaptiveLayerNorm, Ditx, DitxBlock};
-use super::embedding::TimestepEncoder;
+use super::embedding::{sinusoidal_freqs, TimestepEncoder};
 use super::Mlp;
 
 /// A value and its tangent (directional derivative), same shape.
@@ -185,13 +185,7 @@ fn cross_attention(attn: &CrossAttention, x: Dual<3>, kv: &(Dual<4>, Dual<4>)) -
 
 fn timestep(enc: &TimestepEncoder, t: Dual<1>) -> Dual<2> {
     // emb = [sin(w t), cos(w t)]; emb' = [w cos(w t), -w sin(w t)] t'.
-    let half = enc.dim / 2;
-    let device = t.value.device();
-    let step = (10000f64).ln() / (half as f64 - 1.0);
-    let freqs: Vec<f32> = (0..half)
-        .map(|i| (-(i as f64) * step).exp() as f32)
-        .collect();
-    let freqs = Tensor::<1>::from_floats(freqs.as_slice(), &device).unsqueeze_dim::<2>(0);
+    let freqs = sinusoidal_freqs(enc.dim, &t.value.device());
     let args = t.value.unsqueeze_dim::<2>(1) * freqs.clone();
     let args_dot = t.tangent.unsqueeze_dim::<2>(1) * freqs;
     let (sin, cos) = (args.clone().sin(), args.cos());
