@@ -109,12 +109,20 @@ impl PolicyNet {
         }
     }
 
+    /// Whether the network holds its velocity network (an acting policy's engine may have
+    /// taken DiT-X out, see [`Policy::with_inference`]).
+    pub fn has_trunk(&self) -> bool {
+        self.model.is_some() || self.unet.is_some()
+    }
+
     /// The velocity / noise network the objective trains.
     pub fn trunk(&self) -> Trunk<'_> {
         match (&self.model, &self.unet) {
             (Some(net), _) => Trunk::Ditx(net),
             (None, Some(net)) => Trunk::Unet(net),
-            (None, None) => unreachable!("PolicyNet::new builds one trunk"),
+            (None, None) => unreachable!(
+                "PolicyNet::new builds one trunk; only an acting engine takes it (see has_trunk)"
+            ),
         }
     }
 
@@ -215,12 +223,34 @@ impl Policy {
 
     /// The same policy with DiT-X running on `path` on the CPU (Burn's own ops, or the engine
     /// with f32 or bfloat16 weights).
-    pub fn with_inference(self, path: InferencePath) -> Self {
-        Self {
-            inference: path,
-            engine: Arc::new(OnceLock::new()),
-            ..self
+    ///
+    /// With an engine path and the network on the CPU, the engine is built now and takes
+    /// DiT-X out of the network (Burn's copy is dropped as it is packed), so that an acting
+    /// policy holds its weights once; [`Policy::net`] then holds the encoders only. Such a
+    /// policy cannot change its path again: that is an error naming `inference`.
+    pub fn with_inference(mut self, path: InferencePath) -> Result<Self> {
+        if !self.net.has_trunk() {
+            if path == self.inference {
+                return Ok(self);
+            }
+            return Err(Error::config(
+                "inference",
+                format!(
+                    "this policy's DiT-X was handed to the `{}` engine; load the checkpoint \
+                     again to run it on `{path}`",
+                    self.inference
+                ),
+            ));
         }
+        self.inference = path;
+        self.engine = Arc::new(OnceLock::new());
+        let on_cpu = self.net.devices().iter().all(|d| *d == Device::flex());
+        if let (Some(precision), true) = (path.precision(), on_cpu) {
+            if let Some(engine) = PolicyEngine::take(&mut self.net, precision) {
+                self.engine = Arc::new(OnceLock::from(Some(engine)));
+            }
+        }
+        Ok(self)
     }
 
     /// How DiT-X runs on the CPU.
@@ -228,12 +258,13 @@ impl Policy {
         self.inference
     }
 
-    /// The network.
+    /// The network (without DiT-X once [`Policy::with_inference`] handed it to the engine).
     pub fn net(&self) -> &PolicyNet {
         &self.net
     }
 
-    /// The network, for a caller that keeps it (the policy's engine is dropped).
+    /// The network, for a caller that keeps it (the policy's engine is dropped; without DiT-X
+    /// once [`Policy::with_inference`] handed it to the engine).
     pub fn into_net(self) -> PolicyNet {
         self.net
     }
@@ -423,6 +454,15 @@ impl Policy {
                 let calls = if objective.is_generative() { steps } else { 1 };
                 let ctx = engine.context(&self.net, &inputs, calls);
                 objective.sample(&mut CachedNetwork::on_engine(&engine.ditx, ctx), x0, steps)
+            }
+            None if !self.net.has_trunk() => {
+                return Err(Error::config(
+                    "device",
+                    format!(
+                        "this policy's DiT-X runs on the CPU `{}` engine, not on {device:?}",
+                        self.inference
+                    ),
+                ))
             }
             None => {
                 let context = self.net.encode(&inputs);

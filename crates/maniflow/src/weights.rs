@@ -42,12 +42,14 @@ impl HostTensor {
         }
     }
 
-    /// Moves to a device tensor of rank `D`.
+    /// Copies to a device tensor of rank `D`.
     pub fn to_tensor<const D: usize>(&self, device: &burn::tensor::Device) -> Tensor<D> {
-        Tensor::from_data(
-            TensorData::new(self.data.clone(), self.shape.clone()),
-            device,
-        )
+        self.clone().into_tensor(device)
+    }
+
+    /// Moves to a device tensor of rank `D` (the values are not copied on the host).
+    pub fn into_tensor<const D: usize>(self, device: &burn::tensor::Device) -> Tensor<D> {
+        Tensor::from_data(TensorData::new(self.data, self.shape), device)
     }
 }
 
@@ -116,7 +118,7 @@ impl<F: FnMut(&str, &[usize]) -> Replacement> ModuleMapper for PathMapper<F> {
             Some(new) => param.map(|old| {
                 let device = old.device();
                 let req = old.is_require_grad();
-                let t: Tensor<D> = new.to_tensor(&device.clone().inner());
+                let t: Tensor<D> = new.into_tensor(&device.clone().inner());
                 let t = if device.is_autodiff() {
                     t.autodiff()
                 } else {
@@ -141,13 +143,23 @@ pub fn load_into<M: Module>(
     tensors: &BTreeMap<String, HostTensor>,
     source: &Path,
 ) -> Result<M> {
+    load_into_owned(module, tensors.clone(), source)
+}
+
+/// [`load_into`], moving the tensors into the module instead of copying them (for large
+/// networks: the host values become the parameters).
+pub fn load_into_owned<M: Module>(
+    module: M,
+    mut tensors: BTreeMap<String, HostTensor>,
+    source: &Path,
+) -> Result<M> {
     let mut problems = Vec::new();
     let mut used = std::collections::BTreeSet::new();
     let module = module.map(&mut PathMapper::new(
         |name: &str, shape: &[usize]| match tensors.get(name) {
             Some(t) if t.shape == shape => {
                 used.insert(name.to_string());
-                Some(t.clone())
+                tensors.remove(name)
             }
             Some(t) => {
                 problems.push(format!(
@@ -208,11 +220,114 @@ pub fn to_safetensors_bytes(
 
 /// Reads every tensor of a safetensors file as f32 (f64, f16, bf16 and integer tensors are
 /// converted), with its metadata. Truncated or foreign files give an error naming the file.
+///
+/// The file is read one tensor at a time, so that reading holds the values about once (not the
+/// file's bytes beside them).
 pub fn read_safetensors(
     path: &Path,
 ) -> Result<(BTreeMap<String, HostTensor>, HashMap<String, String>)> {
-    let bytes = read_bounded(path, MAX_TENSOR_FILE_BYTES)?;
-    parse_safetensors(&bytes, path)
+    use std::io::Read;
+    let bad = |reason: String| Error::TensorFile {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let len = regular_file_len(path, MAX_TENSOR_FILE_BYTES)?;
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut read = |n: usize| -> Result<Vec<u8>> {
+        let mut buf = vec![0u8; n];
+        f.read_exact(&mut buf)
+            .map_err(|e| bad(format!("not a valid safetensors file ({e})")))?;
+        Ok(buf)
+    };
+    let header_len = u64::from_le_bytes(read(8)?.try_into().map_err(|_| bad("no header".into()))?);
+    if header_len > SAFETENSORS_MAX_HEADER || 8 + header_len > len {
+        return Err(bad(format!(
+            "not a valid safetensors file (header of {header_len} bytes in a file of {len})"
+        )));
+    }
+    let header = read(header_len as usize)?;
+    let (infos, metadata) = parse_header(&header).map_err(|e| bad(format!("bad header ({e})")))?;
+    if 8 + header_len + infos.data_len() as u64 != len {
+        return Err(bad(format!(
+            "not a valid safetensors file (the header describes {} bytes of data, the file has {})",
+            infos.data_len(),
+            len - 8 - header_len
+        )));
+    }
+    let mut out = BTreeMap::new();
+    for name in infos.offset_keys() {
+        let info = &infos.tensors()[&name];
+        let raw = read(info.data_offsets.1 - info.data_offsets.0)?;
+        let data = decode(info.dtype, &raw).ok_or_else(|| {
+            bad(format!(
+                "tensor `{name}` has unsupported dtype {:?}",
+                info.dtype
+            ))
+        })?;
+        out.insert(name, HostTensor::new(info.shape.clone(), data));
+    }
+    Ok((out, metadata))
+}
+
+/// The safetensors format's limit on the header (100 MB).
+const SAFETENSORS_MAX_HEADER: u64 = 100_000_000;
+
+/// A safetensors header: every tensor's dtype, shape and byte range (checked as the format
+/// requires: contiguous, in order, of the size their shape and dtype say), and the metadata.
+fn parse_header(
+    header: &[u8],
+) -> std::result::Result<(safetensors::tensor::Metadata, HashMap<String, String>), String> {
+    use safetensors::tensor::{Metadata, TensorInfo};
+    let text = std::str::from_utf8(header).map_err(|e| e.to_string())?;
+    let mut entries: HashMap<String, serde_json::Value> =
+        serde_json::from_str(text).map_err(|e| e.to_string())?;
+    let metadata: HashMap<String, String> = match entries.remove("__metadata__") {
+        Some(m) => serde_json::from_value(m).map_err(|e| format!("__metadata__: {e}"))?,
+        None => HashMap::new(),
+    };
+    let mut tensors = entries
+        .into_iter()
+        .map(|(name, v)| {
+            serde_json::from_value::<TensorInfo>(v)
+                .map(|info| (name.clone(), info))
+                .map_err(|e| format!("`{name}`: {e}"))
+        })
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    tensors.sort_by_key(|(_, info)| info.data_offsets);
+    let infos = Metadata::new(None, tensors).map_err(|e| e.to_string())?;
+    Ok((infos, metadata))
+}
+
+/// Little-endian values of `dtype` as f32, or `None` for a dtype this reader does not take.
+fn decode(dtype: Dtype, raw: &[u8]) -> Option<Vec<f32>> {
+    Some(match dtype {
+        Dtype::F32 => raw
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::F64 => raw
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or_default()) as f32)
+            .collect(),
+        Dtype::F16 => raw
+            .chunks_exact(2)
+            .map(|c| half_to_f32(u16::from_le_bytes([c[0], c[1]])))
+            .collect(),
+        Dtype::BF16 => raw
+            .chunks_exact(2)
+            .map(|c| half::bf16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32())
+            .collect(),
+        Dtype::I64 => raw
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap_or_default()) as f32)
+            .collect(),
+        Dtype::I32 => raw
+            .chunks_exact(4)
+            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32)
+            .collect(),
+        Dtype::U8 | Dtype::BOOL => raw.iter().map(|&b| b as f32).collect(),
+        _ => return None,
+    })
 }
 
 /// Largest tensor file read (64 GiB: well above the paper configs' 1.4 GB checkpoints).
@@ -223,6 +338,25 @@ pub const MAX_TENSOR_FILE_BYTES: u64 = 64 << 30;
 /// or unbounded read.
 pub fn read_bounded(path: &Path, limit: u64) -> Result<Vec<u8>> {
     use std::io::Read;
+    let len = regular_file_len(path, limit)?;
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut bytes = Vec::with_capacity(len as usize);
+    // `take` bounds the read even if the file grows while it is read.
+    f.take(limit + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 > limit {
+        return Err(Error::io(
+            path,
+            std::io::Error::other(format!("longer than the limit of {limit} bytes")),
+        ));
+    }
+    Ok(bytes)
+}
+
+/// The length of the regular file `path`, or an error naming it: not a regular file (a
+/// device, FIFO or directory, also through a symlink), or longer than `limit` bytes.
+fn regular_file_len(path: &Path, limit: u64) -> Result<u64> {
     let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
     if !meta.is_file() {
         return Err(Error::io(path, std::io::Error::other("not a regular file")));
@@ -236,19 +370,7 @@ pub fn read_bounded(path: &Path, limit: u64) -> Result<Vec<u8>> {
             )),
         ));
     }
-    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut bytes = Vec::with_capacity(meta.len() as usize);
-    // `take` bounds the read even if the file grows while it is read.
-    f.take(limit + 1)
-        .read_to_end(&mut bytes)
-        .map_err(|e| Error::io(path, e))?;
-    if bytes.len() as u64 > limit {
-        return Err(Error::io(
-            path,
-            std::io::Error::other(format!("longer than the limit of {limit} bytes")),
-        ));
-    }
-    Ok(bytes)
+    Ok(meta.len())
 }
 
 /// [`read_bounded`] as UTF-8 text.
@@ -273,39 +395,12 @@ pub fn parse_safetensors(
     let metadata = meta.metadata().clone().unwrap_or_default();
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
-        let raw = view.data();
-        let data: Vec<f32> = match view.dtype() {
-            Dtype::F32 => raw
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-                .collect(),
-            Dtype::F64 => raw
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
-                .collect(),
-            Dtype::F16 => raw
-                .chunks_exact(2)
-                .map(|c| half_to_f32(u16::from_le_bytes([c[0], c[1]])))
-                .collect(),
-            Dtype::BF16 => raw
-                .chunks_exact(2)
-                .map(|c| half::bf16::from_bits(u16::from_le_bytes([c[0], c[1]])).to_f32())
-                .collect(),
-            Dtype::I64 => raw
-                .chunks_exact(8)
-                .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f32)
-                .collect(),
-            Dtype::I32 => raw
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as f32)
-                .collect(),
-            Dtype::U8 | Dtype::BOOL => raw.iter().map(|&b| b as f32).collect(),
-            other => {
-                return Err(bad(format!(
-                    "tensor `{name}` has unsupported dtype {other:?}"
-                )))
-            }
-        };
+        let data = decode(view.dtype(), view.data()).ok_or_else(|| {
+            bad(format!(
+                "tensor `{name}` has unsupported dtype {:?}",
+                view.dtype()
+            ))
+        })?;
         out.insert(name, HostTensor::new(view.shape().to_vec(), data));
     }
     Ok((out, metadata))
@@ -422,6 +517,69 @@ mod tests {
             .to_string();
         assert!(err.contains("cut.safetensors"), "{err}");
         assert!(parse_safetensors(b"hello world, not tensors", Path::new("x")).is_err());
+    }
+
+    #[test]
+    fn the_streaming_reader_agrees_with_the_parser_and_names_bad_files() {
+        let dir = std::env::temp_dir().join(format!("mf-st-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut tensors = collect(&two(&Device::flex()));
+        tensors.insert("empty".into(), HostTensor::new(vec![0, 4], vec![]));
+        let meta = HashMap::from([("k".to_string(), "v".to_string())]);
+        let bytes = to_safetensors_bytes(&tensors, Some(meta.clone()));
+        // f16 and bf16 tensors, written by the safetensors crate directly.
+        let half_bytes: Vec<u8> = [0x3c00u16, 0xc000]
+            .iter()
+            .flat_map(|h| h.to_le_bytes())
+            .collect();
+        let bf_bytes: Vec<u8> = [0x3f80u16, 0x4040]
+            .iter()
+            .flat_map(|h| h.to_le_bytes())
+            .collect();
+        let halves = safetensors::tensor::serialize(
+            [
+                (
+                    "h",
+                    TensorView::new(Dtype::F16, vec![2], &half_bytes).unwrap(),
+                ),
+                (
+                    "b",
+                    TensorView::new(Dtype::BF16, vec![2], &bf_bytes).unwrap(),
+                ),
+            ],
+            None,
+        )
+        .unwrap();
+        let cases: Vec<(&str, Vec<u8>)> = vec![
+            ("whole", bytes.clone()),
+            ("halves", halves),
+            ("cut", bytes[..bytes.len() - 3].to_vec()),
+            ("trailing", [bytes.clone(), vec![0u8; 4]].concat()),
+            ("header-only", bytes[..20].to_vec()),
+            ("huge-header", u64::MAX.to_le_bytes().to_vec()),
+            ("text", b"hello world, not tensors".to_vec()),
+            ("tiny", vec![1, 2]),
+        ];
+        for (name, b) in cases {
+            let path = dir.join(format!("{name}.safetensors"));
+            std::fs::write(&path, &b).unwrap();
+            let streamed = read_safetensors(&path);
+            match parse_safetensors(&b, &path) {
+                Ok(parsed) => assert_eq!(streamed.unwrap(), parsed, "{name}"),
+                Err(_) => {
+                    let e = streamed.unwrap_err().to_string();
+                    assert!(e.contains(&format!("{name}.safetensors")), "{name}: {e}");
+                }
+            }
+        }
+        let (back, m) = read_safetensors(&dir.join("whole.safetensors")).unwrap();
+        assert_eq!((back, m), (tensors, meta));
+        let (h, _) = read_safetensors(&dir.join("halves.safetensors")).unwrap();
+        assert_eq!(
+            (h["h"].data.clone(), h["b"].data.clone()),
+            (vec![1.0, -2.0], vec![1.0, 3.0])
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

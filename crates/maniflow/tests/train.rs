@@ -111,6 +111,7 @@ fn tiny_policy_learns_saves_loads_and_acts() {
             policy
                 .clone()
                 .with_inference(path)
+                .unwrap()
                 .predict(&obs, Some(&noise), steps, 0, &device)
                 .unwrap()
                 .action_pred
@@ -137,6 +138,20 @@ fn tiny_policy_learns_saves_loads_and_acts() {
             "{steps} steps: bf16 {bf16:?} vs burn {burn:?}"
         );
     }
+    // An acting policy's engine takes DiT-X out of the network (the weights are held once):
+    // the same actions as the engine built beside Burn's copy, and no way back to Burn's ops.
+    let acting = policy
+        .clone()
+        .with_inference(InferencePath::Engine)
+        .unwrap();
+    assert!(!acting.net().has_trunk() && policy.net().has_trunk());
+    assert_eq!(
+        acting.predict(&obs, Some(&noise), 2, 0, &device).unwrap(),
+        policy.predict(&obs, Some(&noise), 2, 0, &device).unwrap()
+    );
+    let acting = acting.with_inference(InferencePath::Engine).unwrap();
+    let e = acting.with_inference(InferencePath::Burn).unwrap_err();
+    assert!(e.to_string().contains("inference"), "{e}");
     // Issue 10, class 5: NaN noise, NaN weights or a degenerate normaliser never yield an action.
     let mut nan_noise = noise.clone();
     nan_noise.data[3] = f32::NAN;

@@ -205,7 +205,7 @@ pub fn run(args: Args) -> Result<()> {
         normalizer
             .keys
             .insert(keys::ACTION.into(), identity_normalizer(p.action_dim));
-        let policy = Policy::new(cfg.clone(), normalizer, net).with_inference(args.inference);
+        let policy = Policy::new(cfg.clone(), normalizer, net).with_inference(args.inference)?;
         // One observation of every feature (point clouds of exactly `fps_points` points).
         let obs = Observation::from_features(features.iter().map(|f| {
             let mut shape = vec![1, p.n_obs_steps];

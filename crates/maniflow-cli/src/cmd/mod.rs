@@ -26,10 +26,9 @@ pub fn load_acting_policy(
     device: &burn::tensor::Device,
 ) -> anyhow::Result<(Policy, usize)> {
     let dir = checkpoint::resolve(path)?;
-    let policy = checkpoint::load(&dir)?
-        .policy(device)
-        .with_context(|| format!("loading {}", dir.display()))?
-        .with_inference(inference);
+    let policy = checkpoint::load_policy(&dir, device)
+        .and_then(|p| p.with_inference(inference))
+        .with_context(|| format!("loading {}", dir.display()))?;
     let steps = steps.unwrap_or(policy.config.policy.num_inference_steps);
     // Refuse a step count the checkpoint's objective cannot sample with before anything runs.
     policy

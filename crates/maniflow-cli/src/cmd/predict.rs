@@ -61,10 +61,9 @@ pub fn run(args: Args) -> Result<()> {
     anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
     let device = args.device.device.clone();
     let dir = checkpoint::resolve(&args.checkpoint)?;
-    let policy = checkpoint::load(&dir)?
-        .policy(&device)
-        .with_context(|| format!("loading {}", dir.display()))?
-        .with_inference(args.inference);
+    let policy = checkpoint::load_policy(&dir, &device)
+        .and_then(|p| p.with_inference(args.inference))
+        .with_context(|| format!("loading {}", dir.display()))?;
     let (mut obs, _) = read_safetensors(&args.obs)?;
     let mut features = BTreeMap::new();
     for f in policy.features().iter() {

@@ -29,8 +29,8 @@ use crate::error::{Error, Result};
 use crate::features::{keys, FeatureKind, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{
-    collect, load_into, read_safetensors, read_text_bounded, to_safetensors_bytes, write_atomic,
-    HostTensor,
+    collect, load_into, load_into_owned, read_safetensors, read_text_bounded, to_safetensors_bytes,
+    write_atomic, HostTensor,
 };
 
 /// Version of the checkpoint layout.
@@ -171,6 +171,24 @@ pub fn save(
 
 /// Reads a checkpoint folder. Missing, truncated or inconsistent files give an error naming them.
 pub fn load(dir: &Path) -> Result<Checkpoint> {
+    let (config, normalizer) = read_config(dir)?;
+    let state = read_state(dir)?;
+    let (model, _) = read_safetensors(&dir.join("model.safetensors"))?;
+    let (ema, _) = read_safetensors(&dir.join("ema.safetensors"))?;
+    let (optimizer, _) = read_safetensors(&dir.join("optimizer.safetensors"))?;
+    Ok(Checkpoint {
+        path: dir.to_path_buf(),
+        config,
+        normalizer,
+        state,
+        model,
+        ema,
+        optimizer,
+    })
+}
+
+/// A checkpoint's config and normaliser, checked against each other.
+fn read_config(dir: &Path) -> Result<(Config, Normalizer)> {
     if !dir.join("state.json").is_file() {
         return Err(ckpt_err(dir, "not a checkpoint folder (no state.json)"));
     }
@@ -204,19 +222,7 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
         .map(|(k, c)| (k.as_str(), c.as_slice()))
         .collect();
     normalizer.validate(&expected, &dir.join("normalizer.json"))?;
-    let state = read_state(dir)?;
-    let (model, _) = read_safetensors(&dir.join("model.safetensors"))?;
-    let (ema, _) = read_safetensors(&dir.join("ema.safetensors"))?;
-    let (optimizer, _) = read_safetensors(&dir.join("optimizer.safetensors"))?;
-    Ok(Checkpoint {
-        path: dir.to_path_buf(),
-        config,
-        normalizer,
-        state,
-        model,
-        ema,
-        optimizer,
-    })
+    Ok((config, normalizer))
 }
 
 /// Reads only a checkpoint's `state.json` (step, losses), checking its format version.
@@ -319,7 +325,15 @@ pub fn set_latest(checkpoints: &Path, name: &str) -> Result<()> {
     write_atomic(&checkpoints.join("LATEST"), name.as_bytes())
 }
 
-/// Loads the acting policy from a checkpoint or run folder.
+/// Loads the acting policy (EMA weights) from a checkpoint or run folder. Only what acting
+/// needs is read (config, normaliser, state, EMA weights), and the weights are moved into the
+/// network rather than copied, so that loading holds them about once.
 pub fn load_policy(path: &Path, device: &Device) -> Result<Policy> {
-    load(&resolve(path)?)?.policy(device)
+    let dir = resolve(path)?;
+    let (config, normalizer) = read_config(&dir)?;
+    read_state(&dir)?;
+    let file = dir.join("ema.safetensors");
+    let (ema, _) = read_safetensors(&file)?;
+    let net = load_into_owned(PolicyNet::new(&config, device), ema, &file)?;
+    Ok(Policy::new(config, normalizer, net))
 }

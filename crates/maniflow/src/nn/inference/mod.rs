@@ -155,6 +155,39 @@ struct Block {
     adaln: PackedLinear,
 }
 
+impl Block {
+    /// Packs one of Burn's DiT-X blocks.
+    fn new(b: &super::ditx::DitxBlock, precision: WeightPrecision) -> Self {
+        Block {
+            in_proj: pack(&b.self_attn.in_proj, precision),
+            out_proj: pack(&b.self_attn.out_proj, precision),
+            q: pack(&b.cross_attn.q, precision),
+            q_norm: b.cross_attn.q_norm.as_ref().map(|n| Affine {
+                gamma: param1(&n.gamma),
+                beta: n.beta.as_ref().map(param1),
+            }),
+            kv: pack(&b.cross_attn.kv, precision),
+            k_norm: b.cross_attn.k_norm.as_ref().map(|n| Affine {
+                gamma: param1(&n.gamma),
+                beta: n.beta.as_ref().map(param1),
+            }),
+            through: b
+                .cross_attn
+                .k_norm
+                .is_none()
+                .then(|| through_weights(&b.cross_attn.kv, precision)),
+            proj: pack(&b.cross_attn.proj, precision),
+            mlp: HostMlp::new(&b.mlp, precision),
+            adaln: pack(&b.adaln_modulation, precision),
+        }
+    }
+}
+
+/// Attention heads of `net`'s blocks.
+fn n_heads(net: &Ditx) -> usize {
+    net.blocks.first().map_or(1, |b| b.self_attn.n_head)
+}
+
 /// The context of one observation as the engine reads it: every block's cross-attention keys
 /// and values, and the observation part of the condition.
 #[derive(Debug, Clone)]
@@ -187,15 +220,42 @@ impl PolicyEngine {
     /// Packs the weights of `net`, or `None` when the engine does not compute this network
     /// (DP3's U-Net or its pooled point encoder, and what [`DitxEngine::supports`] refuses).
     pub fn new(net: &PolicyNet, precision: WeightPrecision) -> Option<Self> {
-        let model = net.model.as_ref()?;
-        let pooled = net.obs_encoder.as_ref().is_some_and(|e| !e.pointwise);
-        (DitxEngine::supports(model) && !pooled).then(|| Self {
+        let model = net.model.as_ref().filter(|_| Self::computes(net))?;
+        Some(Self {
             ditx: DitxEngine::new(model, precision),
-            obs: match (&net.obs_encoder, &net.image_encoder) {
-                (Some(enc), None) => Some(pointnet::HostObsEncoder::new(enc, precision)),
-                _ => None,
-            },
+            obs: Self::obs_encoder(net, precision),
         })
+    }
+
+    /// The engine of `net`, taking its DiT-X out of it (Burn's copy is dropped block by block
+    /// as it is packed, so acting holds the weights once), or `None` with `net` untouched when
+    /// the engine does not compute this network. The point-cloud encoder is copied and stays
+    /// in `net`.
+    pub fn take(net: &mut PolicyNet, precision: WeightPrecision) -> Option<Self> {
+        if !Self::computes(net) {
+            return None;
+        }
+        let model = net.model.take()?;
+        Some(Self {
+            ditx: DitxEngine::from_owned(model, precision),
+            obs: Self::obs_encoder(net, precision),
+        })
+    }
+
+    /// Whether the engine computes `net`'s velocity network.
+    fn computes(net: &PolicyNet) -> bool {
+        let pooled = net.obs_encoder.as_ref().is_some_and(|e| !e.pointwise);
+        net.model.as_ref().is_some_and(DitxEngine::supports) && !pooled
+    }
+
+    fn obs_encoder(
+        net: &PolicyNet,
+        precision: WeightPrecision,
+    ) -> Option<pointnet::HostObsEncoder> {
+        match (&net.obs_encoder, &net.image_encoder) {
+            (Some(enc), None) => Some(pointnet::HostObsEncoder::new(enc, precision)),
+            _ => None,
+        }
     }
 
     /// One observation's context for sampling with `steps` network calls
@@ -303,37 +363,37 @@ fn time_mlp(enc: &TimestepEncoder, precision: WeightPrecision) -> HostMlp {
 impl DitxEngine {
     /// Copies and packs the weights of `net` (`precision` says how they are stored).
     pub fn new(net: &Ditx, precision: WeightPrecision) -> Self {
-        let width = net.timestep_target_t_adaptor.weight.dims()[1];
         let blocks = net
             .blocks
             .iter()
-            .map(|b| Block {
-                in_proj: pack(&b.self_attn.in_proj, precision),
-                out_proj: pack(&b.self_attn.out_proj, precision),
-                q: pack(&b.cross_attn.q, precision),
-                q_norm: b.cross_attn.q_norm.as_ref().map(|n| Affine {
-                    gamma: param1(&n.gamma),
-                    beta: n.beta.as_ref().map(param1),
-                }),
-                kv: pack(&b.cross_attn.kv, precision),
-                k_norm: b.cross_attn.k_norm.as_ref().map(|n| Affine {
-                    gamma: param1(&n.gamma),
-                    beta: n.beta.as_ref().map(param1),
-                }),
-                through: b
-                    .cross_attn
-                    .k_norm
-                    .is_none()
-                    .then(|| through_weights(&b.cross_attn.kv, precision)),
-                proj: pack(&b.cross_attn.proj, precision),
-                mlp: HostMlp::new(&b.mlp, precision),
-                adaln: pack(&b.adaln_modulation, precision),
-            })
-            .collect::<Vec<Block>>();
+            .map(|b| Block::new(b, precision))
+            .collect();
+        Self::with_blocks(net, blocks, n_heads(net), precision)
+    }
+
+    /// Packs the weights of `net` and drops each of Burn's blocks once it is packed, so that
+    /// building the engine holds little more than one copy of the weights at any time.
+    pub fn from_owned(mut net: Ditx, precision: WeightPrecision) -> Self {
+        let n_head = n_heads(&net);
+        let blocks = std::mem::take(&mut net.blocks)
+            .into_iter()
+            .map(|b| Block::new(&b, precision))
+            .collect();
+        Self::with_blocks(&net, blocks, n_head, precision)
+    }
+
+    /// The engine of `net` with its blocks already packed (`net.blocks` is not read).
+    fn with_blocks(
+        net: &Ditx,
+        blocks: Vec<Block>,
+        n_head: usize,
+        precision: WeightPrecision,
+    ) -> Self {
+        let width = net.timestep_target_t_adaptor.weight.dims()[1];
         let mut engine = Self {
             solo: false,
             width,
-            n_head: net.blocks.first().map_or(1, |b| b.self_attn.n_head),
+            n_head,
             horizon: net.horizon,
             action_dim: net.input_emb.weight.dims()[0],
             time_dim: net.flow_timestep_encoder.dim,
