@@ -47,6 +47,11 @@ enum Command {
     ConvertReference(cmd::convert::Args),
     /// Time one training step and batch-1 inference.
     Bench(cmd::bench::Args),
+    /// Encode one text with a frozen text encoder (token and sentence embeddings).
+    TextEncode(cmd::text::EncodeArgs),
+    /// Text encoder tools.
+    #[command(subcommand)]
+    TextEncoder(cmd::text::Command),
 }
 
 /// Keeps glibc's allocator from returning the training step's large buffers to the system after
@@ -85,6 +90,8 @@ fn main() {
         Command::Eval(a) => cmd::eval::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::ConvertReference(a) => cmd::convert::run(a),
+        Command::TextEncode(a) => cmd::text::encode(a),
+        Command::TextEncoder(c) => cmd::text::run(c),
         Command::Bench(a) => cmd::bench::run(a),
     };
     if let Err(err) = result {

@@ -699,3 +699,48 @@ fn serve_stops_cleanly_on_sigterm() {
     assert!(status.success(), "serve exited with {status:?}: {rest}");
     assert!(rest.contains("stopped: 0 requests served"), "{rest}");
 }
+
+#[test]
+fn text_encode_writes_tokens_and_sentence_and_names_a_missing_encoder() {
+    let dir = tempfile::tempdir().unwrap();
+    let encoder =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../maniflow-text/tests/fixtures/bert");
+    let out = dir.path().join("emb.safetensors");
+    ok(&[
+        "text-encode",
+        "--encoder",
+        s(&encoder),
+        "--text",
+        "push the block to the left target",
+        "--out",
+        s(&out),
+    ]);
+    let (t, meta) = read_safetensors(&out).unwrap();
+    let (expected, _) = read_safetensors(&encoder.join("expected.safetensors")).unwrap();
+    assert_eq!(t["tokens"].shape, expected["tokens_0"].shape);
+    assert_eq!(t["ids"].data, expected["ids_0"].data);
+    assert_eq!(t["sentence"].shape, vec![32]);
+    assert_eq!(meta["text"], "push the block to the left target");
+    // An encoder name that is not installed: the missing files and the install command.
+    let e = Command::new(env!("CARGO_BIN_EXE_maniflow"))
+        .args([
+            "text-encode",
+            "--encoder",
+            "no-such-encoder",
+            "--text",
+            "x",
+            "--out",
+            s(&out),
+        ])
+        .env("MANIFLOW_HOME", dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&e.stderr);
+    assert!(!e.status.success());
+    assert!(
+        err.contains("no-such-encoder")
+            && err.contains("config.json")
+            && err.contains("text-encoder install"),
+        "{err}"
+    );
+}

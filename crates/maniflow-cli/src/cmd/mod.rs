@@ -9,6 +9,7 @@ pub mod predict;
 pub mod quickstart;
 pub mod serve;
 pub mod sim;
+pub mod text;
 pub mod train;
 
 use anyhow::Context;
