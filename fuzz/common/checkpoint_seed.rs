@@ -50,7 +50,8 @@ fn seed_checkpoint() -> (tempfile::TempDir, Vec<Vec<u8>>) {
 }
 
 /// Writes the seed checkpoint into `dir/fuzzed` with the file `input[0]` picks replaced by
-/// the rest of `input`, and loads it (any result but a panic is fine).
+/// the rest of `input`, and loads it for acting and for resuming (any result but a panic is
+/// fine).
 fn load_fuzzed(dir: &std::path::Path, files: &[Vec<u8>], input: &[u8]) {
     let Some((&pick, content)) = input.split_first() else {
         return;
@@ -66,5 +67,7 @@ fn load_fuzzed(dir: &std::path::Path, files: &[Vec<u8>], input: &[u8]) {
         };
         std::fs::write(ck.join(name), data).unwrap();
     }
+    // Acting (config, normaliser, state, EMA weights, streamed) and resuming (every file).
     let _ = maniflow::train::checkpoint::load_policy(&ck, &burn::tensor::Device::flex());
+    let _ = maniflow::train::checkpoint::load(&ck);
 }

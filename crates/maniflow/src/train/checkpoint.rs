@@ -29,7 +29,7 @@ use crate::error::{Error, Result};
 use crate::features::{keys, FeatureKind, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{
-    collect, load_into, load_into_owned, read_safetensors, read_text_bounded, to_safetensors_bytes,
+    collect, load_into_owned, read_safetensors, read_text_bounded, to_safetensors_bytes,
     write_atomic, HostTensor,
 };
 
@@ -240,22 +240,6 @@ pub fn read_state(dir: &Path) -> Result<CheckpointState> {
         ));
     }
     Ok(state)
-}
-
-impl Checkpoint {
-    /// The acting policy (EMA weights) on `device`.
-    pub fn policy(&self, device: &Device) -> Result<Policy> {
-        let net = load_into(
-            PolicyNet::new(&self.config, device),
-            &self.ema,
-            &self.path.join("ema.safetensors"),
-        )?;
-        Ok(Policy::new(
-            self.config.clone(),
-            self.normalizer.clone(),
-            net,
-        ))
-    }
 }
 
 /// Resolves `path` to a checkpoint folder: the folder itself, or the newest checkpoint of a run
