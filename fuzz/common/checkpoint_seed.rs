@@ -34,7 +34,7 @@ fn seed_checkpoint() -> (tempfile::TempDir, Vec<Vec<u8>>) {
     .to_vec();
     let cfg = maniflow::Config::load("tiny", &overrides).unwrap();
     let mut options = TrainOptions {
-        data_path: data,
+        data_paths: vec![data],
         out_dir: dir.path().join("run"),
         resume: false,
         device: burn::tensor::Device::flex(),

@@ -744,3 +744,86 @@ fn text_encode_writes_tokens_and_sentence_and_names_a_missing_encoder() {
         "{err}"
     );
 }
+
+#[test]
+fn train_takes_several_datasets_with_one_normaliser() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.zarr"), dir.path().join("b.zarr"));
+    ok(&[
+        "data",
+        "synth",
+        "--out",
+        s(&a),
+        "--episodes",
+        "3",
+        "--seed",
+        "1",
+    ]);
+    ok(&[
+        "data",
+        "synth",
+        "--out",
+        s(&b),
+        "--episodes",
+        "2",
+        "--seed",
+        "2",
+        "--length",
+        "20",
+    ]);
+    let run = dir.path().join("run");
+    let out = ok(&[
+        "train",
+        "--config",
+        "tiny",
+        "--set",
+        "train.epochs=1",
+        "--set",
+        "data.val_ratio=0.0",
+        "--set",
+        "data.sampling=\"balanced\"",
+        "--data",
+        s(&a),
+        "--data",
+        s(&b),
+        "--out",
+        s(&run),
+    ]);
+    // a: 3 episodes x 30 windows, b: 2 x 20; balanced repeats b's 40 windows up to a's 90
+    // (proportional sampling would give 130).
+    assert!(out.contains("180 training / 0 validation windows"), "{out}");
+    let latest = std::fs::read_to_string(run.join("checkpoints/LATEST")).unwrap();
+    let config = std::fs::read_to_string(
+        run.join("checkpoints")
+            .join(latest.trim())
+            .join("config.toml"),
+    )
+    .unwrap();
+    assert!(config.contains("sampling = \"balanced\""), "{config}");
+    // A dataset list and a single path together name the key.
+    let e = fails(&[
+        "train",
+        "--config",
+        "tiny",
+        "--set",
+        "data.path=\"x.zarr\"",
+        "--set",
+        "data.paths=[\"y.zarr\"]",
+        "--out",
+        s(&run),
+    ]);
+    assert!(e.contains("data.paths"), "{e}");
+    // A sampling mode that does not exist names the key.
+    let e = fails(&[
+        "train",
+        "--config",
+        "tiny",
+        "--set",
+        "data.sampling=\"uniform\"",
+        "--data",
+        s(&a),
+        "--out",
+        s(&dir.path().join("run2")),
+    ]);
+    assert!(e.contains("sampling"), "{e}");
+}

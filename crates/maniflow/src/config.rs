@@ -280,12 +280,38 @@ pub enum NormalizerMode {
     Gaussian,
 }
 
+/// How training batches draw from several datasets (`data.sampling`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DataSampling {
+    /// Every training window equally likely: datasets in proportion to their size (the
+    /// authors' multi-task loader).
+    #[default]
+    Proportional,
+    /// Every dataset equally likely: a smaller dataset's windows are repeated, in order, up to
+    /// the largest dataset's count in each epoch.
+    Balanced,
+}
+
+impl DataSampling {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
 /// Where the demonstrations are and how they are split.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DataConfig {
     /// Path of the zarr replay buffer (may be given on the CLI instead).
     pub path: Option<String>,
+    /// Several datasets trained on together (one normaliser over all of them), instead of
+    /// `path`; `--data A --data B` on the CLI.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub paths: Vec<String>,
+    /// How batches draw from several datasets.
+    #[serde(skip_serializing_if = "DataSampling::is_default")]
+    pub sampling: DataSampling,
     /// Array under `data/` holding the point clouds (without a `[features]` table; with it,
     /// `features.<name>.key`).
     pub point_cloud_key: String,
@@ -307,6 +333,8 @@ impl Default for DataConfig {
     fn default() -> Self {
         Self {
             path: None,
+            paths: Vec::new(),
+            sampling: DataSampling::Proportional,
             point_cloud_key: keys::DATA_POINT_CLOUD.into(),
             state_key: keys::DATA_STATE.into(),
             action_key: keys::DATA_ACTION.into(),
@@ -628,6 +656,12 @@ impl Config {
             ));
         }
         let d = &self.data;
+        if d.path.is_some() && !d.paths.is_empty() {
+            return Err(Error::config(
+                "data.paths",
+                "set either data.path (one dataset) or data.paths (several), not both",
+            ));
+        }
         if !(0.0..1.0).contains(&d.val_ratio) {
             return Err(Error::config(
                 "data.val_ratio",

@@ -23,7 +23,7 @@ fn dataset(dir: &Path) -> PathBuf {
 
 fn options(data: &Path, out: &Path, resume: bool) -> TrainOptions {
     TrainOptions {
-        data_path: data.to_path_buf(),
+        data_paths: vec![data.to_path_buf()],
         out_dir: out.to_path_buf(),
         resume,
         device: Device::flex(),

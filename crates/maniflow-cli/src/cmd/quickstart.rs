@@ -73,7 +73,7 @@ fn train_run(
         if resume { ", resuming" } else { "" }
     );
     let mut opts = TrainOptions {
-        data_path: data.to_path_buf(),
+        data_paths: vec![data.to_path_buf()],
         out_dir: run.clone(),
         resume,
         device: device.clone(),

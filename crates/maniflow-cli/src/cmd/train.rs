@@ -20,9 +20,11 @@ pub struct Args {
     /// Override a config key, e.g. --set model.n_layer=4 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
-    /// Replay buffer (zarr); defaults to data.path of the config.
+    /// Replay buffer (zarr); defaults to data.path (or data.paths) of the config. Repeat it to
+    /// train one policy on several datasets (one normaliser over all; `data.sampling` says how
+    /// batches draw from them).
     #[arg(long)]
-    pub data: Option<PathBuf>,
+    pub data: Vec<PathBuf>,
     /// Run folder.
     #[arg(long)]
     pub out: PathBuf,
@@ -208,13 +210,20 @@ pub fn run(args: Args) -> Result<()> {
     };
     let cfg = Config::load(&config_src, &args.set)
         .with_context(|| format!("loading config {config_src}"))?;
-    let data = match (&args.data, &cfg.data.path) {
-        (Some(d), _) => d.clone(),
-        (None, Some(p)) => PathBuf::from(p),
-        (None, None) => {
-            anyhow::bail!("no dataset: pass --data PATH or set data.path in the config")
-        }
+    let data: Vec<PathBuf> = if !args.data.is_empty() {
+        args.data.clone()
+    } else if let Some(p) = &cfg.data.path {
+        vec![PathBuf::from(p)]
+    } else if !cfg.data.paths.is_empty() {
+        cfg.data.paths.iter().map(PathBuf::from).collect()
+    } else {
+        anyhow::bail!("no dataset: pass --data PATH or set data.path in the config")
     };
+    let data_text = data
+        .iter()
+        .map(|d| d.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
     let device = args.device.device.clone();
     let Some(seeds) = parse_seeds(args.seeds.as_deref())? else {
         let scores = train_one(&cfg, &data, &args.out, args.resume, &device)?;
@@ -234,7 +243,7 @@ pub fn run(args: Args) -> Result<()> {
     let summary = summarize_seeds(&runs);
     let json = serde_json::json!({
         "config": cfg.name,
-        "data": data.display().to_string(),
+        "data": data_text,
         "seeds": seeds,
         "per_seed": runs.iter().map(|(s, r)| serde_json::json!({"seed": s, "scores": r})).collect::<Vec<_>>(),
         "summary": summary,
@@ -282,21 +291,23 @@ fn parse_seeds(text: Option<&str>) -> Result<Option<Vec<u64>>> {
 /// written to `<out>/eval_summary.json`.
 fn train_one(
     cfg: &Config,
-    data: &std::path::Path,
+    data: &[PathBuf],
     out: &std::path::Path,
     resume: bool,
     device: &burn::tensor::Device,
 ) -> Result<Vec<RunScore>> {
     let evaluator = periodic_evaluator(cfg, out, device)?;
     let mut opts = TrainOptions {
-        data_path: data.to_path_buf(),
+        data_paths: data.to_vec(),
         out_dir: out.to_path_buf(),
         resume,
         device: device.clone(),
         evaluator,
     };
-    let summary = train_with_progress(cfg, &mut opts)
-        .with_context(|| format!("training on {}", data.display()))?;
+    let summary = train_with_progress(cfg, &mut opts).with_context(|| {
+        let names: Vec<String> = data.iter().map(|d| d.display().to_string()).collect();
+        format!("training on {}", names.join(", "))
+    })?;
     println!(
         "trained {} steps in {:.1} s: final train loss {:.4}, best val loss {}",
         summary.final_step,

@@ -5,7 +5,7 @@
 //! seeded permutation, so a resumed run sees exactly the batches an uninterrupted run would.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 
@@ -18,7 +18,7 @@ use super::normalizer::{ChannelNormalizer, Normalizer};
 use super::pointcloud::{crop, farthest_point_indices, gather};
 use super::replay_buffer::ReplayBuffer;
 use super::sampler::{split_episodes, SequenceSampler, Window};
-use crate::config::Config;
+use crate::config::{Config, DataSampling};
 use crate::error::{Error, Result};
 use crate::features::{keys, Feature, FeatureKind, Features};
 use crate::rng::{stream_seed, Stream};
@@ -141,14 +141,59 @@ impl TrainingData {
     /// Loads the buffer at `path`, checks its shapes against `cfg`, fits the normaliser and
     /// preprocesses every frame.
     pub fn load(path: &Path, cfg: &Config) -> Result<Self> {
+        Self::from_buffer(&Self::open(path, cfg)?, cfg)
+    }
+
+    /// Reads the arrays of `path` the config's features and actions need.
+    fn open(path: &Path, cfg: &Config) -> Result<ReplayBuffer> {
         let features = Features::from_config(cfg);
         let (images, mut arrays): (Vec<&Feature>, Vec<&Feature>) =
             features.iter().partition(|f| f.kind == FeatureKind::Rgb);
         let image_keys: Vec<&str> = images.iter().map(|f| f.key.as_str()).collect();
         let mut keys: Vec<&str> = arrays.drain(..).map(|f| f.key.as_str()).collect();
         keys.push(&cfg.data.action_key);
-        let buf = super::source::open_dataset(path, &keys, &image_keys)?;
-        Self::from_buffer(&buf, cfg)
+        super::source::open_dataset(path, &keys, &image_keys)
+    }
+
+    /// Loads several buffers as one training set (see [`TrainingData::from_buffers`]).
+    pub fn load_many(paths: &[PathBuf], cfg: &Config) -> Result<Self> {
+        let bufs = paths
+            .iter()
+            .map(|p| Self::open(p, cfg))
+            .collect::<Result<Vec<_>>>()?;
+        Self::from_buffers(bufs, cfg)
+    }
+
+    /// Several buffers (e.g. one per task) as one training set: their episodes one after the
+    /// other, one normaliser fitted over all of them (as the authors' multi-task loader), the
+    /// validation split drawn over all episodes, and batches drawn as `data.sampling` says.
+    pub fn from_buffers(bufs: Vec<ReplayBuffer>, cfg: &Config) -> Result<Self> {
+        let episodes: Vec<usize> = bufs.iter().map(|b| b.n_episodes()).collect();
+        let mut data = Self::from_buffer(&ReplayBuffer::concat(bufs)?, cfg)?;
+        if cfg.data.sampling == DataSampling::Balanced && episodes.len() > 1 {
+            // Dataset of each episode, then each dataset's windows cycled up to the largest count.
+            let ends: Vec<usize> = episodes
+                .iter()
+                .scan(0, |acc, n| {
+                    *acc += n;
+                    Some(*acc)
+                })
+                .collect();
+            let dataset_of = |episode: usize| ends.iter().position(|&e| episode < e).unwrap_or(0);
+            let mut by_dataset: Vec<Vec<Window>> = vec![Vec::new(); episodes.len()];
+            for w in data.train.windows.drain(..) {
+                by_dataset[dataset_of(w.episode)].push(w);
+            }
+            let most = by_dataset.iter().map(Vec::len).max().unwrap_or(0);
+            for windows in &by_dataset {
+                if !windows.is_empty() {
+                    data.train
+                        .windows
+                        .extend(windows.iter().cycle().take(most).cloned());
+                }
+            }
+        }
+        Ok(data)
     }
 
     /// As [`load`](Self::load), from a buffer already in memory.
@@ -521,6 +566,56 @@ mod tests {
             ..Default::default()
         };
         TrainingData::from_buffer(&buf, &cfg).unwrap()
+    }
+
+    fn buffer(name: &str, episodes: usize, action_shift: f32, seed: u64) -> ReplayBuffer {
+        let mut arrays = synthetic_buffer(episodes, 20, 24, 2, 3, seed);
+        let ac = arrays.get_mut("action").unwrap();
+        ac.data.iter_mut().for_each(|v| *v += action_shift);
+        ReplayBuffer {
+            path: name.into(),
+            episode_ends: (1..=episodes).map(|i| i * 20).collect(),
+            arrays,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn several_datasets_share_one_normaliser_and_are_drawn_as_configured() {
+        let mut cfg = Config::load("tiny", &["data.val_ratio=0.0".to_string()]).unwrap();
+        let data =
+            TrainingData::from_buffers(vec![buffer("a", 6, 0.0, 0), buffer("b", 2, 10.0, 1)], &cfg)
+                .unwrap();
+        assert_eq!(data.n_episodes, 8);
+        // One normaliser over both: the action range spans dataset a (|v| <= 0.04) and b (+10).
+        let norm = data.normalizer.get("action").unwrap();
+        let mut ends = vec![-1.0, -1.0, 1.0, 1.0];
+        norm.unnormalize_in_place(&mut ends);
+        let (lo, hi) = (ends[0], ends[2]);
+        assert!(lo < 0.0 && hi > 9.9, "action range [{lo}, {hi}]");
+        // Proportional: every window once; episodes 6 and 7 are dataset b.
+        let from_b = |d: &TrainingData| d.train.windows.iter().filter(|w| w.episode >= 6).count();
+        let per_episode = data.train.len() / 8;
+        assert_eq!(from_b(&data), 2 * per_episode);
+        // Balanced: b's windows repeated up to a's count.
+        cfg.data.sampling = DataSampling::Balanced;
+        let balanced =
+            TrainingData::from_buffers(vec![buffer("a", 6, 0.0, 0), buffer("b", 2, 10.0, 1)], &cfg)
+                .unwrap();
+        assert_eq!(from_b(&balanced), 6 * per_episode);
+        assert_eq!(balanced.train.len(), 12 * per_episode);
+        // Datasets whose arrays disagree are refused, naming the second one and the array.
+        let mut other = buffer("c", 2, 0.0, 2);
+        let st = other.arrays.get_mut("state").unwrap();
+        st.shape[1] = 1;
+        st.data.truncate(st.shape[0]);
+        let e = TrainingData::from_buffers(vec![buffer("a", 6, 0.0, 0), other], &cfg)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("c/data/state") && e.contains("frames of shape [1]"),
+            "{e}"
+        );
     }
 
     #[test]

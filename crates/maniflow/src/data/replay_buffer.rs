@@ -405,6 +405,74 @@ impl ReplayBuffer {
         self.episode_ends.len()
     }
 
+    /// The buffers one after the other, as one buffer (for a policy trained on several
+    /// datasets): episodes keep their order, the first buffer's path names the result. Every
+    /// buffer must hold the same arrays with the same frame shapes; a difference is an error
+    /// naming the buffer and the array.
+    pub fn concat(buffers: Vec<ReplayBuffer>) -> Result<ReplayBuffer> {
+        let mut iter = buffers.into_iter();
+        let Some(mut out) = iter.next() else {
+            return Err(dataset_err(Path::new("."), "no datasets given"));
+        };
+        for b in iter {
+            let same_keys =
+                b.arrays.keys().eq(out.arrays.keys()) && b.images.keys().eq(out.images.keys());
+            if !same_keys {
+                return Err(dataset_err(
+                    &b.path,
+                    format!(
+                        "holds arrays {:?}, {} holds {:?}: datasets trained together need the same arrays",
+                        b.arrays.keys().chain(b.images.keys()).collect::<Vec<_>>(),
+                        out.path.display(),
+                        out.arrays.keys().chain(out.images.keys()).collect::<Vec<_>>()
+                    ),
+                ));
+            }
+            for (key, a) in &b.arrays {
+                let o = &out.arrays[key];
+                if a.shape.get(1..) != o.shape.get(1..) {
+                    return Err(dataset_err(
+                        &b.path.join("data").join(key),
+                        format!(
+                            "frames of shape {:?}, {} has {:?}",
+                            &a.shape[1.min(a.shape.len())..],
+                            out.path.display(),
+                            &o.shape[1.min(o.shape.len())..]
+                        ),
+                    ));
+                }
+            }
+            for (key, a) in &b.images {
+                let o = &out.images[key];
+                if a.shape.get(1..) != o.shape.get(1..) {
+                    return Err(dataset_err(
+                        &b.path.join("data").join(key),
+                        format!(
+                            "images of shape {:?}, {} has {:?}",
+                            &a.shape[1.min(a.shape.len())..],
+                            out.path.display(),
+                            &o.shape[1.min(o.shape.len())..]
+                        ),
+                    ));
+                }
+            }
+            let offset = out.episode_ends.last().copied().unwrap_or(0);
+            out.episode_ends
+                .extend(b.episode_ends.iter().map(|e| e + offset));
+            for (key, a) in b.arrays {
+                let o = out.arrays.get_mut(&key).expect("same keys, checked above");
+                o.shape[0] += a.shape[0];
+                o.data.extend(a.data);
+            }
+            for (key, a) in b.images {
+                let o = out.images.get_mut(&key).expect("same keys, checked above");
+                o.shape[0] += a.shape[0];
+                o.data.extend(a.data);
+            }
+        }
+        Ok(out)
+    }
+
     /// `[start, end)` frame range of episode `i`.
     pub fn episode_range(&self, i: usize) -> std::ops::Range<usize> {
         let start = if i == 0 { 0 } else { self.episode_ends[i - 1] };

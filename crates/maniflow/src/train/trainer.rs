@@ -34,8 +34,9 @@ pub type Evaluator = Box<dyn FnMut(&Policy, usize) -> Result<f64>>;
 
 /// Where and how to train.
 pub struct TrainOptions {
-    /// Replay buffer to train on.
-    pub data_path: PathBuf,
+    /// Replay buffers to train on (several: one training set, see
+    /// [`TrainingData::from_buffers`]).
+    pub data_paths: Vec<PathBuf>,
     /// Run folder (config, metrics, plot, checkpoints).
     pub out_dir: PathBuf,
     /// Continue from the newest checkpoint in `out_dir`.
@@ -50,7 +51,7 @@ pub struct TrainOptions {
 impl std::fmt::Debug for TrainOptions {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("TrainOptions")
-            .field("data_path", &self.data_path)
+            .field("data_paths", &self.data_paths)
             .field("out_dir", &self.out_dir)
             .field("resume", &self.resume)
             .field("evaluator", &self.evaluator.is_some())
@@ -517,7 +518,7 @@ pub fn train(
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<TrainSummary> {
     cfg.validate()?;
-    let data = Arc::new(TrainingData::load(&opts.data_path, cfg)?);
+    let data = Arc::new(TrainingData::load_many(&opts.data_paths, cfg)?);
     let out = &opts.out_dir;
     let ckpt_dir = out.join("checkpoints");
     let device = opts.device.clone().inner();
