@@ -428,30 +428,22 @@ impl ReplayBuffer {
                     ),
                 ));
             }
-            for (key, a) in &b.arrays {
-                let o = &out.arrays[key];
-                if a.shape.get(1..) != o.shape.get(1..) {
+            let shapes = |r: &ReplayBuffer| -> Vec<(String, Vec<usize>)> {
+                r.arrays
+                    .iter()
+                    .map(|(k, a)| (k.clone(), a.shape.clone()))
+                    .chain(r.images.iter().map(|(k, a)| (k.clone(), a.shape.clone())))
+                    .collect()
+            };
+            for ((key, a), (_, o)) in shapes(&b).into_iter().zip(shapes(&out)) {
+                if a.get(1..) != o.get(1..) {
                     return Err(dataset_err(
-                        &b.path.join("data").join(key),
+                        &b.path.join("data").join(&key),
                         format!(
                             "frames of shape {:?}, {} has {:?}",
-                            &a.shape[1.min(a.shape.len())..],
+                            &a[1.min(a.len())..],
                             out.path.display(),
-                            &o.shape[1.min(o.shape.len())..]
-                        ),
-                    ));
-                }
-            }
-            for (key, a) in &b.images {
-                let o = &out.images[key];
-                if a.shape.get(1..) != o.shape.get(1..) {
-                    return Err(dataset_err(
-                        &b.path.join("data").join(key),
-                        format!(
-                            "images of shape {:?}, {} has {:?}",
-                            &a.shape[1.min(a.shape.len())..],
-                            out.path.display(),
-                            &o.shape[1.min(o.shape.len())..]
+                            &o[1.min(o.len())..]
                         ),
                     ));
                 }
