@@ -402,6 +402,49 @@ fn sim_demos_train_eval_smoke() {
     assert!(r["success_ci95"][0].as_f64().unwrap() <= r["success_rate"].as_f64().unwrap());
     assert!(r["latency_ms"]["median"].as_f64().unwrap() > 0.0);
     assert_eq!(r["per_episode"].as_array().unwrap().len(), 3);
+    // Several tasks in one evaluation: one report, each task's success and latency, the mean;
+    // an unknown task fails before anything runs, a repeated one is refused.
+    let multi = dir.path().join("tasks.json");
+    let out = ok(&[
+        "eval",
+        "--checkpoint",
+        s(&run),
+        "--env",
+        "sim:push",
+        "--env",
+        "sim:avoid",
+        "--episodes",
+        "2",
+        "--steps",
+        "1",
+        "--out",
+        s(&multi),
+    ]);
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&multi).unwrap()).unwrap();
+    let rates: Vec<f64> = (0..2)
+        .map(|i| m["summary"][i]["success_rate"].as_f64().unwrap())
+        .collect();
+    assert_eq!(m["summary"][0]["env"], "sim:push");
+    assert_eq!(m["summary"][1]["env"], "sim:avoid");
+    assert_eq!(m["tasks"][1]["per_episode"].as_array().unwrap().len(), 2);
+    assert!(m["summary"][1]["latency_ms"]["median"].as_f64().unwrap() > 0.0);
+    assert!((m["mean_success_rate"].as_f64().unwrap() - (rates[0] + rates[1]) / 2.0).abs() < 1e-12);
+    assert!(out.contains("2 tasks: mean success"), "{out}");
+    for envs in [["sim:push", "sim:stack"], ["sim:push", "sim:push"]] {
+        let e = fails(&[
+            "eval",
+            "--checkpoint",
+            s(&run),
+            "--env",
+            envs[0],
+            "--env",
+            envs[1],
+            "--out",
+            s(&multi),
+        ]);
+        assert!(e.contains(envs[1].trim_start_matches("sim:")), "{e}");
+    }
     // Flags out of range are named as flags (not as config keys to --set).
     for (args, flag) in [
         (

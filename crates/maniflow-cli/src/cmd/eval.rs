@@ -14,9 +14,11 @@ pub struct Args {
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// Environment: `sim:<task>`, or `metaworld:<task>` (served over the openpi protocol to the
-    /// project's Python client; needs scripts/setup_python.sh).
-    #[arg(long)]
-    pub env: String,
+    /// project's Python client; needs scripts/setup_python.sh). Repeat it to evaluate one
+    /// policy on several tasks: one report with every task's success (95% interval) and
+    /// latency, and the mean success over tasks.
+    #[arg(long, required = true)]
+    pub env: Vec<String>,
     /// Episodes.
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
@@ -80,16 +82,17 @@ fn run_metaworld(args: &Args, task: &str) -> Result<()> {
     Ok(())
 }
 
-/// Runs `maniflow eval`.
-pub fn run(args: Args) -> Result<()> {
-    anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
-    anyhow::ensure!(args.episodes >= 1, "--episodes must be at least 1");
-    if let Some(task) = args.env.strip_prefix("metaworld:") {
-        return run_metaworld(&args, task);
+/// `eval` with several `--env`: every task with the same policy (the MetaWorld tasks through
+/// one policy server), one report.
+fn run_tasks(args: &Args) -> Result<()> {
+    let mut seen = std::collections::BTreeSet::new();
+    for env in &args.env {
+        anyhow::ensure!(seen.insert(env), "--env {env} is given twice");
+        if !env.starts_with("metaworld:") {
+            crate::envs::make(env, crate::envs::SimView::Cloud { rgb: false })?;
+        }
     }
     let device = args.device.device.clone();
-    // Resolve the environment before loading anything, so a typo fails fast.
-    crate::envs::make(&args.env, crate::envs::SimView::Cloud { rgb: false })?;
     let (policy, steps) =
         super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
     let settings = EvalSettings {
@@ -98,8 +101,104 @@ pub fn run(args: Args) -> Result<()> {
         steps,
         max_steps: None,
     };
-    let report = run_eval(&policy, &args.env, &settings, &device, true)
-        .with_context(|| format!("evaluating {} in {}", args.checkpoint.display(), args.env))?;
+    let mut metaworld = None;
+    let mut tasks = Vec::new();
+    for env in &args.env {
+        let report = match env.strip_prefix("metaworld:") {
+            Some(task) => {
+                if metaworld.is_none() {
+                    metaworld = Some(crate::metaworld::MetaWorldEvaluator::start(
+                        policy.clone(),
+                        steps,
+                        device.clone(),
+                    )?);
+                }
+                let task_out = args.out.with_extension(format!("{task}.json"));
+                metaworld.as_ref().expect("started above").run(
+                    task,
+                    args.episodes,
+                    args.seed,
+                    &task_out,
+                    true,
+                )?
+            }
+            None => serde_json::to_value(
+                run_eval(&policy, env, &settings, &device, false)
+                    .with_context(|| format!("evaluating in {env}"))?,
+            )?,
+        };
+        let field = |k: &str| report.get(k).cloned().unwrap_or(serde_json::Value::Null);
+        let rate = field("success_rate").as_f64().unwrap_or(0.0);
+        let ci = field("success_ci95");
+        let latency = report["latency_ms"]["median"].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "{env}: success {} / {} = {:.1}% (95% CI {:.1}-{:.1}%), latency median {latency:.2} ms",
+            field("successes"),
+            field("episodes"),
+            100.0 * rate,
+            100.0 * ci[0].as_f64().unwrap_or(0.0),
+            100.0 * ci[1].as_f64().unwrap_or(1.0),
+        );
+        tasks.push(report);
+    }
+    let rates: Vec<f64> = tasks
+        .iter()
+        .map(|r| r["success_rate"].as_f64().unwrap_or(0.0))
+        .collect();
+    let mean = rates.iter().sum::<f64>() / rates.len() as f64;
+    let summary: Vec<serde_json::Value> = tasks
+        .iter()
+        .map(|r| {
+            serde_json::json!({
+                "env": r["env"], "episodes": r["episodes"], "successes": r["successes"],
+                "success_rate": r["success_rate"], "success_ci95": r["success_ci95"],
+                "latency_ms": r["latency_ms"],
+            })
+        })
+        .collect();
+    let report = serde_json::json!({
+        "checkpoint": args.checkpoint.display().to_string(),
+        "steps": steps,
+        "episodes_per_task": args.episodes,
+        "seed": args.seed,
+        "mean_success_rate": mean,
+        "summary": summary,
+        "tasks": tasks,
+    });
+    write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    println!(
+        "{} tasks: mean success {:.1}% ({steps} steps) -> {}",
+        rates.len(),
+        100.0 * mean,
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Runs `maniflow eval`.
+pub fn run(args: Args) -> Result<()> {
+    anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
+    anyhow::ensure!(args.episodes >= 1, "--episodes must be at least 1");
+    if args.env.len() > 1 {
+        return run_tasks(&args);
+    }
+    let env = args.env[0].clone();
+    if let Some(task) = env.strip_prefix("metaworld:") {
+        return run_metaworld(&args, task);
+    }
+    let device = args.device.device.clone();
+    // Resolve the environment before loading anything, so a typo fails fast.
+    crate::envs::make(&env, crate::envs::SimView::Cloud { rgb: false })?;
+    let (policy, steps) =
+        super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
+    let settings = EvalSettings {
+        episodes: args.episodes,
+        seed: args.seed,
+        steps,
+        max_steps: None,
+    };
+    let report = run_eval(&policy, &env, &settings, &device, true)
+        .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;
     write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
     println!(
         "{}: success {}/{} = {:.1}% (95% CI {:.1}-{:.1}%), mean length {:.1}, latency median {:.2} ms p95 {:.2} ms ({} steps) -> {}",
