@@ -101,6 +101,12 @@ fn run_tasks(args: &Args) -> Result<()> {
         steps,
         max_steps: None,
     };
+    // Every built-in task must produce what the policy reads before any task runs.
+    for env in args.env.iter().filter(|e| !e.starts_with("metaworld:")) {
+        let sim = crate::envs::make(env, crate::envs::view_for(&policy))?;
+        maniflow::rollout::check_compatible(&sim.spec(), &policy)
+            .with_context(|| format!("--env {env}"))?;
+    }
     let mut metaworld = None;
     let mut tasks = Vec::new();
     for env in &args.env {
