@@ -95,6 +95,18 @@ impl Bert {
                 ),
             });
         }
+        for (key, v) in [
+            ("hidden_size", config.hidden_size),
+            ("type_vocab_size", config.type_vocab_size),
+            ("max_position_embeddings", config.max_position_embeddings),
+        ] {
+            if v == 0 {
+                return Err(Error::Config {
+                    key: key.into(),
+                    reason: "must be at least 1".into(),
+                });
+            }
+        }
         let h = config.hidden_size;
         let p = if w.has("bert.embeddings.word_embeddings.weight") {
             "bert."

@@ -109,6 +109,31 @@ impl T5Encoder {
                 config.feed_forward_proj
             ),
         })?;
+        let positive = |key: &str, v: usize| {
+            if v == 0 {
+                Err(Error::Config {
+                    key: key.into(),
+                    reason: "must be at least 1".into(),
+                })
+            } else {
+                Ok(())
+            }
+        };
+        positive("d_model", config.d_model)?;
+        positive("num_heads", config.num_heads)?;
+        positive("d_kv", config.d_kv)?;
+        // Buckets: half per direction, half of those exact, the rest logarithmic up to
+        // max_distance (which must lie beyond the exact ones).
+        let exact = config.relative_attention_num_buckets / 4;
+        if exact == 0 || config.relative_attention_max_distance <= exact {
+            return Err(Error::Config {
+                key: "relative_attention_num_buckets".into(),
+                reason: format!(
+                    "{} buckets with relative_attention_max_distance {}: need at least 4 buckets and a distance beyond a quarter of them",
+                    config.relative_attention_num_buckets, config.relative_attention_max_distance
+                ),
+            });
+        }
         let (d, inner, f) = (config.d_model, config.num_heads * config.d_kv, config.d_ff);
         let embed = w.take(
             &["shared.weight", "encoder.embed_tokens.weight"],

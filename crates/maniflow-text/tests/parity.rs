@@ -91,6 +91,29 @@ fn missing_files_and_mismatched_weights_are_named() {
         e.contains("embeddings.word_embeddings.weight") && e.contains("model.safetensors"),
         "{e}"
     );
+    // Config values the encoder cannot use name the file and the key.
+    for f in ["model.safetensors", "tokenizer.json"] {
+        std::fs::copy(fixture("t5_relu").join(f), tmp.join(f)).unwrap();
+    }
+    let t5 = std::fs::read_to_string(fixture("t5_relu").join("config.json")).unwrap();
+    for (from, to, key) in [
+        (
+            r#""relative_attention_num_buckets": 8"#,
+            r#""relative_attention_num_buckets": 2"#,
+            "relative_attention_num_buckets",
+        ),
+        (r#""d_model": 32"#, r#""d_model": 0"#, "d_model"),
+        (
+            r#""feed_forward_proj": "relu""#,
+            r#""feed_forward_proj": "swish""#,
+            "feed_forward_proj",
+        ),
+    ] {
+        assert!(t5.contains(from), "{from}");
+        std::fs::write(tmp.join("config.json"), t5.replace(from, to)).unwrap();
+        let e = TextEncoder::load(&tmp).unwrap_err().to_string();
+        assert!(e.contains(key) && e.contains("config.json"), "{e}");
+    }
     // An unknown architecture names the key.
     std::fs::write(tmp.join("config.json"), r#"{"model_type": "gpt2"}"#).unwrap();
     let e = TextEncoder::load(&tmp).unwrap_err().to_string();
