@@ -154,13 +154,9 @@ pub fn load_into_owned<M: Module>(
     source: &Path,
 ) -> Result<M> {
     let mut problems = Vec::new();
-    let mut used = std::collections::BTreeSet::new();
     let module = module.map(&mut PathMapper::new(
         |name: &str, shape: &[usize]| match tensors.get(name) {
-            Some(t) if t.shape == shape => {
-                used.insert(name.to_string());
-                tensors.remove(name)
-            }
+            Some(t) if t.shape == shape => tensors.remove(name),
             Some(t) => {
                 problems.push(format!(
                     "`{name}` has shape {:?}, the model expects {shape:?}",
@@ -174,8 +170,9 @@ pub fn load_into_owned<M: Module>(
             }
         },
     ));
+    // What is left was not taken: of the wrong shape (named above) or unexpected.
     for name in tensors.keys() {
-        if !used.contains(name) && !problems.iter().any(|p| p.contains(&format!("`{name}`"))) {
+        if !problems.iter().any(|p| p.contains(&format!("`{name}`"))) {
             problems.push(format!("unexpected tensor `{name}`"));
         }
     }
@@ -256,7 +253,9 @@ pub fn read_safetensors(
     }
     let mut out = BTreeMap::new();
     for name in infos.offset_keys() {
-        let info = &infos.tensors()[&name];
+        let info = infos
+            .info(&name)
+            .ok_or_else(|| bad(format!("bad header (no entry for `{name}`)")))?;
         let raw = read(info.data_offsets.1 - info.data_offsets.0)?;
         let data = decode(info.dtype, &raw).ok_or_else(|| {
             bad(format!(

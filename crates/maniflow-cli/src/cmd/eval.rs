@@ -40,6 +40,18 @@ pub struct Args {
     pub device: crate::device::DeviceArg,
 }
 
+impl Args {
+    /// The evaluation settings of these flags, with `steps` per policy call.
+    fn settings(&self, steps: usize) -> EvalSettings {
+        EvalSettings {
+            episodes: self.episodes,
+            seed: self.seed,
+            steps,
+            max_steps: None,
+        }
+    }
+}
+
 /// Evaluates `policy` in `env_name` and prints one line per episode when `verbose`.
 pub fn run_eval(
     policy: &Policy,
@@ -95,12 +107,7 @@ fn run_tasks(args: &Args) -> Result<()> {
     let device = args.device.device.clone();
     let (policy, steps) =
         super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
-    let settings = EvalSettings {
-        episodes: args.episodes,
-        seed: args.seed,
-        steps,
-        max_steps: None,
-    };
+    let settings = args.settings(steps);
     // Every built-in task must produce what the policy reads before any task runs.
     for env in args.env.iter().filter(|e| !e.starts_with("metaworld:")) {
         let sim = crate::envs::make(env, crate::envs::view_for(&policy))?;
@@ -112,21 +119,16 @@ fn run_tasks(args: &Args) -> Result<()> {
     for env in &args.env {
         let report = match env.strip_prefix("metaworld:") {
             Some(task) => {
-                if metaworld.is_none() {
-                    metaworld = Some(crate::metaworld::MetaWorldEvaluator::start(
+                let evaluator = match &mut metaworld {
+                    Some(e) => e,
+                    None => metaworld.insert(crate::metaworld::MetaWorldEvaluator::start(
                         policy.clone(),
                         steps,
                         device.clone(),
-                    )?);
-                }
+                    )?),
+                };
                 let task_out = args.out.with_extension(format!("{task}.json"));
-                metaworld.as_ref().expect("started above").run(
-                    task,
-                    args.episodes,
-                    args.seed,
-                    &task_out,
-                    true,
-                )?
+                evaluator.run(task, args.episodes, args.seed, &task_out, true)?
             }
             None => serde_json::to_value(
                 run_eval(&policy, env, &settings, &device, false)
@@ -197,12 +199,7 @@ pub fn run(args: Args) -> Result<()> {
     crate::envs::make(&env, crate::envs::SimView::Cloud { rgb: false })?;
     let (policy, steps) =
         super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
-    let settings = EvalSettings {
-        episodes: args.episodes,
-        seed: args.seed,
-        steps,
-        max_steps: None,
-    };
+    let settings = args.settings(steps);
     let report = run_eval(&policy, &env, &settings, &device, true)
         .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;
     write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;

@@ -451,13 +451,12 @@ impl ReplayBuffer {
             let offset = out.episode_ends.last().copied().unwrap_or(0);
             out.episode_ends
                 .extend(b.episode_ends.iter().map(|e| e + offset));
-            for (key, a) in b.arrays {
-                let o = out.arrays.get_mut(&key).expect("same keys, checked above");
+            // Same keys (checked above), so the maps iterate in the same order.
+            for (o, a) in out.arrays.values_mut().zip(b.arrays.into_values()) {
                 o.shape[0] += a.shape[0];
                 o.data.extend(a.data);
             }
-            for (key, a) in b.images {
-                let o = out.images.get_mut(&key).expect("same keys, checked above");
+            for (o, a) in out.images.values_mut().zip(b.images.into_values()) {
                 o.shape[0] += a.shape[0];
                 o.data.extend(a.data);
             }

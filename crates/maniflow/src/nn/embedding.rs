@@ -18,7 +18,6 @@ pub fn sinusoidal_embedding(x: Tensor<1>, dim: usize) -> Tensor<2> {
     Tensor::cat(vec![args.clone().sin(), args.cos()], 1)
 }
 
-/// `sinusoidal(dim) -> Linear(dim -> 4 dim) -> Mish -> Linear(4 dim -> width)`.
 /// The frequencies `10000^(-i / (half - 1))` of [`sinusoidal_embedding`], `[1, dim / 2]`.
 pub(crate) fn sinusoidal_freqs(dim: usize, device: &Device) -> Tensor<2> {
     let half = dim / 2;
@@ -29,6 +28,7 @@ pub(crate) fn sinusoidal_freqs(dim: usize, device: &Device) -> Tensor<2> {
     Tensor::<1>::from_floats(freqs.as_slice(), device).unsqueeze_dim::<2>(0)
 }
 
+/// `sinusoidal(dim) -> Linear(dim -> 4 dim) -> Mish -> Linear(4 dim -> width)`.
 #[derive(Module, Debug)]
 pub struct TimestepEncoder {
     /// First linear layer (PyTorch index 1 of the Sequential).
