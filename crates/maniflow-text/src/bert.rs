@@ -174,7 +174,7 @@ impl Bert {
     /// # Shapes
     /// - output: `[ids.len(), hidden_size]`
     pub fn forward(&self, ids: &[u32]) -> Vec<f32> {
-        let h = self.config.hidden_size;
+        let (h, n) = (self.config.hidden_size, ids.len());
         let eps = self.config.layer_norm_eps as f32;
         let mut x = Vec::with_capacity(ids.len() * h);
         for (pos, &id) in ids.iter().enumerate() {
@@ -187,14 +187,18 @@ impl Bert {
         let heads = self.config.num_attention_heads;
         let hd = h / heads;
         for l in &self.layers {
-            let (q, k, v) = (l.query.forward(&x), l.key.forward(&x), l.value.forward(&x));
+            let (q, k, v) = (
+                l.query.forward(&x, n),
+                l.key.forward(&x, n),
+                l.value.forward(&x, n),
+            );
             let ctx = self_attention(&q, &k, &v, heads, hd, 1.0 / (hd as f32).sqrt(), None);
-            let mut a = l.attn_out.forward(&ctx);
+            let mut a = l.attn_out.forward(&ctx, n);
             a.iter_mut().zip(&x).for_each(|(a, x)| *a += x);
             layer_norm(&mut a, &l.attn_norm.gamma, &l.attn_norm.beta, eps);
-            let mut i = l.intermediate.forward(&a);
+            let mut i = l.intermediate.forward(&a, n);
             self.act.apply(&mut i);
-            let mut o = l.output.forward(&i);
+            let mut o = l.output.forward(&i, n);
             o.iter_mut().zip(&a).for_each(|(o, a)| *o += a);
             layer_norm(&mut o, &l.out_norm.gamma, &l.out_norm.beta, eps);
             x = o;

@@ -12,7 +12,8 @@
 //!   in none.
 //!
 //! Both match `transformers` to 1e-5 on the committed fixtures (`tests/parity.rs`). Encoders run
-//! on the host in plain f32 loops, once per distinct instruction: callers cache the result.
+//! on the host in f32 (the inference engine's kernels), once per distinct instruction: callers
+//! cache the result.
 
 pub mod bert;
 pub mod install;

@@ -1,51 +1,17 @@
-//! Row-major f32 building blocks of the text encoders: linear layers over PyTorch weights,
-//! layer norms, activations, softmax. Text encoders run once per distinct instruction, so
-//! plain loops are fast enough (a MiniLM-L6 sentence takes milliseconds).
+//! Row-major f32 building blocks of the text encoders: PyTorch weights taken by name into the
+//! inference engine's linear layers, norms and softmax (`maniflow::nn::inference::kernels`),
+//! exact activations, self-attention over a handful of tokens.
 
 use std::collections::BTreeMap;
 
+use maniflow::nn::inference::kernels::{layer_norm_rows, softmax, WeightPrecision};
 use maniflow::weights::HostTensor;
 
 use crate::{Error, Result};
 
-/// A linear layer in PyTorch's layout: `weight` `[d_out, d_in]`, optional `bias` `[d_out]`.
-#[derive(Debug, Clone)]
-pub struct Linear {
-    /// `[d_out, d_in]`, row-major.
-    pub weight: Vec<f32>,
-    /// `[d_out]`.
-    pub bias: Option<Vec<f32>>,
-    /// Input width.
-    pub d_in: usize,
-    /// Output width.
-    pub d_out: usize,
-}
-
-impl Linear {
-    /// `x @ weight^T + bias`.
-    ///
-    /// # Shapes
-    /// - x: `[rows, d_in]`; output `[rows, d_out]`
-    pub fn forward(&self, x: &[f32]) -> Vec<f32> {
-        let rows = x.len() / self.d_in;
-        let mut y = vec![0.0f32; rows * self.d_out];
-        for (xr, yr) in x
-            .chunks_exact(self.d_in)
-            .zip(y.chunks_exact_mut(self.d_out))
-        {
-            for (o, (w, out)) in self
-                .weight
-                .chunks_exact(self.d_in)
-                .zip(yr.iter_mut())
-                .enumerate()
-            {
-                let dot: f32 = xr.iter().zip(w).map(|(a, b)| a * b).sum();
-                *out = dot + self.bias.as_ref().map_or(0.0, |b| b[o]);
-            }
-        }
-        y
-    }
-}
+/// A linear layer: the inference engine's packed layer (weights `[d_in, d_out]` in panels,
+/// one streaming kernel), built from PyTorch's `[d_out, d_in]` weights by [`Weights::linear`].
+pub use maniflow::nn::inference::kernels::PackedLinear as Linear;
 
 /// The tensors of a checkpoint, taken by name with their shapes checked.
 pub struct Weights {
@@ -103,56 +69,36 @@ impl Weights {
         d_out: usize,
         bias: bool,
     ) -> Result<Linear> {
-        let weight = self.take(&[&format!("{prefix}.weight")], &[d_out, d_in])?;
+        if d_in == 0 || d_out == 0 {
+            return Err(Error::Config {
+                key: prefix.into(),
+                reason: format!("a {d_in} -> {d_out} layer has no width"),
+            });
+        }
+        let w = self.take(&[&format!("{prefix}.weight")], &[d_out, d_in])?;
         let bias = if bias {
             Some(self.take(&[&format!("{prefix}.bias")], &[d_out])?)
         } else {
             None
         };
-        Ok(Linear {
-            weight,
-            bias,
-            d_in,
-            d_out,
-        })
+        // PyTorch's [d_out, d_in] to the engine's [d_in, d_out].
+        let mut t = vec![0.0f32; w.len()];
+        for (o, row) in w.chunks_exact(d_in).enumerate() {
+            for (i, v) in row.iter().enumerate() {
+                t[i * d_out + o] = *v;
+            }
+        }
+        Ok(Linear::new(&t, d_in, d_out, bias, WeightPrecision::F32))
     }
 }
 
-/// LayerNorm over each row of width `gamma.len()`, in place.
+/// LayerNorm over each row of width `gamma.len()` with its affine parameters, in place.
 pub fn layer_norm(x: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) {
-    let w = gamma.len();
-    for row in x.chunks_exact_mut(w) {
-        let mean = row.iter().sum::<f32>() / w as f32;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / w as f32;
-        let inv = 1.0 / (var + eps).sqrt();
+    layer_norm_rows(x, gamma.len(), eps);
+    for row in x.chunks_exact_mut(gamma.len()) {
         for ((v, g), b) in row.iter_mut().zip(gamma).zip(beta) {
-            *v = (*v - mean) * inv * g + b;
+            *v = *v * g + b;
         }
-    }
-}
-
-/// T5's layer norm (root mean square, no mean subtraction, no bias) over each row, in place.
-pub fn rms_norm(x: &mut [f32], gamma: &[f32], eps: f32) {
-    let w = gamma.len();
-    for row in x.chunks_exact_mut(w) {
-        let ms = row.iter().map(|v| v * v).sum::<f32>() / w as f32;
-        let inv = 1.0 / (ms + eps).sqrt();
-        for (v, g) in row.iter_mut().zip(gamma) {
-            *v = *v * inv * g;
-        }
-    }
-}
-
-/// Softmax of each row of width `w`, in place.
-pub fn softmax_rows(x: &mut [f32], w: usize) {
-    for row in x.chunks_exact_mut(w) {
-        let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-        let mut sum = 0.0;
-        for v in row.iter_mut() {
-            *v = (*v - max).exp();
-            sum += *v;
-        }
-        row.iter_mut().for_each(|v| *v /= sum);
     }
 }
 
@@ -256,7 +202,7 @@ pub fn self_attention(
                 scores[i * n + j] = s * scale + bias.map_or(0.0, |b| b[(h * n + i) * n + j]);
             }
         }
-        softmax_rows(&mut scores, n);
+        scores.chunks_exact_mut(n).for_each(softmax);
         for i in 0..n {
             let o = &mut out[i * w + off..i * w + off + head_dim];
             for j in 0..n {
@@ -292,30 +238,43 @@ mod tests {
     }
 
     #[test]
-    fn norms_and_softmax_on_hand_computed_rows() {
+    fn layer_norm_and_attention_on_hand_computed_rows() {
         let mut x = vec![1.0, 3.0];
         layer_norm(&mut x, &[1.0, 2.0], &[0.0, 1.0], 0.0);
         assert!(
             (x[0] + 1.0).abs() < 1e-6 && (x[1] - 3.0).abs() < 1e-6,
             "{x:?}"
         );
-        let mut x = vec![3.0, 4.0];
-        rms_norm(&mut x, &[1.0, 1.0], 0.0);
-        let r = (12.5f32).sqrt();
-        assert!((x[0] - 3.0 / r).abs() < 1e-6 && (x[1] - 4.0 / r).abs() < 1e-6);
-        let mut p = vec![0.0, (2.0f32).ln()];
-        softmax_rows(&mut p, 2);
-        assert!((p[0] - 1.0 / 3.0).abs() < 1e-6 && (p[1] - 2.0 / 3.0).abs() < 1e-6);
+        // Two tokens, one head of width 1: scores q k^T = [[0, ln 2], [0, ln 2]].
+        let (q, k, v) = ([1.0, 1.0], [0.0, (2.0f32).ln()], [3.0, 6.0]);
+        let out = self_attention(&q, &k, &v, 1, 1, 1.0, None);
+        // Softmax [1/3, 2/3]: 3/3 + 12/3 = 5 for both.
+        assert!(out.iter().all(|o| (o - 5.0).abs() < 1e-5), "{out:?}");
     }
 
     #[test]
-    fn linear_uses_pytorch_layout() {
-        let l = Linear {
-            weight: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
-            bias: Some(vec![0.5, -0.5]),
-            d_in: 3,
-            d_out: 2,
-        };
-        assert_eq!(l.forward(&[1.0, 0.0, -1.0]), vec![-2.0 + 0.5, -2.0 - 0.5]);
+    fn linear_takes_pytorch_layout() {
+        let tensors = BTreeMap::from([
+            (
+                "l.weight".to_string(),
+                HostTensor::new(vec![2, 3], vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]),
+            ),
+            (
+                "l.bias".to_string(),
+                HostTensor::new(vec![2], vec![0.5, -0.5]),
+            ),
+        ]);
+        let mut w = Weights::new(tensors, std::path::Path::new("w"));
+        let l = w.linear("l", 3, 2, true).unwrap();
+        assert_eq!(
+            l.forward(&[1.0, 0.0, -1.0], 1),
+            vec![-2.0 + 0.5, -2.0 - 0.5]
+        );
+        let mut none = Weights::new(BTreeMap::new(), std::path::Path::new("w"));
+        assert!(none
+            .linear("l", 0, 2, true)
+            .unwrap_err()
+            .to_string()
+            .contains("`l`"));
     }
 }

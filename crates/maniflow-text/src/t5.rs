@@ -6,7 +6,9 @@
 
 use serde::Deserialize;
 
-use crate::ops::{rms_norm, self_attention, Activation, Linear, Weights};
+use maniflow::nn::inference::kernels::rms_norm_rows;
+
+use crate::ops::{self_attention, Activation, Linear, Weights};
 use crate::{Error, Result};
 
 /// The fields of a T5 `config.json` the encoder reads.
@@ -231,31 +233,35 @@ impl T5Encoder {
         }
         for l in &self.layers {
             let mut hn = x.clone();
-            rms_norm(&mut hn, &l.attn_norm, eps);
-            let (q, k, v) = (l.q.forward(&hn), l.k.forward(&hn), l.v.forward(&hn));
+            rms_norm_rows(&mut hn, &l.attn_norm, eps);
+            let (q, k, v) = (
+                l.q.forward(&hn, n),
+                l.k.forward(&hn, n),
+                l.v.forward(&hn, n),
+            );
             let ctx = self_attention(&q, &k, &v, heads, c.d_kv, 1.0, Some(&bias));
             x.iter_mut()
-                .zip(l.o.forward(&ctx))
+                .zip(l.o.forward(&ctx, n))
                 .for_each(|(x, a)| *x += a);
             let mut hn = x.clone();
-            rms_norm(&mut hn, &l.ff_norm, eps);
+            rms_norm_rows(&mut hn, &l.ff_norm, eps);
             let y = match &l.ff {
                 FeedForward::Plain { wi, wo } => {
-                    let mut h = wi.forward(&hn);
+                    let mut h = wi.forward(&hn, n);
                     self.act.apply(&mut h);
-                    wo.forward(&h)
+                    wo.forward(&h, n)
                 }
                 FeedForward::Gated { wi_0, wi_1, wo } => {
-                    let mut g = wi_0.forward(&hn);
+                    let mut g = wi_0.forward(&hn, n);
                     self.act.apply(&mut g);
-                    let lin = wi_1.forward(&hn);
+                    let lin = wi_1.forward(&hn, n);
                     g.iter_mut().zip(lin).for_each(|(g, l)| *g *= l);
-                    wo.forward(&g)
+                    wo.forward(&g, n)
                 }
             };
             x.iter_mut().zip(y).for_each(|(x, y)| *x += y);
         }
-        rms_norm(&mut x, &self.final_norm, eps);
+        rms_norm_rows(&mut x, &self.final_norm, eps);
         x
     }
 }
