@@ -39,6 +39,7 @@ fn seed_checkpoint() -> (tempfile::TempDir, Vec<Vec<u8>>) {
         resume: false,
         device: burn::tensor::Device::flex(),
         evaluator: None,
+        text_encoder: None,
     };
     train(&cfg, &mut options, &mut |_| {}).unwrap();
     let ck = checkpoint::resolve(&dir.path().join("run")).unwrap();

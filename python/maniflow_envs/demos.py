@@ -57,6 +57,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-attempts", type=int, default=None,
                    help="give up after this many attempts (default 5*episodes+10)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.add_argument("--instruction", default=None,
+                   help="instruction of every episode, stored as the root attribute "
+                        "`instruction` (default: the task name, as the authors' multi-task "
+                        "MetaWorld policies read it)")
     return p.parse_args(argv)
 
 
@@ -165,6 +169,7 @@ def generate(args: argparse.Namespace) -> dict:
         root.attrs.update({
             "generator": "maniflow_envs.demos",
             "env": f"metaworld:{task}",
+            "instruction": args.instruction or task,
             "episode_seeds": kept_seeds,
             "failed_seeds": failed_seeds,
             "max_steps": args.max_steps,

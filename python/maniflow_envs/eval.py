@@ -167,6 +167,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--image-size", type=int, default=None,
                    help="send N x N RGB camera images (`image`, uint8) instead of point clouds, "
                         "for image policies")
+    p.add_argument("--prompt", default=None,
+                   help="instruction sent as the openpi `prompt` (default: the task name, the "
+                        "authors' MetaWorld instruction; sent when the server requires one or "
+                        "when given)")
     p.add_argument("--quiet", action="store_true", help="no per-episode log lines")
     p.add_argument("--one-frame", action="store_true",
                    help="send only the newest frame and let the server pair it with the frame of "
@@ -211,8 +215,13 @@ def evaluate(args: argparse.Namespace) -> dict:
                     1 if args.one_frame else history_length(server_metadata), keys)
                 history.reset(obs)
                 length, success, calls = 0, False, 0
+                prompt = args.prompt
+                if prompt is None and server_metadata.get("requires_prompt"):
+                    prompt = task
                 while length < args.max_steps and not success:
                     request = history.request()
+                    if prompt is not None:
+                        request["prompt"] = prompt
                     t0 = time.perf_counter()
                     result = client.infer(request)
                     latencies.append((time.perf_counter() - t0) * 1000.0)

@@ -289,9 +289,13 @@ fn noise_of(policy: &Policy, seed: u64) -> HostTensor {
 }
 
 /// Concatenates batch-1 observations with equal shapes along the batch axis.
+/// Instructions are concatenated too: one per row when every observation carries one (a mix
+/// fails the batch, and each job is then predicted alone with its own error).
 fn stack<'a>(obs: impl Iterator<Item = &'a Observation>) -> Observation {
     let mut out: BTreeMap<String, HostTensor> = BTreeMap::new();
+    let mut instructions = Vec::new();
     for o in obs {
+        instructions.extend(o.instructions.iter().cloned());
         for (name, t) in &o.features {
             match out.get_mut(name) {
                 Some(acc) => {
@@ -304,7 +308,10 @@ fn stack<'a>(obs: impl Iterator<Item = &'a Observation>) -> Observation {
             }
         }
     }
-    Observation { features: out }
+    Observation {
+        features: out,
+        instructions,
+    }
 }
 
 /// Concatenates tensors along their first axis.

@@ -81,14 +81,18 @@ struct Schema {
     features: Vec<Feature>,
     n_obs_steps: usize,
     action_dim: usize,
+    /// The language feature of a language-conditioned policy (its instruction is `prompt`).
+    language: Option<String>,
 }
 
 impl Schema {
     fn of(policy: &Policy) -> Self {
+        let features = policy.features();
         Self {
-            features: policy
-                .features()
+            language: features.language().map(|f| f.name.clone()),
+            features: features
                 .iter()
+                .filter(|f| f.kind != FeatureKind::Language)
                 .map(|f| policy.input_feature(f))
                 .collect(),
             n_obs_steps: policy.config.policy.n_obs_steps,
@@ -164,9 +168,10 @@ impl PolicyServer {
         };
         // Every declared feature with the frame shape a request must send (point clouds with
         // the advertised point count; the policy takes any).
-        let observation = p
-            .features()
+        let features = p.features();
+        let observation = features
             .iter()
+            .filter(|f| f.kind != FeatureKind::Language)
             .map(|f| {
                 let mut shape: Vec<Value> = p
                     .input_feature(f)
@@ -190,6 +195,11 @@ impl PolicyServer {
             ("n_obs_steps".into(), (c.n_obs_steps as i64).into()),
             // Requests may carry the whole history, `[n_obs_steps, ...]` per key, oldest first.
             ("accepts_history".into(), true.into()),
+            // A language-conditioned policy reads the openpi `prompt` string as its instruction.
+            (
+                "requires_prompt".into(),
+                features.language().is_some().into(),
+            ),
             ("actions_per_reply".into(), (n_out as i64).into()),
             (
                 "inference_steps".into(),
@@ -513,8 +523,23 @@ impl PolicyServer {
         } else {
             session.history.replace(frames);
         }
+        if let Some(feature) = &schema.language {
+            match wire::prompt(&req)? {
+                Some(p) => session.prompt = Some(p),
+                None if session.prompt.is_some() => {}
+                None => {
+                    return Err(RequestError::Shape(format!(
+                        "missing key `prompt`: this policy is language-conditioned (feature \
+                         `{feature}`); send the instruction as a string"
+                    )))
+                }
+            }
+        }
         let t0 = Instant::now();
-        let input = session.history.to_observation();
+        let mut input = session.history.to_observation();
+        if schema.language.is_some() {
+            input.instructions.extend(session.prompt.clone());
+        }
         let seed = session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17);
         let pred = self.batcher.predict(input, seed)?;
         let infer_ms = t0.elapsed().as_secs_f64() * 1e3;

@@ -70,6 +70,9 @@ pub struct Session {
     pub step: u64,
     /// Chunks for temporal ensembling.
     pub ensembler: Ensembler,
+    /// The latest `prompt` this connection sent (a language policy keeps acting on it until
+    /// a request brings another).
+    pub prompt: Option<String>,
 }
 
 impl Session {
@@ -79,6 +82,7 @@ impl Session {
             history: ObsHistory::new(n_obs_steps),
             step: 0,
             ensembler: Ensembler::default(),
+            prompt: None,
         }
     }
 }

@@ -26,6 +26,31 @@ pub enum WireError {
     },
 }
 
+/// Longest instruction accepted in a request, in bytes (the text encoder cuts long ones to its
+/// token limit anyway; this bounds the work before it).
+pub const MAX_PROMPT_BYTES: usize = 4096;
+
+/// The openpi `prompt` of a request (a UTF-8 string, as openpi clients send it), if present.
+pub fn prompt(req: &[(String, Value)]) -> Result<Option<String>, WireError> {
+    let bad = |reason: String| WireError::BadArray {
+        key: "prompt".into(),
+        reason,
+    };
+    match get(req, "prompt") {
+        None | Some(Value::Nil) => Ok(None),
+        Some(Value::String(s)) => match s.as_str() {
+            Some(t) if t.len() > MAX_PROMPT_BYTES => Err(bad(format!(
+                "{} bytes; at most {MAX_PROMPT_BYTES}",
+                t.len()
+            ))),
+            Some(t) if t.trim().is_empty() => Err(bad("is empty".into())),
+            Some(t) => Ok(Some(t.to_string())),
+            None => Err(bad("is not valid UTF-8".into())),
+        },
+        Some(other) => Err(bad(format!("must be a string, got {}", kind(other)))),
+    }
+}
+
 /// A numpy array received on the wire, borrowing the bytes of the decoded request.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NdArray<'a> {

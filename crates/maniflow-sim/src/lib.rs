@@ -9,7 +9,10 @@
 //! - `push`: push a puck into a goal region with a spherical pusher;
 //! - `avoid`: reach a goal behind an obstacle, passing it on either side. The scripted expert
 //!   picks a side at random, so the demonstrations are bimodal and their average runs into the
-//!   obstacle.
+//!   obstacle;
+//! - `target`: reach the left or the right of two identical pads, as the episode's instruction
+//!   says ([`maniflow::rollout::Env::instruction`]): only a language-conditioned policy can
+//!   tell which.
 //!
 //! Every task is seeded and deterministic, and has a scripted expert
 //! ([`SimEnv::expert_action`]) that solves at least 95% of seeded episodes.
@@ -21,6 +24,7 @@ mod avoid;
 mod camera;
 mod push;
 mod scene;
+mod target;
 
 use maniflow::features::{keys, FeatureKind};
 use maniflow::rollout::{Env, EnvFeature, EnvObs, EnvSpec, EnvStep};
@@ -28,6 +32,7 @@ use maniflow::rollout::{Env, EnvFeature, EnvObs, EnvSpec, EnvStep};
 pub use avoid::AvoidTask;
 pub use camera::{Camera, CameraConfig};
 pub use push::PushTask;
+pub use target::TargetTask;
 
 /// The tasks this crate provides, with a one-line description each.
 pub const TASKS: &[(&str, &str)] = &[
@@ -38,6 +43,10 @@ pub const TASKS: &[(&str, &str)] = &[
     (
         "avoid",
         "reach the goal behind an obstacle, passing it on the left or the right (bimodal demos)",
+    ),
+    (
+        "target",
+        "reach the left or right target pad, as the instruction says (needs a language policy)",
     ),
 ];
 
@@ -118,6 +127,7 @@ pub fn make_env(name: &str, opts: ObsOptions) -> Result<Box<dyn SimEnv>, SimErro
     match name {
         "push" => Ok(Box::new(PushTask::new(opts))),
         "avoid" => Ok(Box::new(AvoidTask::new(opts))),
+        "target" => Ok(Box::new(TargetTask::new(opts))),
         other => Err(SimError::UnknownTask {
             name: other.to_string(),
             known: TASKS.iter().map(|t| t.0).collect::<Vec<_>>().join(", "),

@@ -273,3 +273,21 @@ impl TextEncoder {
         })
     }
 }
+
+/// The policy's view of an encoder: token embeddings of an instruction
+/// ([`maniflow::language::InstructionEmbedder`] caches and shapes them).
+impl maniflow::language::TextEncoder for TextEncoder {
+    fn width(&self) -> usize {
+        TextEncoder::width(self)
+    }
+
+    fn encode_tokens(&self, text: &str) -> std::result::Result<(HostTensor, bool), String> {
+        self.encode(text)
+            .map(|e| (e.tokens, e.truncated))
+            .map_err(|e| e.to_string())
+    }
+
+    fn describe(&self) -> String {
+        format!("`{}` ({})", self.dir.display(), self.architecture())
+    }
+}

@@ -438,6 +438,10 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("small", include_str!("../../../configs/small.toml")),
     ("sim", include_str!("../../../configs/sim.toml")),
     ("sim_image", include_str!("../../../configs/sim_image.toml")),
+    (
+        "sim_language",
+        include_str!("../../../configs/sim_language.toml"),
+    ),
     ("metaworld", include_str!("../../../configs/metaworld.toml")),
     (
         "metaworld_cpu",
@@ -559,6 +563,28 @@ impl Config {
         }
         let features = Features::from_config(self);
         features.validate()?;
+        match (features.language(), self.model.lang_feature_dim) {
+            (Some(f), Some(d)) if d != f.channels() => {
+                return Err(Error::config(
+                    "model.lang_feature_dim",
+                    format!(
+                        "is {d} but language feature `{}` is {} wide; leave it out (the \
+                         feature sets it)",
+                        f.name,
+                        f.channels()
+                    ),
+                ))
+            }
+            (None, Some(_)) => {
+                return Err(Error::config(
+                    "model.lang_feature_dim",
+                    "language tokens come from a language feature; declare one \
+                     ([features.instruction] kind = \"language\", shape = [tokens, width], \
+                     encoder = ...) instead",
+                ))
+            }
+            _ => {}
+        }
         if features.is_image_policy() {
             if self.model.global_cond {
                 return Err(Error::config(
@@ -746,9 +772,9 @@ impl Config {
                 ),
             ));
         }
-        if self.model.lang_feature_dim.is_some() {
+        if let Some(f) = Features::from_config(self).language() {
             return Err(Error::config(
-                "model.lang_feature_dim",
+                format!("features.{}.kind", f.name),
                 "language tokens need DiT-X (policy.network = \"ditx\")",
             ));
         }

@@ -78,6 +78,15 @@ pub enum Error {
         /// Its panic message or why it stopped.
         reason: String,
     },
+    /// A language feature cannot get its instruction embedding: no instruction given, no
+    /// text encoder attached, or one whose width does not match the feature.
+    #[error("language feature `{name}`: {reason}")]
+    Language {
+        /// The feature name (e.g. `instruction`).
+        name: String,
+        /// What is missing or wrong.
+        reason: String,
+    },
     /// An I/O error on a named path.
     #[error("{path}: {source}")]
     Io {

@@ -71,7 +71,8 @@ pub enum FeatureKind {
     Depth,
     /// `[dim]` vector, e.g. proprioception: normalised, joined to the other features' tokens.
     LowDim,
-    /// `[width]` instruction embedding.
+    /// `[tokens, width]` instruction embedding: the token embeddings of a frozen text encoder
+    /// (see [`crate::language`]).
     Language,
 }
 
@@ -90,9 +91,9 @@ impl FeatureKind {
     /// Rank of one frame of this kind.
     pub fn frame_rank(self) -> usize {
         match self {
-            FeatureKind::PointCloud | FeatureKind::Depth => 2,
+            FeatureKind::PointCloud | FeatureKind::Depth | FeatureKind::Language => 2,
             FeatureKind::Rgb => 3,
-            FeatureKind::LowDim | FeatureKind::Language => 1,
+            FeatureKind::LowDim => 1,
         }
     }
 }
@@ -109,6 +110,10 @@ pub struct FeatureSpec {
     /// Array under the dataset's `data/` holding it (default: the feature's name).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub key: Option<String>,
+    /// Language features: the text encoder, an installed encoder's name (e.g.
+    /// `all-MiniLM-L6-v2`, see `maniflow text-encoder install`) or a model folder.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<String>,
 }
 
 /// A resolved observation feature.
@@ -120,8 +125,11 @@ pub struct Feature {
     pub kind: FeatureKind,
     /// Shape of one frame (point clouds: `[points or 0, channels]`).
     pub shape: Vec<usize>,
-    /// Dataset array under `data/`.
+    /// Dataset array under `data/` (language features: unused; instructions are dataset
+    /// attributes, see [`crate::data::ReplayBuffer::instructions`]).
     pub key: String,
+    /// Language features: the text encoder's name or folder.
+    pub encoder: Option<String>,
 }
 
 impl Feature {
@@ -133,6 +141,7 @@ impl Feature {
             kind,
             shape,
             key: name.into(),
+            encoder: None,
         }
     }
 
@@ -198,12 +207,14 @@ impl Features {
                         kind: FeatureKind::PointCloud,
                         shape: vec![0, p.point_channels.unwrap_or(3)],
                         key: cfg.data.point_cloud_key.clone(),
+                        encoder: None,
                     },
                     Feature {
                         name: keys::AGENT_POS.into(),
                         kind: FeatureKind::LowDim,
                         shape: vec![p.agent_pos_dim.unwrap_or(9)],
                         key: cfg.data.state_key.clone(),
+                        encoder: None,
                     },
                 ],
             };
@@ -228,6 +239,7 @@ impl Features {
                     kind,
                     shape: s.shape.clone(),
                     key: s.key.clone().unwrap_or_else(|| name.clone()),
+                    encoder: s.encoder.clone(),
                 });
             }
         }
@@ -254,6 +266,17 @@ impl Features {
                         f.kind.frame_rank(),
                         f.shape
                     ),
+                ));
+            }
+            if f.encoder.is_some() != (f.kind == FeatureKind::Language) {
+                return Err(Error::config(
+                    key("encoder"),
+                    if f.kind == FeatureKind::Language {
+                        "a language feature names its text encoder (e.g. \
+                         encoder = \"all-MiniLM-L6-v2\", see `maniflow text-encoder install`)"
+                    } else {
+                        "only language features have a text encoder"
+                    },
                 ));
             }
             let zero_ok = f.kind == FeatureKind::PointCloud;
@@ -303,13 +326,22 @@ impl Features {
                         format!("rgb frames are [height, width, 3], got {:?}", f.shape),
                     ));
                 }
-                FeatureKind::Depth | FeatureKind::Language => {
+                FeatureKind::Depth => {
                     return Err(Error::config(
                         key("kind"),
                         format!(
                             "`{}` features have no encoder in this version yet (supported: \
-                             point_cloud, rgb, low_dim)",
+                             point_cloud, rgb, low_dim, language)",
                             f.kind.as_str()
+                        ),
+                    ));
+                }
+                FeatureKind::Language if f.shape[0] > 512 => {
+                    return Err(Error::config(
+                        key("shape"),
+                        format!(
+                            "[tokens, width]: at most 512 tokens per instruction, got {}",
+                            f.shape[0]
                         ),
                     ));
                 }
@@ -322,6 +354,15 @@ impl Features {
             count(FeatureKind::Rgb),
             count(FeatureKind::LowDim),
         );
+        if count(FeatureKind::Language) > 1 {
+            return Err(Error::config(
+                "features",
+                format!(
+                    "a policy reads at most one language feature; declared: {}",
+                    self.names().join(", ")
+                ),
+            ));
+        }
         if images > 0 {
             if clouds > 0 || vectors > 1 {
                 return Err(Error::config(
@@ -384,6 +425,12 @@ impl Features {
     /// The point-cloud feature (a validated point-cloud policy has exactly one).
     pub fn point_cloud(&self) -> Option<&Feature> {
         self.first(FeatureKind::PointCloud)
+    }
+
+    /// The language (instruction) feature, if the policy is language-conditioned (at most one
+    /// in a validated config).
+    pub fn language(&self) -> Option<&Feature> {
+        self.first(FeatureKind::Language)
     }
 
     /// The low-dimensional (proprioception) feature (at most one in a validated config).

@@ -26,6 +26,7 @@ pub mod data;
 pub mod error;
 pub mod features;
 pub mod flow;
+pub mod language;
 pub mod nn;
 pub mod policy;
 pub mod reference;

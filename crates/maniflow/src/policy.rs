@@ -16,17 +16,18 @@ use crate::data::Normalizer;
 use crate::error::{Error, Result};
 use crate::features::{keys, Feature, FeatureKind, Features};
 use crate::flow::CachedNetwork;
+use crate::language::{InstructionEmbedder, TextEncoder};
 use crate::nn::ditx::Ditx;
 use crate::nn::image_encoder::ImageEncoder;
 use crate::nn::inference::{InferencePath, PolicyEngine};
 use crate::nn::pointnet::ObsEncoder;
-use crate::nn::trunk::Trunk;
+use crate::nn::trunk::{Context, Trunk};
 use crate::nn::unet::ConditionalUnet1d;
 use crate::weights::HostTensor;
 
 /// Network inputs: every observation feature, normalised and preprocessed, as
 /// `[batch, n_obs_steps, frame_len]` by feature name (point clouds: `frame_len = fps_points *
-/// point_channels`; vectors: their width).
+/// point_channels`; vectors: their width); a language feature as `[batch, tokens, width]`.
 pub type FeatureTensors = BTreeMap<String, Tensor<3>>;
 
 /// The trainable part of the policy. Parameter paths start with `obs_encoder.` and `model.`,
@@ -46,6 +47,9 @@ pub struct PolicyNet {
     pub model: Option<Ditx>,
     /// DP3's conditional U-Net (`policy.network = "unet"`).
     pub unet: Option<ConditionalUnet1d>,
+    /// Name of the language feature whose instruction embeddings DiT-X reads, if any.
+    #[module(skip)]
+    pub language: Option<String>,
 }
 
 impl PolicyNet {
@@ -69,10 +73,13 @@ impl PolicyNet {
                 )),
             ),
         };
+        let language = features.language();
         let (model, unet) = match p.network {
             Network::Ditx => {
+                let mut model_cfg = cfg.model.clone();
+                model_cfg.lang_feature_dim = language.map(|f| f.channels());
                 let net = Ditx::new(
-                    &cfg.model,
+                    &model_cfg,
                     p.action_dim,
                     p.horizon,
                     token_dim,
@@ -106,6 +113,7 @@ impl PolicyNet {
             image_encoder,
             model,
             unet,
+            language: language.map(|f| f.name.clone()),
         }
     }
 
@@ -133,7 +141,7 @@ impl PolicyNet {
     /// - inputs: see [`FeatureTensors`]
     /// - output: `[batch, context_len, token_dim]` (`context_len = n_obs_steps *
     ///   tokens_per_step`)
-    pub fn encode(&self, inputs: &FeatureTensors) -> Tensor<3> {
+    pub fn encode_tokens(&self, inputs: &FeatureTensors) -> Tensor<3> {
         let mut parts = Vec::with_capacity(2);
         if let Some(e) = &self.obs_encoder {
             parts.push(e.tokens(inputs));
@@ -142,6 +150,19 @@ impl PolicyNet {
             parts.push(e.tokens(inputs));
         }
         Tensor::cat(parts, 1)
+    }
+
+    /// The context of a batch: the encoders' tokens ([`PolicyNet::encode_tokens`]) and, for a
+    /// language-conditioned policy, the instruction embeddings `[batch, tokens, width]` of its
+    /// language feature, which DiT-X projects itself.
+    pub fn encode(&self, inputs: &FeatureTensors) -> Context {
+        Context {
+            tokens: self.encode_tokens(inputs),
+            lang: self
+                .language
+                .as_ref()
+                .and_then(|name| inputs.get(name).cloned()),
+        }
     }
 }
 
@@ -152,6 +173,9 @@ impl PolicyNet {
 pub struct Observation {
     /// Tensors by feature name.
     pub features: BTreeMap<String, HostTensor>,
+    /// The instruction of a language-conditioned policy: one for the whole batch, or one per
+    /// batch row (empty for a policy without language).
+    pub instructions: Vec<String>,
 }
 
 impl Observation {
@@ -161,7 +185,14 @@ impl Observation {
     ) -> Self {
         Self {
             features: pairs.into_iter().map(|(k, v)| (k.into(), v)).collect(),
+            instructions: Vec::new(),
         }
+    }
+
+    /// The same observation with `instruction` for every batch row.
+    pub fn with_instruction(mut self, instruction: impl Into<String>) -> Self {
+        self.instructions = vec![instruction.into()];
+        self
     }
 
     /// The tensor of feature `name`.
@@ -198,6 +229,8 @@ pub struct Policy {
     /// The engine built from `net` for `inference` once needed (`None`: the engine does not
     /// compute this network), shared by clones: `net` never changes.
     engine: Arc<OnceLock<Option<PolicyEngine>>>,
+    /// Instruction embeddings of a language policy (see [`Policy::with_text_encoder`]).
+    language: Option<Arc<InstructionEmbedder>>,
 }
 
 fn shape_err(name: &str, expected: String, got: &[usize]) -> Error {
@@ -218,7 +251,66 @@ impl Policy {
             net,
             inference: InferencePath::default(),
             engine: Arc::new(OnceLock::new()),
+            language: None,
         }
+    }
+
+    /// The same policy reading its instructions through `encoder` (a language policy needs one
+    /// to act; the feature's `encoder` key says which). Its width must be the feature's.
+    pub fn with_text_encoder(self, encoder: Arc<dyn TextEncoder>) -> Result<Self> {
+        let features = self.features();
+        let Some(f) = features.language() else {
+            return Ok(self);
+        };
+        let embedder = Arc::new(InstructionEmbedder::new(encoder, f)?);
+        Ok(self.with_instruction_embedder(embedder))
+    }
+
+    /// The same policy with a shared instruction cache (the trainer hands its own to the
+    /// policies it evaluates).
+    pub fn with_instruction_embedder(mut self, embedder: Arc<InstructionEmbedder>) -> Self {
+        self.language = Some(embedder);
+        self
+    }
+
+    /// The language feature's instruction embeddings, if a text encoder is attached.
+    pub fn instruction_embedder(&self) -> Option<&Arc<InstructionEmbedder>> {
+        self.language.as_ref()
+    }
+
+    /// The instruction embeddings of `obs`'s batch of `b`, `[b, tokens, width]` flattened:
+    /// the language feature `f` needs an instruction (one for the batch or one per row) and a
+    /// text encoder.
+    fn instruction_values(&self, f: &Feature, obs: &Observation, b: usize) -> Result<Vec<f32>> {
+        let err = |reason: String| Error::Language {
+            name: f.name.clone(),
+            reason,
+        };
+        let Some(embedder) = &self.language else {
+            return Err(err(format!(
+                "no text encoder is attached to the policy (it reads instructions with `{}`)",
+                f.encoder.as_deref().unwrap_or("?")
+            )));
+        };
+        let texts = &obs.instructions;
+        if texts.is_empty() {
+            return Err(err(
+                "the policy is language-conditioned: send the instruction (`prompt` in a \
+                 request)"
+                    .into(),
+            ));
+        }
+        if texts.len() != 1 && texts.len() != b {
+            return Err(err(format!(
+                "{} instructions for a batch of {b}: send one, or one per row",
+                texts.len()
+            )));
+        }
+        let mut values = Vec::with_capacity(b * embedder.frame_len());
+        for i in 0..b {
+            values.extend_from_slice(&embedder.embed(&texts[i.min(texts.len() - 1)])?);
+        }
+        Ok(values)
     }
 
     /// The same policy with DiT-X running on `path` on the CPU (Burn's own ops, or the engine
@@ -305,6 +397,10 @@ impl Policy {
         let p = &self.config.policy;
         let mut batch: Option<usize> = None;
         for f in self.features().iter() {
+            if f.kind == FeatureKind::Language {
+                // An instruction, not a tensor (see `Policy::preprocess`).
+                continue;
+            }
             // The frame as a request must send it (point clouds with the data's channels).
             let want = self.input_feature(f);
             let expected = || {
@@ -349,13 +445,23 @@ impl Policy {
     /// # Shapes
     /// - returns [`FeatureTensors`]: point clouds `[batch, n_obs_steps, fps_points *
     ///   point_channels]`, images `[batch, n_obs_steps, 3 * h * w]` (channel first, [0, 1]),
-    ///   vectors `[batch, n_obs_steps, dim]`
+    ///   vectors `[batch, n_obs_steps, dim]`, the instruction's embedding `[batch, tokens,
+    ///   width]`
     pub fn preprocess(&self, obs: &Observation, device: &Device) -> Result<FeatureTensors> {
         let b = self.check_observation(obs)?;
         let n_obs = self.config.policy.n_obs_steps;
         let k = self.config.encoder.fps_points();
         let mut out = FeatureTensors::new();
         for f in self.features().iter() {
+            if f.kind == FeatureKind::Language {
+                let values = self.instruction_values(f, obs, b)?;
+                let [tokens, width] = [f.shape[0], f.shape[1]];
+                out.insert(
+                    f.name.clone(),
+                    Tensor::from_data(TensorData::new(values, [b, tokens, width]), device),
+                );
+                continue;
+            }
             let t = &obs.features[&f.name];
             // Images are scaled by a fixed 1/255 and have no fitted normaliser.
             let norm = match f.kind {
@@ -466,7 +572,7 @@ impl Policy {
             }
             None => {
                 let context = self.net.encode(&inputs);
-                let mut net = CachedNetwork::from_tokens(self.net.trunk(), context);
+                let mut net = CachedNetwork::from_context(self.net.trunk(), context);
                 objective.sample(&mut net, x0, steps)
             }
         };

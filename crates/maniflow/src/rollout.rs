@@ -97,6 +97,11 @@ pub trait Env {
     fn reset(&mut self, seed: u64) -> EnvObs;
     /// Applies one action (an end-effector target) and advances one control step.
     fn step(&mut self, action: &[f32]) -> EnvStep;
+    /// The current episode's instruction (e.g. "push the block to the left target"), for
+    /// language-conditioned policies; `None` for an environment without one.
+    fn instruction(&self) -> Option<String> {
+        None
+    }
 }
 
 /// The last `n_obs_steps` observations; at the start of an episode the first observation is
@@ -225,6 +230,10 @@ pub fn check_compatible(spec: &EnvSpec, policy: &Policy) -> Result<()> {
     let p = &policy.config.policy;
     let mut problems = Vec::new();
     for f in policy.features().iter() {
+        if f.kind == FeatureKind::Language {
+            // Instructions come from `Env::instruction` at every reset.
+            continue;
+        }
         let want = policy.input_feature(f);
         match spec.feature(&f.name) {
             None => problems.push(format!("`{}`: the env does not produce it", f.name)),
@@ -376,11 +385,23 @@ pub fn evaluate(
         let first = env.reset(seed);
         check_frame(&first, None, &spec)?;
         history.reset(first);
+        let instruction = match policy.features().language() {
+            Some(f) => Some(env.instruction().ok_or_else(|| Error::Evaluation {
+                env: spec.name.clone(),
+                reason: format!(
+                    "the policy reads an instruction (feature `{}`) but the environment gives \
+                     none",
+                    f.name
+                ),
+            })?),
+            None => None,
+        };
         let mut queue: VecDeque<Vec<f32>> = VecDeque::new();
         let (mut success, mut length) = (false, 0);
         while length < max_steps {
             if queue.is_empty() {
-                let obs = history.to_observation();
+                let mut obs = history.to_observation();
+                obs.instructions.extend(instruction.clone());
                 let t0 = Instant::now();
                 let pred = policy.predict(
                     &obs,

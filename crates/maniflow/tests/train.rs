@@ -28,6 +28,7 @@ fn options(data: &Path, out: &Path, resume: bool) -> TrainOptions {
         resume,
         device: Device::flex(),
         evaluator: None,
+        text_encoder: None,
     }
 }
 
@@ -570,7 +571,7 @@ fn image_dataset(dir: &Path, dtype_u16: bool) -> PathBuf {
                 data: img,
             },
         );
-        ReplayBuffer::write_with_images(&path, &ends, &arrays, &images).unwrap();
+        ReplayBuffer::write_with_images(&path, &ends, &arrays, &images, &[]).unwrap();
     }
     path
 }

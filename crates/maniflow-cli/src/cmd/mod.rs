@@ -30,6 +30,12 @@ pub fn load_acting_policy(
     let policy = checkpoint::load_policy(&dir, device)
         .and_then(|p| p.with_inference(inference))
         .with_context(|| format!("loading {}", dir.display()))?;
+    let policy = match text_encoder(&policy.config)? {
+        Some(enc) => policy
+            .with_text_encoder(enc)
+            .with_context(|| format!("the text encoder of {}", dir.display()))?,
+        None => policy,
+    };
     let steps = steps.unwrap_or(policy.config.policy.num_inference_steps);
     // Refuse a step count the checkpoint's objective cannot sample with before anything runs.
     policy
@@ -40,6 +46,25 @@ pub fn load_acting_policy(
         .map_err(|r| Error::config("steps", r))
         .with_context(|| format!("--steps {steps} with the objective of {}", dir.display()))?;
     Ok((policy, steps))
+}
+
+/// The text encoder a language policy's config names (`features.<name>.encoder`: an installed
+/// encoder or a model folder), loaded once; `None` for a policy without language.
+pub fn text_encoder(
+    cfg: &maniflow::Config,
+) -> anyhow::Result<Option<std::sync::Arc<dyn maniflow::language::TextEncoder>>> {
+    let features = maniflow::features::Features::from_config(cfg);
+    let Some(f) = features.language() else {
+        return Ok(None);
+    };
+    let name = f.encoder.as_deref().unwrap_or_default();
+    let enc = maniflow_text::install::load(name).with_context(|| {
+        format!(
+            "loading text encoder `{name}` (features.{}.encoder)",
+            f.name
+        )
+    })?;
+    Ok(Some(std::sync::Arc::new(enc)))
 }
 
 /// A one-line fix for the errors users commonly hit.
@@ -64,6 +89,7 @@ pub fn hint(err: &anyhow::Error) -> Option<String> {
         Error::Evaluation { .. } => "check train.eval_env (e.g. sim:push) and that the environment matches the config's shapes".into(),
         Error::NonFinite { .. } => "nothing was sent: a NaN or infinite action never leaves maniflow".into(),
         Error::Loader { .. } => "the data thread stopped; the message above says why".into(),
+        Error::Language { .. } => "a language policy needs its instruction (`prompt` in a request, `episode_instructions` in a dataset) and its text encoder (`maniflow text-encoder install`)".into(),
         Error::Io { .. } => return None,
     })
 }

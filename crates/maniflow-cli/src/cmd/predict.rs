@@ -24,6 +24,10 @@ pub struct Args {
     /// Euler steps (default: policy.num_inference_steps of the checkpoint).
     #[arg(long)]
     pub steps: Option<usize>,
+    /// The instruction of a language-conditioned policy (one for the whole batch; repeat the
+    /// flag to give one per batch row).
+    #[arg(long)]
+    pub prompt: Vec<String>,
     /// Seed of the noise when --noise is not given.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -61,15 +65,23 @@ pub fn run(args: Args) -> Result<()> {
     anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
     let device = args.device.device.clone();
     let dir = checkpoint::resolve(&args.checkpoint)?;
-    let policy = checkpoint::load_policy(&dir, &device)
+    let mut policy = checkpoint::load_policy(&dir, &device)
         .and_then(|p| p.with_inference(args.inference))
         .with_context(|| format!("loading {}", dir.display()))?;
+    if let Some(enc) = super::text_encoder(&policy.config)? {
+        policy = policy.with_text_encoder(enc)?;
+    }
     let (mut obs, _) = read_safetensors(&args.obs)?;
     let mut features = BTreeMap::new();
     for f in policy.features().iter() {
-        features.insert(f.name.clone(), take(&mut obs, &f.name, &args.obs)?);
+        if f.kind != maniflow::features::FeatureKind::Language {
+            features.insert(f.name.clone(), take(&mut obs, &f.name, &args.obs)?);
+        }
     }
-    let obs = Observation { features };
+    let obs = Observation {
+        features,
+        instructions: args.prompt.clone(),
+    };
     let noise = match &args.noise {
         Some(p) => Some(take(&mut read_safetensors(p)?.0, "noise", p)?),
         None => None,

@@ -106,6 +106,7 @@ pub fn write_demos(
     let spec = env.spec();
     let mut values: BTreeMap<String, Vec<f32>> = BTreeMap::new();
     let (mut ac, mut ends) = (Vec::new(), Vec::new());
+    let mut instructions = Vec::new();
     let mut attempts = 0usize;
     let mut kept = 0usize;
     while kept < episodes {
@@ -130,6 +131,8 @@ pub fn write_demos(
             ac.extend_from_slice(a);
         }
         ends.push(ends.last().copied().unwrap_or(0) + demo.actions.len());
+        // The episode's instruction, for tasks that have one (`record_expert` reset the env).
+        instructions.extend(env.instruction());
         kept += 1;
         if progress && (kept.is_multiple_of(10) || kept == episodes) {
             eprintln!("  {task}: {kept}/{episodes} demonstrations ({attempts} attempts)");
@@ -163,7 +166,7 @@ pub fn write_demos(
         keys::DATA_ACTION.to_string(),
         arr(vec![t, spec.action_dim], ac),
     );
-    ReplayBuffer::write_with_images(out, &ends, &arrays, &images)?;
+    ReplayBuffer::write_with_images(out, &ends, &arrays, &images, &instructions)?;
     Ok(DemoStats {
         frames: t,
         attempts,

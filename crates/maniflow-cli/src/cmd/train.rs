@@ -303,6 +303,7 @@ fn train_one(
         resume,
         device: device.clone(),
         evaluator,
+        text_encoder: super::text_encoder(cfg)?,
     };
     let summary = train_with_progress(cfg, &mut opts).with_context(|| {
         let names: Vec<String> = data.iter().map(|d| d.display().to_string()).collect();

@@ -21,6 +21,7 @@ use super::sampler::{split_episodes, SequenceSampler, Window};
 use crate::config::{Config, DataSampling};
 use crate::error::{Error, Result};
 use crate::features::{keys, Feature, FeatureKind, Features};
+use crate::language::InstructionEmbedder;
 use crate::rng::{stream_seed, Stream};
 
 /// A batch of normalised samples, flattened in C order.
@@ -30,7 +31,8 @@ pub struct Batch {
     pub size: usize,
     /// Each observation feature by name, `[size, n_obs_steps, frame_len]` with the feature's
     /// preprocessed frame (point clouds: `[fps_points, point_channels]`, see
-    /// `EncoderConfig::fps_points`; vectors: `[dim]`).
+    /// `EncoderConfig::fps_points`; vectors: `[dim]`); a language feature once per sample,
+    /// `[size, tokens, width]` (the episode's instruction embedding).
     pub features: BTreeMap<String, Vec<f32>>,
     /// `[size, horizon, action_dim]`.
     pub action: Vec<f32>,
@@ -49,6 +51,8 @@ pub struct FeatureFrames {
     pub pixels: Vec<u8>,
     /// Images: `[h, w]`.
     pub image_hw: [usize; 2],
+    /// Language: the row of `data` (one embedding per distinct instruction) of every frame.
+    pub rows: Vec<u32>,
 }
 
 impl FeatureFrames {
@@ -59,6 +63,7 @@ impl FeatureFrames {
             data,
             pixels: Vec::new(),
             image_hw: [0, 0],
+            rows: Vec::new(),
         }
     }
 }
@@ -95,6 +100,52 @@ pub fn preprocess_points(
             .flat_map(|p| p[..c_out].iter().copied())
             .collect()
     }
+}
+
+/// The instruction embeddings of language feature `f`: one row per distinct instruction of
+/// the buffer, and the row of every frame.
+fn language_frames(
+    buf: &ReplayBuffer,
+    f: &Feature,
+    language: Option<&InstructionEmbedder>,
+) -> Result<FeatureFrames> {
+    let Some(embedder) = language else {
+        return Err(Error::Language {
+            name: f.name.clone(),
+            reason: format!(
+                "no text encoder was given to embed the instructions (features.{}.encoder)",
+                f.name
+            ),
+        });
+    };
+    if buf.instructions.len() != buf.n_episodes() {
+        return Err(Error::Dataset {
+            path: buf.path.clone(),
+            reason: format!(
+                "feature `{}` is language but the dataset has no instructions: its root \
+                 .zattrs needs `instruction` (one for every episode) or \
+                 `episode_instructions` (a list, one per episode)",
+                f.name
+            ),
+        });
+    }
+    let mut distinct: Vec<&str> = Vec::new();
+    let mut data = Vec::new();
+    let mut rows = Vec::with_capacity(buf.episode_ends.last().copied().unwrap_or(0));
+    for (e, text) in buf.instructions.iter().enumerate() {
+        let row = match distinct.iter().position(|d| d == text) {
+            Some(r) => r,
+            None => {
+                data.extend_from_slice(&embedder.embed(text)?);
+                distinct.push(text);
+                distinct.len() - 1
+            }
+        };
+        rows.extend(std::iter::repeat_n(row as u32, buf.episode_range(e).len()));
+    }
+    let mut frames = FeatureFrames::values(FeatureKind::Language, embedder.frame_len(), data);
+    frames.rows = rows;
+    Ok(frames)
 }
 
 /// Normalised, preprocessed frames of a replay buffer plus its train / validation windows.
@@ -150,26 +201,39 @@ impl TrainingData {
         let (images, mut arrays): (Vec<&Feature>, Vec<&Feature>) =
             features.iter().partition(|f| f.kind == FeatureKind::Rgb);
         let image_keys: Vec<&str> = images.iter().map(|f| f.key.as_str()).collect();
-        let mut keys: Vec<&str> = arrays.drain(..).map(|f| f.key.as_str()).collect();
+        let mut keys: Vec<&str> = arrays
+            .drain(..)
+            .filter(|f| f.kind != FeatureKind::Language)
+            .map(|f| f.key.as_str())
+            .collect();
         keys.push(&cfg.data.action_key);
         super::source::open_dataset(path, &keys, &image_keys)
     }
 
     /// Loads several buffers as one training set (see [`TrainingData::from_buffers`]).
-    pub fn load_many(paths: &[PathBuf], cfg: &Config) -> Result<Self> {
+    pub fn load_many(
+        paths: &[PathBuf],
+        cfg: &Config,
+        language: Option<&InstructionEmbedder>,
+    ) -> Result<Self> {
         let bufs = paths
             .iter()
             .map(|p| Self::open(p, cfg))
             .collect::<Result<Vec<_>>>()?;
-        Self::from_buffers(bufs, cfg)
+        Self::from_buffers(bufs, cfg, language)
     }
 
     /// Several buffers (e.g. one per task) as one training set: their episodes one after the
     /// other, one normaliser fitted over all of them (as the authors' multi-task loader), the
     /// validation split drawn over all episodes, and batches drawn as `data.sampling` says.
-    pub fn from_buffers(bufs: Vec<ReplayBuffer>, cfg: &Config) -> Result<Self> {
+    /// A language policy's instructions are embedded by `language`, once each.
+    pub fn from_buffers(
+        bufs: Vec<ReplayBuffer>,
+        cfg: &Config,
+        language: Option<&InstructionEmbedder>,
+    ) -> Result<Self> {
         let episodes: Vec<usize> = bufs.iter().map(|b| b.n_episodes()).collect();
-        let mut data = Self::from_buffer(&ReplayBuffer::concat(bufs)?, cfg)?;
+        let mut data = Self::from_buffer_with(&ReplayBuffer::concat(bufs)?, cfg, language)?;
         if cfg.data.sampling == DataSampling::Balanced && episodes.len() > 1 {
             // Dataset of each episode, then each dataset's windows cycled up to the largest count.
             let ends: Vec<usize> = episodes
@@ -196,8 +260,18 @@ impl TrainingData {
         Ok(data)
     }
 
-    /// As [`load`](Self::load), from a buffer already in memory.
+    /// As [`load`](Self::load), from a buffer already in memory (a policy without language).
     pub fn from_buffer(buf: &ReplayBuffer, cfg: &Config) -> Result<Self> {
+        Self::from_buffer_with(buf, cfg, None)
+    }
+
+    /// As [`from_buffer`](Self::from_buffer), embedding a language policy's instructions with
+    /// `language`.
+    pub fn from_buffer_with(
+        buf: &ReplayBuffer,
+        cfg: &Config,
+        language: Option<&InstructionEmbedder>,
+    ) -> Result<Self> {
         let p = &cfg.policy;
         let d = &cfg.data;
         let mode = d.normalizer;
@@ -258,6 +332,7 @@ impl TrainingData {
                     normalizer.keys.insert(f.name.clone(), norm);
                     FeatureFrames::values(f.kind, k * channels, points)
                 }
+                FeatureKind::Language => language_frames(buf, f, language)?,
                 FeatureKind::Rgb => {
                     let img = buf.get_u8(&f.key)?;
                     if img.shape.len() != 4 || img.shape[1..] != f.shape[..] {
@@ -272,6 +347,7 @@ impl TrainingData {
                         data: Vec::new(),
                         pixels: img.data.clone(),
                         image_hw: [f.shape[0], f.shape[1]],
+                        rows: Vec::new(),
                     }
                 }
                 _ => {
@@ -364,6 +440,11 @@ impl TrainingData {
             for (name, f) in &self.frames {
                 let out = features.get_mut(name).expect("one buffer per feature");
                 let len = f.frame_len;
+                if f.kind == FeatureKind::Language {
+                    let row = f.rows[w.frames[0]] as usize;
+                    out.extend_from_slice(&f.data[row * len..(row + 1) * len]);
+                    continue;
+                }
                 for &t in &w.frames[..p.n_obs_steps] {
                     if f.kind == FeatureKind::Rgb {
                         let [h, wd] = f.image_hw;
@@ -583,9 +664,12 @@ mod tests {
     #[test]
     fn several_datasets_share_one_normaliser_and_are_drawn_as_configured() {
         let mut cfg = Config::load("tiny", &["data.val_ratio=0.0".to_string()]).unwrap();
-        let data =
-            TrainingData::from_buffers(vec![buffer("a", 6, 0.0, 0), buffer("b", 2, 10.0, 1)], &cfg)
-                .unwrap();
+        let data = TrainingData::from_buffers(
+            vec![buffer("a", 6, 0.0, 0), buffer("b", 2, 10.0, 1)],
+            &cfg,
+            None,
+        )
+        .unwrap();
         assert_eq!(data.n_episodes, 8);
         // One normaliser over both: the action range spans dataset a (|v| <= 0.04) and b (+10).
         let norm = data.normalizer.get("action").unwrap();
@@ -599,9 +683,12 @@ mod tests {
         assert_eq!(from_b(&data), 2 * per_episode);
         // Balanced: b's windows repeated up to a's count.
         cfg.data.sampling = DataSampling::Balanced;
-        let balanced =
-            TrainingData::from_buffers(vec![buffer("a", 6, 0.0, 0), buffer("b", 2, 10.0, 1)], &cfg)
-                .unwrap();
+        let balanced = TrainingData::from_buffers(
+            vec![buffer("a", 6, 0.0, 0), buffer("b", 2, 10.0, 1)],
+            &cfg,
+            None,
+        )
+        .unwrap();
         assert_eq!(from_b(&balanced), 6 * per_episode);
         assert_eq!(balanced.train.len(), 12 * per_episode);
         // Datasets whose arrays disagree are refused, naming the second one and the array.
@@ -609,7 +696,7 @@ mod tests {
         let st = other.arrays.get_mut("state").unwrap();
         st.shape[1] = 1;
         st.data.truncate(st.shape[0]);
-        let e = TrainingData::from_buffers(vec![buffer("a", 6, 0.0, 0), other], &cfg)
+        let e = TrainingData::from_buffers(vec![buffer("a", 6, 0.0, 0), other], &cfg, None)
             .unwrap_err()
             .to_string();
         assert!(

@@ -76,6 +76,58 @@ pub struct ReplayBuffer {
     pub arrays: BTreeMap<String, ArrayF32>,
     /// Loaded `uint8` image arrays by key.
     pub images: BTreeMap<String, ArrayU8>,
+    /// The instruction of every episode (language-conditioned datasets), from the root
+    /// `.zattrs`: `"instruction"` (one for all episodes) or `"episode_instructions"` (a list,
+    /// one per episode); empty when the dataset has none.
+    pub instructions: Vec<String>,
+}
+
+/// Most bytes of a root `.zattrs` read (instructions are short; this is not a data file).
+const MAX_ATTRS_BYTES: u64 = 16 << 20;
+
+/// The per-episode instructions of the buffer at `root` (see [`ReplayBuffer::instructions`]).
+fn read_instructions(root: &Path, n_episodes: usize) -> Result<Vec<String>> {
+    let path = root.join(".zattrs");
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    let text = crate::weights::read_text_bounded(&path, MAX_ATTRS_BYTES)?;
+    let attrs: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| dataset_err(&path, format!("not JSON: {e}")))?;
+    let bad = |reason: String| dataset_err(&path, reason);
+    match (attrs.get("instruction"), attrs.get("episode_instructions")) {
+        (Some(_), Some(_)) => Err(bad(
+            "has both `instruction` and `episode_instructions`; keep one".into(),
+        )),
+        (Some(one), None) => match one.as_str() {
+            Some(t) if !t.trim().is_empty() => Ok(vec![t.to_string(); n_episodes]),
+            _ => Err(bad(format!(
+                "`instruction` must be a non-empty string, got {one}"
+            ))),
+        },
+        (None, Some(list)) => {
+            let items = list
+                .as_array()
+                .ok_or_else(|| bad("`episode_instructions` must be a list of strings".into()))?;
+            if items.len() != n_episodes {
+                return Err(bad(format!(
+                    "`episode_instructions` has {} entries for {n_episodes} episodes",
+                    items.len()
+                )));
+            }
+            items
+                .iter()
+                .enumerate()
+                .map(|(i, v)| match v.as_str() {
+                    Some(t) if !t.trim().is_empty() => Ok(t.to_string()),
+                    _ => Err(bad(format!(
+                        "`episode_instructions[{i}]` must be a non-empty string, got {v}"
+                    ))),
+                })
+                .collect()
+        }
+        (None, None) => Ok(Vec::new()),
+    }
 }
 
 fn dataset_err(path: &Path, reason: impl Into<String>) -> Error {
@@ -392,11 +444,13 @@ impl ReplayBuffer {
             let arr = read_u8_array(&store, path, &format!("/data/{key}"), Some(total))?;
             images.insert(key.to_string(), arr);
         }
+        let instructions = read_instructions(path, episode_ends.len())?;
         Ok(Self {
             path: path.to_path_buf(),
             episode_ends,
             arrays,
             images,
+            instructions,
         })
     }
 
@@ -448,6 +502,22 @@ impl ReplayBuffer {
                     ));
                 }
             }
+            if b.instructions.is_empty() != out.instructions.is_empty() {
+                let (with, without) = if b.instructions.is_empty() {
+                    (&out.path, &b.path)
+                } else {
+                    (&b.path, &out.path)
+                };
+                return Err(dataset_err(
+                    without,
+                    format!(
+                        "has no instructions (root .zattrs `instruction`) but {} has: datasets \
+                         trained together either all carry instructions or none do",
+                        with.display()
+                    ),
+                ));
+            }
+            out.instructions.extend(b.instructions);
             let offset = out.episode_ends.last().copied().unwrap_or(0);
             out.episode_ends
                 .extend(b.episode_ends.iter().map(|e| e + offset));
@@ -492,16 +562,29 @@ impl ReplayBuffer {
         episode_ends: &[usize],
         arrays: &BTreeMap<String, ArrayF32>,
     ) -> Result<()> {
-        Self::write_with_images(path, episode_ends, arrays, &BTreeMap::new())
+        Self::write_with_images(path, episode_ends, arrays, &BTreeMap::new(), &[])
     }
 
-    /// As [`write`](Self::write), plus `uint8` image arrays stored as `|u1`.
+    /// As [`write`](Self::write), plus `uint8` image arrays stored as `|u1` and, when
+    /// `instructions` is not empty, one instruction per episode in the root `.zattrs`
+    /// (`instruction` when they are all the same, else `episode_instructions`).
     pub fn write_with_images(
         path: &Path,
         episode_ends: &[usize],
         arrays: &BTreeMap<String, ArrayF32>,
         images: &BTreeMap<String, ArrayU8>,
+        instructions: &[String],
     ) -> Result<()> {
+        if !instructions.is_empty() && instructions.len() != episode_ends.len() {
+            return Err(dataset_err(
+                path,
+                format!(
+                    "{} instructions for {} episodes",
+                    instructions.len(),
+                    episode_ends.len()
+                ),
+            ));
+        }
         let total = *episode_ends
             .last()
             .ok_or_else(|| dataset_err(path, "no episodes to write"))?;
@@ -525,6 +608,15 @@ impl ReplayBuffer {
                 std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
                 std::fs::write(dir.join(".zgroup"), "{\n    \"zarr_format\": 2\n}")
                     .map_err(|e| Error::io(&dir, e))?;
+            }
+            if let Some(first) = instructions.first() {
+                let attrs = if instructions.iter().all(|i| i == first) {
+                    serde_json::json!({ "instruction": first })
+                } else {
+                    serde_json::json!({ "episode_instructions": instructions })
+                };
+                let file = tmp.join(".zattrs");
+                std::fs::write(&file, format!("{attrs:#}")).map_err(|e| Error::io(&file, e))?;
             }
             let store =
                 Arc::new(FilesystemStore::new(&tmp).map_err(|e| dataset_err(&tmp, e.to_string()))?);

@@ -21,7 +21,7 @@ use super::{
 };
 use crate::config::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
-use crate::nn::trunk::Trunk;
+use crate::nn::trunk::{Context, Trunk};
 
 /// Settings of the ManiFlow objective (`[objective]` with `kind = "maniflow"`, SPEC section 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -196,7 +196,7 @@ impl ConsistencyFlowObjective {
     pub fn inputs_and_targets(
         &self,
         teacher: Trunk<'_>,
-        teacher_ctx: Tensor<3>,
+        teacher_ctx: Context,
         actions: Tensor<3>,
         draws: &ObjectiveDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
@@ -243,8 +243,7 @@ impl ConsistencyFlowObjective {
                 x_t1.clone(),
                 t1_col.clone(),
                 column(&teacher_dt, &device),
-                teacher_ctx.narrow(0, nf, nc),
-                None,
+                &teacher_ctx.rows(nf, nc),
             );
             let one_minus_t1 = t1_col.neg().add_scalar(1.0).reshape([nc, 1, 1]);
             let x1_hat = x_t1 + v1 * one_minus_t1;
@@ -284,7 +283,7 @@ impl Objective for ConsistencyFlowObjective {
         let draws = self.draw(&mut rng, b, h * a);
         let (x_t, t, dt_in, target) = self.inputs_and_targets(
             inputs.teacher,
-            inputs.context.clone().detach().inner(),
+            inputs.context.detached(),
             inputs.actions.inner().to_device(&plain),
             &draws,
         );
@@ -292,8 +291,7 @@ impl Objective for ConsistencyFlowObjective {
             lift(x_t, &device),
             lift(t, &device),
             lift(dt_in, &device),
-            inputs.context,
-            None,
+            &inputs.context,
         );
         self.loss_parts(pred, lift(target, &device), draws.n_flow)
     }
@@ -340,8 +338,12 @@ mod tests {
             &device,
         );
         let ctx = Tensor::<3>::zeros([2, 1, 3], &device);
-        let (x_t, t, dt_in, target) =
-            obj.inputs_and_targets(Trunk::Ditx(&teacher), ctx, actions, &draws);
+        let (x_t, t, dt_in, target) = obj.inputs_and_targets(
+            Trunk::Ditx(&teacher),
+            Context::from_tokens(ctx),
+            actions,
+            &draws,
+        );
         let x_t = x_t.into_data().try_to_vec::<f32>().unwrap();
         let target = target.into_data().try_to_vec::<f32>().unwrap();
         // Flow row: x_t = 0.7 x0 + 0.3 x1, target x1 - x0.

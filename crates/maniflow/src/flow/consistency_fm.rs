@@ -130,8 +130,7 @@ impl Objective for ConsistencyFmObjective {
             x_r.clone(),
             col(&r),
             zeros.clone(),
-            inputs.context.clone().detach().inner(),
-            None,
+            &inputs.context.detached(),
         );
         let boundary = self.cfg.boundary as f32;
         let past: Vec<f32> = r.iter().map(|r| f32::from(*r >= boundary)).collect();
@@ -151,8 +150,7 @@ impl Objective for ConsistencyFmObjective {
             lift(x_t.clone(), &device),
             lift(col(&t), &device),
             lift(zeros, &device),
-            inputs.context,
-            None,
+            &inputs.context,
         );
         let s_minus_t: Vec<f32> = s.iter().zip(&t).map(|(s, t)| s - t).collect();
         let f_t =
@@ -204,7 +202,7 @@ impl ObjectiveSpec for ConsistencyFmObjective {
 mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
-    use crate::nn::trunk::Trunk;
+    use crate::nn::trunk::{Context, Trunk};
     use burn::tensor::Device;
 
     #[test]
@@ -246,7 +244,7 @@ mod tests {
         let parts = obj.loss(LossInputs {
             online: Trunk::Ditx(&net),
             teacher: Trunk::Ditx(&net),
-            context: Tensor::zeros([2, 1, 3], &device),
+            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
             actions,
             seed: 9,
         });

@@ -189,8 +189,7 @@ impl Objective for DdimObjective {
             lift(x_k, &device),
             lift(t, &device),
             lift(Tensor::zeros([b], &plain), &device),
-            inputs.context,
-            None,
+            &inputs.context,
         );
         LossParts {
             parts: vec![LossPart {
@@ -271,7 +270,7 @@ impl ObjectiveSpec for DdimObjective {
 mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
-    use crate::nn::trunk::Trunk;
+    use crate::nn::trunk::{Context, Trunk};
     use burn::tensor::Device;
 
     #[test]
@@ -333,7 +332,7 @@ mod tests {
         let parts = obj.loss(LossInputs {
             online: Trunk::Ditx(&net),
             teacher: Trunk::Ditx(&net),
-            context: Tensor::zeros([2, 1, 3], &device),
+            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
             actions,
             seed: 5,
         });

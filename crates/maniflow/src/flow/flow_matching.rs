@@ -128,8 +128,7 @@ impl Objective for FlowMatchingObjective {
             lift(x_t, &device),
             lift(t, &device),
             lift(Tensor::zeros([b], &plain), &device),
-            inputs.context,
-            None,
+            &inputs.context,
         );
         LossParts {
             parts: vec![LossPart {
@@ -163,7 +162,7 @@ impl ObjectiveSpec for FlowMatchingObjective {
 mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
-    use crate::nn::trunk::Trunk;
+    use crate::nn::trunk::{Context, Trunk};
     use burn::tensor::Device;
 
     #[test]
@@ -186,7 +185,7 @@ mod tests {
         let parts = obj.loss(LossInputs {
             online: Trunk::Ditx(&net),
             teacher: Trunk::Ditx(&net),
-            context: Tensor::zeros([2, 1, 3], &device),
+            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
             actions,
             seed: 7,
         });

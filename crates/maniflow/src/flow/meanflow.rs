@@ -28,7 +28,7 @@ use super::{
     ObjectiveSettings, ObjectiveSpec,
 };
 use crate::error::{Error, Result};
-use crate::nn::trunk::Trunk;
+use crate::nn::trunk::{Context, Trunk};
 
 /// Settings of MeanFlow (`[objective]` with `kind = "meanflow"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -158,7 +158,7 @@ impl MeanFlowObjective {
     pub fn inputs_and_targets(
         &self,
         net: Trunk<'_>,
-        context: Tensor<3>,
+        context: Context,
         actions: Tensor<3>,
         draws: &MeanFlowDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
@@ -184,7 +184,7 @@ impl MeanFlowObjective {
                     rows(x_t.clone()),
                     t.clone().narrow(0, n_flow, m),
                     s.clone().narrow(0, n_flow, m),
-                    rows(context),
+                    context.rows(n_flow, m),
                     rows(v.clone()),
                     ones.clone(),
                     ones.neg(),
@@ -245,7 +245,7 @@ impl Objective for MeanFlowObjective {
         };
         let (x_t, t, s, target) = self.inputs_and_targets(
             Trunk::Ditx(&frozen),
-            inputs.context.clone().detach().inner(),
+            inputs.context.detached(),
             inputs.actions.inner().to_device(&plain),
             &draws,
         );
@@ -253,8 +253,7 @@ impl Objective for MeanFlowObjective {
             lift(x_t, &device),
             lift(t, &device),
             lift(s, &device),
-            inputs.context,
-            None,
+            &inputs.context,
         );
         self.loss_parts(pred, lift(target, &device), draws.n_flow)
     }
@@ -331,8 +330,12 @@ mod tests {
             &device,
         );
         let ctx = Tensor::<3>::ones([2, 1, 3], &device);
-        let (x_t, t, s, target) =
-            objective(0.5).inputs_and_targets(Trunk::Ditx(&net), ctx.clone(), actions, &draws);
+        let (x_t, t, s, target) = objective(0.5).inputs_and_targets(
+            Trunk::Ditx(&net),
+            Context::from_tokens(ctx.clone()),
+            actions,
+            &draws,
+        );
         let target = target.into_data().try_to_vec::<f32>().unwrap();
         // Flow row: target v = x1 - x0.
         assert!((target[0] - 0.5).abs() < 1e-6 && (target[1] - 1.0).abs() < 1e-6);

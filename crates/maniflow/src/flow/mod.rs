@@ -30,7 +30,7 @@ pub use sampling::{euler_sample, CachedNetwork, DtMode};
 pub use time_sampler::{TimeSampler, TimeSamplerKind};
 
 use crate::error::Result;
-use crate::nn::trunk::Trunk;
+use crate::nn::trunk::{Context, Trunk};
 
 /// One named part of a training loss: the mean over `count` elements.
 #[derive(Debug, Clone)]
@@ -135,9 +135,10 @@ pub struct LossInputs<'a> {
     pub online: Trunk<'a>,
     /// A frozen network for targets (the EMA network), on the plain device.
     pub teacher: Trunk<'a>,
-    /// Context tokens from the online encoder, `[batch, context_len, token_dim]`, on the
-    /// training device (gradients flow into the encoder through them).
-    pub context: Tensor<3>,
+    /// Context from the online encoder (tokens `[batch, context_len, token_dim]`, instruction
+    /// embeddings for language policies), on the training device (gradients flow into the
+    /// encoder through the tokens).
+    pub context: Context,
     /// Normalised action chunks, `[batch, horizon, action_dim]`, on the training device.
     pub actions: Tensor<3>,
     /// Seed of every random draw of this loss (noise, t, dt).

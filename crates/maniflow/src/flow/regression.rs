@@ -48,7 +48,7 @@ impl Objective for RegressionObjective {
         let [b, h, a] = inputs.actions.dims();
         let x = inputs.actions.zeros_like();
         let pred = Self::head(
-            &mut CachedNetwork::from_tokens(inputs.online, inputs.context),
+            &mut CachedNetwork::from_context(inputs.online, inputs.context),
             x,
         );
         LossParts {
@@ -86,7 +86,7 @@ impl ObjectiveSpec for RegressionObjective {
 mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
-    use crate::nn::trunk::Trunk;
+    use crate::nn::trunk::{Context, Trunk};
     use burn::tensor::Device;
 
     #[test]
@@ -97,7 +97,7 @@ mod tests {
         let parts = RegressionObjective.loss(LossInputs {
             online: Trunk::Ditx(&net),
             teacher: Trunk::Ditx(&net),
-            context: Tensor::zeros([2, 1, 3], &device),
+            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
             actions,
             seed: 0,
         });

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::nn::attention::CrossKv;
 use crate::nn::ditx::{Ditx, EmbeddedContext};
 use crate::nn::inference::{DitxEngine, HostContext};
-use crate::nn::trunk::Trunk;
+use crate::nn::trunk::{Context, Trunk};
 use crate::nn::unet::{flatten_context, ConditionalUnet1d};
 
 /// How the step size dt is shown to the network.
@@ -94,17 +94,14 @@ impl<'a> CachedNetwork<'a> {
         }
     }
 
-    /// Either trunk on Burn's ops, from an observation's context tokens.
-    ///
-    /// # Shapes
-    /// - context: `[batch, tokens, token_dim]` (the encoder's output)
-    pub fn from_tokens(trunk: Trunk<'a>, context: Tensor<3>) -> Self {
+    /// Either trunk on Burn's ops, from an observation's context (the encoders' output).
+    pub fn from_context(trunk: Trunk<'a>, ctx: Context) -> Self {
         match trunk {
-            Trunk::Ditx(net) => Self::new(net, &net.embed_context(context, None)),
+            Trunk::Ditx(net) => Self::new(net, &net.embed_context(ctx.tokens, ctx.lang)),
             Trunk::Unet(net) => Self {
                 inner: Inner::Unet {
                     net,
-                    global: flatten_context(context),
+                    global: flatten_context(ctx.tokens),
                 },
             },
         }

@@ -29,7 +29,7 @@ use super::{
 };
 use crate::config::{finite, unit_interval};
 use crate::error::{Error, Result};
-use crate::nn::trunk::Trunk;
+use crate::nn::trunk::{Context, Trunk};
 
 /// Settings of the shortcut objective (`[objective]` with `kind = "shortcut"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -131,7 +131,7 @@ impl ShortcutObjective {
     pub fn inputs_and_targets(
         &self,
         teacher: Trunk<'_>,
-        teacher_ctx: Tensor<3>,
+        teacher_ctx: Context,
         actions: Tensor<3>,
         draws: &ShortcutDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
@@ -149,20 +149,14 @@ impl ShortcutObjective {
         if nb > 0 {
             let half: Vec<f32> = draws.step[nf..].iter().map(|s| s / 2.0).collect();
             let t_b = &draws.t[nf..];
-            let ctx = teacher_ctx.narrow(0, nf, nb);
+            let ctx = teacher_ctx.rows(nf, nb);
             let d = column(&half, &device);
             let x = x_t.clone().narrow(0, nf, nb);
-            let v1 = teacher.forward(
-                x.clone(),
-                column(t_b, &device),
-                d.clone(),
-                ctx.clone(),
-                None,
-            );
+            let v1 = teacher.forward(x.clone(), column(t_b, &device), d.clone(), &ctx);
             let d3 = d.clone().reshape([nb, 1, 1]);
             let x2 = x + v1.clone() * d3;
             let t2: Vec<f32> = t_b.iter().zip(&half).map(|(t, d)| t + d).collect();
-            let v2 = teacher.forward(x2, column(&t2, &device), d, ctx, None);
+            let v2 = teacher.forward(x2, column(&t2, &device), d, &ctx);
             let clip = self.cfg.clip_target;
             targets.push(((v1 + v2) / 2.0).clamp(-clip, clip));
         }
@@ -191,7 +185,7 @@ impl Objective for ShortcutObjective {
         let draws = self.draw(inputs.seed, b, h * a);
         let (x_t, t, step, target) = self.inputs_and_targets(
             inputs.teacher,
-            inputs.context.clone().detach().inner(),
+            inputs.context.detached(),
             inputs.actions.inner().to_device(&plain),
             &draws,
         );
@@ -199,8 +193,7 @@ impl Objective for ShortcutObjective {
             lift(x_t, &device),
             lift(t, &device),
             lift(step, &device),
-            inputs.context,
-            None,
+            &inputs.context,
         );
         two_part_mse(
             pred,
@@ -294,7 +287,7 @@ mod tests {
             TensorData::new(vec![0.0f32, 1.0, 2.0, -2.0], [2, 1, 2]),
             &device,
         );
-        let ctx = Tensor::<3>::zeros([2, 1, 3], &device);
+        let ctx = Context::from_tokens(Tensor::<3>::zeros([2, 1, 3], &device));
         let (x_t, _t, step, target) =
             obj.inputs_and_targets(Trunk::Ditx(&teacher), ctx, actions, &draws);
         let x_t = x_t.into_data().try_to_vec::<f32>().unwrap();

@@ -16,6 +16,7 @@ use burn::tensor::Tensor;
 use super::attention::{merge_heads, split_heads, CrossAttention, SelfAttention, QK_NORM_EPS};
 use super::ditx::{AdaptiveLayerNorm, Ditx, DitxBlock};
 use super::embedding::{sinusoidal_freqs, TimestepEncoder};
+use super::trunk::Context;
 use super::Mlp;
 
 /// A value and its tangent (directional derivative), same shape.
@@ -235,19 +236,19 @@ impl Ditx {
     ///
     /// # Shapes
     /// - x, x_dot: `[batch, horizon, action_dim]`; t, step, t_dot, step_dot: `[batch]`;
-    ///   vis_cond: `[batch, context_len, token_dim]` -> two `[batch, horizon, action_dim]`
+    ///   context: see [`Context`] -> two `[batch, horizon, action_dim]`
     #[allow(clippy::too_many_arguments)]
     pub fn jvp(
         &self,
         x: Tensor<3>,
         t: Tensor<1>,
         step: Tensor<1>,
-        vis_cond: Tensor<3>,
+        context: Context,
         x_dot: Tensor<3>,
         t_dot: Tensor<1>,
         step_dot: Tensor<1>,
     ) -> Dual<3> {
-        let ctx = self.embed_context(vis_cond, None);
+        let ctx = self.embed_context(context.tokens, context.lang);
         let te = timestep(&self.flow_timestep_encoder, Dual::new(t, t_dot));
         let de = timestep(&self.flow_target_t_encoder, Dual::new(step, step_dot));
         let both = Dual::new(
@@ -339,7 +340,7 @@ mod tests {
                     x.clone(),
                     t.clone(),
                     s.clone(),
-                    ctx.clone(),
+                    Context::from_tokens(ctx.clone()),
                     x_dot.clone(),
                     t_dot.clone(),
                     s_dot.clone(),

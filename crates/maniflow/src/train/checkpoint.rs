@@ -205,7 +205,7 @@ fn read_config(dir: &Path) -> Result<(Config, Normalizer)> {
     // Every normalised feature (images are scaled by a fixed 1/255) and the actions.
     let channels: Vec<(String, Vec<usize>)> = features
         .iter()
-        .filter(|f| f.kind != FeatureKind::Rgb)
+        .filter(|f| !matches!(f.kind, FeatureKind::Rgb | FeatureKind::Language))
         .map(|f| {
             let c = f.channels();
             let allowed = if f.kind == FeatureKind::PointCloud {

@@ -22,7 +22,9 @@ use super::schedule::cosine_with_warmup;
 use crate::config::Config;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
+use crate::features::{FeatureKind, Features};
 use crate::flow::{LossInputs, LossParts, Objective};
+use crate::language::{InstructionEmbedder, TextEncoder};
 use crate::nn::trunk::Trunk;
 use crate::policy::{FeatureTensors, Policy, PolicyNet};
 use crate::rng::{stream_seed, Stream};
@@ -46,6 +48,9 @@ pub struct TrainOptions {
     /// Periodic closed-loop evaluation (`train.eval_every`), provided by the caller, who knows
     /// the environments.
     pub evaluator: Option<Evaluator>,
+    /// The text encoder of a language policy (its feature's `encoder`): it embeds every
+    /// distinct instruction of the data once, before training.
+    pub text_encoder: Option<Arc<dyn TextEncoder>>,
 }
 
 impl std::fmt::Debug for TrainOptions {
@@ -55,6 +60,7 @@ impl std::fmt::Debug for TrainOptions {
             .field("out_dir", &self.out_dir)
             .field("resume", &self.resume)
             .field("evaluator", &self.evaluator.is_some())
+            .field("text_encoder", &self.text_encoder)
             .finish()
     }
 }
@@ -143,21 +149,28 @@ struct IndexEntry {
     train_loss: Option<f64>,
 }
 
-/// The batch as network inputs (every feature `[size, n_obs_steps, frame_len]`) and actions
+/// The batch as network inputs (every feature `[size, n_obs_steps, frame_len]`, a language
+/// feature `[size, tokens, width]`) and actions
 /// `[size, horizon, action_dim]` on `device`.
 fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (FeatureTensors, Tensor<3>) {
     let p = &cfg.policy;
+    let features = Features::from_config(cfg);
     let inputs = b
         .features
         .iter()
         .map(|(name, values)| {
-            let len = values.len() / (b.size * p.n_obs_steps).max(1);
+            let shape = match features.get(name) {
+                // One instruction embedding per sample.
+                Some(f) if f.kind == FeatureKind::Language => [b.size, f.shape[0], f.shape[1]],
+                _ => [
+                    b.size,
+                    p.n_obs_steps,
+                    values.len() / (b.size * p.n_obs_steps).max(1),
+                ],
+            };
             (
                 name.clone(),
-                Tensor::from_data(
-                    TensorData::new(values.clone(), [b.size, p.n_obs_steps, len]),
-                    device,
-                ),
+                Tensor::from_data(TensorData::new(values.clone(), shape), device),
             )
         })
         .collect();
@@ -518,7 +531,24 @@ pub fn train(
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<TrainSummary> {
     cfg.validate()?;
-    let data = Arc::new(TrainingData::load_many(&opts.data_paths, cfg)?);
+    let language = match (Features::from_config(cfg).language(), &opts.text_encoder) {
+        (Some(f), Some(enc)) => Some(Arc::new(InstructionEmbedder::new(enc.clone(), f)?)),
+        (Some(f), None) => {
+            return Err(Error::Language {
+                name: f.name.clone(),
+                reason: format!(
+                    "training a language policy needs its text encoder (features.{}.encoder)",
+                    f.name
+                ),
+            })
+        }
+        (None, _) => None,
+    };
+    let data = Arc::new(TrainingData::load_many(
+        &opts.data_paths,
+        cfg,
+        language.as_deref(),
+    )?);
     let out = &opts.out_dir;
     let ckpt_dir = out.join("checkpoints");
     let device = opts.device.clone().inner();
@@ -663,7 +693,10 @@ pub fn train(
         }
         if let Some(evaluate) = opts.evaluator.as_mut() {
             if t.eval_every > 0 && (epoch_done && completed % t.eval_every == 0 || stopping) {
-                let policy = Policy::new(cfg.clone(), normalizer.clone(), state.ema.clone());
+                let mut policy = Policy::new(cfg.clone(), normalizer.clone(), state.ema.clone());
+                if let Some(l) = &language {
+                    policy = policy.with_instruction_embedder(l.clone());
+                }
                 for &n in &t.eval_steps {
                     let rate = evaluate(&policy, n)?;
                     writer.write(&MetricsLine {

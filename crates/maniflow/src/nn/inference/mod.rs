@@ -264,10 +264,16 @@ impl PolicyEngine {
     /// # Shapes
     /// - inputs: preprocessed features ([`FeatureTensors`]), batch `b`
     pub fn context(&self, net: &PolicyNet, inputs: &FeatureTensors, steps: usize) -> HostContext {
+        let lang = net
+            .language
+            .as_ref()
+            .and_then(|name| inputs.get(name))
+            .map(|l| (host(l), l.dims()[1]));
+        let lang = lang.as_ref().map(|(v, n)| (&v[..], *n));
         let Some(enc) = &self.obs else {
-            let tokens = net.encode(inputs);
+            let tokens = net.encode_tokens(inputs);
             let [b, len, _] = tokens.dims();
-            return self.ditx.context(&host(&tokens), b, len, steps);
+            return self.ditx.context(&host(&tokens), lang, b, len, steps);
         };
         let (points, state) = (&inputs[&enc.inputs.0], &inputs[&enc.inputs.1]);
         let [b, steps, frame] = points.dims();
@@ -276,7 +282,9 @@ impl PolicyEngine {
         let (points, state) = (host(points), host(state));
         TeamPool::global().run(self.ditx.solo, |team| {
             let (tokens, _) = enc.tokens(&points, &state, b, steps, team);
-            let ctx = self.ditx.context_from_tokens(&tokens, b, len, steps, team);
+            let ctx = self
+                .ditx
+                .context_from_tokens(&tokens, lang, b, len, steps, team);
             team.is_leader().then_some(ctx)
         })
     }
@@ -310,6 +318,8 @@ pub struct DitxEngine {
     context_pos_emb: Vec<f32>,
     /// `global_cond` and its (observation steps, tokens per step).
     global_cond: Option<(PackedLinear, (usize, usize))>,
+    /// `lang_adaptor` (instruction token embeddings -> width), for language policies.
+    lang_adaptor: Option<HostMlp>,
     time_encoders: [HostMlp; 2],
     time_adaptor: PackedLinear,
     blocks: Vec<Block>,
@@ -406,6 +416,10 @@ impl DitxEngine {
                 .as_ref()
                 .zip(net.global_layout)
                 .map(|(l, layout)| (pack(l, precision), layout)),
+            lang_adaptor: net
+                .lang_adaptor
+                .as_ref()
+                .map(|m| HostMlp::new(m, precision)),
             time_encoders: [
                 time_mlp(&net.flow_timestep_encoder, precision),
                 time_mlp(&net.flow_target_t_encoder, precision),
@@ -436,15 +450,17 @@ impl DitxEngine {
 
     /// Everything sampling with `steps` network calls needs from one observation's context
     /// tokens: the observation part of the condition, and either the embedded tokens' keys and
-    /// values of every block (as [`Ditx::embed_context`] then [`Ditx::context_kv`], without
-    /// language tokens) or, for few steps at batch 1, the embedded tokens themselves to attend
-    /// through the weights.
+    /// values of every block (as [`Ditx::embed_context`] then [`Ditx::context_kv`]) or, for few
+    /// steps at batch 1, the embedded tokens themselves to attend through the weights. A
+    /// language policy's instruction embeddings (`lang`, with their token count) go through
+    /// `lang_adaptor` and follow the observation tokens, without positional embedding.
     ///
     /// # Shapes
-    /// - tokens: `[batch, len, token_dim]`
+    /// - tokens: `[batch, len, token_dim]`, lang: `[batch, lang_len, lang_width]`
     pub fn context_from_tokens(
         &self,
         tokens: &[f32],
+        lang: Option<(&[f32], usize)>,
         batch: usize,
         len: usize,
         steps: usize,
@@ -469,6 +485,21 @@ impl DitxEngine {
                 *v += p;
             }
         }
+        let (vis, len) = match (lang, &self.lang_adaptor) {
+            (Some((lang, lang_len)), Some(adaptor)) => {
+                let l = adaptor.forward(lang, batch * lang_len, gelu_tanh, team);
+                let all: Vec<f32> = (0..batch)
+                    .flat_map(|b| {
+                        vis[b * len * w..(b + 1) * len * w]
+                            .iter()
+                            .chain(&l[b * lang_len * w..(b + 1) * lang_len * w])
+                            .copied()
+                    })
+                    .collect();
+                (all, len + lang_len)
+            }
+            _ => (vis, len),
+        };
         let through = batch == 1
             && steps * THROUGH_WEIGHTS_TOKENS_PER_STEP <= len
             && self.blocks.iter().all(|b| b.through.is_some());
@@ -521,9 +552,16 @@ impl DitxEngine {
     }
 
     /// As [`DitxEngine::context_from_tokens`], on the engine's threads.
-    pub fn context(&self, tokens: &[f32], batch: usize, len: usize, steps: usize) -> HostContext {
+    pub fn context(
+        &self,
+        tokens: &[f32],
+        lang: Option<(&[f32], usize)>,
+        batch: usize,
+        len: usize,
+        steps: usize,
+    ) -> HostContext {
         TeamPool::global().run(self.solo, |team| {
-            let ctx = self.context_from_tokens(tokens, batch, len, steps, team);
+            let ctx = self.context_from_tokens(tokens, lang, batch, len, steps, team);
             team.is_leader().then_some(ctx)
         })
     }
@@ -939,7 +977,7 @@ mod tests {
         let kv = net.context_kv(&ctx, &c);
         let want = host(&net.forward_cached(x.clone(), c, &kv));
         // The engine's own context from the tokens, against Burn's.
-        let host_ctx = engine.context(&host(&vis), batch, LEN, steps);
+        let host_ctx = engine.context(&host(&vis), None, batch, LEN, steps);
         assert_eq!(
             host_ctx.tokens.is_some(),
             batch == 1 && steps == 1 && !net.blocks.iter().any(|b| b.cross_attn.k_norm.is_some()),
