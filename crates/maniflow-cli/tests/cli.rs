@@ -247,30 +247,62 @@ fn synth_train_predict_and_bad_inputs() {
 #[test]
 fn converted_reference_predicts_like_pytorch() {
     let dir = tempfile::tempdir().unwrap();
-    for case in ["xyz", "rgb", "dp3"] {
+    for case in ["xyz", "rgb", "dp3", "lang"] {
         let fx = match case {
             // The authors' DP3 (U-Net + pooled PointNet + DDIM), issue 9.
             "dp3" => fixture("../parity_dp3/film"),
             _ => fixture(case),
         };
         let ckpt = dir.path().join(format!("ref_{case}"));
-        convert_fixture(&fx, &ckpt);
+        // The language case: the authors' T5 path with the tiny T5 fixture, one instruction
+        // per batch row.
+        let t5 =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../maniflow-text/tests/fixtures/t5_gated");
+        let mut prompts: Vec<String> = Vec::new();
+        if case == "lang" {
+            // The encoder's weights come from the state_dict (the authors re-initialise their
+            // T5's linear layers), its config and tokenizer from the folder it was loaded from.
+            ok(&[
+                "convert-reference",
+                "--state-dict",
+                s(&fx.join("state_dict.safetensors")),
+                "--config",
+                s(&fx.join("config.toml")),
+                "--text-encoder",
+                s(&t5),
+                "--out",
+                s(&ckpt),
+            ]);
+            assert!(ckpt.join("text_encoder/model.safetensors").is_file());
+            let meta: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(fx.join("config.json")).unwrap())
+                    .unwrap();
+            for text in meta["instructions"].as_array().unwrap() {
+                prompts.extend(["--prompt".to_string(), text.as_str().unwrap().to_string()]);
+            }
+            assert_eq!(prompts.len(), 6);
+        } else {
+            convert_fixture(&fx, &ckpt);
+        }
         let (expected, _) = read_safetensors(&fx.join("expected.safetensors")).unwrap();
+        let (obs, noise) = (fx.join("obs.safetensors"), fx.join("noise.safetensors"));
         for steps in ["1", "10"] {
             let out = dir.path().join(format!("{case}_{steps}.safetensors"));
-            ok(&[
+            let mut args: Vec<&str> = vec![
                 "predict",
                 "--checkpoint",
                 s(&ckpt),
                 "--obs",
-                s(&fx.join("obs.safetensors")),
+                s(&obs),
                 "--noise",
-                s(&fx.join("noise.safetensors")),
+                s(&noise),
                 "--steps",
                 steps,
                 "--out",
                 s(&out),
-            ]);
+            ];
+            args.extend(prompts.iter().map(String::as_str));
+            ok(&args);
             let (got, _) = read_safetensors(&out).unwrap();
             for key in ["action_pred", "action"] {
                 let want = &expected[&format!("{key}_steps{steps}")];
@@ -284,6 +316,23 @@ fn converted_reference_predicts_like_pytorch() {
             }
         }
     }
+    // A language checkpoint carries its own (re-initialised) text encoder: converting it
+    // without naming the folder it was loaded from is refused, and nothing is written.
+    let fx = fixture("lang");
+    let e = fails(&[
+        "convert-reference",
+        "--state-dict",
+        s(&fx.join("state_dict.safetensors")),
+        "--config",
+        s(&fx.join("config.toml")),
+        "--out",
+        s(&dir.path().join("bad_lang")),
+    ]);
+    assert!(
+        e.contains("--text-encoder") && e.contains("model.language_encoder"),
+        "{e}"
+    );
+    assert!(!dir.path().join("bad_lang").exists());
     // A config that does not match the weights is refused with the tensor named.
     let fx = fixture("xyz");
     let e = fails(&[

@@ -83,16 +83,20 @@ fn tiny_policy(perturbed: bool) -> Policy {
     normalizer.keys.insert("action".into(), identity(2));
     let mut net = PolicyNet::new(&config, &device);
     if perturbed {
-        let mut tensors = maniflow::weights::collect(&net);
-        for (k, t) in tensors.values_mut().enumerate() {
-            for (i, x) in t.data.iter_mut().enumerate() {
-                *x = (0.37 * i as f32 + k as f32).sin() * 0.3;
-            }
-        }
-        net =
-            maniflow::weights::load_into(net, &tensors, std::path::Path::new("perturbed")).unwrap();
+        net = perturb(net);
     }
     Policy::new(config, normalizer, net)
+}
+
+/// `net` with every weight set to a non-trivial value.
+fn perturb(net: PolicyNet) -> PolicyNet {
+    let mut tensors = maniflow::weights::collect(&net);
+    for (k, t) in tensors.values_mut().enumerate() {
+        for (i, x) in t.data.iter_mut().enumerate() {
+            *x = (0.37 * i as f32 + k as f32).sin() * 0.3;
+        }
+    }
+    maniflow::weights::load_into(net, &tensors, std::path::Path::new("perturbed")).unwrap()
 }
 
 /// One request of client `c` at step `i`: a cloud and a state that differ by client and step.
@@ -545,4 +549,87 @@ fn image_policies_are_served_and_validated() {
     let e = reply(&mut ws).unwrap_err();
     assert!(e.contains("image") && e.contains("[16, 16, 3]"), "{e}");
     stop.store(true, Ordering::Relaxed);
+}
+
+/// Issue 8: a language policy reads the openpi `prompt` as its instruction. The metadata says
+/// it needs one; different prompts give different actions for the same observation; a
+/// connection that never sent one gets an error naming `prompt`, and a later request without
+/// one acts on the connection's latest prompt.
+#[test]
+fn language_policies_read_the_prompt() {
+    let device = Device::flex();
+    let text = "name = \"lang\"\n[policy]\nhorizon = 4\nn_obs_steps = 2\nn_action_steps = 3\n\
+                action_dim = 2\n[features.point_cloud]\nkind = \"point_cloud\"\nshape = [0, 3]\n\
+                [features.agent_pos]\nkind = \"low_dim\"\nshape = [3]\n\
+                [features.instruction]\nkind = \"language\"\nshape = [4, 8]\nencoder = \"words\"\n\
+                [encoder]\ncontext_points = 8\noutput_dim = 16\nstate_mlp = [8]\n\
+                [model]\nn_layer = 1\nn_head = 2\nn_emb = 32\ntime_embed_dim = 16\n";
+    let config = Config::from_toml_str(text, "lang.toml", &[]).unwrap();
+    let mut normalizer = Normalizer::default();
+    normalizer.keys.insert("point_cloud".into(), identity(3));
+    normalizer.keys.insert("agent_pos".into(), identity(3));
+    normalizer.keys.insert("action".into(), identity(2));
+    let net = perturb(PolicyNet::new(&config, &device));
+    let encoder = maniflow::language::testing::WordHashEncoder {
+        width: 8,
+        max_tokens: 8,
+    };
+    let policy = Policy::new(config, normalizer, net)
+        .with_text_encoder(Arc::new(encoder))
+        .unwrap();
+    let (port, stop, _server) = serve(policy, Execution::Chunk, 1);
+    let request = |prompt: Option<Value>| {
+        let pc: Vec<f32> = (0..60).map(|i| (i % 7) as f32 * 0.1).collect();
+        let mut fields = vec![
+            (
+                "point_cloud".into(),
+                wire::f32_array(&[2, 20, 3], &[&pc[..], &pc[..]].concat()),
+            ),
+            ("agent_pos".into(), wire::f32_array(&[2, 3], &[0.2; 6])),
+        ];
+        fields.extend(prompt.map(|p| ("prompt".into(), p)));
+        wire::pack(&Value::Map(fields))
+    };
+    let (mut ws, meta) = connect(port);
+    assert_eq!(map_get(&meta, "requires_prompt").as_bool(), Some(true));
+    let observation = map_get(&meta, "observation").as_map().unwrap();
+    assert!(
+        observation
+            .iter()
+            .all(|(k, _)| k.as_str() != Some("instruction")),
+        "the instruction is the prompt, not an observation array: {meta}"
+    );
+    let e = actions_or_error(&mut ws, request(None)).unwrap_err();
+    assert!(e.contains("prompt") && e.contains("instruction"), "{e}");
+
+    // Each connection's first request draws the same noise: only the prompt differs.
+    let first = |prompt: &str| {
+        let (mut ws, _) = connect(port);
+        let a = actions_or_error(&mut ws, request(Some(prompt.into()))).unwrap();
+        (ws, a)
+    };
+    let (_, left) = first("go left");
+    let (mut ws, right) = first("go right");
+    assert_ne!(left, right, "the prompt must change the actions");
+    assert_eq!(first("go right").1, right);
+    // A second request without a prompt acts on the connection's latest one: as if it had sent
+    // it again (same step, so the same noise), not as another prompt would.
+    let again = actions_or_error(&mut ws, request(None)).unwrap();
+    let second = |prompt: &str| {
+        let (mut ws, _) = first("go right");
+        actions_or_error(&mut ws, request(Some(prompt.into()))).unwrap()
+    };
+    assert_eq!(again, second("go right"));
+    assert_ne!(again, second("go left"));
+    let e = actions_or_error(&mut ws, request(Some(Value::from(3)))).unwrap_err();
+    assert!(e.contains("prompt") && e.contains("string"), "{e}");
+    stop.store(true, Ordering::Relaxed);
+}
+
+/// The reply's actions, or the server's error text.
+fn actions_or_error(ws: &mut Ws, request: Vec<u8>) -> Result<Vec<f32>, String> {
+    ws.send(Message::Binary(request.into())).unwrap();
+    let r = reply(ws)?;
+    let a = NdArray::from_value(map_get(&r, "actions"), "actions").unwrap();
+    Ok(a.to_f32("actions").unwrap())
 }

@@ -387,7 +387,8 @@ pub struct TrainConfig {
     /// Closed-loop evaluation of the EMA policy every this many epochs (0: never); needs
     /// `eval_env`.
     pub eval_every: usize,
-    /// Environment for periodic evaluation, e.g. `sim:push`.
+    /// Environment for periodic evaluation, e.g. `sim:push`; several separated by commas
+    /// (`"metaworld:button-press,metaworld:reach"`), scored by their mean success rate.
     pub eval_env: Option<String>,
     /// Episodes per periodic evaluation.
     pub eval_episodes: usize,
@@ -446,6 +447,10 @@ pub const PRESETS: &[(&str, &str)] = &[
     (
         "metaworld_cpu",
         include_str!("../../../configs/metaworld_cpu.toml"),
+    ),
+    (
+        "metaworld_cpu_multitask",
+        include_str!("../../../configs/metaworld_cpu_multitask.toml"),
     ),
     ("adroit", include_str!("../../../configs/adroit.toml")),
     ("dexart", include_str!("../../../configs/dexart.toml")),

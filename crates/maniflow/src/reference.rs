@@ -40,9 +40,13 @@ use crate::weights::{load_into, HostTensor};
 
 /// Renames one PyTorch key; `None` for keys that carry no parameter of ours.
 pub fn map_name(name: &str) -> Option<String> {
+    // The frozen text encoder of a language-conditioned policy (`model.language_encoder.*`,
+    // T5) is not part of the policy's weights: maniflow loads it from its own folder
+    // (`features.<name>.encoder`).
     if name == "_dummy_variable"
         || name.contains(".cond_modulation.")
         || name.starts_with("normalizer.")
+        || name.starts_with("model.language_encoder.")
     {
         return None;
     }
@@ -330,7 +334,7 @@ pub fn policy_from_state_dict(
     let net = load_into(net, &mapped, source)?;
     let mut normalized: Vec<String> = features
         .iter()
-        .filter(|f| f.kind != FeatureKind::Rgb)
+        .filter(|f| !matches!(f.kind, FeatureKind::Rgb | FeatureKind::Language))
         .map(|f| f.name.clone())
         .collect();
     normalized.push(keys::ACTION.to_string());

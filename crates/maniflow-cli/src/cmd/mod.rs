@@ -30,7 +30,7 @@ pub fn load_acting_policy(
     let policy = checkpoint::load_policy(&dir, device)
         .and_then(|p| p.with_inference(inference))
         .with_context(|| format!("loading {}", dir.display()))?;
-    let policy = match text_encoder(&policy.config)? {
+    let policy = match text_encoder(&policy.config, Some(&dir))? {
         Some(enc) => policy
             .with_text_encoder(enc)
             .with_context(|| format!("the text encoder of {}", dir.display()))?,
@@ -48,17 +48,26 @@ pub fn load_acting_policy(
     Ok((policy, steps))
 }
 
-/// The text encoder a language policy's config names (`features.<name>.encoder`: an installed
-/// encoder or a model folder), loaded once; `None` for a policy without language.
+/// The text encoder a language policy's config names (`features.<name>.encoder`: a folder
+/// inside `checkpoint` (a converted reference checkpoint carries its own), a model folder, or
+/// an installed encoder's name), loaded once; `None` for a policy without language.
 pub fn text_encoder(
     cfg: &maniflow::Config,
+    checkpoint: Option<&std::path::Path>,
 ) -> anyhow::Result<Option<std::sync::Arc<dyn maniflow::language::TextEncoder>>> {
     let features = maniflow::features::Features::from_config(cfg);
     let Some(f) = features.language() else {
         return Ok(None);
     };
     let name = f.encoder.as_deref().unwrap_or_default();
-    let enc = maniflow_text::install::load(name).with_context(|| {
+    let inside = checkpoint
+        .map(|dir| dir.join(name))
+        .filter(|p| p.is_dir() && !std::path::Path::new(name).is_absolute());
+    let enc = match inside {
+        Some(dir) => maniflow_text::TextEncoder::load(&dir),
+        None => maniflow_text::install::load(name),
+    }
+    .with_context(|| {
         format!(
             "loading text encoder `{name}` (features.{}.encoder)",
             f.name

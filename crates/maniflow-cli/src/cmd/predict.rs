@@ -68,7 +68,7 @@ pub fn run(args: Args) -> Result<()> {
     let mut policy = checkpoint::load_policy(&dir, &device)
         .and_then(|p| p.with_inference(args.inference))
         .with_context(|| format!("loading {}", dir.display()))?;
-    if let Some(enc) = super::text_encoder(&policy.config)? {
+    if let Some(enc) = super::text_encoder(&policy.config, Some(&dir))? {
         policy = policy.with_text_encoder(enc)?;
     }
     let (mut obs, _) = read_safetensors(&args.obs)?;

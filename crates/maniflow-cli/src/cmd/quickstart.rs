@@ -78,7 +78,7 @@ fn train_run(
         resume,
         device: device.clone(),
         evaluator: None,
-        text_encoder: super::text_encoder(&cfg)?,
+        text_encoder: super::text_encoder(&cfg, None)?,
     };
     let summary = super::train::train_with_progress(&cfg, &mut opts)
         .with_context(|| format!("training {name}"))?;

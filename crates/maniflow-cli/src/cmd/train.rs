@@ -153,9 +153,21 @@ pub fn periodic_evaluator(
             reason: format!("{e:#}"),
         }
     };
-    if let Some(task) = env.strip_prefix("metaworld:") {
+    // Several environments (a multi-task policy): `train.eval_env = "A,B,..."`, scored by the
+    // mean of their success rates; each one's report is kept.
+    let envs: Vec<String> = env.split(',').map(|e| e.trim().to_string()).collect();
+    let tasks: Vec<Option<String>> = envs
+        .iter()
+        .map(|e| e.strip_prefix("metaworld:").map(str::to_string))
+        .collect();
+    if tasks.iter().any(Option::is_some) {
+        let Some(tasks) = tasks.into_iter().collect::<Option<Vec<String>>>() else {
+            anyhow::bail!(
+                "train.eval_env = {env:?}: MetaWorld tasks and other environments cannot be \
+                 evaluated together"
+            );
+        };
         crate::python::interpreter().context("train.eval_env = metaworld:...")?;
-        let task = task.to_string();
         let reports = out_dir.join("evals");
         let device = device.clone();
         let mut server: Option<crate::metaworld::MetaWorldEvaluator> = None;
@@ -175,16 +187,26 @@ pub fn periodic_evaluator(
                 };
                 let s = server.insert(s);
                 count += 1;
-                let out = reports.join(format!("eval_{count:03}_steps{steps}.json"));
-                let report = s.run(&task, episodes, seed, &out, true)?;
-                report["success_rate"]
-                    .as_f64()
-                    .context("the client report has no success_rate")
+                let mut total = 0.0;
+                for task in &tasks {
+                    let name = if tasks.len() == 1 {
+                        format!("eval_{count:03}_steps{steps}.json")
+                    } else {
+                        format!("eval_{count:03}_steps{steps}_{task}.json")
+                    };
+                    let report = s.run(task, episodes, seed, &reports.join(name), true)?;
+                    total += report["success_rate"]
+                        .as_f64()
+                        .context("the client report has no success_rate")?;
+                }
+                Ok(total / tasks.len() as f64)
             };
             run().map_err(&to_error)
         })));
     }
-    crate::envs::make(&env, crate::envs::SimView::Cloud { rgb: false })?;
+    for e in &envs {
+        crate::envs::make(e, crate::envs::SimView::Cloud { rgb: false })?;
+    }
     let device = device.clone();
     Ok(Some(Box::new(move |policy: &maniflow::Policy, steps| {
         let settings = maniflow::rollout::EvalSettings {
@@ -193,9 +215,13 @@ pub fn periodic_evaluator(
             steps,
             max_steps: None,
         };
-        crate::cmd::eval::run_eval(policy, &env, &settings, &device, false)
-            .map(|r| r.success_rate)
-            .map_err(&to_error)
+        let mut total = 0.0;
+        for e in &envs {
+            total += crate::cmd::eval::run_eval(policy, e, &settings, &device, false)
+                .map(|r| r.success_rate)
+                .map_err(&to_error)?;
+        }
+        Ok(total / envs.len() as f64)
     })))
 }
 
@@ -303,7 +329,7 @@ fn train_one(
         resume,
         device: device.clone(),
         evaluator,
-        text_encoder: super::text_encoder(cfg)?,
+        text_encoder: super::text_encoder(cfg, None)?,
     };
     let summary = train_with_progress(cfg, &mut opts).with_context(|| {
         let names: Vec<String> = data.iter().map(|d| d.display().to_string()).collect();

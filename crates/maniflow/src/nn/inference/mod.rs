@@ -933,6 +933,8 @@ mod tests {
 
     /// Context tokens: enough for one step through the weights.
     const LEN: usize = THROUGH_WEIGHTS_TOKENS_PER_STEP;
+    /// Instruction tokens of the language networks.
+    const LANG_LEN: usize = 5;
 
     fn net(cfg: &DitxConfig, global: bool, seed: u64) -> Ditx {
         net_with(cfg, global, seed, 0.1)
@@ -967,7 +969,16 @@ mod tests {
         engine.solo = false;
         let x = Tensor::<3>::random([batch, 4, 3], Distribution::Normal(0.0, 1.0), &device);
         let vis = Tensor::<3>::random([batch, LEN, 10], Distribution::Normal(0.0, 1.0), &device);
-        let ctx = net.embed_context(vis.clone(), None);
+        // Instruction tokens when the network has a language projection.
+        let lang = net.lang_adaptor.as_ref().map(|a| {
+            let d = a.fc1.weight.dims()[0];
+            Tensor::<3>::random(
+                [batch, LANG_LEN, d],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            )
+        });
+        let ctx = net.embed_context(vis.clone(), lang.clone());
         let (t, step) = (0.3, 0.5);
         let c = net.condition(
             Tensor::full([batch], t, &device),
@@ -977,7 +988,14 @@ mod tests {
         let kv = net.context_kv(&ctx, &c);
         let want = host(&net.forward_cached(x.clone(), c, &kv));
         // The engine's own context from the tokens, against Burn's.
-        let host_ctx = engine.context(&host(&vis), None, batch, LEN, steps);
+        let lang_host = lang.as_ref().map(host);
+        let host_ctx = engine.context(
+            &host(&vis),
+            lang_host.as_deref().map(|l| (l, LANG_LEN)),
+            batch,
+            LEN,
+            steps,
+        );
         assert_eq!(
             host_ctx.tokens.is_some(),
             batch == 1 && steps == 1 && !net.blocks.iter().any(|b| b.cross_attn.k_norm.is_some()),
@@ -1066,6 +1084,24 @@ mod tests {
         };
         let (err, size) = compare_with(&net(&cfg, true, 7), WeightPrecision::F32, 1, 1);
         assert!(err < 1e-5 * size.max(1.0), "{err} (output size {size})");
+    }
+
+    #[test]
+    fn engine_equals_burn_forward_with_language_tokens() {
+        let cfg = DitxConfig {
+            lang_feature_dim: Some(12),
+            ..cfg()
+        };
+        // Keys/values (batch 2) and attention through the weights (batch 1, one step).
+        for (batch, steps, seed) in [(2, 10, 8), (1, 1, 9)] {
+            let net = net(&cfg, true, seed);
+            let (err, size) = compare_with(&net, WeightPrecision::F32, batch, steps);
+            assert!(size > 1e-2, "{size}");
+            assert!(
+                err < 1e-5 * size.max(1.0),
+                "batch {batch}: {err} (size {size})"
+            );
+        }
     }
 
     #[test]
