@@ -58,6 +58,8 @@ class FakePolicy:
             "n_action_steps": args.n_action_steps,
             "n_obs_steps": 1,
         }
+        if args.require_prompt is not None:
+            self.metadata["requires_prompt"] = True
         self._counter = itertools.count()
 
     def new_session(self) -> "Session":
@@ -91,6 +93,8 @@ class Session:
                 raise ValueError(f"{key} must be float32, got {v.dtype}")
             if v.shape != shape:
                 raise ValueError(f"{key} has shape {list(v.shape)}, expected {list(shape)}")
+        if a.require_prompt is not None and obs.get("prompt") != a.require_prompt:
+            raise ValueError(f"prompt must be {a.require_prompt!r}, got {obs.get('prompt')!r}")
 
     def infer(self, obs: dict) -> dict:
         self.validate(obs)
@@ -185,6 +189,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--horizon", type=int, default=16)
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--channels", type=int, default=3)
+    p.add_argument("--require-prompt", default=None,
+                   help="act as a language-conditioned server: advertise requires_prompt and "
+                        "refuse requests whose `prompt` is not this text")
     return p.parse_args(argv)
 
 

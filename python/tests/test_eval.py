@@ -55,6 +55,17 @@ def test_eval_zeros_fails_full_length(tmp_path, fake_server_factory):
     assert r["successes"] == 0 and r["per_episode"][0]["length"] == 40 and r["policy_calls"] == 3
 
 
+def test_eval_sends_the_task_as_prompt_to_a_language_server(tmp_path, fake_server_factory):
+    """A server that requires a prompt gets the task name (the authors' MetaWorld instruction)
+    or the --prompt given; a wrong one fails the evaluation."""
+    out = tmp_path / "report.json"
+    with fake_server_factory("--mode", "zeros", "--require-prompt", "reach") as port:
+        p = run_eval(port, out, "--episodes", 1, "--max-steps", 10)
+        assert p.returncode == 0, p.stderr
+        p = run_eval(port, out, "--episodes", 1, "--max-steps", 10, "--prompt", "push")
+        assert p.returncode != 0 and "prompt" in p.stderr, p.stderr
+
+
 def test_eval_metadata_mismatch(tmp_path, fake_server_factory):
     out = tmp_path / "report.json"
     with fake_server_factory("--mode", "zeros", "--channels", "6") as port:

@@ -85,6 +85,8 @@ def test_demos_two_episodes(tmp_path):
     st, fs = root["data"]["state"][:], root["data"]["full_state"][:]
     np.testing.assert_allclose(st[:, :3], fs[:, :3], atol=1e-6)
     assert root.attrs["env"] == "metaworld:reach" and len(root.attrs["episode_seeds"]) == 2
+    # The instruction the authors' multi-task policies read: the task name.
+    assert root.attrs["instruction"] == "reach"
     assert not [x for x in tmp_path.iterdir() if x.name.startswith(".")]  # no temp leftovers
     # existing output is refused without --overwrite
     p = run_module("maniflow_envs.demos", "--task", "reach", "--episodes", 1, "--out", out,

@@ -485,6 +485,26 @@ mod tests {
                 "features.pc.shape",
             ),
             ("[features.cam]\nkind = \"depth\"\nshape = [84, 84]\n", "features.cam.kind"),
+            (
+                "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n[features.l]\nkind = \"language\"\nshape = [8, 32]\n",
+                "features.l.encoder",
+            ),
+            (
+                "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\nencoder = \"x\"\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n",
+                "features.pc.encoder",
+            ),
+            (
+                "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n[features.l]\nkind = \"language\"\nshape = [32]\nencoder = \"x\"\n",
+                "features.l.shape",
+            ),
+            (
+                "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n[features.l]\nkind = \"language\"\nshape = [8, 32]\nencoder = \"x\"\n[model]\nlang_feature_dim = 16\n",
+                "model.lang_feature_dim",
+            ),
+            (
+                "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n[features.l]\nkind = \"language\"\nshape = [8, 32]\nencoder = \"x\"\n[policy]\nnetwork = \"unet\"\n[encoder]\npointwise = false\ncontext_points = 512\n",
+                "features.l.kind",
+            ),
             ("[features.cam]\nkind = \"rgb\"\nshape = [84, 84, 4]\n", "features.cam.shape"),
             ("[features.s]\nkind = \"low_dim\"\nshape = [2]\n", "features"),
             (

@@ -750,6 +750,66 @@ mod tests {
     }
 
     #[test]
+    fn instructions_round_trip_and_bad_attributes_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut arrays = BTreeMap::new();
+        arrays.insert("action".to_string(), arr(vec![30, 2], |i| i as f32));
+        let ends = [10, 20, 30];
+        let write = |name: &str, instructions: &[&str]| {
+            let path = dir.path().join(name);
+            let texts: Vec<String> = instructions.iter().map(|s| s.to_string()).collect();
+            ReplayBuffer::write_with_images(&path, &ends, &arrays, &BTreeMap::new(), &texts)
+                .map(|_| path)
+        };
+        // One instruction for all episodes is stored once; different ones as a list.
+        let same = write("same.zarr", &["open the drawer"; 3]).unwrap();
+        let attrs = std::fs::read_to_string(same.join(".zattrs")).unwrap();
+        assert!(attrs.contains("\"instruction\""), "{attrs}");
+        let buf = ReplayBuffer::open(&same, &[]).unwrap();
+        assert_eq!(buf.instructions, vec!["open the drawer"; 3]);
+        let mixed = write("mixed.zarr", &["a", "b", "a"]).unwrap();
+        let buf = ReplayBuffer::open(&mixed, &[]).unwrap();
+        assert_eq!(buf.instructions, vec!["a", "b", "a"]);
+        // Concatenated datasets keep each episode's instruction.
+        let both = ReplayBuffer::concat(vec![
+            ReplayBuffer::open(&same, &[]).unwrap(),
+            ReplayBuffer::open(&mixed, &[]).unwrap(),
+        ])
+        .unwrap();
+        assert_eq!(both.instructions.len(), 6);
+        assert_eq!(both.instructions[3], "a");
+        assert!(write("short.zarr", &["a"]).is_err());
+        // A dataset without instructions has none; mixing it with one that has is an error.
+        let plain = dir.path().join("plain.zarr");
+        ReplayBuffer::write(&plain, &ends, &arrays).unwrap();
+        let none = ReplayBuffer::open(&plain, &[]).unwrap();
+        assert!(none.instructions.is_empty());
+        let e = ReplayBuffer::concat(vec![none, ReplayBuffer::open(&same, &[]).unwrap()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("plain.zarr") && e.contains("instructions"),
+            "{e}"
+        );
+        for (attrs, needle) in [
+            (
+                "{\"episode_instructions\": [\"a\", \"b\"]}",
+                "2 entries for 3 episodes",
+            ),
+            ("{\"instruction\": 3}", "non-empty string"),
+            (
+                "{\"instruction\": \"a\", \"episode_instructions\": []}",
+                "keep one",
+            ),
+            ("not json", "not JSON"),
+        ] {
+            std::fs::write(plain.join(".zattrs"), attrs).unwrap();
+            let e = ReplayBuffer::open(&plain, &[]).unwrap_err().to_string();
+            assert!(e.contains(".zattrs") && e.contains(needle), "{attrs}: {e}");
+        }
+    }
+
+    #[test]
     fn missing_episode_ends_and_keys_are_named() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("buf.zarr");
