@@ -383,7 +383,7 @@ fn sim_demos_train_eval_smoke() {
         "--set",
         "train.eval_every=2",
         "--set",
-        "train.eval_env=\"sim:push\"",
+        "train.eval_env=\"sim:push,sim:avoid\"",
         "--set",
         "train.eval_episodes=3",
         "--set",
@@ -411,6 +411,21 @@ fn sim_demos_train_eval_smoke() {
                 .map(|v| v["success_rate"].as_f64().unwrap())
                 .collect();
             assert_eq!(rates.len(), 2, "evaluations after epochs 2 and 4");
+            // Two environments: each evaluation is the mean of their reports.
+            for (k, rate) in rates.iter().enumerate() {
+                let n = 2 * k + j + 1;
+                let mut mean = 0.0;
+                for env in ["push", "avoid"] {
+                    let path = run.join(format!(
+                        "seed_{seed}/evals/eval_{n:03}_steps{steps}_{env}.json"
+                    ));
+                    let r: serde_json::Value =
+                        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+                    assert_eq!(r["env"], format!("sim:{env}"));
+                    mean += r["success_rate"].as_f64().unwrap() / 2.0;
+                }
+                assert!((mean - rate).abs() < 1e-12, "{mean} vs {rate}");
+            }
             let mean = rates.iter().sum::<f64>() / 2.0;
             let per_run: serde_json::Value = serde_json::from_str(
                 &std::fs::read_to_string(run.join(format!("seed_{seed}/eval_summary.json")))

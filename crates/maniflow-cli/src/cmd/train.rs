@@ -134,8 +134,9 @@ fn report(bar: &ProgressBar, plain: bool, line: String) {
 }
 
 /// The closed-loop evaluation asked for by `train.eval_every` / `train.eval_env`: the built-in
-/// simulator in-process, or MetaWorld through one policy server kept for the whole run (each
-/// evaluation's client report is kept under `<run>/evals/`).
+/// simulator in-process, or MetaWorld through one policy server kept for the whole run; with
+/// several environments the mean success rate (each evaluation's report is kept under
+/// `<run>/evals/`).
 pub fn periodic_evaluator(
     cfg: &Config,
     out_dir: &std::path::Path,
@@ -208,6 +209,8 @@ pub fn periodic_evaluator(
         crate::envs::make(e, crate::envs::SimView::Cloud { rgb: false })?;
     }
     let device = device.clone();
+    let reports = out_dir.join("evals");
+    let mut count = 0usize;
     Ok(Some(Box::new(move |policy: &maniflow::Policy, steps| {
         let settings = maniflow::rollout::EvalSettings {
             episodes,
@@ -215,11 +218,25 @@ pub fn periodic_evaluator(
             steps,
             max_steps: None,
         };
+        count += 1;
         let mut total = 0.0;
         for e in &envs {
-            total += crate::cmd::eval::run_eval(policy, e, &settings, &device, false)
-                .map(|r| r.success_rate)
+            let report = crate::cmd::eval::run_eval(policy, e, &settings, &device, false)
                 .map_err(&to_error)?;
+            let name = format!(
+                "eval_{count:03}_steps{steps}_{}.json",
+                e.trim_start_matches("sim:")
+            );
+            let write = || -> Result<()> {
+                std::fs::create_dir_all(&reports)?;
+                maniflow::weights::write_atomic(
+                    &reports.join(name),
+                    serde_json::to_string_pretty(&report)?.as_bytes(),
+                )?;
+                Ok(())
+            };
+            write().map_err(&to_error)?;
+            total += report.success_rate;
         }
         Ok(total / envs.len() as f64)
     })))
