@@ -65,7 +65,28 @@ def client(host, port, n):
     return {"ok": True, "metadata": md, "replies": replies, "error": error}
 
 
+def prompted(host, port):
+    """A language policy: the same observation with two prompts, each on a fresh connection (so
+    that both draw the same noise), then one without a prompt."""
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    rng = np.random.default_rng(0)
+    obs = {"point_cloud": rng.uniform(0.0, 0.5, (512, 3)).astype(np.float32),
+           "agent_pos": rng.uniform(0.0, 1.0, 9).astype(np.float32)}
+    actions, md = {}, None
+    for prompt in ("push the block left", "pick up the hammer"):
+        pol = WebsocketClientPolicy(host=host, port=int(port))
+        md = pol.get_server_metadata()
+        actions[prompt] = pol.infer({**obs, "prompt": prompt})["actions"].tolist()
+    error = None
+    try:
+        WebsocketClientPolicy(host=host, port=int(port)).infer(obs)
+    except RuntimeError as e:
+        error = str(e)
+    return {"metadata": md, "actions": actions, "error": error}
+
+
 if __name__ == "__main__":
     cmd = sys.argv[1]
-    out = {"dump": dump, "check": check, "client": client}[cmd](*sys.argv[2:])
+    out = {"dump": dump, "check": check, "client": client, "prompted": prompted}[cmd](*sys.argv[2:])
     print(json.dumps(out))

@@ -31,12 +31,8 @@ def maniflow_bin() -> str:
     pytest.fail("no maniflow binary: build it (cargo build -p maniflow-cli) or set MANIFLOW_BIN")
 
 
-@pytest.fixture
-def rust_server(tmp_path):
-    fx = ROOT / "crates/maniflow/tests/fixtures/parity/xyz"
-    ckpt = tmp_path / "ckpt"
-    subprocess.run([maniflow_bin(), "convert-reference", "--state-dict", str(fx / "state_dict.safetensors"),
-                    "--config", str(fx / "config.toml"), "--out", str(ckpt)], check=True, capture_output=True)
+def serve(ckpt):
+    """`maniflow serve` on a free port for `ckpt`: yields the port."""
     proc = subprocess.Popen([maniflow_bin(), "serve", "--checkpoint", str(ckpt), "--port", "0", "--points", "512",
                              "--steps", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -47,6 +43,26 @@ def rust_server(tmp_path):
     finally:
         proc.kill()
         proc.wait(timeout=10)
+
+
+@pytest.fixture
+def rust_server(tmp_path):
+    fx = ROOT / "crates/maniflow/tests/fixtures/parity/xyz"
+    ckpt = tmp_path / "ckpt"
+    subprocess.run([maniflow_bin(), "convert-reference", "--state-dict", str(fx / "state_dict.safetensors"),
+                    "--config", str(fx / "config.toml"), "--out", str(ckpt)], check=True, capture_output=True)
+    yield from serve(ckpt)
+
+
+@pytest.fixture
+def language_server(tmp_path):
+    """The authors' language-conditioned policy (parity fixture `lang`, tiny T5 encoder)."""
+    fx = ROOT / "crates/maniflow/tests/fixtures/parity/lang"
+    ckpt = tmp_path / "ckpt"
+    subprocess.run([maniflow_bin(), "convert-reference", "--state-dict", str(fx / "state_dict.safetensors"),
+                    "--config", str(fx / "config.toml"), "--out", str(ckpt), "--text-encoder",
+                    str(ROOT / "crates/maniflow-text/tests/fixtures/t5_gated")], check=True, capture_output=True)
+    yield from serve(ckpt)
 
 
 def test_real_openpi_client_against_rust_server(openpi_python, rust_server):
@@ -67,3 +83,13 @@ def test_real_openpi_client_against_rust_server(openpi_python, rust_server):
     # ...and the server is still up for the next client.
     again = run_openpi(openpi_python, "client", "127.0.0.1", port, 1)
     assert again["replies"][0]["actions_shape"] == [3, 4]
+
+
+def test_real_openpi_client_prompt_reaches_a_language_policy(openpi_python, language_server):
+    res = run_openpi(openpi_python, "prompted", "127.0.0.1", language_server)
+    md = res["metadata"]
+    assert md["requires_prompt"] is True
+    assert md["observation"] == {"point_cloud": [512, 3], "agent_pos": [9]}
+    left, hammer = res["actions"].values()
+    assert len(left) == 3 and left != hammer, "the prompt must change the actions"
+    assert res["error"] and "prompt" in res["error"], res["error"]
