@@ -2,36 +2,12 @@
 //! errors users get for bad input (with nothing already written lost).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use maniflow::weights::{read_safetensors, to_safetensors_bytes, HostTensor};
 
-fn maniflow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_maniflow"))
-        .args(args)
-        .output()
-        .expect("run maniflow")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = maniflow(args);
-    let text =
-        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "maniflow {args:?} failed:\n{text}");
-    text
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = maniflow(args);
-    let text = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!out.status.success(), "maniflow {args:?} should fail");
-    assert!(text.contains("error:"), "{text}");
-    text
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+mod common;
+use common::{fails, maniflow, ok, s};
+use std::process::Command;
 
 fn fixture(case: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -41,15 +17,23 @@ fn fixture(case: &str) -> PathBuf {
 
 /// Converts the reference fixture in `fx` into a checkpoint at `out`.
 fn convert_fixture(fx: &Path, out: &Path) {
-    ok(&[
+    convert_fixture_with(fx, out, &[]);
+}
+
+/// As [`convert_fixture`], with more arguments.
+fn convert_fixture_with(fx: &Path, out: &Path, extra: &[&str]) {
+    let (sd, cfg) = (fx.join("state_dict.safetensors"), fx.join("config.toml"));
+    let mut args = vec![
         "convert-reference",
         "--state-dict",
-        s(&fx.join("state_dict.safetensors")),
+        s(&sd),
         "--config",
-        s(&fx.join("config.toml")),
+        s(&cfg),
         "--out",
         s(out),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    ok(&args);
 }
 
 fn write_tensors(path: &Path, tensors: &[(&str, HostTensor)]) {
@@ -262,17 +246,7 @@ fn converted_reference_predicts_like_pytorch() {
         if case == "lang" {
             // The encoder's weights come from the state_dict (the authors re-initialise their
             // T5's linear layers), its config and tokenizer from the folder it was loaded from.
-            ok(&[
-                "convert-reference",
-                "--state-dict",
-                s(&fx.join("state_dict.safetensors")),
-                "--config",
-                s(&fx.join("config.toml")),
-                "--text-encoder",
-                s(&t5),
-                "--out",
-                s(&ckpt),
-            ]);
+            convert_fixture_with(&fx, &ckpt, &["--text-encoder", s(&t5)]);
             assert!(ckpt.join("text_encoder/model.safetensors").is_file());
             let meta: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(fx.join("config.json")).unwrap())

@@ -7,37 +7,12 @@
 //! weights, but different words give different token embeddings, which is all the policy needs.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use maniflow::data::ReplayBuffer;
 use maniflow::weights::{read_safetensors, to_safetensors_bytes, HostTensor};
 
-fn maniflow(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_maniflow"))
-        .args(args)
-        .output()
-        .expect("run maniflow")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = maniflow(args);
-    let text =
-        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.success(), "maniflow {args:?} failed:\n{text}");
-    text
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = maniflow(args);
-    let text = String::from_utf8_lossy(&out.stderr).to_string();
-    assert!(!out.status.success(), "maniflow {args:?} should fail");
-    assert!(text.contains("error:"), "{text}");
-    text
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+mod common;
+use common::{fails, maniflow, ok, s};
 
 fn encoder_fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../maniflow-text/tests/fixtures/bert")

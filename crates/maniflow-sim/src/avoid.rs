@@ -10,7 +10,7 @@ use rapier3d::prelude::*;
 use maniflow::rollout::{Env, EnvObs, EnvSpec, EnvStep};
 
 use crate::camera::{Camera, CameraConfig};
-use crate::scene::{action_target, dist2, Scene, COLOR_OBSTACLE, EE_RADIUS};
+use crate::scene::{action_target, dist2, step_towards, Scene, COLOR_OBSTACLE, EE_RADIUS};
 use crate::{ObsOptions, SimEnv};
 
 /// Obstacle half extents in the table plane (x, y) and its height.
@@ -135,12 +135,8 @@ impl SimEnv for AvoidTask {
         while self.waypoint < 3 && dist2(ee, waypoints[self.waypoint]) < 0.02 {
             self.waypoint += 1;
         }
-        let w = waypoints[self.waypoint];
         // Move towards the waypoint at most 4 cm per control step.
-        let d = [w[0] - ee[0], w[1] - ee[1]];
-        let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
-        let k = if n > 0.04 { 0.04 / n } else { 1.0 };
-        vec![ee[0] + d[0] * k, ee[1] + d[1] * k]
+        step_towards(ee, waypoints[self.waypoint], 0.04)
     }
 }
 

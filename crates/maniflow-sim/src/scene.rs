@@ -136,3 +136,12 @@ pub fn action_target(action: &[f32]) -> [f32; 2] {
 pub fn dist2(a: [f32; 2], b: [f32; 2]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
+
+/// The end-effector target one control step from `ee` towards `goal`, moving at most `max_step`
+/// (the scripted experts' straight-line motion).
+pub fn step_towards(ee: [f32; 2], goal: [f32; 2], max_step: f32) -> Vec<f32> {
+    let d = [goal[0] - ee[0], goal[1] - ee[1]];
+    let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
+    let k = if n > max_step { max_step / n } else { 1.0 };
+    vec![ee[0] + d[0] * k, ee[1] + d[1] * k]
+}

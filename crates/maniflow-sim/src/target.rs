@@ -12,7 +12,7 @@ use rapier3d::prelude::*;
 use maniflow::rollout::{Env, EnvObs, EnvSpec, EnvStep};
 
 use crate::camera::{Camera, CameraConfig};
-use crate::scene::{action_target, dist2, Scene, COLOR_OBJECT};
+use crate::scene::{action_target, dist2, step_towards, Scene, COLOR_OBJECT};
 use crate::{ObsOptions, SimEnv};
 
 /// Target pad centres (observation x, y): left, right.
@@ -118,11 +118,7 @@ impl Env for TargetTask {
 impl SimEnv for TargetTask {
     fn expert_action(&mut self) -> Vec<f32> {
         // Straight to the named pad, at most 4 cm per control step.
-        let (ee, w) = (self.scene.ee_xy(), TARGETS[self.side]);
-        let d = [w[0] - ee[0], w[1] - ee[1]];
-        let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
-        let k = if n > 0.04 { 0.04 / n } else { 1.0 };
-        vec![ee[0] + d[0] * k, ee[1] + d[1] * k]
+        step_towards(self.scene.ee_xy(), TARGETS[self.side], 0.04)
     }
 }
 
