@@ -95,6 +95,13 @@ fn the_instruction_decides_the_target_only_for_a_language_policy() {
         assert!(instructions.iter().filter(|i| *i == side).count() >= 30);
     }
 
+    let inspect = ok(&["data", "inspect", s(&data)]);
+    assert!(
+        inspect.contains("instructions: 2 distinct")
+            && inspect.contains("\"reach the left target\""),
+        "{inspect}"
+    );
+
     // Both policies train at once (each keeps about one core busy).
     let (lang, plain) = (dir.path().join("lang"), dir.path().join("plain"));
     let jobs = [

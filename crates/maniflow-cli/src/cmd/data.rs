@@ -110,5 +110,18 @@ fn inspect(path: &std::path::Path) -> Result<()> {
             );
         }
     }
+    if !buf.instructions.is_empty() {
+        let mut distinct: Vec<(&str, usize)> = Vec::new();
+        for text in &buf.instructions {
+            match distinct.iter_mut().find(|(t, _)| *t == text.as_str()) {
+                Some((_, n)) => *n += 1,
+                None => distinct.push((text.as_str(), 1)),
+            }
+        }
+        println!("instructions: {} distinct", distinct.len());
+        for (text, n) in &distinct {
+            println!("  {text:?}: {n} episodes");
+        }
+    }
     Ok(())
 }
