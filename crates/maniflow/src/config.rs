@@ -376,6 +376,13 @@ pub struct TrainConfig {
     pub ema_max_decay: f64,
     /// Clip the global gradient norm to this value (`None`: no clipping).
     pub grad_clip_norm: Option<f64>,
+    /// Data-parallel shards of each batch on the CPU: the batch is split into this many parts,
+    /// whose losses and gradients are computed at the same time on their own threads (each on
+    /// its own copy of the autodiff graph) and summed before AdamW. The loss is weighted by
+    /// global counts, so it is the same function of the batch for every value; the random draws
+    /// (noise, times, dropout masks) are per shard, so runs with different values are not
+    /// bit-identical. 1 computes the whole batch on one graph, as before.
+    pub shards: usize,
     /// Validation loss every this many epochs.
     pub val_every: usize,
     /// Checkpoint every this many epochs (the last epoch is always saved).
@@ -419,6 +426,7 @@ impl Default for TrainConfig {
             ema_power: 0.75,
             ema_max_decay: 0.9999,
             grad_clip_norm: None,
+            shards: 1,
             val_every: 50,
             checkpoint_every: 500,
             keep_best: 1,
@@ -729,6 +737,16 @@ impl Config {
             if not_positive(c) {
                 return Err(Error::config("train.grad_clip_norm", "must be positive"));
             }
+        }
+        positive("train.shards", t.shards)?;
+        if t.shards > t.batch_size {
+            return Err(Error::config(
+                "train.shards",
+                format!(
+                    "must be at most train.batch_size ({}): each shard needs a sample",
+                    t.batch_size
+                ),
+            ));
         }
         positive("train.val_every", t.val_every)?;
         positive("train.checkpoint_every", t.checkpoint_every)?;

@@ -38,6 +38,36 @@ pub struct Batch {
     pub action: Vec<f32>,
 }
 
+impl Batch {
+    /// The batch split into `n` consecutive parts of rows (sizes differ by at most one, the
+    /// larger first), for data-parallel shards. `n` is clamped to `1..=size`.
+    pub fn split(&self, n: usize) -> Vec<Batch> {
+        let n = n.clamp(1, self.size.max(1));
+        let (base, extra) = (self.size / n, self.size % n);
+        let mut start = 0;
+        (0..n)
+            .map(|i| {
+                let rows = base + usize::from(i < extra);
+                let cut = |v: &Vec<f32>| {
+                    let per_row = v.len() / self.size.max(1);
+                    v[start * per_row..(start + rows) * per_row].to_vec()
+                };
+                let part = Batch {
+                    size: rows,
+                    features: self
+                        .features
+                        .iter()
+                        .map(|(name, v)| (name.clone(), cut(v)))
+                        .collect(),
+                    action: cut(&self.action),
+                };
+                start += rows;
+                part
+            })
+            .collect()
+    }
+}
+
 /// The preprocessed frames of one feature over the whole buffer.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FeatureFrames {
@@ -647,6 +677,29 @@ mod tests {
             ..Default::default()
         };
         TrainingData::from_buffer(&buf, &cfg).unwrap()
+    }
+
+    #[test]
+    fn split_keeps_every_row_once_in_order() {
+        let batch = tiny_data().train_batch(0, 0);
+        let parts = batch.split(5);
+        let sizes: Vec<usize> = parts.iter().map(|p| p.size).collect();
+        let (base, extra) = (batch.size / 5, batch.size % 5);
+        let expected: Vec<usize> = (0..5).map(|i| base + usize::from(i < extra)).collect();
+        assert_eq!(sizes, expected);
+        let joined = |f: &dyn Fn(&Batch) -> &Vec<f32>| -> Vec<f32> {
+            parts.iter().flat_map(|p| f(p).clone()).collect()
+        };
+        assert_eq!(joined(&|p| &p.action), batch.action);
+        for name in batch.features.keys() {
+            assert_eq!(
+                joined(&|p| &p.features[name]),
+                batch.features[name],
+                "{name}"
+            );
+        }
+        assert_eq!(batch.split(0).len(), 1);
+        assert_eq!(batch.split(batch.size + 3).len(), batch.size);
     }
 
     fn buffer(name: &str, episodes: usize, action_shift: f32, seed: u64) -> ReplayBuffer {

@@ -38,7 +38,7 @@ fn scaled_dot_product(
     let scores = q.matmul(k.swap_dims(2, 3)) * (1.0 / (d as f64).sqrt());
     let mut weights = softmax(scores, 3);
     if let Some(dropout) = dropout {
-        weights = dropout.forward(weights);
+        weights = super::dropout::apply(dropout, weights);
     }
     weights.matmul(v)
 }

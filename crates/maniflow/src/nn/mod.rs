@@ -7,6 +7,7 @@
 
 pub mod attention;
 pub mod ditx;
+pub mod dropout;
 pub mod embedding;
 pub mod image_encoder;
 pub mod inference;

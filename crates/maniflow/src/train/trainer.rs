@@ -5,12 +5,14 @@
 //! Every random draw of step `k` (noise, t, dt, dropout masks, proprioception masks, data order)
 //! is a function of (seed, k), so a resumed run continues exactly as an uninterrupted one.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use burn::module::Module;
+use burn::module::{Module, ModuleMapper, Param};
 use burn::tensor::{Device, Tensor, TensorData};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::adamw::{AdamW, AdamWConfig};
@@ -272,21 +274,26 @@ impl TrainState {
         self.apply(g, step, lr)
     }
 
-    /// Phase 1: the loss of `batch` as global step `step` and its gradients.
+    /// Phase 1: the loss of `batch` as global step `step` and its gradients. With
+    /// `train.shards > 1` the batch is split and the shards run at the same time (see
+    /// [`TrainState::sharded_gradients`]).
     pub fn gradients(&self, batch: &Batch, step: usize) -> StepGradients {
         let t = &self.cfg.train;
-        self.ad
-            .seed(stream_seed(t.seed, Stream::Dropout, step as u64, 0));
         let frozen;
         let teacher = if t.use_ema {
-            self.ema.trunk()
+            &self.ema
         } else {
             frozen = self.online.valid();
-            frozen.trunk()
+            &frozen
         };
+        if t.shards.min(batch.size) > 1 {
+            return self.sharded_gradients(batch, step, teacher);
+        }
+        self.ad
+            .seed(stream_seed(t.seed, Stream::Dropout, step as u64, 0));
         let loss = batch_loss(
             &self.online,
-            teacher,
+            teacher.trunk(),
             self.objective.as_ref(),
             batch,
             &self.cfg,
@@ -297,6 +304,54 @@ impl TrainState {
         StepGradients {
             grads: AdamW::gradients(&self.online, &backward),
             losses: loss.values(),
+        }
+    }
+
+    /// Phase 1 on `train.shards` parts of the batch at once, one thread each: every shard has
+    /// its own copy of the online network (fresh autodiff leaves with the same values, so the
+    /// shards' graphs stay apart and their backward passes run in parallel), its own random
+    /// draws (objective seed and dropout masks of shard `i` are streams `(step, i)`), and weights
+    /// its loss by the global element counts, so the summed gradients are those of the whole
+    /// batch's loss.
+    fn sharded_gradients(&self, batch: &Batch, step: usize, teacher: &PolicyNet) -> StepGradients {
+        let t = &self.cfg.train;
+        let parts = batch.split(t.shards);
+        let replicas: Vec<PolicyNet> = parts.iter().map(|_| fresh_leaves(&self.online)).collect();
+        let objective = self.objective.as_ref();
+        let (cfg, ad) = (&self.cfg, &self.ad);
+        let forward = |i: usize, part: &Batch, net: &PolicyNet| {
+            let dropout_seed = stream_seed(t.seed, Stream::Dropout, step as u64, i as u64);
+            crate::nn::dropout::with_seed(dropout_seed, || {
+                batch_loss(
+                    net,
+                    teacher.trunk(),
+                    objective,
+                    part,
+                    cfg,
+                    stream_seed(t.seed, Stream::Objective, step as u64, i as u64),
+                    ad,
+                )
+            })
+        };
+        // Rayon's workers run the shards, so the kernels inside each shard share the same
+        // workers instead of queueing behind each other from outside the pool.
+        let losses: Vec<LossParts> = parts
+            .par_iter()
+            .zip(&replicas)
+            .enumerate()
+            .map(|(i, (part, net))| forward(i, part, net))
+            .collect();
+        let global: Vec<usize> = (0..losses[0].parts.len())
+            .map(|k| losses.iter().map(|l| l.parts[k].count).sum())
+            .collect();
+        let shard_grads: Vec<_> = losses
+            .par_iter()
+            .zip(&replicas)
+            .map(|(loss, net)| AdamW::gradients(net, &loss.total_over(&global).backward()))
+            .collect();
+        StepGradients {
+            grads: sum_gradients(shard_grads),
+            losses: weighted_values(&losses, &global),
         }
     }
 
@@ -316,6 +371,59 @@ impl TrainState {
             grad_norm,
         }
     }
+}
+
+/// A copy of `net` whose parameters are new autodiff leaves with the same values and ids.
+fn fresh_leaves(net: &PolicyNet) -> PolicyNet {
+    struct Fresh;
+    impl ModuleMapper for Fresh {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            param.map(|p| {
+                let required = p.is_require_grad();
+                let leaf = p.inner().autodiff();
+                if required {
+                    leaf.require_grad()
+                } else {
+                    leaf
+                }
+            })
+        }
+    }
+    net.clone().map(&mut Fresh)
+}
+
+/// The element-wise sum of the shards' gradients, by parameter path.
+fn sum_gradients(shards: Vec<BTreeMap<String, Tensor<1>>>) -> BTreeMap<String, Tensor<1>> {
+    let mut shards = shards.into_iter();
+    let mut total = shards.next().unwrap_or_default();
+    for grads in shards {
+        for (path, g) in grads {
+            let sum = match total.remove(&path) {
+                Some(acc) => acc + g,
+                None => g,
+            };
+            total.insert(path, sum);
+        }
+    }
+    total
+}
+
+/// `(name, mean over the whole batch)` of every loss part from the shards' means and counts.
+fn weighted_values(shards: &[LossParts], global: &[usize]) -> Vec<(&'static str, f64)> {
+    let per_shard: Vec<Vec<(&'static str, f64)>> = shards.iter().map(LossParts::values).collect();
+    global
+        .iter()
+        .enumerate()
+        .map(|(k, &n)| {
+            let name = per_shard[0][k].0;
+            let sum: f64 = shards
+                .iter()
+                .zip(&per_shard)
+                .map(|(l, v)| v[k].1 * l.parts[k].count as f64)
+                .sum();
+            (name, if n == 0 { 0.0 } else { sum / n as f64 })
+        })
+        .collect()
 }
 
 fn validation_loss(
@@ -756,4 +864,73 @@ pub fn train(
     summary.elapsed_s = elapsed();
     plot_losses(&metrics::read(&metrics_path)?, &out.join("loss.png"))?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::loader::synthetic_buffer;
+
+    fn setup(sets: &[&str]) -> (TrainState, Batch) {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let cfg = Config::load("tiny", &sets).unwrap();
+        let buf = crate::data::ReplayBuffer {
+            path: "mem".into(),
+            episode_ends: vec![20, 40, 60, 80],
+            arrays: synthetic_buffer(4, 20, 48, 2, 3, 7),
+            ..Default::default()
+        };
+        let data = TrainingData::from_buffer(&buf, &cfg).unwrap();
+        let batch = data.train_batch(0, 0);
+        (TrainState::new(&cfg, &Device::flex()), batch)
+    }
+
+    fn max_abs_diff(a: &BTreeMap<String, Tensor<1>>, b: &BTreeMap<String, Tensor<1>>) -> f64 {
+        assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+        a.iter()
+            .map(|(k, x)| {
+                let d = (x.clone() - b[k].clone()).abs().max().into_scalar::<f32>();
+                d as f64
+            })
+            .fold(0.0, f64::max)
+    }
+
+    /// Without random draws (the regression objective, no dropout) the shards' summed
+    /// gradients are the whole batch's, for an uneven split too: the losses are weighted by
+    /// global counts, not averaged per shard.
+    #[test]
+    fn sharded_gradients_are_the_whole_batch_gradients() {
+        let (mut state, batch) = setup(&[
+            "objective.kind=\"regression\"",
+            "model.p_drop_attn=0.0",
+            "train.batch_size=7",
+        ]);
+        assert_eq!(batch.size, 7);
+        let whole = state.gradients(&batch, 3);
+        state.cfg.train.shards = 3;
+        let sharded = state.gradients(&batch, 3);
+        let scale = whole
+            .grads
+            .values()
+            .map(|g| g.clone().abs().max().into_scalar::<f32>() as f64)
+            .fold(0.0, f64::max);
+        assert!(scale > 1e-3, "gradients vanish: {scale}");
+        let d = max_abs_diff(&whole.grads, &sharded.grads);
+        assert!(d <= 1e-5 * scale, "max difference {d} at scale {scale}");
+        let (lw, ls) = (whole.losses[0].1, sharded.losses[0].1);
+        assert!((lw - ls).abs() <= 1e-6 * lw.abs().max(1.0), "{lw} vs {ls}");
+    }
+
+    /// With the random objective and dropout, a sharded step is a function of (seed, step):
+    /// the same twice, another at the next step.
+    #[test]
+    fn sharded_steps_are_reproducible() {
+        let (state, batch) = setup(&["train.shards=2", "model.p_drop_attn=0.3"]);
+        let a = state.gradients(&batch, 5);
+        let b = state.gradients(&batch, 5);
+        let c = state.gradients(&batch, 6);
+        assert_eq!(max_abs_diff(&a.grads, &b.grads), 0.0);
+        assert_eq!(a.losses, b.losses);
+        assert!(max_abs_diff(&a.grads, &c.grads) > 0.0);
+    }
 }
