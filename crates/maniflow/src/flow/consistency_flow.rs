@@ -6,6 +6,7 @@
 //! average velocity from t1 = min(t + dt, 1) over dt, extrapolates to x1_hat = x_t1 + (1 - t1) v1,
 //! and the online network at (x_t, t, dt) regresses (x1_hat - x_t) / (1 - t).
 
+use burn::module::Module;
 use burn::tensor::{Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 
@@ -51,6 +52,24 @@ pub struct ConsistencyFlowConfig {
     pub lognorm_s: f64,
     /// Mode sampler scale.
     pub mode_s: f64,
+    /// Target of the consistency rows: `teacher` (ManiFlow's, the paper's) or `meanflow`.
+    pub consistency_target: ConsistencyTarget,
+}
+
+/// Where the consistency rows of a ManiFlow batch get their regression target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConsistencyTarget {
+    /// ManiFlow's (the paper's): the EMA teacher's average velocity from `t1 = min(t + dt, 1)`,
+    /// extrapolated to `x1_hat`, regressed as `(x1_hat - x_t) / (1 - t)`. At one step (t = 0,
+    /// dt = 1) its optimum is the conditional mean of the actions.
+    Teacher,
+    /// MeanFlow's (Geng et al. 2025): the average velocity over `[t, t + s]` with
+    /// `s = min(dt, 1 - t)`, through the identity `u = v + s du/dt`; `du/dt` is the total
+    /// derivative along the path with the interval's end fixed, a Jacobian-vector product of the
+    /// online network's current weights (no gradient). Its optimum is the flow map, which can
+    /// keep several modes at one step. Needs DiT-X.
+    Meanflow,
 }
 
 impl Default for ConsistencyFlowConfig {
@@ -68,6 +87,7 @@ impl Default for ConsistencyFlowConfig {
             lognorm_m: 0.0,
             lognorm_s: 1.0,
             mode_s: 1.29,
+            consistency_target: ConsistencyTarget::Teacher,
         }
     }
 }
@@ -254,6 +274,66 @@ impl ConsistencyFlowObjective {
         (x_t, t, column(&dt_in, &device), Tensor::cat(targets, 0))
     }
 
+    /// As [`inputs_and_targets`](Self::inputs_and_targets) with the MeanFlow target on the
+    /// consistency rows ([`ConsistencyTarget::Meanflow`]): their interval is `s = min(dt, 1 - t)`
+    /// (so that it ends inside the unit interval, as every inference step does), fed as the step
+    /// input (`t + s` in absolute mode), and their target is `v + s du/dt`, the JVP of `net`
+    /// along `(x, t, step input)` direction `(v, 1, -1)` (`(v, 1, 0)` in absolute mode, where
+    /// the step input is the end time itself).
+    ///
+    /// `net` is the online network's current weights on the plain device.
+    pub fn meanflow_inputs_and_targets(
+        &self,
+        net: &crate::nn::ditx::Ditx,
+        context: Context,
+        actions: Tensor<3>,
+        draws: &ObjectiveDraws,
+    ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
+        let [b, h, a] = actions.dims();
+        let device = actions.device();
+        let nf = draws.n_flow;
+        let nc = b - nf;
+        let x0 = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), [b, h, a]), &device);
+        let t = column(&draws.t, &device);
+        let x_t = interpolate(x0.clone(), actions.clone(), t.clone().reshape([b, 1, 1]));
+        let v = actions - x0;
+        let s: Vec<f32> = (0..b)
+            .map(|i| draws.dt[i].min(1.0 - draws.t[i]).max(0.0))
+            .collect();
+        let step_in: Vec<f32> = (0..b)
+            .map(|i| match self.cfg.dt_mode {
+                DtMode::Relative => s[i],
+                DtMode::Absolute => draws.t[i] + s[i],
+            })
+            .collect();
+        let step_in = column(&step_in, &device);
+        let target = if nc == 0 {
+            v
+        } else {
+            let rows = |x: Tensor<3>| x.narrow(0, nf, nc);
+            let ones = Tensor::<1>::ones([nc], &device);
+            let step_dot = match self.cfg.dt_mode {
+                DtMode::Relative => ones.clone().neg(),
+                DtMode::Absolute => ones.zeros_like(),
+            };
+            let dudt = net
+                .jvp(
+                    rows(x_t.clone()),
+                    t.clone().narrow(0, nf, nc),
+                    step_in.clone().narrow(0, nf, nc),
+                    context.rows(nf, nc),
+                    rows(v.clone()),
+                    ones,
+                    step_dot,
+                )
+                .tangent;
+            let s_rows = column(&s[nf..], &device).reshape([nc, 1, 1]);
+            let interval = rows(v.clone()) + dudt * s_rows;
+            Tensor::cat(vec![v.narrow(0, 0, nf), interval], 0)
+        };
+        (x_t, t, step_in, target)
+    }
+
     /// The flow and consistency parts: the mean squared error of `pred` vs `target` over the
     /// first `n_flow` rows and over the rest.
     ///
@@ -273,20 +353,35 @@ impl Objective for ConsistencyFlowObjective {
         &["flow", "ct"]
     }
 
-    /// Draws noise, t and dt from `seed`, builds the targets with the teacher (no gradient),
-    /// and regresses the online network's velocity onto them.
+    /// Draws noise, t and dt from `seed`, builds the targets with the teacher (or, with the
+    /// MeanFlow target, the online network's JVP; no gradient either way), and regresses the
+    /// online network's velocity onto them.
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
         let device = inputs.actions.device();
         let plain = device.clone().inner();
         let [b, h, a] = inputs.actions.dims();
         let mut rng = rand::rngs::StdRng::seed_from_u64(inputs.seed);
         let draws = self.draw(&mut rng, b, h * a);
-        let (x_t, t, dt_in, target) = self.inputs_and_targets(
-            inputs.teacher,
-            inputs.context.detached(),
-            inputs.actions.inner().to_device(&plain),
-            &draws,
-        );
+        let actions = inputs.actions.inner().to_device(&plain);
+        let (x_t, t, dt_in, target) = match self.cfg.consistency_target {
+            ConsistencyTarget::Teacher => {
+                self.inputs_and_targets(inputs.teacher, inputs.context.detached(), actions, &draws)
+            }
+            ConsistencyTarget::Meanflow => {
+                // The online network's current weights, off the autodiff graph.
+                let Trunk::Ditx(online) = inputs.online else {
+                    unreachable!(
+                        "config validation refuses ManiFlow on a network without a step input"
+                    )
+                };
+                self.meanflow_inputs_and_targets(
+                    &online.valid(),
+                    inputs.context.detached(),
+                    actions,
+                    &draws,
+                )
+            }
+        };
         let pred = inputs.online.forward(
             lift(x_t, &device),
             lift(t, &device),
@@ -315,6 +410,88 @@ mod tests {
     use crate::flow::test_nets::constant_velocity_net;
     use burn::module::Module;
     use burn::tensor::Device;
+
+    /// With `consistency_target = "meanflow"` the consistency rows' target is `v + s du/dt`
+    /// with `s = min(dt, 1 - t)`, checked against central differences of a perturbed DiT-X's
+    /// forward pass along (x, t, step input) direction (v, 1, -1) in relative mode and (v, 1, 0)
+    /// in absolute mode; flow rows keep `v`.
+    #[test]
+    fn meanflow_consistency_targets_are_v_plus_s_times_the_total_derivative() {
+        use crate::config::DitxConfig;
+        use crate::nn::ditx::Ditx;
+        use crate::weights::tests_support::Perturb;
+
+        let device = Device::flex();
+        let cfg = DitxConfig {
+            n_layer: 1,
+            n_head: 1,
+            n_emb: 8,
+            time_embed_dim: 4,
+            p_drop_attn: 0.0,
+            ..DitxConfig::default()
+        };
+        let net = Ditx::new(&cfg, 2, 1, 3, 1, &device).map(&mut Perturb { std: 0.3, seed: 4 });
+        // Row 0: flow. Row 1: consistency at t = 0.2 with dt = 0.9, so s = 0.8.
+        let draws = ObjectiveDraws {
+            noise: vec![0.5, -1.0, 1.5, 0.2],
+            t: vec![0.3, 0.2],
+            dt: vec![0.0, 0.9],
+            n_flow: 1,
+        };
+        let actions = || {
+            Tensor::<3>::from_data(
+                TensorData::new(vec![1.0f32, 0.0, -1.0, 2.0], [2, 1, 2]),
+                &device,
+            )
+        };
+        let ctx = Tensor::<3>::ones([2, 1, 3], &device);
+        for (mode, step_in, step_dot) in
+            [(DtMode::Relative, 0.8, -1.0), (DtMode::Absolute, 1.0, 0.0)]
+        {
+            let obj = ConsistencyFlowObjective::new(&ConsistencyFlowConfig {
+                flow_batch_ratio: 0.5,
+                consistency_batch_ratio: 0.5,
+                dt_mode: mode,
+                consistency_target: ConsistencyTarget::Meanflow,
+                ..ConsistencyFlowConfig::default()
+            });
+            let (x_t, t, step, target) = obj.meanflow_inputs_and_targets(
+                &net,
+                Context::from_tokens(ctx.clone()),
+                actions(),
+                &draws,
+            );
+            let step = step.into_data().try_to_vec::<f32>().unwrap();
+            assert!((step[1] - step_in).abs() < 1e-6, "{mode:?}: {step:?}");
+            let target = target.into_data().try_to_vec::<f32>().unwrap();
+            assert!((target[0] - 0.5).abs() < 1e-6 && (target[1] - 1.0).abs() < 1e-6);
+            let v = Tensor::<3>::from_floats([[[-2.5f32, 1.8]]], &device);
+            let at = |e: f64| {
+                net.forward(
+                    x_t.clone().narrow(0, 1, 1) + v.clone() * e,
+                    t.clone().narrow(0, 1, 1) + e,
+                    Tensor::<1>::from_floats([step_in + step_dot * e as f32], &device),
+                    ctx.clone().narrow(0, 1, 1),
+                    None,
+                )
+            };
+            let eps = 1e-3;
+            let dudt = ((at(eps) - at(-eps)) / (2.0 * eps))
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            for (k, v_k) in [-2.5f32, 1.8].into_iter().enumerate() {
+                let want = v_k + 0.8 * dudt[k];
+                assert!(
+                    (target[2 + k] - want).abs() < 2e-3,
+                    "{mode:?} channel {k}: {} vs {want}",
+                    target[2 + k]
+                );
+            }
+            // The derivative is not negligible, so the check can tell the targets apart.
+            assert!(dudt.iter().any(|d| d.abs() > 0.05), "{dudt:?}");
+        }
+    }
 
     #[test]
     fn consistency_target_matches_hand_computation() {

@@ -23,7 +23,7 @@ use burn::tensor::{Device, Tensor};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
-pub use consistency_flow::{ConsistencyFlowConfig, ConsistencyFlowObjective};
+pub use consistency_flow::{ConsistencyFlowConfig, ConsistencyFlowObjective, ConsistencyTarget};
 pub use registry::ObjectiveConfig;
 pub use regression::{RegressionConfig, RegressionObjective};
 pub use sampling::{euler_sample, CachedNetwork, DtMode};
