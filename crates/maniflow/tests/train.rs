@@ -241,43 +241,44 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     );
 }
 
+/// Resume is exact with one shard and with data-parallel shards (whose dropout masks come from
+/// per-shard streams, not Burn's global generator).
 #[test]
 fn resume_continues_exactly() {
     let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().unwrap();
     let data = dataset(dir.path());
-    let cfg = Config::load(
-        "tiny",
-        &["train.epochs=4".into(), "train.checkpoint_every=1".into()],
-    )
-    .unwrap();
-    let full = dir.path().join("full");
-    train(&cfg, &mut options(&data, &full, false), &mut |_| {}).unwrap();
-    let reference = losses(&full);
+    for shards in [1, 2] {
+        let sets = |extra: &[String]| {
+            let mut v = vec![
+                "train.epochs=4".to_string(),
+                "train.checkpoint_every=1".to_string(),
+                format!("train.shards={shards}"),
+            ];
+            v.extend_from_slice(extra);
+            Config::load("tiny", &v).unwrap()
+        };
+        let cfg = sets(&[]);
+        let full = dir.path().join(format!("full{shards}"));
+        train(&cfg, &mut options(&data, &full, false), &mut |_| {}).unwrap();
+        let reference = losses(&full);
 
-    let part = dir.path().join("part");
-    let stop_at = reference.len() / 2 + 1; // mid-epoch
-    let cfg_stop = Config::load(
-        "tiny",
-        &[
-            "train.epochs=4".into(),
-            "train.checkpoint_every=1".into(),
-            format!("train.max_steps={stop_at}"),
-        ],
-    )
-    .unwrap();
-    train(&cfg_stop, &mut options(&data, &part, false), &mut |_| {}).unwrap();
-    // Without --resume an existing run is refused and left alone.
-    assert!(train(&cfg, &mut options(&data, &part, false), &mut |_| {}).is_err());
-    train(&cfg, &mut options(&data, &part, true), &mut |_| {}).unwrap();
-    let resumed = losses(&part);
-    assert_eq!(resumed.len(), reference.len());
-    for ((s1, a), (s2, b)) in reference.iter().zip(&resumed) {
-        assert_eq!(s1, s2);
-        assert!(
-            (a - b).abs() <= 1e-6 * a.abs().max(1.0),
-            "step {s1}: {a} vs {b}"
-        );
+        let part = dir.path().join(format!("part{shards}"));
+        let stop_at = reference.len() / 2 + 1; // mid-epoch
+        let cfg_stop = sets(&[format!("train.max_steps={stop_at}")]);
+        train(&cfg_stop, &mut options(&data, &part, false), &mut |_| {}).unwrap();
+        // Without --resume an existing run is refused and left alone.
+        assert!(train(&cfg, &mut options(&data, &part, false), &mut |_| {}).is_err());
+        train(&cfg, &mut options(&data, &part, true), &mut |_| {}).unwrap();
+        let resumed = losses(&part);
+        assert_eq!(resumed.len(), reference.len());
+        for ((s1, a), (s2, b)) in reference.iter().zip(&resumed) {
+            assert_eq!(s1, s2);
+            assert!(
+                (a - b).abs() <= 1e-6 * a.abs().max(1.0),
+                "shards {shards}, step {s1}: {a} vs {b}"
+            );
+        }
     }
 }
 
@@ -833,4 +834,69 @@ fn meanflow_policy_trains_saves_loads_and_acts() {
     );
     let e = Config::load("tiny", &unet).unwrap_err().to_string();
     assert!(e.contains("objective.kind"), "{e}");
+}
+
+/// ManiFlow with MeanFlow's consistency target, trained with two data-parallel shards: the loss
+/// falls, the key survives the checkpoint, and the reloaded policy acts the same.
+#[test]
+fn maniflow_with_the_meanflow_target_trains_sharded_saves_loads_and_acts() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let out = dir.path().join("mfv");
+    let sets: Vec<String> = [
+        "train.epochs=80",
+        "train.shards=2",
+        "objective.consistency_target=\"meanflow\"",
+    ]
+    .map(String::from)
+    .to_vec();
+    let cfg = Config::load("tiny", &sets).unwrap();
+    train(&cfg, &mut options(&data, &out, false), &mut |_| {}).unwrap();
+    let l = losses(&out);
+    let first: f64 = l[..5].iter().map(|x| x.1).sum::<f64>() / 5.0;
+    let last: f64 = l[l.len() - 5..].iter().map(|x| x.1).sum::<f64>() / 5.0;
+    assert!(last < 0.2 * first, "loss {first} -> {last}");
+
+    let device = Device::flex();
+    let policy = checkpoint::load_policy(&checkpoint::resolve(&out).unwrap(), &device).unwrap();
+    assert_eq!(
+        policy
+            .config
+            .objective
+            .maniflow()
+            .map(|m| m.consistency_target),
+        Some(maniflow::flow::ConsistencyTarget::Meanflow)
+    );
+    assert_eq!(policy.config.train.shards, 2);
+    let buf = ReplayBuffer::open(&data, &[]).unwrap();
+    let (pc, st) = (buf.get("point_cloud").unwrap(), buf.get("state").unwrap());
+    let obs = Observation::from_features([
+        (
+            "point_cloud",
+            HostTensor::new(vec![1, 2, 48, 3], [pc.frame(1), pc.frame(2)].concat()),
+        ),
+        (
+            "agent_pos",
+            HostTensor::new(vec![1, 2, 3], [st.frame(1), st.frame(2)].concat()),
+        ),
+    ]);
+    let act = buf.get("action").unwrap();
+    let span = act.data.iter().fold(0f32, |m, v| m.max(v.abs()));
+    for steps in [1, 10] {
+        let a = policy.predict(&obs, None, steps, 7, &device).unwrap();
+        let again = checkpoint::load_policy(&out, &device)
+            .unwrap()
+            .predict(&obs, None, steps, 7, &device)
+            .unwrap();
+        assert_eq!(a, again);
+        let err: f32 = (0..3)
+            .flat_map(|i| (0..2).map(move |c| (i, c)))
+            .map(|(i, c)| (a.action.data[i * 2 + c] - act.frame(2 + i)[c]).abs())
+            .fold(0.0, f32::max);
+        eprintln!(
+            "meanflow target: max |action error| at {steps} steps {err:.4} (range {span:.4})"
+        );
+        assert!(err < 0.25 * span, "{steps} steps: {err} vs range {span}");
+    }
 }
