@@ -377,7 +377,7 @@ pub struct TrainConfig {
     /// Clip the global gradient norm to this value (`None`: no clipping).
     pub grad_clip_norm: Option<f64>,
     /// Data-parallel shards of each batch on the CPU: the batch is split into this many parts,
-    /// whose losses and gradients are computed at the same time on their own threads (each on
+    /// whose losses and gradients are computed at the same time on Rayon's workers (each on
     /// its own copy of the autodiff graph) and summed before AdamW. The loss is weighted by
     /// global counts, so it is the same function of the batch for every value; the random draws
     /// (noise, times, dropout masks) are per shard, so runs with different values are not

@@ -307,7 +307,7 @@ impl TrainState {
         }
     }
 
-    /// Phase 1 on `train.shards` parts of the batch at once, one thread each: every shard has
+    /// Phase 1 on `train.shards` parts of the batch at once on Rayon's workers: every shard has
     /// its own copy of the online network (fresh autodiff leaves with the same values, so the
     /// shards' graphs stay apart and their backward passes run in parallel), its own random
     /// draws (objective seed and dropout masks of shard `i` are streams `(step, i)`), and weights
