@@ -238,6 +238,26 @@ pub struct DitxConfig {
     /// condition c of every block, FiLM-style as DP3 conditions its U-Net, instead of only as
     /// one context token among many (an option, see docs/BENCHMARKS.md, MetaWorld diagnosis).
     pub global_cond: bool,
+    /// Which transformer block (the paper's ablation "DiT-X vs DiT vs MDT"): `ditx` (the
+    /// paper's: AdaLN-Zero modulates self-attention, cross-attention and MLP), `mdt` (plain
+    /// pre-LayerNorm cross-attention without modulation, as MDT) or `dit` (self-attention and
+    /// MLP only; the observation reaches the network through c alone, so it needs
+    /// `model.global_cond`). The variants keep DiT-X's parameter layout (unused weights get no
+    /// gradient) and act on Burn's ops, not the inference engine.
+    pub block: BlockKind,
+}
+
+/// The transformer block of DiT-X and its ablations (`model.block`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum BlockKind {
+    /// Modulated self-attention, modulated cross-attention, modulated MLP (the paper's DiT-X).
+    #[default]
+    Ditx,
+    /// Modulated self-attention, plain cross-attention `x + CA(LN(x))`, modulated MLP (MDT).
+    Mdt,
+    /// Modulated self-attention and MLP, no cross-attention (DiT).
+    Dit,
 }
 
 /// Initialisation of the observation-token embedding (`model.context_init`).
@@ -266,6 +286,7 @@ impl Default for DitxConfig {
             lang_feature_dim: None,
             context_init: ContextInit::Normal,
             global_cond: false,
+            block: BlockKind::Ditx,
         }
     }
 }
@@ -687,6 +708,26 @@ impl Config {
             return Err(Error::config("model.mlp_ratio", "must be positive"));
         }
         unit_interval("model.p_drop_attn", m.p_drop_attn, false)?;
+        if m.block == BlockKind::Dit && !m.global_cond {
+            return Err(Error::config(
+                "model.block",
+                "\"dit\" has no cross-attention, so the observation reaches it only through the \
+                 condition c: set model.global_cond = true (with encoder.global_points, or \
+                 encoder.pointwise = false)",
+            ));
+        }
+        if m.block == BlockKind::Dit {
+            if let Some(f) = Features::from_config(self).language() {
+                return Err(Error::config(
+                    "model.block",
+                    format!(
+                        "\"dit\" has no cross-attention for the language tokens of features.{}; \
+                         use \"ditx\" or \"mdt\"",
+                        f.name
+                    ),
+                ));
+            }
+        }
         if m.global_cond && e.pointwise && e.global_points == 0 {
             return Err(Error::config(
                 "model.global_cond",
@@ -1067,6 +1108,34 @@ mod tests {
         );
         assert_eq!(c.train.betas, [0.9, 0.95]);
         assert_eq!(c.encoder.token_dim(), 192);
+    }
+
+    #[test]
+    fn dit_block_needs_global_cond_and_no_language() {
+        let e = Config::load(
+            "metaworld_cpu",
+            &[
+                "model.block=\"dit\"".into(),
+                "model.global_cond=false".into(),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("model.block") && e.contains("global_cond"),
+            "{e}"
+        );
+        let ok = Config::load("metaworld_cpu", &["model.block=\"dit\"".into()]).unwrap();
+        assert_eq!(ok.model.block, BlockKind::Dit);
+        assert!(Config::load("metaworld_cpu", &["model.block=\"mdt\"".into()]).is_ok());
+        let e = Config::load("sim_language", &["model.block=\"dit\"".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("model.block"), "{e}");
+        let e = Config::load("tiny", &["model.block=\"unet\"".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("block"), "{e}");
     }
 
     #[test]

@@ -18,7 +18,7 @@ use burn::tensor::{Device, Tensor};
 use super::attention::{CrossAttention, CrossKv, SelfAttention};
 use super::embedding::TimestepEncoder;
 use super::{layer_norm_plain, linear, modulate, Init, Mlp};
-use crate::config::{ContextInit, DitxConfig};
+use crate::config::{BlockKind, ContextInit, DitxConfig};
 
 /// AdaLN-Zero modulation vectors of one block, in the reference's chunk order.
 #[derive(Debug, Clone)]
@@ -42,6 +42,9 @@ pub struct DitxBlock {
     pub mlp: Mlp,
     /// `SiLU -> Linear(width -> 9 width)`, zero-initialised (PyTorch `adaLN_modulation.1`).
     pub adaln_modulation: Linear,
+    /// DiT-X, or one of the ablations (`model.block`).
+    #[module(skip)]
+    pub kind: BlockKind,
 }
 
 impl DitxBlock {
@@ -59,6 +62,7 @@ impl DitxBlock {
                 device,
             ),
             adaln_modulation: linear(w, 9 * w, true, Init::Zeros, device),
+            kind: cfg.block,
         }
     }
 
@@ -91,11 +95,22 @@ impl DitxBlock {
         let [shift, scale, gate] = m.msa;
         let h = self.self_attn.forward(modulate(x.clone(), shift, scale));
         let x = x + gate * h;
-        let [shift, scale, gate] = m.cross;
-        let h = self
-            .cross_attn
-            .forward(modulate(x.clone(), shift, scale), kv);
-        let x = x + gate * h;
+        let x = match self.kind {
+            BlockKind::Ditx => {
+                let [shift, scale, gate] = m.cross;
+                let h = self
+                    .cross_attn
+                    .forward(modulate(x.clone(), shift, scale), kv);
+                x + gate * h
+            }
+            BlockKind::Mdt => {
+                let h = self
+                    .cross_attn
+                    .forward(layer_norm_plain(x.clone(), 1e-6), kv);
+                x + h
+            }
+            BlockKind::Dit => x,
+        };
         let [shift, scale, gate] = m.mlp;
         let h = self.mlp.forward(modulate(x.clone(), shift, scale));
         x + gate * h
@@ -346,7 +361,18 @@ impl Ditx {
         };
         self.blocks
             .iter()
-            .map(|b| b.cross_attn.context_kv(tokens.clone()))
+            .map(|b| match b.kind {
+                // No cross-attention: empty keys and values, never read.
+                BlockKind::Dit => {
+                    let [batch, _, _] = tokens.dims();
+                    let empty = Tensor::zeros([batch, 1, 0, 1], &tokens.device());
+                    CrossKv {
+                        k: empty.clone(),
+                        v: empty,
+                    }
+                }
+                _ => b.cross_attn.context_kv(tokens.clone()),
+            })
             .collect()
     }
 
@@ -396,6 +422,61 @@ mod tests {
             n_emb: 16,
             time_embed_dim: 8,
             ..DitxConfig::default()
+        }
+    }
+
+    /// The block ablations: with AdaLN-Zero's zero modulation a DiT-X block and a DiT block are
+    /// the identity, while an MDT block adds its plain cross-attention `CA(LN(x))`; a DiT block
+    /// never reads the context.
+    #[test]
+    fn block_ablations_route_the_cross_attention_as_named() {
+        use burn::tensor::Distribution;
+        let device = Device::flex();
+        let base = DitxConfig {
+            n_layer: 1,
+            n_head: 2,
+            n_emb: 8,
+            time_embed_dim: 4,
+            p_drop_attn: 0.0,
+            ..DitxConfig::default()
+        };
+        let x = Tensor::<3>::random([2, 3, 8], Distribution::Normal(0.0, 1.0), &device);
+        let c = Tensor::<2>::random([2, 8], Distribution::Normal(0.0, 1.0), &device);
+        let ctx =
+            |scale: f64| Tensor::<3>::random([2, 5, 8], Distribution::Normal(0.0, scale), &device);
+        let diff = |a: Tensor<3>, b: Tensor<3>| (a - b).abs().max().into_scalar::<f32>();
+        for kind in [BlockKind::Ditx, BlockKind::Mdt, BlockKind::Dit] {
+            let block = DitxBlock::new(
+                &DitxConfig {
+                    block: kind,
+                    ..base.clone()
+                },
+                &device,
+            );
+            let (ctx_a, ctx_b) = (ctx(1.0), ctx(3.0));
+            let kv_a = block.cross_attn.context_kv(ctx_a);
+            let kv_b = block.cross_attn.context_kv(ctx_b);
+            let out_a = block.forward(x.clone(), c.clone(), &kv_a);
+            match kind {
+                BlockKind::Ditx | BlockKind::Dit => {
+                    assert!(diff(out_a.clone(), x.clone()) < 1e-6, "{kind:?}")
+                }
+                BlockKind::Mdt => {
+                    let want = x.clone()
+                        + block
+                            .cross_attn
+                            .forward(layer_norm_plain(x.clone(), 1e-6), &kv_a);
+                    assert!(diff(out_a.clone(), want) < 1e-5);
+                    assert!(diff(out_a.clone(), x.clone()) > 1e-3);
+                }
+            }
+            // Once the modulation is non-zero, DiT-X and MDT read the context, DiT does not.
+            let mut block = block;
+            block.adaln_modulation = linear(8, 72, true, Init::Xavier, &device);
+            let out_a = block.forward(x.clone(), c.clone(), &kv_a);
+            let out_b = block.forward(x.clone(), c.clone(), &kv_b);
+            let reads = diff(out_a, out_b) > 1e-4;
+            assert_eq!(reads, kind != BlockKind::Dit, "{kind:?}");
         }
     }
 

@@ -18,6 +18,7 @@ use super::ditx::{AdaptiveLayerNorm, Ditx, DitxBlock};
 use super::embedding::{sinusoidal_freqs, TimestepEncoder};
 use super::trunk::Context;
 use super::Mlp;
+use crate::config::BlockKind;
 
 /// A value and its tangent (directional derivative), same shape.
 #[derive(Debug, Clone)]
@@ -212,7 +213,8 @@ fn adaptive_norm(norm: &AdaptiveLayerNorm, x: Tensor<3>, c: &Dual<2>) -> Dual<3>
         .add(beta)
 }
 
-fn block(b: &DitxBlock, x: Dual<3>, c: &Dual<2>, kv: &(Dual<4>, Dual<4>)) -> Dual<3> {
+/// One block (`kv`: the cross-attention keys and values, `None` for `dit`, which has none).
+fn block(b: &DitxBlock, x: Dual<3>, c: &Dual<2>, kv: Option<&(Dual<4>, Dual<4>)>) -> Dual<3> {
     let m = linear(&b.adaln_modulation, silu(c.clone())).map(|t| t.unsqueeze_dim::<3>(1));
     let w = m.value.dims()[2] / 9;
     let chunk = |i: usize| {
@@ -223,8 +225,17 @@ fn block(b: &DitxBlock, x: Dual<3>, c: &Dual<2>, kv: &(Dual<4>, Dual<4>)) -> Dua
     };
     let h = self_attention(&b.self_attn, modulate(x.clone(), chunk(0), chunk(1)));
     let x = x.add(chunk(2).mul(h));
-    let h = cross_attention(&b.cross_attn, modulate(x.clone(), chunk(3), chunk(4)), kv);
-    let x = x.add(chunk(5).mul(h));
+    let x = match (b.kind, kv) {
+        (BlockKind::Ditx, Some(kv)) => {
+            let h = cross_attention(&b.cross_attn, modulate(x.clone(), chunk(3), chunk(4)), kv);
+            x.add(chunk(5).mul(h))
+        }
+        (BlockKind::Mdt, Some(kv)) => {
+            let h = cross_attention(&b.cross_attn, layer_norm_plain(x.clone(), 1e-6), kv);
+            x.add(h)
+        }
+        _ => x,
+    };
     let h = mlp(&b.mlp, modulate(x.clone(), chunk(6), chunk(7)));
     x.add(chunk(8).mul(h))
 }
@@ -266,8 +277,8 @@ impl Ditx {
         let mut h =
             linear(&self.input_emb, Dual::new(x, x_dot)).add(Dual::constant(self.pos_emb.val()));
         for b in &self.blocks {
-            let kv = cross_kv(&b.cross_attn, context.clone());
-            h = block(b, h, &c, &kv);
+            let kv = (b.kind != BlockKind::Dit).then(|| cross_kv(&b.cross_attn, context.clone()));
+            h = block(b, h, &c, kv.as_ref());
         }
         mlp(
             &self.final_layer.ffn_final,
@@ -314,6 +325,14 @@ mod tests {
                 qk_norm: true,
                 qkv_bias: true,
                 pre_norm_modality: true,
+                ..base.clone()
+            },
+            DitxConfig {
+                block: crate::config::BlockKind::Mdt,
+                ..base.clone()
+            },
+            DitxConfig {
+                block: crate::config::BlockKind::Dit,
                 ..base
             },
         ];

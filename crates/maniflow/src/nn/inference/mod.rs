@@ -33,6 +33,7 @@ use self::team::{Team, TeamPool};
 use super::ditx::Ditx;
 use super::embedding::TimestepEncoder;
 use super::Mlp;
+use crate::config::BlockKind;
 use crate::policy::{FeatureTensors, PolicyNet};
 
 /// How a policy runs DiT-X on the CPU.
@@ -443,9 +444,10 @@ impl DitxEngine {
     }
 
     /// Whether the engine computes this network: not with `pre_norm_modality`, whose context
-    /// keys/values depend on t (those run on Burn's ops).
+    /// keys/values depend on t, and not the `mdt` / `dit` block ablations (those run on Burn's
+    /// ops).
     pub fn supports(net: &Ditx) -> bool {
-        !net.context_depends_on_time()
+        !net.context_depends_on_time() && net.blocks.iter().all(|b| b.kind == BlockKind::Ditx)
     }
 
     /// Everything sampling with `steps` network calls needs from one observation's context
