@@ -8,8 +8,8 @@
 # Needs scripts/setup_python.sh first (it is run here if the venv is missing).
 #
 # Usage: scripts/metaworld_table.sh [OUT_DIR] [TASK...]
-# Env:   SEEDS=0,1,2 (training seeds; default 0)  EVAL_EVERY=30 (epochs: 4 evaluations over the
-#        120 epochs, as DP3 evaluates 5 times over its 1000)  MANIFLOW_BIN=...
+# Env:   SEEDS=0,1,2 (training seeds; default 0)  EVAL_EVERY=40 (epochs: 4 evaluations over the
+#        160 epochs)  MANIFLOW_BIN=...
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${1:-$ROOT/runs/metaworld}"
@@ -17,7 +17,7 @@ shift || true
 TASKS=("$@")
 [[ ${#TASKS[@]} -gt 0 ]] || TASKS=(reach button-press drawer-open door-open push hammer basketball assembly)
 SEEDS="${SEEDS:-0}"
-EVAL_EVERY="${EVAL_EVERY:-30}"
+EVAL_EVERY="${EVAL_EVERY:-40}"
 BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
 [[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
 [[ -x "$ROOT/.venv-metaworld/bin/python" ]] || "$ROOT/scripts/setup_python.sh"
