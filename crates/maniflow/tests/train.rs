@@ -40,6 +40,45 @@ fn losses(out: &Path) -> Vec<(usize, f64)> {
         .collect()
 }
 
+/// Loads the run in `out`, acts on frames 1-2 of the dataset's first episode at each step count
+/// (the same actions from a second load of the checkpoint) and requires the first three actions
+/// within a quarter of the data's action range of the recorded ones.
+fn acts_like_the_demo(out: &Path, data: &Path, steps: &[usize], label: &str) {
+    let device = Device::flex();
+    let policy = checkpoint::load_policy(&checkpoint::resolve(out).unwrap(), &device).unwrap();
+    let buf = ReplayBuffer::open(data, &[]).unwrap();
+    let (pc, st) = (buf.get("point_cloud").unwrap(), buf.get("state").unwrap());
+    let obs = Observation::from_features([
+        (
+            "point_cloud",
+            HostTensor::new(vec![1, 2, 48, 3], [pc.frame(1), pc.frame(2)].concat()),
+        ),
+        (
+            "agent_pos",
+            HostTensor::new(vec![1, 2, 3], [st.frame(1), st.frame(2)].concat()),
+        ),
+    ]);
+    let act = buf.get("action").unwrap();
+    let span = act.data.iter().fold(0f32, |m, v| m.max(v.abs()));
+    for &n in steps {
+        let a = policy.predict(&obs, None, n, 7, &device).unwrap();
+        let again = checkpoint::load_policy(out, &device)
+            .unwrap()
+            .predict(&obs, None, n, 7, &device)
+            .unwrap();
+        assert_eq!(a, again);
+        let err: f32 = (0..3)
+            .flat_map(|i| (0..2).map(move |c| (i, c)))
+            .map(|(i, c)| (a.action.data[i * 2 + c] - act.frame(2 + i)[c]).abs())
+            .fold(0.0, f32::max);
+        eprintln!("{label}: max |action error| at {n} steps {err:.3} (largest |action| {span:.3})");
+        assert!(
+            err < 0.25 * span,
+            "{label}, {n} steps: {err} vs range {span}"
+        );
+    }
+}
+
 #[test]
 fn tiny_policy_learns_saves_loads_and_acts() {
     let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -792,36 +831,7 @@ fn meanflow_policy_trains_saves_loads_and_acts() {
     let device = Device::flex();
     let policy = checkpoint::load_policy(&checkpoint::resolve(&out).unwrap(), &device).unwrap();
     assert_eq!(policy.config.objective.kind(), "meanflow");
-    let buf = ReplayBuffer::open(&data, &[]).unwrap();
-    let (pc, st) = (buf.get("point_cloud").unwrap(), buf.get("state").unwrap());
-    let obs = Observation::from_features([
-        (
-            "point_cloud",
-            HostTensor::new(vec![1, 2, 48, 3], [pc.frame(1), pc.frame(2)].concat()),
-        ),
-        (
-            "agent_pos",
-            HostTensor::new(vec![1, 2, 3], [st.frame(1), st.frame(2)].concat()),
-        ),
-    ]);
-    let act = buf.get("action").unwrap();
-    let span = act.data.iter().fold(0f32, |m, v| m.max(v.abs()));
-    for steps in [1, 2, 10] {
-        let a = policy.predict(&obs, None, steps, 7, &device).unwrap();
-        let again = checkpoint::load_policy(&out, &device)
-            .unwrap()
-            .predict(&obs, None, steps, 7, &device)
-            .unwrap();
-        assert_eq!(a, again);
-        let err: f32 = (0..3)
-            .flat_map(|i| (0..2).map(move |c| (i, c)))
-            .map(|(i, c)| (a.action.data[i * 2 + c] - act.frame(2 + i)[c]).abs())
-            .fold(0.0, f32::max);
-        eprintln!(
-            "meanflow: max |action error| at {steps} steps {err:.3} (largest |action| {span:.3})"
-        );
-        assert!(err < 0.25 * span, "{steps} steps: {err} vs range {span}");
-    }
+    acts_like_the_demo(&out, &data, &[1, 2, 10], "meanflow");
 
     let mut unet = sets.clone();
     unet.extend(
@@ -869,34 +879,5 @@ fn maniflow_with_the_meanflow_target_trains_sharded_saves_loads_and_acts() {
         Some(maniflow::flow::ConsistencyTarget::Meanflow)
     );
     assert_eq!(policy.config.train.shards, 2);
-    let buf = ReplayBuffer::open(&data, &[]).unwrap();
-    let (pc, st) = (buf.get("point_cloud").unwrap(), buf.get("state").unwrap());
-    let obs = Observation::from_features([
-        (
-            "point_cloud",
-            HostTensor::new(vec![1, 2, 48, 3], [pc.frame(1), pc.frame(2)].concat()),
-        ),
-        (
-            "agent_pos",
-            HostTensor::new(vec![1, 2, 3], [st.frame(1), st.frame(2)].concat()),
-        ),
-    ]);
-    let act = buf.get("action").unwrap();
-    let span = act.data.iter().fold(0f32, |m, v| m.max(v.abs()));
-    for steps in [1, 10] {
-        let a = policy.predict(&obs, None, steps, 7, &device).unwrap();
-        let again = checkpoint::load_policy(&out, &device)
-            .unwrap()
-            .predict(&obs, None, steps, 7, &device)
-            .unwrap();
-        assert_eq!(a, again);
-        let err: f32 = (0..3)
-            .flat_map(|i| (0..2).map(move |c| (i, c)))
-            .map(|(i, c)| (a.action.data[i * 2 + c] - act.frame(2 + i)[c]).abs())
-            .fold(0.0, f32::max);
-        eprintln!(
-            "meanflow target: max |action error| at {steps} steps {err:.4} (range {span:.4})"
-        );
-        assert!(err < 0.25 * span, "{steps} steps: {err} vs range {span}");
-    }
+    acts_like_the_demo(&out, &data, &[1, 10], "maniflow, meanflow target");
 }

@@ -148,6 +148,19 @@ pub struct ObjectiveDraws {
     pub n_flow: usize,
 }
 
+impl ObjectiveDraws {
+    /// The noise x0 `[batch, horizon, action_dim]`, the times t `[batch]` and the points
+    /// `x_t = (1 - t) x0 + t x1` on the straight path to `actions` (x1), on `actions`' device.
+    fn path(&self, actions: &Tensor<3>) -> (Tensor<3>, Tensor<1>, Tensor<3>) {
+        let [b, h, a] = actions.dims();
+        let device = actions.device();
+        let x0 = Tensor::<3>::from_data(TensorData::new(self.noise.clone(), [b, h, a]), &device);
+        let t = column(&self.t, &device);
+        let x_t = interpolate(x0.clone(), actions.clone(), t.clone().reshape([b, 1, 1]));
+        (x0, t, x_t)
+    }
+}
+
 /// The ManiFlow objective: flow matching on part of the batch, consistency training on the rest.
 #[derive(Debug, Clone)]
 pub struct ConsistencyFlowObjective {
@@ -220,14 +233,12 @@ impl ConsistencyFlowObjective {
         actions: Tensor<3>,
         draws: &ObjectiveDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
-        let [b, h, a] = actions.dims();
+        let [b, _, _] = actions.dims();
         let device = actions.device();
         let nf = draws.n_flow;
         let nc = b - nf;
-        let x0 = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), [b, h, a]), &device);
-        let t = column(&draws.t, &device);
+        let (x0, t, x_t) = draws.path(&actions);
         let t3 = t.clone().reshape([b, 1, 1]);
-        let x_t = interpolate(x0.clone(), actions.clone(), t3.clone());
 
         // The online network's step input: dt, or in absolute mode the clipped end time
         // min(t + dt, 1) (the reference feeds its clipped t_next; for flow rows dt = 0, so t).
@@ -289,13 +300,11 @@ impl ConsistencyFlowObjective {
         actions: Tensor<3>,
         draws: &ObjectiveDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
-        let [b, h, a] = actions.dims();
+        let [b, _, _] = actions.dims();
         let device = actions.device();
         let nf = draws.n_flow;
         let nc = b - nf;
-        let x0 = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), [b, h, a]), &device);
-        let t = column(&draws.t, &device);
-        let x_t = interpolate(x0.clone(), actions.clone(), t.clone().reshape([b, 1, 1]));
+        let (x0, t, x_t) = draws.path(&actions);
         let v = actions - x0;
         let s: Vec<f32> = (0..b)
             .map(|i| draws.dt[i].min(1.0 - draws.t[i]).max(0.0))
@@ -417,20 +426,8 @@ mod tests {
     /// in absolute mode; flow rows keep `v`.
     #[test]
     fn meanflow_consistency_targets_are_v_plus_s_times_the_total_derivative() {
-        use crate::config::DitxConfig;
-        use crate::nn::ditx::Ditx;
-        use crate::weights::tests_support::Perturb;
-
         let device = Device::flex();
-        let cfg = DitxConfig {
-            n_layer: 1,
-            n_head: 1,
-            n_emb: 8,
-            time_embed_dim: 4,
-            p_drop_attn: 0.0,
-            ..DitxConfig::default()
-        };
-        let net = Ditx::new(&cfg, 2, 1, 3, 1, &device).map(&mut Perturb { std: 0.3, seed: 4 });
+        let net = crate::flow::test_nets::perturbed_net(4, &device);
         // Row 0: flow. Row 1: consistency at t = 0.2 with dt = 0.9, so s = 0.8.
         let draws = ObjectiveDraws {
             noise: vec![0.5, -1.0, 1.5, 0.2],

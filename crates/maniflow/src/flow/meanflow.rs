@@ -277,9 +277,6 @@ impl ObjectiveSpec for MeanFlowObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::DitxConfig;
-    use crate::nn::ditx::Ditx;
-    use crate::weights::tests_support::Perturb;
     use burn::tensor::Device;
 
     fn objective(mean_ratio: f64) -> MeanFlowObjective {
@@ -310,15 +307,7 @@ mod tests {
     #[test]
     fn interval_targets_are_v_plus_s_times_the_total_derivative() {
         let device = Device::flex();
-        let cfg = DitxConfig {
-            n_layer: 1,
-            n_head: 1,
-            n_emb: 8,
-            time_embed_dim: 4,
-            p_drop_attn: 0.0,
-            ..DitxConfig::default()
-        };
-        let net = Ditx::new(&cfg, 2, 1, 3, 1, &device).map(&mut Perturb { std: 0.3, seed: 2 });
+        let net = crate::flow::test_nets::perturbed_net(2, &device);
         let draws = MeanFlowDraws {
             noise: vec![0.5, -1.0, 1.5, 0.2],
             t: vec![0.3, 0.2],

@@ -275,4 +275,20 @@ pub(crate) mod test_nets {
             Some(Param::from_tensor(Tensor::from_floats(v, device)));
         net
     }
+
+    /// A small DiT-X (action dim 2, horizon 1, token dim 3, one context token, width 8) with
+    /// every weight perturbed (std 0.3, `seed`), so that its output depends on all its inputs.
+    pub(crate) fn perturbed_net(seed: u64, device: &Device) -> Ditx {
+        use burn::module::Module;
+        let cfg = DitxConfig {
+            n_layer: 1,
+            n_head: 1,
+            n_emb: 8,
+            time_embed_dim: 4,
+            p_drop_attn: 0.0,
+            ..DitxConfig::default()
+        };
+        Ditx::new(&cfg, 2, 1, 3, 1, device)
+            .map(&mut crate::weights::tests_support::Perturb { std: 0.3, seed })
+    }
 }
