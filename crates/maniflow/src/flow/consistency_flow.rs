@@ -7,18 +7,19 @@
 //! and the online network at (x_t, t, dt) regresses (x1_hat - x_t) / (1 - t).
 
 use burn::module::Module;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::Tensor;
 use rand::{Rng, SeedableRng};
 
 use serde::{Deserialize, Serialize};
 
+use super::meanflow::{interval_targets, Interval};
 use super::sampling::{euler_sample, DtMode};
 use super::standard_normal;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::CachedNetwork;
 use super::{
-    column, interpolate, lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
-    ObjectiveSpec,
+    column, interpolate, lift, straight_path, two_part_mse, LossInputs, LossParts, Objective,
+    ObjectiveSettings, ObjectiveSpec,
 };
 use crate::config::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
@@ -148,19 +149,6 @@ pub struct ObjectiveDraws {
     pub n_flow: usize,
 }
 
-impl ObjectiveDraws {
-    /// The noise x0 `[batch, horizon, action_dim]`, the times t `[batch]` and the points
-    /// `x_t = (1 - t) x0 + t x1` on the straight path to `actions` (x1), on `actions`' device.
-    fn path(&self, actions: &Tensor<3>) -> (Tensor<3>, Tensor<1>, Tensor<3>) {
-        let [b, h, a] = actions.dims();
-        let device = actions.device();
-        let x0 = Tensor::<3>::from_data(TensorData::new(self.noise.clone(), [b, h, a]), &device);
-        let t = column(&self.t, &device);
-        let x_t = interpolate(x0.clone(), actions.clone(), t.clone().reshape([b, 1, 1]));
-        (x0, t, x_t)
-    }
-}
-
 /// The ManiFlow objective: flow matching on part of the batch, consistency training on the rest.
 #[derive(Debug, Clone)]
 pub struct ConsistencyFlowObjective {
@@ -237,7 +225,7 @@ impl ConsistencyFlowObjective {
         let device = actions.device();
         let nf = draws.n_flow;
         let nc = b - nf;
-        let (x0, t, x_t) = draws.path(&actions);
+        let (x0, t, x_t) = straight_path(&draws.noise, &draws.t, &actions);
         let t3 = t.clone().reshape([b, 1, 1]);
 
         // The online network's step input: dt, or in absolute mode the clipped end time
@@ -303,8 +291,7 @@ impl ConsistencyFlowObjective {
         let [b, _, _] = actions.dims();
         let device = actions.device();
         let nf = draws.n_flow;
-        let nc = b - nf;
-        let (x0, t, x_t) = draws.path(&actions);
+        let (x0, t, x_t) = straight_path(&draws.noise, &draws.t, &actions);
         let v = actions - x0;
         let s: Vec<f32> = (0..b)
             .map(|i| draws.dt[i].min(1.0 - draws.t[i]).max(0.0))
@@ -316,30 +303,23 @@ impl ConsistencyFlowObjective {
             })
             .collect();
         let step_in = column(&step_in, &device);
-        let target = if nc == 0 {
-            v
-        } else {
-            let rows = |x: Tensor<3>| x.narrow(0, nf, nc);
-            let ones = Tensor::<1>::ones([nc], &device);
-            let step_dot = match self.cfg.dt_mode {
-                DtMode::Relative => ones.clone().neg(),
-                DtMode::Absolute => ones.zeros_like(),
-            };
-            let dudt = net
-                .jvp(
-                    rows(x_t.clone()),
-                    t.clone().narrow(0, nf, nc),
-                    step_in.clone().narrow(0, nf, nc),
-                    context.rows(nf, nc),
-                    rows(v.clone()),
-                    ones,
-                    step_dot,
-                )
-                .tangent;
-            let s_rows = column(&s[nf..], &device).reshape([nc, 1, 1]);
-            let interval = rows(v.clone()) + dudt * s_rows;
-            Tensor::cat(vec![v.narrow(0, 0, nf), interval], 0)
+        let step_dot = match self.cfg.dt_mode {
+            DtMode::Relative => -1.0,
+            DtMode::Absolute => 0.0,
         };
+        let target = interval_targets(
+            net,
+            &context,
+            Interval {
+                x_t: &x_t,
+                t: &t,
+                step: &step_in,
+                s: &column(&s, &device),
+                step_dot,
+            },
+            v,
+            nf,
+        );
         (x_t, t, step_in, target)
     }
 
@@ -419,6 +399,7 @@ mod tests {
     use crate::flow::test_nets::constant_velocity_net;
     use burn::module::Module;
     use burn::tensor::Device;
+    use burn::tensor::TensorData;
 
     /// With `consistency_target = "meanflow"` the consistency rows' target is `v + s du/dt`
     /// with `s = min(dt, 1 - t)`, checked against central differences of a perturbed DiT-X's

@@ -16,7 +16,7 @@
 //! Sampling is Euler with the step size as step input (`x <- x + h u(x, t_i, h)`), as ManiFlow's.
 
 use burn::module::Module;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::Tensor;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
@@ -24,10 +24,11 @@ use super::sampling::euler_sample;
 use super::standard_normal;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::{
-    column, interpolate, lift, CachedNetwork, DtMode, LossInputs, LossPart, LossParts, Objective,
+    column, lift, straight_path, CachedNetwork, DtMode, LossInputs, LossPart, LossParts, Objective,
     ObjectiveSettings, ObjectiveSpec,
 };
 use crate::error::{Error, Result};
+use crate::nn::ditx::Ditx;
 use crate::nn::trunk::{Context, Trunk};
 
 /// Settings of MeanFlow (`[objective]` with `kind = "meanflow"`).
@@ -113,6 +114,56 @@ pub struct MeanFlowDraws {
     pub n_flow: usize,
 }
 
+/// Where the rows of an interval target start and how long they are: the points `x_t`, times
+/// `t`, the network's step input `step` and the interval lengths `s` of the whole batch
+/// (`[batch, horizon, action_dim]` / `[batch]`), and the derivative of the step input along the
+/// path with the interval's end fixed (`-1` when the step input is the length, `0` when it is
+/// the end time).
+pub(crate) struct Interval<'a> {
+    pub x_t: &'a Tensor<3>,
+    pub t: &'a Tensor<1>,
+    pub step: &'a Tensor<1>,
+    pub s: &'a Tensor<1>,
+    pub step_dot: f64,
+}
+
+/// MeanFlow's regression targets: `v` on the first `from` rows (flow matching), and on the rest
+/// the average velocity over their interval, `v + s du/dt`, with `du/dt` the JVP of `net`
+/// (no gradient) along `(x, t, step input)` direction `(v, 1, step_dot)`. Used by MeanFlow
+/// and by ManiFlow's `consistency_target = "meanflow"`.
+///
+/// # Shapes
+/// - v: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
+pub(crate) fn interval_targets(
+    net: &Ditx,
+    context: &Context,
+    at: Interval<'_>,
+    v: Tensor<3>,
+    from: usize,
+) -> Tensor<3> {
+    let b = v.dims()[0];
+    if from >= b {
+        return v;
+    }
+    let m = b - from;
+    let rows3 = |x: &Tensor<3>| x.clone().narrow(0, from, m);
+    let rows1 = |x: &Tensor<1>| x.clone().narrow(0, from, m);
+    let ones = Tensor::<1>::ones([m], &v.device());
+    let dudt = net
+        .jvp(
+            rows3(at.x_t),
+            rows1(at.t),
+            rows1(at.step),
+            context.rows(from, m),
+            rows3(&v),
+            ones.clone(),
+            ones * at.step_dot,
+        )
+        .tangent;
+    let interval = rows3(&v) + dudt * rows1(at.s).reshape([m, 1, 1]);
+    Tensor::cat(vec![v.narrow(0, 0, from), interval], 0)
+}
+
 /// The MeanFlow objective.
 #[derive(Debug, Clone)]
 pub struct MeanFlowObjective {
@@ -163,36 +214,23 @@ impl MeanFlowObjective {
         draws: &MeanFlowDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
         let device = actions.device();
-        let [b, h, a] = actions.dims();
-        let x0 = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), [b, h, a]), &device);
-        let t = column(&draws.t, &device);
+        let (x0, t, x_t) = straight_path(&draws.noise, &draws.t, &actions);
         let s = column(&draws.s, &device);
-        let x_t = interpolate(x0.clone(), actions.clone(), t.clone().reshape([b, 1, 1]));
         let v = actions - x0;
-        let n_flow = draws.n_flow;
-        let target = if n_flow == b {
+        let target = if draws.n_flow == v.dims()[0] {
             v
         } else {
             let Trunk::Ditx(net) = net else {
                 unreachable!("config validation refuses MeanFlow on a network without a step input")
             };
-            let m = b - n_flow;
-            let rows = |x: Tensor<3>| x.narrow(0, n_flow, m);
-            let ones = Tensor::<1>::ones([m], &device);
-            let dudt = net
-                .jvp(
-                    rows(x_t.clone()),
-                    t.clone().narrow(0, n_flow, m),
-                    s.clone().narrow(0, n_flow, m),
-                    context.rows(n_flow, m),
-                    rows(v.clone()),
-                    ones.clone(),
-                    ones.neg(),
-                )
-                .tangent;
-            let s_rows = s.clone().narrow(0, n_flow, m).reshape([m, 1, 1]);
-            let interval = rows(v.clone()) + dudt * s_rows;
-            Tensor::cat(vec![v.narrow(0, 0, n_flow), interval], 0)
+            let interval = Interval {
+                x_t: &x_t,
+                t: &t,
+                step: &s,
+                s: &s,
+                step_dot: -1.0,
+            };
+            interval_targets(net, &context, interval, v, draws.n_flow)
         };
         (x_t, t, s, target)
     }
@@ -278,6 +316,7 @@ impl ObjectiveSpec for MeanFlowObjective {
 mod tests {
     use super::*;
     use burn::tensor::Device;
+    use burn::tensor::TensorData;
 
     fn objective(mean_ratio: f64) -> MeanFlowObjective {
         MeanFlowObjective::new(&MeanFlowConfig {

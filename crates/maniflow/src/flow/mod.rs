@@ -242,6 +242,25 @@ pub(crate) fn column(values: &[f32], device: &Device) -> Tensor<1> {
     )
 }
 
+/// The noise x0 (`noise`, `[batch * horizon * action_dim]`) as `[batch, horizon, action_dim]`,
+/// the times `t` as `[batch]`, and the points `x_t = (1 - t) x0 + t x1` on the straight path to
+/// `actions` (x1), all on `actions`' device.
+pub(crate) fn straight_path(
+    noise: &[f32],
+    t: &[f32],
+    actions: &Tensor<3>,
+) -> (Tensor<3>, Tensor<1>, Tensor<3>) {
+    let [b, h, a] = actions.dims();
+    let device = actions.device();
+    let x0 = Tensor::<3>::from_data(
+        burn::tensor::TensorData::new(noise.to_vec(), [b, h, a]),
+        &device,
+    );
+    let t = column(t, &device);
+    let x_t = interpolate(x0.clone(), actions.clone(), t.clone().reshape([b, 1, 1]));
+    (x0, t, x_t)
+}
+
 /// Moves a plain tensor onto `device`'s autodiff graph when it has one (as a constant leaf).
 pub(crate) fn lift<const D: usize>(x: Tensor<D>, device: &Device) -> Tensor<D> {
     if device.is_autodiff() {
