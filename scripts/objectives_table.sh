@@ -30,7 +30,9 @@ for seed in $SEEDS; do
     run="$OUT/${TASK}_$tag"
     # A shortcut model samples with powers of two of steps: 8 instead of 10.
     many=10; [[ "$kind" == shortcut ]] && many=8
-    [[ -f "$run/checkpoints/LATEST" ]] || "$BIN" train --config sim --data "$data" --out "$run" \
+    # Train unless the run exists or both of its evaluation reports are already there.
+    [[ -f "$run/checkpoints/LATEST" ]] || { [[ -f "$OUT/eval_${tag}_1.json" ]] \
+      && [[ -f "$OUT/eval_${tag}_$many.json" ]]; } || "$BIN" train --config sim --data "$data" --out "$run" \
       --set "objective.kind=\"$kind\"" --set "train.epochs=$EPOCHS" \
       --set "policy.num_inference_steps=$many" --set "train.seed=$seed"
     for steps in 1 $many; do
@@ -48,9 +50,13 @@ rows = []
 for k in kinds:
     for seed in seeds:
         tag = k if seed == "0" else f"{k}_s{seed}"
-        # Seconds of training, from the run's own metrics (the last line's elapsed time).
-        lines = [l for l in (out / f"{task}_{tag}" / "metrics.jsonl").read_text().split("\n") if l.strip()]
-        train_s = json.loads(lines[-1])["time"]
+        # Seconds of training, from the run's own metrics (the last line's elapsed time); None
+        # when only the evaluation reports were kept.
+        metrics = out / f"{task}_{tag}" / "metrics.jsonl"
+        train_s = None
+        if metrics.is_file():
+            lines = [l for l in metrics.read_text().split("\n") if l.strip()]
+            train_s = json.loads(lines[-1])["time"]
         for s in [1, 8 if k == "shortcut" else 10]:
             r = json.loads((out / f"eval_{tag}_{s}.json").read_text())
             rows.append(dict(objective=k, seed=int(seed), steps=s, task=task,
@@ -63,7 +69,19 @@ for r in rows:
     lo, hi = r["success_ci95"]
     md.append(f"| {r['objective']} | {r['seed']} | {r['steps']} | {100 * r['success_rate']:.0f}% | "
               f"{100 * lo:.0f}-{100 * hi:.0f}% | {r['latency_ms']['median']:.2f} / "
-              f"{r['latency_ms']['p95']:.2f} ms | {r['train_s']:.0f} s |")
+              f"{r['latency_ms']['p95']:.2f} ms | "
+              + ("n/a" if r["train_s"] is None else f"{r['train_s']:.0f} s") + " |")
+# Mean and (sample) standard deviation over the seeds, per objective and step count.
+groups = {}
+for r in rows:
+    groups.setdefault((r["objective"], r["steps"]), []).append(100 * r["success_rate"])
+md += ["", f"| objective | steps | seeds | {task} success, mean +- std over seeds | per seed |",
+       "|---|---|---|---|---|"]
+for (k, s), v in groups.items():
+    mean = sum(v) / len(v)
+    std = (sum((x - mean) ** 2 for x in v) / (len(v) - 1)) ** 0.5 if len(v) > 1 else 0.0
+    md.append(f"| {k} | {s} | {len(v)} | {mean:.1f} +- {std:.1f}% | "
+              + " / ".join(f"{x:.0f}" for x in v) + " |")
 (out / "compare.md").write_text("\n".join(md) + "\n")
 print("\n".join(md))
 PY

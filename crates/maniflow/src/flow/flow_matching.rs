@@ -3,7 +3,7 @@
 //! `x1 - x0`, and sampling integrates it with Euler steps, the network always seeing dt = 0. It
 //! is ManiFlow without the consistency rows (the paper's "Flow Matching" baseline).
 
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::Tensor;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
@@ -12,7 +12,7 @@ use super::standard_normal;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::CachedNetwork;
 use super::{
-    column, interpolate, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
+    lift, straight_path, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
     ObjectiveSpec,
 };
 use crate::error::{Error, Result};
@@ -120,9 +120,7 @@ impl Objective for FlowMatchingObjective {
         let [b, h, a] = inputs.actions.dims();
         let (noise, t) = self.draw(inputs.seed, b, h * a);
         let x1 = inputs.actions.inner().to_device(&plain);
-        let x0 = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
-        let t = column(&t, &plain);
-        let x_t = interpolate(x0.clone(), x1.clone(), t.clone().reshape([b, 1, 1]));
+        let (x0, t, x_t) = straight_path(&noise, &t, &x1);
         let target = x1 - x0;
         let pred = inputs.online.forward(
             lift(x_t, &device),
@@ -163,7 +161,7 @@ mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
     use crate::nn::trunk::{Context, Trunk};
-    use burn::tensor::Device;
+    use burn::tensor::{Device, TensorData};
 
     #[test]
     fn loss_is_the_velocity_error_against_x1_minus_x0() {

@@ -16,7 +16,7 @@
 //! target, the two-half-step target is the flow map of the model itself, whose optimum can stay
 //! multimodal at one step.
 
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::Tensor;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
@@ -24,7 +24,7 @@ use super::sampling::euler_sample_with;
 use super::standard_normal;
 use super::CachedNetwork;
 use super::{
-    column, interpolate, lift, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
+    column, lift, straight_path, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
     ObjectiveSpec,
 };
 use crate::config::{finite, unit_interval};
@@ -135,13 +135,10 @@ impl ShortcutObjective {
         actions: Tensor<3>,
         draws: &ShortcutDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
-        let [b, h, a] = actions.dims();
+        let b = actions.dims()[0];
         let device = actions.device();
         let (nf, nb) = (draws.n_flow, b - draws.n_flow);
-        let x0 = Tensor::<3>::from_data(TensorData::new(draws.noise.clone(), [b, h, a]), &device);
-        let t = column(&draws.t, &device);
-        let t3 = t.clone().reshape([b, 1, 1]);
-        let x_t = interpolate(x0.clone(), actions.clone(), t3);
+        let (x0, t, x_t) = straight_path(&draws.noise, &draws.t, &actions);
         let mut targets = Vec::new();
         if nf > 0 {
             targets.push(actions.narrow(0, 0, nf) - x0.narrow(0, 0, nf));
@@ -235,7 +232,7 @@ impl ObjectiveSpec for ShortcutObjective {
 mod tests {
     use super::*;
     use crate::flow::test_nets::constant_velocity_net;
-    use burn::tensor::Device;
+    use burn::tensor::{Device, TensorData};
 
     #[test]
     fn draws_put_steps_on_powers_of_two_and_t_on_their_grid() {

@@ -316,7 +316,11 @@ impl TrainState {
     fn sharded_gradients(&self, batch: &Batch, step: usize, teacher: &PolicyNet) -> StepGradients {
         let t = &self.cfg.train;
         let parts = batch.split(t.shards);
-        let replicas: Vec<PolicyNet> = parts.iter().map(|_| fresh_leaves(&self.online)).collect();
+        // Shard 0 works on the online network's own leaves, every other shard on a copy.
+        let copies: Vec<PolicyNet> = (1..parts.len())
+            .map(|_| fresh_leaves(&self.online))
+            .collect();
+        let replicas: Vec<&PolicyNet> = std::iter::once(&self.online).chain(&copies).collect();
         let objective = self.objective.as_ref();
         let (cfg, ad) = (&self.cfg, &self.ad);
         let forward = |i: usize, part: &Batch, net: &PolicyNet| {
@@ -339,7 +343,7 @@ impl TrainState {
             .par_iter()
             .zip(&replicas)
             .enumerate()
-            .map(|(i, (part, net))| forward(i, part, net))
+            .map(|(i, (part, net))| forward(i, part, *net))
             .collect();
         let global: Vec<usize> = (0..losses[0].parts.len())
             .map(|k| losses.iter().map(|l| l.parts[k].count).sum())
@@ -347,7 +351,7 @@ impl TrainState {
         let shard_grads: Vec<_> = losses
             .par_iter()
             .zip(&replicas)
-            .map(|(loss, net)| AdamW::gradients(net, &loss.total_over(&global).backward()))
+            .map(|(loss, net)| AdamW::gradients(*net, &loss.total_over(&global).backward()))
             .collect();
         StepGradients {
             grads: sum_gradients(shard_grads),
