@@ -1,18 +1,24 @@
 #!/usr/bin/env bash
-# Every registered objective on the same trunk, data and budget (issue 9): `configs/sim.toml`
-# (point clouds, DiT-X) trained with `--set objective.kind=K` (and `train.seed=S` per seed) on
-# the same expert episodes of a built-in task, each evaluated at 1 and 10 Euler steps (8 for
-# shortcut, which samples with powers of two) on the same episode seeds.
+# Every registered objective on the same trunk, data and budget (issue 9): a config (default
+# `configs/sim.toml`: point clouds, DiT-X) trained with `--set objective.kind=K` (and
+# `train.seed=S` per seed) on the same expert episodes of a task, each evaluated at 1 and 10
+# Euler steps (8 for shortcut, which samples with powers of two) on the same episode seeds.
 # Writes OUT/compare.json (one row per objective, seed and step count: objective, seed, steps,
-# success_rate, success_ci95, latency_ms, train_s), OUT/compare.md (the Markdown table, also
-# printed) and OUT/compare.png (a bar chart of success per objective and step count, mean over
-# seeds).
+# success_rate, success_ci95, latency_ms, train_s), OUT/compare.md (the Markdown table and the
+# mean +- std over seeds, also printed) and OUT/compare.png (a bar chart of success per
+# objective and step count, mean over seeds).
 #
 # Usage: scripts/objectives_table.sh [OUT_DIR]
-# Env:   TASK=avoid DEMOS=150 EPOCHS=40 EPISODES=50 SEEDS="0" KINDS="maniflow meanflow flow ..."
+# Env:   ENV=sim TASK=avoid DEMOS=150 EPOCHS=40 EPISODES=50 SEEDS="0" KINDS="maniflow meanflow ..."
+#        CONFIG (default: sim for ENV=sim, metaworld_cpu for ENV=metaworld)
+#        EVAL_SEED (first evaluation episode seed; default 100000 for sim, 1000 for MetaWorld,
+#        disjoint from the demonstrations' seeds 0..)
+# MetaWorld, e.g.: ENV=metaworld TASK=button-press DEMOS=10 EPOCHS=30 EPISODES=20 \
+#                  scripts/objectives_table.sh runs/objectives_button-press
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${1:-$ROOT/runs/objectives}"
+ENV="${ENV:-sim}"
 TASK="${TASK:-avoid}"
 DEMOS="${DEMOS:-150}"
 EPOCHS="${EPOCHS:-40}"
@@ -20,10 +26,22 @@ EPISODES="${EPISODES:-50}"
 SEEDS="${SEEDS:-0}"
 KINDS="${KINDS:-maniflow meanflow flow consistency_fm shortcut ddim regression}"
 BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
+case "$ENV" in
+  sim) CONFIG="${CONFIG:-sim}"; EVAL_SEED="${EVAL_SEED:-100000}" ;;
+  metaworld) CONFIG="${CONFIG:-metaworld_cpu}"; EVAL_SEED="${EVAL_SEED:-1000}"
+    [[ -x "$ROOT/.venv-metaworld/bin/python" ]] || "$ROOT/scripts/setup_python.sh" ;;
+  *) echo "ENV must be sim or metaworld (got $ENV)" >&2; exit 2 ;;
+esac
 [[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
 mkdir -p "$OUT"
 data="$OUT/${TASK}_demos.zarr"
-[[ -d "$data" ]] || "$BIN" sim demos --task "$TASK" --episodes "$DEMOS" --seed 0 --out "$data"
+if [[ ! -d "$data" ]]; then
+  if [[ "$ENV" == sim ]]; then
+    "$BIN" sim demos --task "$TASK" --episodes "$DEMOS" --seed 0 --out "$data"
+  else
+    "$BIN" demos --env "metaworld:$TASK" --episodes "$DEMOS" --seed 0 --out "$data"
+  fi
+fi
 for seed in $SEEDS; do
   for kind in $KINDS; do
     tag="$kind"; [[ "$seed" == 0 ]] || tag="${kind}_s$seed"
@@ -32,13 +50,13 @@ for seed in $SEEDS; do
     many=10; [[ "$kind" == shortcut ]] && many=8
     # Train unless the run exists or both of its evaluation reports are already there.
     [[ -f "$run/checkpoints/LATEST" ]] || { [[ -f "$OUT/eval_${tag}_1.json" ]] \
-      && [[ -f "$OUT/eval_${tag}_$many.json" ]]; } || "$BIN" train --config sim --data "$data" --out "$run" \
+      && [[ -f "$OUT/eval_${tag}_$many.json" ]]; } || "$BIN" train --config "$CONFIG" --data "$data" --out "$run" \
       --set "objective.kind=\"$kind\"" --set "train.epochs=$EPOCHS" \
       --set "policy.num_inference_steps=$many" --set "train.seed=$seed"
     for steps in 1 $many; do
       report="$OUT/eval_${tag}_${steps}.json"
-      [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "sim:$TASK" --episodes "$EPISODES" \
-        --seed 100000 --steps "$steps" --out "$report"
+      [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "$ENV:$TASK" --episodes "$EPISODES" \
+        --seed "$EVAL_SEED" --steps "$steps" --out "$report"
     done
   done
 done
