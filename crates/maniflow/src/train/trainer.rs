@@ -24,7 +24,7 @@ use super::schedule::cosine_with_warmup;
 use crate::config::Config;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
-use crate::features::{FeatureKind, Features};
+use crate::features::{Features, Storage};
 use crate::flow::{LossInputs, LossParts, Objective};
 use crate::language::{InstructionEmbedder, TextEncoder};
 use crate::nn::trunk::Trunk;
@@ -163,7 +163,9 @@ fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (FeatureTensors, T
         .map(|(name, values)| {
             let shape = match features.get(name) {
                 // One instruction embedding per sample.
-                Some(f) if f.kind == FeatureKind::Language => [b.size, f.shape[0], f.shape[1]],
+                Some(f) if f.kind.spec().storage() == Storage::Instructions => {
+                    [b.size, f.shape[0], f.shape[1]]
+                }
                 _ => [
                     b.size,
                     p.n_obs_steps,
@@ -343,7 +345,7 @@ impl TrainState {
             .par_iter()
             .zip(&replicas)
             .enumerate()
-            .map(|(i, (part, net))| forward(i, part, *net))
+            .map(|(i, (part, net))| forward(i, part, net))
             .collect();
         let global: Vec<usize> = (0..losses[0].parts.len())
             .map(|k| losses.iter().map(|l| l.parts[k].count).sum())
