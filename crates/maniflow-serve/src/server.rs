@@ -18,7 +18,7 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::Message;
 
-use maniflow::features::{Feature, FeatureKind};
+use maniflow::features::{Feature, Storage};
 use maniflow::rollout::EnvObs;
 use maniflow::weights::HostTensor;
 use maniflow::Policy;
@@ -92,7 +92,7 @@ impl Schema {
             language: features.language().map(|f| f.name.clone()),
             features: features
                 .iter()
-                .filter(|f| f.kind != FeatureKind::Language)
+                .filter(|f| f.kind.spec().storage() != Storage::Instructions)
                 .map(|f| policy.input_feature(f))
                 .collect(),
             n_obs_steps: policy.config.policy.n_obs_steps,
@@ -171,7 +171,7 @@ impl PolicyServer {
         let features = p.features();
         let observation = features
             .iter()
-            .filter(|f| f.kind != FeatureKind::Language)
+            .filter(|f| f.kind.spec().storage() != Storage::Instructions)
             .map(|f| {
                 let mut shape: Vec<Value> = p
                     .input_feature(f)
@@ -179,7 +179,7 @@ impl PolicyServer {
                     .iter()
                     .map(|&d| (d as i64).into())
                     .collect();
-                if f.kind == FeatureKind::PointCloud && f.shape[0] == 0 {
+                if f.kind.spec().any_length() && f.shape[0] == 0 {
                     shape[0] = self.cfg.n_points.into();
                 }
                 (Value::from(f.name.as_str()), Value::Array(shape))

@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::features::{keys, FeatureKind, FeatureSpec, Features};
+use crate::features::{keys, FeatureSpec, Features};
 pub use crate::flow::{DtMode, ObjectiveConfig, TimeSamplerKind};
 pub use crate::nn::image_encoder::{ImageEncoderConfig, ImageTokens};
 pub use crate::nn::unet::UnetConfig;
@@ -862,7 +862,7 @@ impl Config {
     pub fn context_layout(&self) -> (usize, usize) {
         let f = Features::from_config(self);
         let n_obs = self.policy.n_obs_steps;
-        let cams: Vec<_> = f.of_kind(FeatureKind::Rgb).collect();
+        let cams: Vec<_> = f.cameras().collect();
         match cams.first() {
             Some(c) => self.image_encoder.layout(
                 cams.len(),

@@ -10,11 +10,9 @@ use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::config::{Config, Network};
-use crate::data::image::preprocess_image;
-use crate::data::loader::preprocess_points;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
-use crate::features::{keys, Feature, FeatureKind, Features};
+use crate::features::{keys, Feature, Features, Storage};
 use crate::flow::CachedNetwork;
 use crate::language::{InstructionEmbedder, TextEncoder};
 use crate::nn::ditx::Ditx;
@@ -58,7 +56,7 @@ impl PolicyNet {
         let p = &cfg.policy;
         let features = Features::from_config(cfg);
         let (context_len, token_dim) = cfg.context_layout();
-        let cameras: Vec<&Feature> = features.of_kind(FeatureKind::Rgb).collect();
+        let cameras: Vec<&Feature> = features.cameras().collect();
         let (obs_encoder, image_encoder) = match (features.point_cloud(), features.low_dim()) {
             (Some(pc), Some(state)) if cameras.is_empty() => {
                 (Some(ObsEncoder::new(pc, state, &cfg.encoder, device)), None)
@@ -381,13 +379,10 @@ impl Policy {
     /// `feature` as a request or environment must send it: point clouds with the channel
     /// count of the training data (the normaliser's), which may exceed the model's.
     pub fn input_feature(&self, feature: &Feature) -> Feature {
-        let mut f = feature.clone();
-        if f.kind == FeatureKind::PointCloud {
-            if let (Ok(n), Some(c)) = (self.normalizer.get(&f.name), f.shape.last_mut()) {
-                *c = n.channels();
-            }
-        }
-        f
+        feature
+            .kind
+            .spec()
+            .request_feature(feature, self.normalizer.get(&feature.name).ok())
     }
 
     /// Checks an observation batch against the declared features and the normaliser: every
@@ -397,7 +392,7 @@ impl Policy {
         let p = &self.config.policy;
         let mut batch: Option<usize> = None;
         for f in self.features().iter() {
-            if f.kind == FeatureKind::Language {
+            if f.kind.spec().storage() == Storage::Instructions {
                 // An instruction, not a tensor (see `Policy::preprocess`).
                 continue;
             }
@@ -450,10 +445,10 @@ impl Policy {
     pub fn preprocess(&self, obs: &Observation, device: &Device) -> Result<FeatureTensors> {
         let b = self.check_observation(obs)?;
         let n_obs = self.config.policy.n_obs_steps;
-        let k = self.config.encoder.fps_points();
         let mut out = FeatureTensors::new();
         for f in self.features().iter() {
-            if f.kind == FeatureKind::Language {
+            let spec = f.kind.spec();
+            if spec.storage() == Storage::Instructions {
                 let values = self.instruction_values(f, obs, b)?;
                 let [tokens, width] = [f.shape[0], f.shape[1]];
                 out.insert(
@@ -463,10 +458,9 @@ impl Policy {
                 continue;
             }
             let t = &obs.features[&f.name];
-            // Images are scaled by a fixed 1/255 and have no fitted normaliser.
-            let norm = match f.kind {
-                FeatureKind::Rgb => None,
-                _ => Some(self.normalizer.get(&f.name)?),
+            let norm = match spec.normaliser_channels(f) {
+                Some(_) => Some(self.normalizer.get(&f.name)?),
+                None => None,
             };
             let steps = t.shape[1];
             let frame: usize = t.shape[2..].iter().product();
@@ -475,28 +469,7 @@ impl Policy {
                 for s in 0..n_obs {
                     let off = (i * steps + s) * frame;
                     let raw = &t.data[off..off + frame];
-                    match (f.kind, norm) {
-                        (FeatureKind::Rgb, _) => values.extend(preprocess_image(
-                            raw,
-                            f.shape[0],
-                            f.shape[1],
-                            &self.config.image_encoder,
-                        )),
-                        (FeatureKind::PointCloud, Some(norm)) => values.extend(preprocess_points(
-                            raw,
-                            t.shape[3],
-                            f.channels(),
-                            k,
-                            &self.config,
-                            norm,
-                        )),
-                        (_, Some(norm)) => {
-                            let mut v = raw.to_vec();
-                            norm.normalize_in_place(&mut v, f.channels());
-                            values.extend(v);
-                        }
-                        (_, None) => unreachable!("every non-image feature has a normaliser"),
-                    }
+                    values.extend(spec.preprocess(f, raw, &t.shape[2..], norm, &self.config)?);
                 }
             }
             let len = values.len() / (b * n_obs);

@@ -34,7 +34,7 @@ use burn::tensor::Device;
 use crate::config::{Config, Network};
 use crate::data::{ChannelNormalizer, Normalizer};
 use crate::error::{Error, Result};
-use crate::features::{keys, FeatureKind, Features};
+use crate::features::{keys, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{load_into, HostTensor};
 
@@ -276,10 +276,7 @@ pub fn policy_from_state_dict(
     device: &Device,
 ) -> Result<Policy> {
     let features = Features::from_config(config);
-    let cameras: Vec<String> = features
-        .of_kind(FeatureKind::Rgb)
-        .map(|f| f.name.clone())
-        .collect();
+    let cameras: Vec<String> = features.cameras().map(|f| f.name.clone()).collect();
     let unet = config.policy.network == Network::Unet;
     let mut mapped = BTreeMap::new();
     for (name, t) in sd {
@@ -334,7 +331,7 @@ pub fn policy_from_state_dict(
     let net = load_into(net, &mapped, source)?;
     let mut normalized: Vec<String> = features
         .iter()
-        .filter(|f| !matches!(f.kind, FeatureKind::Rgb | FeatureKind::Language))
+        .filter(|f| f.kind.spec().normaliser_channels(f).is_some())
         .map(|f| f.name.clone())
         .collect();
     normalized.push(keys::ACTION.to_string());

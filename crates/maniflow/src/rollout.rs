@@ -9,7 +9,7 @@ use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::features::FeatureKind;
+use crate::features::{FeatureKind, Storage};
 use crate::policy::{Observation, Policy};
 use crate::weights::HostTensor;
 
@@ -230,7 +230,7 @@ pub fn check_compatible(spec: &EnvSpec, policy: &Policy) -> Result<()> {
     let p = &policy.config.policy;
     let mut problems = Vec::new();
     for f in policy.features().iter() {
-        if f.kind == FeatureKind::Language {
+        if f.kind.spec().storage() == Storage::Instructions {
             // Instructions come from `Env::instruction` at every reset.
             continue;
         }

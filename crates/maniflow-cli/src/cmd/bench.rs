@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use maniflow::data::{Batch, ChannelNormalizer, Normalizer};
-use maniflow::features::{keys, FeatureKind, Features};
+use maniflow::features::{keys, Features};
 use maniflow::train::TrainState;
 use maniflow::weights::HostTensor;
 use maniflow::{Config, Observation, Policy};
@@ -172,17 +172,13 @@ pub fn run(args: Args) -> Result<()> {
                 .unwrap_or_default(),
         )?;
         let p = &cfg.policy;
-        let k = cfg.encoder.fps_points();
         let b = cfg.train.batch_size;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let mut rand_vec =
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
         let features = Features::from_config(&cfg);
         // Values per preprocessed frame of each feature (point clouds after FPS).
-        let frame_len = |f: &maniflow::features::Feature| match f.kind {
-            FeatureKind::PointCloud => k * f.channels(),
-            _ => f.shape.iter().product(),
-        };
+        let frame_len = |f: &maniflow::features::Feature| f.kind.spec().input_len(f, &cfg);
         let batch = Batch {
             size: b,
             features: features
@@ -209,10 +205,7 @@ pub fn run(args: Args) -> Result<()> {
         // One observation of every feature (point clouds of exactly `fps_points` points).
         let obs = Observation::from_features(features.iter().map(|f| {
             let mut shape = vec![1, p.n_obs_steps];
-            shape.extend(&f.shape);
-            if f.kind == FeatureKind::PointCloud {
-                shape[2] = k;
-            }
+            shape.extend(f.kind.spec().example_frame(f, &cfg));
             let n = shape.iter().product();
             (f.name.clone(), HostTensor::new(shape, rand_vec(n)))
         }));

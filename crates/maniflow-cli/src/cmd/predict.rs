@@ -74,7 +74,7 @@ pub fn run(args: Args) -> Result<()> {
     let (mut obs, _) = read_safetensors(&args.obs)?;
     let mut features = BTreeMap::new();
     for f in policy.features().iter() {
-        if f.kind != maniflow::features::FeatureKind::Language {
+        if f.kind.spec().storage() != maniflow::features::Storage::Instructions {
             features.insert(f.name.clone(), take(&mut obs, &f.name, &args.obs)?);
         }
     }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use maniflow::data::{ArrayF32, ArrayU8, ReplayBuffer};
-use maniflow::features::{keys, FeatureKind};
+use maniflow::features::{keys, Storage};
 
 use crate::envs::SimView;
 use maniflow_sim::record_expert;
@@ -151,7 +151,7 @@ pub fn write_demos(
         shape.extend(&f.shape);
         let data = values.remove(&f.name).unwrap_or_default();
         let key = keys::data_key_of(&f.name).to_string();
-        if f.kind == FeatureKind::Rgb {
+        if f.kind.spec().storage() == Storage::Pixels {
             // Rendered pixels are integers in 0-255: stored as uint8, as the DP3 layout does.
             let data = data
                 .iter()

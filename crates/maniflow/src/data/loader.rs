@@ -13,13 +13,14 @@ use crossbeam_channel::{bounded, Receiver};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
-use super::image::{augment_image, preprocess_image};
 use super::normalizer::{ChannelNormalizer, Normalizer};
 use super::pointcloud::{crop, farthest_point_indices, gather};
 use super::replay_buffer::ReplayBuffer;
 use super::sampler::{split_episodes, SequenceSampler, Window};
 use crate::config::{Config, DataSampling};
 use crate::error::{Error, Result};
+use crate::features::kind::{BatchContext, FrameSource};
+use crate::features::Storage;
 use crate::features::{keys, Feature, FeatureKind, Features};
 use crate::language::InstructionEmbedder;
 use crate::rng::{stream_seed, Stream};
@@ -86,7 +87,8 @@ pub struct FeatureFrames {
 }
 
 impl FeatureFrames {
-    fn values(kind: FeatureKind, frame_len: usize, data: Vec<f32>) -> Self {
+    /// Float frames `[T, frame_len]` of a feature of `kind`.
+    pub(crate) fn values(kind: FeatureKind, frame_len: usize, data: Vec<f32>) -> Self {
         Self {
             kind,
             frame_len,
@@ -134,7 +136,7 @@ pub fn preprocess_points(
 
 /// The instruction embeddings of language feature `f`: one row per distinct instruction of
 /// the buffer, and the row of every frame.
-fn language_frames(
+pub(crate) fn language_frames(
     buf: &ReplayBuffer,
     f: &Feature,
     language: Option<&InstructionEmbedder>,
@@ -173,7 +175,7 @@ fn language_frames(
         };
         rows.extend(std::iter::repeat_n(row as u32, buf.episode_range(e).len()));
     }
-    let mut frames = FeatureFrames::values(FeatureKind::Language, embedder.frame_len(), data);
+    let mut frames = FeatureFrames::values(f.kind, embedder.frame_len(), data);
     frames.rows = rows;
     Ok(frames)
 }
@@ -196,7 +198,7 @@ pub struct TrainingData {
     cfg: Config,
 }
 
-fn check_shape(
+pub(crate) fn check_shape(
     path: &Path,
     key: &str,
     shape: &[usize],
@@ -228,14 +230,15 @@ impl TrainingData {
     /// Reads the arrays of `path` the config's features and actions need.
     fn open(path: &Path, cfg: &Config) -> Result<ReplayBuffer> {
         let features = Features::from_config(cfg);
-        let (images, mut arrays): (Vec<&Feature>, Vec<&Feature>) =
-            features.iter().partition(|f| f.kind == FeatureKind::Rgb);
-        let image_keys: Vec<&str> = images.iter().map(|f| f.key.as_str()).collect();
-        let mut keys: Vec<&str> = arrays
-            .drain(..)
-            .filter(|f| f.kind != FeatureKind::Language)
-            .map(|f| f.key.as_str())
-            .collect();
+        let stored = |storage: Storage| -> Vec<&str> {
+            features
+                .iter()
+                .filter(|f| f.kind.spec().storage() == storage)
+                .map(|f| f.key.as_str())
+                .collect()
+        };
+        let image_keys = stored(Storage::Pixels);
+        let mut keys = stored(Storage::Values);
         keys.push(&cfg.data.action_key);
         super::source::open_dataset(path, &keys, &image_keys)
     }
@@ -315,89 +318,12 @@ impl TrainingData {
         )?;
         let mut normalizer = Normalizer::default();
         let mut frames = BTreeMap::new();
+        let src = FrameSource { buf, cfg, language };
         for f in Features::from_config(cfg).iter() {
-            let path = buf.path.join("data").join(&f.key);
-            let bad = |reason: String| Error::Dataset {
-                path: path.clone(),
-                reason,
-            };
-            let frame = match f.kind {
-                FeatureKind::PointCloud => {
-                    let pc = buf.get(&f.key)?;
-                    let c_in = *pc.shape.last().unwrap_or(&0);
-                    if pc.shape.len() == 3 && pc.shape[1] == 0 {
-                        return Err(bad(format!(
-                            "shape {:?}: the clouds have 0 points",
-                            pc.shape
-                        )));
-                    }
-                    let channels = f.channels();
-                    if pc.shape.len() != 3 || c_in < channels || (c_in != 3 && c_in != 6) {
-                        return Err(bad(format!(
-                            "shape {:?}: feature `{}` expects [T, N, 3] or [T, N, 6] with at \
-                             least {channels} channels",
-                            pc.shape, f.name
-                        )));
-                    }
-                    if f.shape[0] != 0 && pc.shape[1] != f.shape[0] {
-                        return Err(bad(format!(
-                            "shape {:?}: feature `{}` declares {} points per frame",
-                            pc.shape, f.name, f.shape[0]
-                        )));
-                    }
-                    let norm = ChannelNormalizer::fit(&pc.data, c_in, mode);
-                    norm.check_fitted().map_err(&bad)?;
-                    let k = cfg.encoder.fps_points();
-                    let mut points = Vec::with_capacity(pc.shape[0] * k * channels);
-                    for t in 0..pc.shape[0] {
-                        points.extend(preprocess_points(
-                            pc.frame(t),
-                            c_in,
-                            channels,
-                            k,
-                            cfg,
-                            &norm,
-                        ));
-                    }
-                    normalizer.keys.insert(f.name.clone(), norm);
-                    FeatureFrames::values(f.kind, k * channels, points)
-                }
-                FeatureKind::Language => language_frames(buf, f, language)?,
-                FeatureKind::Rgb => {
-                    let img = buf.get_u8(&f.key)?;
-                    if img.shape.len() != 4 || img.shape[1..] != f.shape[..] {
-                        return Err(bad(format!(
-                            "shape {:?}: feature `{}` expects [T, {}, {}, 3] (uint8 RGB)",
-                            img.shape, f.name, f.shape[0], f.shape[1]
-                        )));
-                    }
-                    FeatureFrames {
-                        kind: f.kind,
-                        frame_len: 3 * f.shape[0] * f.shape[1],
-                        data: Vec::new(),
-                        pixels: img.data.clone(),
-                        image_hw: [f.shape[0], f.shape[1]],
-                        rows: Vec::new(),
-                    }
-                }
-                _ => {
-                    let dim = f.channels();
-                    let st = buf.get(&f.key)?;
-                    check_shape(
-                        &buf.path,
-                        &f.key,
-                        &st.shape,
-                        &[Some(dim)],
-                        &format!("{dim} (feature `{}`)", f.name),
-                    )?;
-                    let norm = ChannelNormalizer::fit(&st.data, dim, mode);
-                    norm.check_fitted().map_err(&bad)?;
-                    let mut values = st.data.clone();
-                    norm.normalize_in_place(&mut values, dim);
-                    normalizer.keys.insert(f.name.clone(), norm);
-                    FeatureFrames::values(f.kind, dim, values)
-                }
-            };
+            let (frame, norm) = f.kind.spec().training_frames(f, &src)?;
+            if let Some(norm) = norm {
+                normalizer.keys.insert(f.name.clone(), norm);
+            }
             frames.insert(f.name.clone(), frame);
         }
         let ac_norm = ChannelNormalizer::fit(&ac.data, p.action_dim, mode);
@@ -467,28 +393,23 @@ impl TrainingData {
                 }
                 _ => false,
             };
+            let mut ctx = BatchContext {
+                cfg: &self.cfg,
+                masked,
+                augment: aug_rng.as_deref_mut(),
+            };
             for (name, f) in &self.frames {
                 let out = features.get_mut(name).expect("one buffer per feature");
                 let len = f.frame_len;
-                if f.kind == FeatureKind::Language {
+                let spec = f.kind.spec();
+                if spec.storage() == Storage::Instructions {
+                    // One embedding per sample: the instruction of the window's episode.
                     let row = f.rows[w.frames[0]] as usize;
                     out.extend_from_slice(&f.data[row * len..(row + 1) * len]);
                     continue;
                 }
                 for &t in &w.frames[..p.n_obs_steps] {
-                    if f.kind == FeatureKind::Rgb {
-                        let [h, wd] = f.image_hw;
-                        let px = &f.pixels[t * len..(t + 1) * len];
-                        let ie = &self.cfg.image_encoder;
-                        out.extend(match aug_rng.as_deref_mut() {
-                            Some(rng) if ie.augment => augment_image(px, h, wd, ie, rng),
-                            _ => preprocess_image(px, h, wd, ie),
-                        });
-                    } else if masked && f.kind == FeatureKind::LowDim {
-                        out.extend(std::iter::repeat_n(0.0, len));
-                    } else {
-                        out.extend_from_slice(&f.data[t * len..(t + 1) * len]);
-                    }
+                    spec.batch_frame(f, t, &mut ctx, out);
                 }
             }
             for &t in &w.frames {

@@ -59,43 +59,31 @@ pub mod keys {
     }
 }
 
-/// What kind of signal a feature is; it decides the encoder and the preprocessing.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum FeatureKind {
+pub mod kind;
+
+mod depth;
+mod language;
+mod low_dim;
+mod point_cloud;
+mod rgb;
+
+use kind::feature_kinds;
+pub use kind::{EncoderPart, Kind, Storage};
+
+// The registered feature kinds, in encoder order: `Variant = "name in configs" => its
+// `kind::Kind` implementation`. A new kind is its own file in this folder plus one line here.
+feature_kinds! {
     /// `[points, 3 or 6]` xyz (+ rgb) points: cropped, normalised, reduced by FPS, PointNet.
-    PointCloud,
+    PointCloud = "point_cloud" => point_cloud::PointCloud,
     /// `[height, width, 3]` RGB camera image.
-    Rgb,
+    Rgb = "rgb" => rgb::Rgb,
     /// `[height, width]` depth image.
-    Depth,
+    Depth = "depth" => depth::Depth,
     /// `[dim]` vector, e.g. proprioception: normalised, joined to the other features' tokens.
-    LowDim,
+    LowDim = "low_dim" => low_dim::LowDim,
     /// `[tokens, width]` instruction embedding: the token embeddings of a frozen text encoder
     /// (see [`crate::language`]).
-    Language,
-}
-
-impl FeatureKind {
-    /// The kind's name in configs.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            FeatureKind::PointCloud => "point_cloud",
-            FeatureKind::Rgb => "rgb",
-            FeatureKind::Depth => "depth",
-            FeatureKind::LowDim => "low_dim",
-            FeatureKind::Language => "language",
-        }
-    }
-
-    /// Rank of one frame of this kind.
-    pub fn frame_rank(self) -> usize {
-        match self {
-            FeatureKind::PointCloud | FeatureKind::Depth | FeatureKind::Language => 2,
-            FeatureKind::Rgb => 3,
-            FeatureKind::LowDim => 1,
-        }
-    }
+    Language = "language" => language::Language,
 }
 
 /// One `[features.<name>]` table of a config.
@@ -155,7 +143,7 @@ impl Feature {
     pub fn check_frame_shape(&self, got: &[usize]) -> std::result::Result<(), String> {
         let ok = got.len() == self.shape.len()
             && got.iter().zip(&self.shape).enumerate().all(|(i, (g, e))| {
-                if self.kind == FeatureKind::PointCloud && i == 0 {
+                if i == 0 && self.kind.spec().any_length() {
                     *g > 0 && (*e == 0 || g == e)
                 } else {
                     g == e
@@ -175,7 +163,7 @@ impl Feature {
             .iter()
             .enumerate()
             .map(|(i, d)| {
-                if self.kind == FeatureKind::PointCloud && i == 0 && *d == 0 {
+                if i == 0 && *d == 0 && self.kind.spec().any_length() {
                     "points".to_string()
                 } else {
                     d.to_string()
@@ -224,15 +212,8 @@ impl Features {
 
     /// Resolves declared tables (no validation; see [`Features::validate`]).
     pub fn from_specs(specs: &BTreeMap<String, FeatureSpec>) -> Self {
-        let order = [
-            FeatureKind::PointCloud,
-            FeatureKind::Rgb,
-            FeatureKind::Depth,
-            FeatureKind::LowDim,
-            FeatureKind::Language,
-        ];
         let mut list = Vec::new();
-        for kind in order {
+        for &kind in FeatureKind::ALL {
             for (name, s) in specs.iter().filter(|(_, s)| s.kind == kind) {
                 list.push(Feature {
                     name: name.clone(),
@@ -268,10 +249,11 @@ impl Features {
                     ),
                 ));
             }
-            if f.encoder.is_some() != (f.kind == FeatureKind::Language) {
+            let spec = f.kind.spec();
+            if f.encoder.is_some() != spec.has_text_encoder() {
                 return Err(Error::config(
                     key("encoder"),
-                    if f.kind == FeatureKind::Language {
+                    if spec.has_text_encoder() {
                         "a language feature names its text encoder (e.g. \
                          encoder = \"all-MiniLM-L6-v2\", see `maniflow text-encoder install`)"
                     } else {
@@ -279,7 +261,7 @@ impl Features {
                     },
                 ));
             }
-            let zero_ok = f.kind == FeatureKind::PointCloud;
+            let zero_ok = spec.any_length();
             if f.shape
                 .iter()
                 .enumerate()
@@ -310,51 +292,17 @@ impl Features {
                     format!("{:?} exceeds the limit of 1048576 per dimension", f.shape),
                 ));
             }
-            match f.kind {
-                FeatureKind::PointCloud if f.channels() != 3 && f.channels() != 6 => {
-                    return Err(Error::config(
-                        key("shape"),
-                        format!(
-                            "point channels must be 3 (xyz) or 6 (xyz+rgb), got {}",
-                            f.channels()
-                        ),
-                    ));
-                }
-                FeatureKind::Rgb if f.channels() != 3 => {
-                    return Err(Error::config(
-                        key("shape"),
-                        format!("rgb frames are [height, width, 3], got {:?}", f.shape),
-                    ));
-                }
-                FeatureKind::Depth => {
-                    return Err(Error::config(
-                        key("kind"),
-                        format!(
-                            "`{}` features have no encoder in this version yet (supported: \
-                             point_cloud, rgb, low_dim, language)",
-                            f.kind.as_str()
-                        ),
-                    ));
-                }
-                FeatureKind::Language if f.shape[0] > 512 => {
-                    return Err(Error::config(
-                        key("shape"),
-                        format!(
-                            "[tokens, width]: at most 512 tokens per instruction, got {}",
-                            f.shape[0]
-                        ),
-                    ));
-                }
-                _ => {}
-            }
+            spec.check(f)
+                .map_err(|(field, reason)| Error::config(key(field), reason))?;
         }
-        let count = |k: FeatureKind| self.list.iter().filter(|f| f.kind == k).count();
+        // Which encoders the declaration feeds decides which network the policy has.
+        let count = |part: EncoderPart| self.read_by(part).count();
         let (clouds, images, vectors) = (
-            count(FeatureKind::PointCloud),
-            count(FeatureKind::Rgb),
-            count(FeatureKind::LowDim),
+            count(EncoderPart::PointNet),
+            count(EncoderPart::Image),
+            count(EncoderPart::State),
         );
-        if count(FeatureKind::Language) > 1 {
+        if count(EncoderPart::Text) > 1 {
             return Err(Error::config(
                 "features",
                 format!(
@@ -374,7 +322,7 @@ impl Features {
                     ),
                 ));
             }
-            let rgb: Vec<&Feature> = self.of_kind(FeatureKind::Rgb).collect();
+            let rgb: Vec<&Feature> = self.cameras().collect();
             if let Some(f) = rgb.iter().find(|f| f.shape != rgb[0].shape) {
                 return Err(Error::config(
                     format!("features.{}.shape", f.name),
@@ -399,7 +347,19 @@ impl Features {
 
     /// Whether the policy reads images (and no point cloud).
     pub fn is_image_policy(&self) -> bool {
-        self.first(FeatureKind::Rgb).is_some()
+        self.cameras().next().is_some()
+    }
+
+    /// The features encoder `part` reads, in encoder order.
+    pub fn read_by(&self, part: EncoderPart) -> impl Iterator<Item = &Feature> {
+        self.list
+            .iter()
+            .filter(move |f| f.kind.spec().encoder() == Some(part))
+    }
+
+    /// The cameras the image encoder reads, in encoder order.
+    pub fn cameras(&self) -> impl Iterator<Item = &Feature> {
+        self.read_by(EncoderPart::Image)
     }
 
     /// The features of `kind`, in encoder order.
@@ -417,25 +377,21 @@ impl Features {
         self.list.iter().find(|f| f.name == name)
     }
 
-    /// The first feature of `kind`.
-    pub fn first(&self, kind: FeatureKind) -> Option<&Feature> {
-        self.list.iter().find(|f| f.kind == kind)
-    }
-
-    /// The point-cloud feature (a validated point-cloud policy has exactly one).
+    /// The point cloud the PointNet reads (a validated point-cloud policy has exactly one).
     pub fn point_cloud(&self) -> Option<&Feature> {
-        self.first(FeatureKind::PointCloud)
+        self.read_by(EncoderPart::PointNet).next()
     }
 
     /// The language (instruction) feature, if the policy is language-conditioned (at most one
     /// in a validated config).
     pub fn language(&self) -> Option<&Feature> {
-        self.first(FeatureKind::Language)
+        self.read_by(EncoderPart::Text).next()
     }
 
-    /// The low-dimensional (proprioception) feature (at most one in a validated config).
+    /// The low-dimensional (proprioception) feature the state MLP reads (at most one in a
+    /// validated config).
     pub fn low_dim(&self) -> Option<&Feature> {
-        self.first(FeatureKind::LowDim)
+        self.read_by(EncoderPart::State).next()
     }
 
     /// Feature names, in encoder order.
@@ -447,6 +403,28 @@ impl Features {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_registered_kind_is_named_once_and_parses_back() {
+        let names: Vec<&str> = FeatureKind::ALL.iter().map(|k| k.as_str()).collect();
+        assert_eq!(
+            names,
+            vec!["point_cloud", "rgb", "depth", "low_dim", "language"]
+        );
+        for &kind in FeatureKind::ALL {
+            let text = format!("\"{}\"", kind.as_str());
+            let back: FeatureKind = serde_json::from_str(&text).unwrap();
+            assert_eq!(back, kind);
+            assert_eq!(serde_json::to_string(&kind).unwrap(), text);
+        }
+        // Kinds without a fitted normaliser are the ones not stored as float values.
+        let f = |kind| Feature::new("x", kind, vec![4, 4, 3]);
+        for &kind in FeatureKind::ALL {
+            let spec = kind.spec();
+            let fitted = spec.normaliser_channels(&f(kind)).is_some();
+            assert_eq!(fitted, spec.storage() == Storage::Values, "{kind:?}");
+        }
+    }
 
     #[test]
     fn a_config_without_features_means_point_cloud_and_proprioception() {

@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::Config;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
-use crate::features::{keys, FeatureKind, Features};
+use crate::features::{keys, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{
     collect, load_into_owned, read_safetensors, read_text_bounded, to_safetensors_bytes,
@@ -205,16 +205,7 @@ fn read_config(dir: &Path) -> Result<(Config, Normalizer)> {
     // Every normalised feature (images are scaled by a fixed 1/255) and the actions.
     let channels: Vec<(String, Vec<usize>)> = features
         .iter()
-        .filter(|f| !matches!(f.kind, FeatureKind::Rgb | FeatureKind::Language))
-        .map(|f| {
-            let c = f.channels();
-            let allowed = if f.kind == FeatureKind::PointCloud {
-                vec![c, 6]
-            } else {
-                vec![c]
-            };
-            (f.name.clone(), allowed)
-        })
+        .filter_map(|f| Some((f.name.clone(), f.kind.spec().normaliser_channels(f)?)))
         .chain([(keys::ACTION.to_string(), vec![config.policy.action_dim])])
         .collect();
     let expected: Vec<(&str, &[usize])> = channels
