@@ -115,7 +115,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         r = probe(args)
-    except ValueError as e:
+    except (ValueError, ConnectionError) as e:
         _log(str(e))
         return 2
     print(summary_line(r))

@@ -49,3 +49,11 @@ def test_the_expert_follows_itself(tmp_path, fake_server_factory):
         assert r["correlation"][c] == pytest.approx(1.0, abs=1e-5)
         assert r["slope"][c] == pytest.approx(1.0, abs=1e-4)
     assert max(r["mean_abs_error"]) < 1e-5
+
+
+def test_no_server_is_a_clear_error():
+    p = subprocess.run(
+        [sys.executable, "-W", "ignore", "-m", "maniflow_envs.probe", "--task", "reach",
+         "--port", "1", "--seeds", "1000-1000"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2
+    assert "cannot connect to policy server" in p.stderr and "Traceback" not in p.stderr
