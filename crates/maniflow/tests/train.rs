@@ -40,15 +40,10 @@ fn losses(out: &Path) -> Vec<(usize, f64)> {
         .collect()
 }
 
-/// Loads the run in `out`, acts on frames 1-2 of the dataset's first episode at each step count
-/// (the same actions from a second load of the checkpoint) and requires the first three actions
-/// within a quarter of the data's action range of the recorded ones.
-fn acts_like_the_demo(out: &Path, data: &Path, steps: &[usize], label: &str) {
-    let device = Device::flex();
-    let policy = checkpoint::load_policy(&checkpoint::resolve(out).unwrap(), &device).unwrap();
-    let buf = ReplayBuffer::open(data, &[]).unwrap();
+/// Frames 1 and 2 of a sim demo buffer (48-point clouds, 3-dim state) as one observation.
+fn demo_observation(buf: &ReplayBuffer) -> Observation {
     let (pc, st) = (buf.get("point_cloud").unwrap(), buf.get("state").unwrap());
-    let obs = Observation::from_features([
+    Observation::from_features([
         (
             "point_cloud",
             HostTensor::new(vec![1, 2, 48, 3], [pc.frame(1), pc.frame(2)].concat()),
@@ -57,7 +52,17 @@ fn acts_like_the_demo(out: &Path, data: &Path, steps: &[usize], label: &str) {
             "agent_pos",
             HostTensor::new(vec![1, 2, 3], [st.frame(1), st.frame(2)].concat()),
         ),
-    ]);
+    ])
+}
+
+/// Loads the run in `out`, acts on frames 1-2 of the dataset's first episode at each step count
+/// (the same actions from a second load of the checkpoint) and requires the first three actions
+/// within a quarter of the data's action range of the recorded ones.
+fn acts_like_the_demo(out: &Path, data: &Path, steps: &[usize], label: &str) {
+    let device = Device::flex();
+    let policy = checkpoint::load_policy(&checkpoint::resolve(out).unwrap(), &device).unwrap();
+    let buf = ReplayBuffer::open(data, &[]).unwrap();
+    let obs = demo_observation(&buf);
     let act = buf.get("action").unwrap();
     let span = act.data.iter().fold(0f32, |m, v| m.max(v.abs()));
     for &n in steps {
@@ -764,17 +769,7 @@ fn dp3_policy_trains_saves_loads_and_acts() {
         "the U-Net runs on Burn's ops"
     );
     let buf = ReplayBuffer::open(&data, &[]).unwrap();
-    let (pc, st) = (buf.get("point_cloud").unwrap(), buf.get("state").unwrap());
-    let obs = Observation::from_features([
-        (
-            "point_cloud",
-            HostTensor::new(vec![1, 2, 48, 3], [pc.frame(1), pc.frame(2)].concat()),
-        ),
-        (
-            "agent_pos",
-            HostTensor::new(vec![1, 2, 3], [st.frame(1), st.frame(2)].concat()),
-        ),
-    ]);
+    let obs = demo_observation(&buf);
     let a = policy.predict(&obs, None, 10, 7, &device).unwrap();
     let again = checkpoint::load_policy(&out, &device)
         .unwrap()

@@ -221,7 +221,7 @@ impl ConsistencyFlowObjective {
         actions: Tensor<3>,
         draws: &ObjectiveDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
-        let [b, _, _] = actions.dims();
+        let b = actions.dims()[0];
         let device = actions.device();
         let nf = draws.n_flow;
         let nc = b - nf;
@@ -288,7 +288,7 @@ impl ConsistencyFlowObjective {
         actions: Tensor<3>,
         draws: &ObjectiveDraws,
     ) -> (Tensor<3>, Tensor<1>, Tensor<1>, Tensor<3>) {
-        let [b, _, _] = actions.dims();
+        let b = actions.dims()[0];
         let device = actions.device();
         let nf = draws.n_flow;
         let (x0, t, x_t) = straight_path(&draws.noise, &draws.t, &actions);

@@ -234,7 +234,8 @@ fn block(b: &DitxBlock, x: Dual<3>, c: &Dual<2>, kv: Option<&(Dual<4>, Dual<4>)>
             let h = cross_attention(&b.cross_attn, layer_norm_plain(x.clone(), 1e-6), kv);
             x.add(h)
         }
-        _ => x,
+        // `dit` has no cross-attention; its callers pass no keys and values.
+        (BlockKind::Dit, _) | (_, None) => x,
     };
     let h = mlp(&b.mlp, modulate(x.clone(), chunk(6), chunk(7)));
     x.add(chunk(8).mul(h))
