@@ -9,6 +9,10 @@ a function of the object's position. For each seed this resets the environment, 
 policy server (one connection per seed, the observation history as the evaluation sends it)
 for the first action chunk ``--draws`` times and averages the first action over the draws, and
 computes the expert's first action for the same state; both are clipped to the env's [-1, 1].
+It also reports the spread of the draws for one observation (``draw_std``), next to the spread
+of the expert over seeds (``expert_std``): a policy that samples the marginal over the
+demonstrations instead of reading the object shows a large spread over draws and little over
+seeds.
 
 Per channel (x, y, z of the hand's move) it reports the correlation over seeds between policy
 and expert, the mean absolute error, and the slope of the least-squares fit of the policy's
@@ -93,22 +97,34 @@ def probe(args: argparse.Namespace) -> dict:
                 request = history.request()
                 firsts = [np.asarray(client.infer(request)["actions"], dtype=np.float64)[0]
                           for _ in range(args.draws)]
+            draws = np.clip(np.array(firsts), -1.0, 1.0)
             policy = np.clip(np.mean(firsts, axis=0), -1.0, 1.0)
-            rows.append({"seed": seed, "expert": expert.tolist(), "policy": policy.tolist()})
+            rows.append({"seed": seed, "expert": expert.tolist(), "policy": policy.tolist(),
+                         "draws": draws.tolist()})
     finally:
         env.close()
     e = np.array([r["expert"] for r in rows])[:, :3]
     p = np.array([r["policy"] for r in rows])[:, :3]
+    spread = draw_spread(np.array([r["draws"] for r in rows])[:, :, :3])
     return {"task": args.task, "seeds": seeds, "draws": args.draws, "channels": ["x", "y", "z"],
-            **statistics(e, p), "per_seed": rows}
+            **statistics(e, p), "draw_std": spread, "per_seed": rows}
+
+
+def draw_spread(draws: np.ndarray) -> list:
+    """Per channel of ``[seeds, draws, channels]`` first actions: the standard deviation over
+    the draws for one observation, averaged over seeds. Next to ``expert_std`` (the spread over
+    seeds) it tells a sampler that follows the object (spread near 0, policy_std near
+    expert_std) from one that draws from the marginal over the demonstrations whatever the
+    observation (spread near expert_std, policy_std near 0)."""
+    return [float(draws[:, :, c].std(axis=1).mean()) for c in range(draws.shape[2])]
 
 
 def summary_line(r: dict) -> str:
     fmt = lambda v: "n/a" if v is None else f"{v:+.2f}"
     return (f"{r['task']} first action over {len(r['seeds'])} seeds: "
-            + ", ".join(f"{ch}: corr {fmt(c)} slope {fmt(s)} |err| {m:.3f}"
-                        for ch, c, s, m in zip(r["channels"], r["correlation"], r["slope"],
-                                               r["mean_abs_error"])))
+            + ", ".join(f"{ch}: corr {fmt(c)} slope {fmt(s)} |err| {m:.3f} spread {d:.3f}"
+                        for ch, c, s, m, d in zip(r["channels"], r["correlation"], r["slope"],
+                                                  r["mean_abs_error"], r["draw_std"])))
 
 
 def main(argv=None) -> int:

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from maniflow_envs.probe import parse_seeds, statistics
+from maniflow_envs.probe import draw_spread, parse_seeds, statistics
 
 
 def test_statistics_on_hand_computed_numbers():
@@ -20,6 +20,12 @@ def test_statistics_on_hand_computed_numbers():
     # A constant expert channel has no correlation and no slope.
     assert s["correlation"][1] is None and s["slope"][1] is None
     assert s["mean_abs_error"][1] == pytest.approx((1.0 + 0.7 + 0.4) / 3)
+
+
+def test_draw_spread_on_hand_computed_numbers():
+    # 2 seeds x 2 draws x 1 channel: std over draws 1.0 and 0.0, mean 0.5.
+    draws = np.array([[[1.0], [3.0]], [[5.0], [5.0]]])
+    assert draw_spread(draws) == [pytest.approx(0.5)]
 
 
 def test_parse_seeds():
@@ -49,6 +55,9 @@ def test_the_expert_follows_itself(tmp_path, fake_server_factory):
         assert r["correlation"][c] == pytest.approx(1.0, abs=1e-5)
         assert r["slope"][c] == pytest.approx(1.0, abs=1e-4)
     assert max(r["mean_abs_error"]) < 1e-5
+    # One draw per seed: no spread over draws.
+    assert r["draw_std"] == [0.0, 0.0, 0.0]
+    assert all(len(row["draws"]) == 1 for row in r["per_seed"])
 
 
 def test_no_server_is_a_clear_error():
