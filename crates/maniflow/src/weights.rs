@@ -195,13 +195,7 @@ pub fn to_safetensors_bytes(
 ) -> Vec<u8> {
     let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
         .iter()
-        .map(|(k, t)| {
-            (
-                k.clone(),
-                t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-                t.shape.clone(),
-            )
-        })
+        .map(|(k, t)| (k.clone(), f32_le_bytes(&t.data), t.shape.clone()))
         .collect();
     let views: Vec<(String, TensorView<'_>)> = bytes
         .iter()
@@ -213,6 +207,15 @@ pub fn to_safetensors_bytes(
         })
         .collect();
     safetensors::serialize(views, metadata).expect("serialise safetensors")
+}
+
+/// Little-endian bytes of f32 values, written into one allocation of the final size.
+fn f32_le_bytes(values: &[f32]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(4 * values.len());
+    for v in values {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
 }
 
 /// Reads every tensor of a safetensors file as f32 (f64, f16, bf16 and integer tensors are

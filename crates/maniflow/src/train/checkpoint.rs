@@ -20,6 +20,7 @@
 
 use std::path::{Path, PathBuf};
 
+use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
@@ -29,8 +30,8 @@ use crate::error::{Error, Result};
 use crate::features::{keys, Features};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{
-    collect, load_into_owned, read_safetensors, read_text_bounded, to_safetensors_bytes,
-    write_atomic, HostTensor,
+    load_into_owned, read_safetensors, read_text_bounded, to_safetensors_bytes, write_atomic,
+    HostTensor,
 };
 
 /// Version of the checkpoint layout.
@@ -134,15 +135,21 @@ pub fn save(
             .collect(),
         )
     };
+    // The networks go through burn-store, which streams each parameter to the file: about 3x
+    // faster and 0.7 GB lighter at peak than collecting host copies first (paper config,
+    // docs/BENCHMARKS.md "Checkpoint weight files"). The tensor names are the same, and
+    // loading keeps `read_safetensors` (bounded reads, errors naming file and tensor).
+    let save_net = |name: &str, net: &PolicyNet, kind: &str| -> Result<()> {
+        let p = tmp.join(name);
+        let mut store = SafetensorsStore::from_file(&p)
+            .metadata("maniflow", kind)
+            .metadata("format_version", FORMAT_VERSION.to_string());
+        net.save_into(&mut store)
+            .map_err(|e| Error::io(&p, std::io::Error::other(e.to_string())))
+    };
     write("config.toml", config.to_toml_string().as_bytes())?;
-    write(
-        "model.safetensors",
-        &to_safetensors_bytes(&collect(online), meta("online")),
-    )?;
-    write(
-        "ema.safetensors",
-        &to_safetensors_bytes(&collect(ema), meta("ema")),
-    )?;
+    save_net("model.safetensors", online, "online")?;
+    save_net("ema.safetensors", ema, "ema")?;
     write(
         "optimizer.safetensors",
         &to_safetensors_bytes(optimizer, meta("adamw")),
