@@ -38,9 +38,13 @@ fn peak_rss_mib() -> f64 {
         .map_or(f64::NAN, |kib| kib / 1024.0)
 }
 
-fn ours_save(net: &PolicyNet, path: &Path) {
-    let bytes = to_safetensors_bytes(&collect(net), None);
-    std::fs::write(path, bytes).expect("write");
+type BenchResult<T> = Result<T, Box<dyn std::error::Error>>;
+
+fn ours_save(net: &PolicyNet, path: &Path) -> BenchResult<()> {
+    Ok(std::fs::write(
+        path,
+        to_safetensors_bytes(&collect(net), None),
+    )?)
 }
 
 fn ours_load(net: PolicyNet, path: &Path) -> Result<PolicyNet, String> {
@@ -48,9 +52,9 @@ fn ours_load(net: PolicyNet, path: &Path) -> Result<PolicyNet, String> {
     load_into_owned(net, tensors, path).map_err(|e| e.to_string())
 }
 
-fn store_save(net: &PolicyNet, path: &Path) {
+fn store_save(net: &PolicyNet, path: &Path) -> BenchResult<()> {
     let mut store = SafetensorsStore::from_file(path).overwrite(true);
-    net.save_into(&mut store).expect("burn-store save");
+    Ok(net.save_into(&mut store)?)
 }
 
 fn store_load(net: &mut PolicyNet, path: &Path) -> Result<(), String> {
@@ -69,25 +73,36 @@ fn store_load(net: &mut PolicyNet, path: &Path) -> Result<(), String> {
     }
 }
 
+/// Milliseconds `f` takes, with its result.
 fn time<T>(f: impl FnOnce() -> T) -> (T, f64) {
     let t = Instant::now();
     let out = f();
     (out, t.elapsed().as_secs_f64() * 1e3)
 }
 
-fn main() {
+fn main() -> BenchResult<()> {
     let args: Vec<String> = std::env::args()
         .skip(1)
         .filter(|a| !a.starts_with("--"))
         .collect();
     let config = args.first().map_or("metaworld", String::as_str);
-    let rounds: usize = args.get(1).and_then(|r| r.parse().ok()).unwrap_or(5);
+    let rounds: usize = match args.get(1) {
+        None => 5,
+        Some(r) => r
+            .parse()
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or(format!("ROUNDS must be a positive integer, got {r:?}"))?,
+    };
     let mode = args.get(2).map_or("both", String::as_str);
-    let cfg = Config::load(config, &[]).expect("config");
+    if !["both", "ours", "store"].contains(&mode) {
+        return Err(format!("MODE must be both, ours or store, got {mode:?}").into());
+    }
+    let cfg = Config::load(config, &[])?;
     let device = Device::flex();
-    let net = PolicyNet::new(&cfg, &device);
+    let mut net = PolicyNet::new(&cfg, &device);
     let params: usize = collect(&net).values().map(|t| t.data.len()).sum();
-    let dir = tempfile::tempdir().expect("tempdir");
+    let dir = tempfile::tempdir()?;
     let ours_file: PathBuf = dir.path().join("ours.safetensors");
     let store_file: PathBuf = dir.path().join("store.safetensors");
     println!(
@@ -95,93 +110,78 @@ fn main() {
         params as f64 * 4e-6
     );
     let base_rss = peak_rss_mib();
+    let report = |path: &str, save: Vec<f64>, load: Vec<f64>| {
+        println!(
+            "{path}: save {:.0} ms, load {:.0} ms (median); peak RSS {:.0} MiB (net alone {base_rss:.0})",
+            median(save),
+            median(load),
+            peak_rss_mib(),
+        );
+    };
 
-    let mut net = Some(net);
     if mode != "store" {
         let (mut save, mut load) = (vec![], vec![]);
         for _ in 0..rounds {
-            let n = net.take().expect("net");
-            save.push(time(|| ours_save(&n, &ours_file)).1);
-            let (loaded, ms) = time(|| ours_load(n, &ours_file));
-            net = Some(loaded.expect("our own file loads"));
+            save.push(time(|| ours_save(&net, &ours_file)).1);
+            let (loaded, ms) = time(|| ours_load(net, &ours_file));
+            net = loaded?;
             load.push(ms);
         }
-        println!(
-            "weights.rs (safetensors crate): save {:.0} ms, load {:.0} ms (median); peak RSS {:.0} MiB (net alone {:.0})",
-            median(save),
-            median(load),
-            peak_rss_mib(),
-            base_rss
-        );
+        report("weights.rs (safetensors crate)", save, load);
     }
     if mode != "ours" {
         let (mut save, mut load) = (vec![], vec![]);
-        let mut n = net.take().expect("net");
         for _ in 0..rounds {
-            save.push(time(|| store_save(&n, &store_file)).1);
-            let (r, ms) = time(|| store_load(&mut n, &store_file));
-            r.expect("burn-store reads its own file");
+            let (saved, ms) = time(|| store_save(&net, &store_file));
+            saved?;
+            save.push(ms);
+            let (loaded, ms) = time(|| store_load(&mut net, &store_file));
+            loaded?;
             load.push(ms);
         }
-        net = Some(n);
-        println!(
-            "burn-store SafetensorsStore: save {:.0} ms, load {:.0} ms (median); peak RSS {:.0} MiB (net alone {:.0})",
-            median(save),
-            median(load),
-            peak_rss_mib(),
-            base_rss
-        );
+        report("burn-store SafetensorsStore", save, load);
     }
     if mode != "both" {
-        return;
+        return Ok(());
     }
-    // Each reads the other's file: are the tensor names the same?
-    let mut n = net.take().expect("net");
-    println!(
-        "burn-store reads weights.rs's file: {:?}",
-        store_load(&mut n, &ours_file)
-    );
-    let n = match ours_load(n, &store_file) {
+    // Each reads the other's file: are the tensor names the same? A failed load of ours
+    // consumes the network, so each check below starts from the result or a fresh one.
+    let ours_reads = |net: PolicyNet, file: &Path, what: &str| match ours_load(net, file) {
         Ok(n) => {
-            println!("weights.rs reads burn-store's file: Ok");
+            println!("{what}: Ok");
             n
         }
         Err(e) => {
-            println!("weights.rs reads burn-store's file: Err({e})");
+            println!("{what}: {e}");
             PolicyNet::new(&cfg, &device)
         }
     };
+    println!(
+        "burn-store reads weights.rs's file: {:?}",
+        store_load(&mut net, &ours_file)
+    );
+    let mut net = ours_reads(net, &store_file, "weights.rs reads burn-store's file");
     // Bad input: a truncated file, and one tensor of the wrong shape.
     let truncated = dir.path().join("truncated.safetensors");
-    let bytes = std::fs::read(&ours_file).expect("read");
-    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).expect("write");
-    let mut n = n;
+    let bytes = std::fs::read(&ours_file)?;
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2])?;
     println!(
         "truncated file, burn-store: {:?}",
-        store_load(&mut n, &truncated)
+        store_load(&mut net, &truncated)
     );
-    let n = match ours_load(n, &truncated) {
-        Ok(n) => n,
-        Err(e) => {
-            println!("truncated file, weights.rs: {e}");
-            PolicyNet::new(&cfg, &device)
-        }
+    let mut net = ours_reads(net, &truncated, "truncated file, weights.rs");
+    let mut tensors = collect(&net);
+    let Some((name, t)) = tensors.iter_mut().find(|(_, t)| t.shape.len() >= 2) else {
+        return Err("the network has no matrix to reshape".into());
     };
-    let mut tensors = collect(&n);
-    let (name, t) = tensors
-        .iter_mut()
-        .find(|(_, t)| t.shape.len() >= 2)
-        .expect("a matrix");
     let name = name.clone();
     t.shape = vec![t.data.len()];
     let reshaped = dir.path().join("reshaped.safetensors");
-    std::fs::write(&reshaped, to_safetensors_bytes(&tensors, None)).expect("write");
-    let mut n = n;
+    std::fs::write(&reshaped, to_safetensors_bytes(&tensors, None))?;
     println!(
         "`{name}` flattened, burn-store: {:?}",
-        store_load(&mut n, &reshaped)
+        store_load(&mut net, &reshaped)
     );
-    if let Err(e) = ours_load(n, &reshaped) {
-        println!("`{name}` flattened, weights.rs: {e}");
-    }
+    ours_reads(net, &reshaped, &format!("`{name}` flattened, weights.rs"));
+    Ok(())
 }

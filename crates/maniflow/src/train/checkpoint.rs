@@ -141,9 +141,12 @@ pub fn save(
     // loading keeps `read_safetensors` (bounded reads, errors naming file and tensor).
     let save_net = |name: &str, net: &PolicyNet, kind: &str| -> Result<()> {
         let p = tmp.join(name);
-        let mut store = SafetensorsStore::from_file(&p)
-            .metadata("maniflow", kind)
-            .metadata("format_version", FORMAT_VERSION.to_string());
+        let mut store = meta(kind)
+            .into_iter()
+            .flatten()
+            .fold(SafetensorsStore::from_file(&p), |s, (k, v)| {
+                s.metadata(k, v)
+            });
         net.save_into(&mut store)
             .map_err(|e| Error::io(&p, std::io::Error::other(e.to_string())))
     };
