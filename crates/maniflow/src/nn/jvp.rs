@@ -306,9 +306,9 @@ mod tests {
         t.abs().max().into_scalar::<f32>()
     }
 
-    /// The JVP equals a central finite difference of `Ditx::forward` along the same direction,
-    /// for every part of the input direction and with the optional layers on; its value is
-    /// the forward pass.
+    /// The JVP equals a (Richardson-extrapolated) central finite difference of `Ditx::forward`
+    /// along the same direction, for every part of the input direction and with the optional
+    /// layers on; its value is the forward pass.
     #[test]
     fn jvp_matches_central_finite_differences() {
         let device = Device::flex();
@@ -379,8 +379,12 @@ mod tests {
                     value_err < 1e-5,
                     "variant {i}: value differs by {value_err}"
                 );
+                // A central difference is off by O(eps^2) times the third derivative, which
+                // perturbed weights can make large (a LayerNorm over nearly equal features);
+                // Richardson extrapolation of two step sizes cancels that term.
+                let central = |eps: f64| (at(eps) - at(-eps)) / (2.0 * eps);
                 let eps = 2e-3;
-                let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+                let fd = (central(eps / 2.0) * 4.0 - central(eps)) / 3.0;
                 let scale = max_abs(fd.clone()).max(1e-3);
                 let err = max_abs(out.tangent - fd);
                 assert!(
