@@ -1,39 +1,58 @@
 #!/usr/bin/env bash
-# Image ManiFlow vs point-cloud ManiFlow on the built-in simulator tasks (issue 7): the same
-# expert episodes (seeds 0..) recorded once as 256-point clouds and once as 84 x 84 RGB images,
-# the same training budget (epochs, batch, learning rate, warm-up) for `configs/sim.toml` and
-# `configs/sim_image.toml`, evaluated at 1 and 10 Euler steps on the same episode seeds.
-# Writes one JSON report per row and prints a Markdown table (success with Wilson 95% interval,
-# batch-1 latency).
+# Image ManiFlow vs point-cloud ManiFlow (issue 7): the same expert episodes (seeds 0..) recorded
+# once as point clouds and once as 84 x 84 RGB images, the same training budget (epochs, batch,
+# learning rate, warm-up) for the point-cloud and the image config, evaluated at 1 and 10 Euler
+# steps on the same episode seeds. Writes one JSON report per row and prints a Markdown table
+# (success with Wilson 95% interval, batch-1 latency, training time).
+#
+# ENV=sim (default): the built-in tasks, `configs/sim.toml` against `configs/sim_image.toml`.
+# ENV=metaworld: MetaWorld through the project's client (scripts/setup_python.sh installs it),
+# `configs/metaworld_cpu.toml` against `configs/metaworld_image_cpu.toml`, evaluated on seeds
+# 1000.. (disjoint from the demonstrations' seeds 0..).
 #
 # Usage: scripts/image_vs_pointcloud.sh [OUT_DIR]
-# Env:   DEMOS=100 EPOCHS=12 BATCH=32 EPISODES=50 TASKS="push avoid" MANIFLOW_BIN=...
+# Env:   ENV=sim|metaworld DEMOS EPOCHS BATCH EPISODES TASKS MANIFLOW_BIN
+#        (sim defaults: DEMOS=100 EPOCHS=12 BATCH=32 EPISODES=50 TASKS="push avoid";
+#         metaworld defaults: DEMOS=10 EPOCHS=8 BATCH=64 EPISODES=20
+#         TASKS="button-press drawer-open door-open")
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-OUT="${1:-$ROOT/runs/image_vs_pointcloud}"
-DEMOS="${DEMOS:-100}"
-EPOCHS="${EPOCHS:-12}"
-BATCH="${BATCH:-32}"
-EPISODES="${EPISODES:-50}"
-TASKS="${TASKS:-push avoid}"
+ENV="${ENV:-sim}"
+case "$ENV" in
+  sim)
+    OUT="${1:-$ROOT/runs/image_vs_pointcloud}"
+    DEMOS="${DEMOS:-100}" EPOCHS="${EPOCHS:-12}" BATCH="${BATCH:-32}" EPISODES="${EPISODES:-50}"
+    TASKS="${TASKS:-push avoid}" EVAL_SEED=100000
+    CLOUD_CONFIG=sim IMAGE_CONFIG=sim_image ;;
+  metaworld)
+    OUT="${1:-$ROOT/runs/image_vs_pointcloud_metaworld}"
+    DEMOS="${DEMOS:-10}" EPOCHS="${EPOCHS:-8}" BATCH="${BATCH:-64}" EPISODES="${EPISODES:-20}"
+    TASKS="${TASKS:-button-press drawer-open door-open}" EVAL_SEED=1000
+    CLOUD_CONFIG=metaworld_cpu IMAGE_CONFIG=metaworld_image_cpu
+    [[ -n "${MANIFLOW_PYTHON:-}" ]] || export MANIFLOW_PYTHON="$ROOT/.venv-metaworld/bin/python"
+    [[ -x "$MANIFLOW_PYTHON" ]] || "$ROOT/scripts/setup_python.sh" ;;
+  *) echo "ENV must be sim or metaworld (got $ENV)" >&2; exit 2 ;;
+esac
 BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
 [[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
 mkdir -p "$OUT"
 budget=(--set "train.epochs=$EPOCHS" --set "train.batch_size=$BATCH" --set "train.lr=5.0e-4"
-        --set "train.warmup_steps=100" --set "train.checkpoint_every=$EPOCHS" --set "train.val_every=$EPOCHS")
+        --set "train.warmup_steps=100" --set "train.checkpoint_every=$EPOCHS"
+        --set "train.val_every=$EPOCHS")
 for task in $TASKS; do
   for modality in point_cloud image; do
     data="$OUT/${task}_${modality}.zarr"
-    [[ -d "$data" ]] || "$BIN" sim demos --task "$task" --episodes "$DEMOS" --seed 0 --modality "$modality" --out "$data"
-    config=sim; [[ "$modality" == image ]] && config=sim_image
+    [[ -d "$data" ]] || "$BIN" demos --env "$ENV:$task" --episodes "$DEMOS" --seed 0 \
+      --modality "$modality" --out "$data"
+    config=$CLOUD_CONFIG; [[ "$modality" == image ]] && config=$IMAGE_CONFIG
     run="$OUT/${task}_${modality}"
     if [[ ! -f "$run/checkpoints/LATEST" ]]; then
       "$BIN" train --config "$config" --data "$data" --out "$run" "${budget[@]}"
     fi
     for steps in 1 10; do
       report="$OUT/eval_${task}_${modality}_${steps}.json"
-      [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "sim:$task" --episodes "$EPISODES" \
-        --seed 100000 --steps "$steps" --out "$report"
+      [[ -f "$report" ]] || "$BIN" eval --checkpoint "$run" --env "$ENV:$task" \
+        --episodes "$EPISODES" --seed "$EVAL_SEED" --steps "$steps" --out "$report"
     done
   done
 done
