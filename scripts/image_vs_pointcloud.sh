@@ -47,7 +47,7 @@ for task in $TASKS; do
     config=$CLOUD_CONFIG; [[ "$modality" == image ]] && config=$IMAGE_CONFIG
     run="$OUT/${task}_${modality}"
     if [[ ! -f "$run/checkpoints/LATEST" ]]; then
-      "$BIN" train --config "$config" --data "$data" --out "$run" "${budget[@]}"
+      "$BIN" train --config "$ROOT/configs/$config.toml" --data "$data" --out "$run" "${budget[@]}"
     fi
     for steps in 1 10; do
       report="$OUT/eval_${task}_${modality}_${steps}.json"

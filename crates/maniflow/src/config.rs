@@ -478,6 +478,10 @@ pub const PRESETS: &[(&str, &str)] = &[
         include_str!("../../../configs/metaworld_cpu.toml"),
     ),
     (
+        "metaworld_image_cpu",
+        include_str!("../../../configs/metaworld_image_cpu.toml"),
+    ),
+    (
         "metaworld_cpu_multitask",
         include_str!("../../../configs/metaworld_cpu_multitask.toml"),
     ),

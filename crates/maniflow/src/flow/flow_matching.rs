@@ -2,6 +2,12 @@
 //! same network and encoder: every row trains the instantaneous velocity at dt = 0 with target
 //! `x1 - x0`, and sampling integrates it with Euler steps, the network always seeing dt = 0. It
 //! is ManiFlow without the consistency rows (the paper's "Flow Matching" baseline).
+//!
+//! With `prediction = "sample"` the network outputs the clean chunk `x1` instead of the
+//! velocity, trained by `|x1_hat - x1|^2`, and sampling uses the velocity it implies on the
+//! straight path, `v = (x1_hat - x_t) / (1 - t)` (the "x-prediction" parameterisation; DP3's
+//! DDIM with `prediction = "sample"` is the diffusion counterpart). At high noise its target is
+//! the action itself, a regression target, rather than the noise-laden `x1 - x0`.
 
 use burn::tensor::Tensor;
 use rand::SeedableRng;
@@ -16,6 +22,16 @@ use super::{
     ObjectiveSpec,
 };
 use crate::error::{Error, Result};
+
+/// What the flow network outputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FlowPrediction {
+    /// The velocity `x1 - x0` (rectified flow; the default).
+    Velocity,
+    /// The clean chunk `x1`; the velocity is derived from it.
+    Sample,
+}
 
 /// Settings of flow matching (`[objective]` with `kind = "flow"`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -38,6 +54,8 @@ pub struct FlowMatchingConfig {
     pub mode_s: f64,
     /// T of the `discrete` sampler's grid.
     pub discrete_steps: usize,
+    /// What the network outputs: the velocity, or the clean chunk.
+    pub prediction: FlowPrediction,
 }
 
 impl Default for FlowMatchingConfig {
@@ -51,6 +69,7 @@ impl Default for FlowMatchingConfig {
             lognorm_s: 1.0,
             mode_s: 1.29,
             discrete_steps: 10,
+            prediction: FlowPrediction::Velocity,
         }
     }
 }
@@ -87,6 +106,7 @@ impl ObjectiveSettings for FlowMatchingConfig {
 #[derive(Debug, Clone)]
 pub struct FlowMatchingObjective {
     t: TimeSampler,
+    prediction: FlowPrediction,
 }
 
 impl FlowMatchingObjective {
@@ -113,7 +133,8 @@ impl Objective for FlowMatchingObjective {
         &["flow"]
     }
 
-    /// `|v(x_t, t, 0) - (x1 - x0)|^2` averaged over the batch, `x_t = (1 - t) x0 + t x1`.
+    /// `|v(x_t, t, 0) - (x1 - x0)|^2` averaged over the batch, `x_t = (1 - t) x0 + t x1`; with
+    /// sample prediction `|x1_hat(x_t, t, 0) - x1|^2`.
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
         let device = inputs.actions.device();
         let plain = device.clone().inner();
@@ -121,7 +142,10 @@ impl Objective for FlowMatchingObjective {
         let (noise, t) = self.draw(inputs.seed, b, h * a);
         let x1 = inputs.actions.inner().to_device(&plain);
         let (x0, t, x_t) = straight_path(&noise, &t, &x1);
-        let target = x1 - x0;
+        let target = match self.prediction {
+            FlowPrediction::Velocity => x1 - x0,
+            FlowPrediction::Sample => x1,
+        };
         let pred = inputs.online.forward(
             lift(x_t, &device),
             lift(t, &device),
@@ -142,7 +166,21 @@ impl Objective for FlowMatchingObjective {
     }
 
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
-        euler_sample_with(net, x0, steps, |_, _| 0.0)
+        match self.prediction {
+            FlowPrediction::Velocity => euler_sample_with(net, x0, steps, |_, _| 0.0),
+            FlowPrediction::Sample => {
+                // x <- x + dt (x1_hat - x) / (1 - t_i); t_i <= 1 - dt, so 1 - t_i >= dt > 0,
+                // and the last step lands on x1_hat exactly.
+                let dt = 1.0 / steps as f64;
+                let mut x = x0;
+                for i in 0..steps {
+                    let t_i = i as f64 / steps as f64;
+                    let x1_hat = net.forward(x.clone(), t_i, 0.0);
+                    x = x.clone() + (x1_hat - x) * (dt / (1.0 - t_i));
+                }
+                x
+            }
+        }
     }
 }
 
@@ -152,6 +190,7 @@ impl ObjectiveSpec for FlowMatchingObjective {
     fn new(s: &FlowMatchingConfig) -> Self {
         Self {
             t: TimeSampler::from_params(s.t_sampler, &s.sampler_params()),
+            prediction: s.prediction,
         }
     }
 }
@@ -209,6 +248,60 @@ mod tests {
             assert!(
                 (x[0] - 1.5).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5,
                 "{x:?}"
+            );
+        }
+    }
+
+    /// With sample prediction the loss is the error of the network's output against the clean
+    /// chunk itself, whatever the noise and t.
+    #[test]
+    fn sample_prediction_loss_is_the_error_against_x1() {
+        let device = Device::flex();
+        let c = [0.5f32, -1.0];
+        let net = constant_velocity_net(c, &device);
+        let obj = FlowMatchingObjective::new(&FlowMatchingConfig {
+            prediction: FlowPrediction::Sample,
+            ..FlowMatchingConfig::default()
+        });
+        let x1 = [0.0f32, 1.0, 2.0, -2.0];
+        let actions = Tensor::<3>::from_data(TensorData::new(x1.to_vec(), [2, 1, 2]), &device);
+        // (0.5 - 0)^2 + (-1 - 1)^2 + (0.5 - 2)^2 + (-1 + 2)^2 = 0.25 + 4 + 2.25 + 1, over 4.
+        let want = 7.5 / 4.0;
+        let parts = obj.loss(LossInputs {
+            online: Trunk::Ditx(&net),
+            teacher: Trunk::Ditx(&net),
+            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
+            actions,
+            seed: 7,
+        });
+        let got = parts.values();
+        assert!((got[0].1 - want).abs() < 1e-5, "{got:?} vs {want}");
+    }
+
+    /// Sampling with sample prediction follows the implied velocity `(x1_hat - x) / (1 - t)`:
+    /// a network that always predicts `c` moves x a fraction `dt / (1 - t)` of the way to `c`
+    /// per step, so every step count ends exactly at `c` (where the velocity sampler would add
+    /// `c` to x0 once).
+    #[test]
+    fn sample_prediction_sampling_lands_on_the_predicted_chunk() {
+        let device = Device::flex();
+        let c = [0.5f32, -1.0];
+        let net = constant_velocity_net(c, &device);
+        let obj = FlowMatchingObjective::new(&FlowMatchingConfig {
+            prediction: FlowPrediction::Sample,
+            ..FlowMatchingConfig::default()
+        });
+        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
+        let x0 = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0], [1, 1, 2]), &device);
+        for steps in [1, 2, 4, 10] {
+            let x = obj
+                .sample(&mut CachedNetwork::new(&net, &ctx), x0.clone(), steps)
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            assert!(
+                (x[0] - 0.5).abs() < 1e-5 && (x[1] + 1.0).abs() < 1e-5,
+                "{steps} steps: {x:?}"
             );
         }
     }
