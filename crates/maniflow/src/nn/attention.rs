@@ -145,7 +145,15 @@ impl CrossAttention {
     /// # Shapes
     /// - context: `[batch, context_len, width]`
     pub fn context_kv(&self, context: Tensor<3>) -> CrossKv {
-        let kv = self.kv.forward(context).chunk(2, 2);
+        self.split_kv(self.kv.forward(context))
+    }
+
+    /// Keys and values from the context's `kv` projection, however it was computed.
+    ///
+    /// # Shapes
+    /// - projected: `[batch, context_len, 2 width]` (keys first)
+    pub fn split_kv(&self, projected: Tensor<3>) -> CrossKv {
+        let kv = projected.chunk(2, 2);
         let [k, v]: [Tensor<3>; 2] = kv.try_into().expect("two chunks");
         let mut k = split_heads(k, self.n_head);
         if let Some(norm) = &self.k_norm {

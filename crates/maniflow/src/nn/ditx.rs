@@ -160,15 +160,43 @@ pub struct FinalLayer {
     pub ffn_final: Mlp,
 }
 
-/// Context tokens after embedding, before the optional time-conditioned pre-norm.
+/// The context of one batch as DiT-X reads it: the observation tokens as the encoders give
+/// them (embedded to the width with [`Ditx::embed_vis`], or projected straight to keys and
+/// values by [`Ditx::context_kv`]), the embedded language tokens and the global condition.
 #[derive(Debug, Clone)]
 pub struct EmbeddedContext {
-    /// Observation tokens, `[batch, context_len, width]`.
-    pub vis: Tensor<3>,
+    /// Observation tokens, `[batch, context_len, token_dim]`.
+    pub tokens: Tensor<3>,
     /// Language tokens, `[batch, lang_len, width]`.
     pub lang: Option<Tensor<3>>,
     /// Observation part of the condition c (`model.global_cond`), `[batch, width]`.
     pub global: Option<Tensor<2>>,
+}
+
+/// Whether projecting the observation tokens to cross-attention keys and values through the
+/// product of the embedding and `kv` weights ([`Ditx::context_kv`]) needs fewer multiply-adds
+/// than embedding them first, for `rows` tokens in all (batch x `len`), tokens of `token_dim`,
+/// width `width` and `blocks` cross-attention blocks. Embedding first costs
+/// `rows d w + blocks rows w 2w`; the product costs, per block, `d w 2w` for the weights,
+/// `len w 2w` for the offset and `rows d 2w` for the tokens. Training batches (many rows) take
+/// the product, batch-1 sampling does not.
+pub fn fused_kv_pays(
+    rows: usize,
+    len: usize,
+    token_dim: usize,
+    width: usize,
+    blocks: usize,
+) -> bool {
+    let (r, l, d, w, n) = (
+        rows as f64,
+        len as f64,
+        token_dim as f64,
+        width as f64,
+        blocks as f64,
+    );
+    let embed_first = r * d * w + n * r * 2.0 * w * w;
+    let through_weights = n * (2.0 * w * (d * w + l * w + r * d));
+    through_weights < embed_first
 }
 
 /// The DiT-X velocity network `v(x_t, t, dt | context)`.
@@ -313,7 +341,7 @@ impl Ditx {
     /// # Shapes
     /// - vis_cond: `[batch, context_len, token_dim]`, lang: `[batch, lang_len, lang_feature_dim]`
     pub fn embed_context(&self, vis_cond: Tensor<3>, lang: Option<Tensor<3>>) -> EmbeddedContext {
-        let [b, len, token_dim] = vis_cond.dims();
+        let [b, _, token_dim] = vis_cond.dims();
         let global = match (&self.global_cond, self.global_layout) {
             (Some(layer), Some((steps, per_step))) => {
                 let pooled = vis_cond
@@ -325,13 +353,50 @@ impl Ditx {
             }
             _ => None,
         };
-        let vis = self.vis_cond_obs_emb.forward(vis_cond)
-            + self.vis_cond_pos_embed.val().narrow(1, 0, len);
         let lang = match (lang, &self.lang_adaptor) {
             (Some(l), Some(adaptor)) => Some(adaptor.forward(l)),
             _ => None,
         };
-        EmbeddedContext { vis, lang, global }
+        EmbeddedContext {
+            tokens: vis_cond,
+            lang,
+            global,
+        }
+    }
+
+    /// The observation tokens embedded to the width, with their positional embedding.
+    ///
+    /// # Shapes
+    /// - tokens: `[batch, context_len, token_dim]` -> `[batch, context_len, width]`
+    pub fn embed_vis(&self, tokens: Tensor<3>) -> Tensor<3> {
+        let len = tokens.dims()[1];
+        self.vis_cond_obs_emb.forward(tokens) + self.vis_cond_pos_embed.val().narrow(1, 0, len)
+    }
+
+    /// The `kv` projection of the embedded observation tokens, computed without embedding
+    /// them: `(X We + be + P) Wkv + bkv = X (We Wkv) + ((be + P) Wkv + bkv)`. With many
+    /// tokens and a token narrower than the width this needs far fewer operations, forward
+    /// and backward (see [`fused_kv_pays`]).
+    ///
+    /// # Shapes
+    /// - tokens: `[batch, context_len, token_dim]` -> `[batch, context_len, 2 width]`
+    fn fused_vis_kv(&self, kv: &Linear, tokens: Tensor<3>) -> Tensor<3> {
+        let len = tokens.dims()[1];
+        let wkv = kv.weight.val();
+        let fused = self.vis_cond_obs_emb.weight.val().matmul(wkv.clone());
+        let mut offset = self
+            .vis_cond_pos_embed
+            .val()
+            .narrow(1, 0, len)
+            .squeeze_dim::<2>(0);
+        if let Some(b) = &self.vis_cond_obs_emb.bias {
+            offset = offset + b.val().unsqueeze::<2>();
+        }
+        let mut offset = offset.matmul(wkv);
+        if let Some(b) = &kv.bias {
+            offset = offset + b.val().unsqueeze::<2>();
+        }
+        tokens.matmul(fused.unsqueeze::<3>()) + offset.unsqueeze::<3>()
     }
 
     /// Whether the cross-attention keys/values depend on the time condition (pre-norm modality),
@@ -345,33 +410,57 @@ impl Ditx {
     /// # Shapes
     /// - c: `[batch, width]`
     pub fn context_kv(&self, ctx: &EmbeddedContext, c: &Tensor<2>) -> Vec<CrossKv> {
-        let mut vis = ctx.vis.clone();
-        if let Some(norm) = &self.vis_norm {
-            vis = norm.forward(vis, c.clone());
-        }
-        let tokens = match &ctx.lang {
-            Some(lang) => {
-                let lang = match &self.lang_norm {
-                    Some(norm) => norm.forward(lang.clone(), c.clone()),
-                    None => lang.clone(),
-                };
-                Tensor::cat(vec![vis, lang], 1)
+        let [batch, len, token_dim] = ctx.tokens.dims();
+        let width = self.vis_cond_pos_embed.dims()[2];
+        let cross = self.blocks.iter().filter(|b| b.kind != BlockKind::Dit);
+        let fuse = self.vis_norm.is_none()
+            && fused_kv_pays(batch * len, len, token_dim, width, cross.count());
+        self.context_kv_with(ctx, c, fuse)
+    }
+
+    /// [`Ditx::context_kv`] with the way the observation tokens' keys and values are computed
+    /// chosen by the caller: through the embedded tokens, or from the raw tokens through the
+    /// product of the two weight matrices (`fuse`; not with pre-norm modality, whose norm sits
+    /// between the two).
+    fn context_kv_with(&self, ctx: &EmbeddedContext, c: &Tensor<2>, fuse: bool) -> Vec<CrossKv> {
+        let fuse = fuse && self.vis_norm.is_none();
+        let lang = ctx.lang.as_ref().map(|lang| match &self.lang_norm {
+            Some(norm) => norm.forward(lang.clone(), c.clone()),
+            None => lang.clone(),
+        });
+        let tokens = (!fuse).then(|| {
+            let mut vis = self.embed_vis(ctx.tokens.clone());
+            if let Some(norm) = &self.vis_norm {
+                vis = norm.forward(vis, c.clone());
             }
-            None => vis,
-        };
+            match &lang {
+                Some(lang) => Tensor::cat(vec![vis, lang.clone()], 1),
+                None => vis,
+            }
+        });
+        let batch = ctx.tokens.dims()[0];
         self.blocks
             .iter()
-            .map(|b| match b.kind {
-                // No cross-attention: empty keys and values, never read.
-                BlockKind::Dit => {
-                    let [batch, _, _] = tokens.dims();
-                    let empty = Tensor::zeros([batch, 1, 0, 1], &tokens.device());
-                    CrossKv {
-                        k: empty.clone(),
-                        v: empty,
+            .map(|b| {
+                let attn = &b.cross_attn;
+                match (b.kind, &tokens) {
+                    // No cross-attention: empty keys and values, never read.
+                    (BlockKind::Dit, _) => {
+                        let empty = Tensor::zeros([batch, 1, 0, 1], &ctx.tokens.device());
+                        CrossKv {
+                            k: empty.clone(),
+                            v: empty,
+                        }
+                    }
+                    (_, Some(tokens)) => attn.context_kv(tokens.clone()),
+                    (_, None) => {
+                        let vis = self.fused_vis_kv(&attn.kv, ctx.tokens.clone());
+                        attn.split_kv(match &lang {
+                            Some(lang) => Tensor::cat(vec![vis, attn.kv.forward(lang.clone())], 1),
+                            None => vis,
+                        })
                     }
                 }
-                _ => b.cross_attn.context_kv(tokens.clone()),
             })
             .collect()
     }
@@ -423,6 +512,54 @@ mod tests {
             time_embed_dim: 8,
             ..DitxConfig::default()
         }
+    }
+
+    /// Keys and values through the product of the weights equal those of the embedded tokens,
+    /// with and without language tokens and key bias, for every block that reads the context.
+    #[test]
+    fn fused_context_keys_and_values_equal_the_embedded_ones() {
+        use crate::weights::tests_support::Perturb;
+        use burn::module::Module;
+        let device = Device::flex();
+        for (lang, qkv_bias) in [(false, false), (true, true)] {
+            let cfg = DitxConfig {
+                qkv_bias,
+                lang_feature_dim: lang.then_some(6),
+                ..cfg()
+            };
+            let net = Ditx::new(&cfg, 3, 4, 5, 12, &device).map(&mut Perturb { std: 0.3, seed: 3 });
+            let tokens = Tensor::<3>::random([3, 12, 5], Distribution::Normal(0.0, 1.0), &device);
+            let lang = lang
+                .then(|| Tensor::<3>::random([3, 4, 6], Distribution::Normal(0.0, 1.0), &device));
+            let ctx = net.embed_context(tokens, lang);
+            let c = Tensor::<2>::zeros([3, 16], &device);
+            let plain = net.context_kv_with(&ctx, &c, false);
+            let fused = net.context_kv_with(&ctx, &c, true);
+            assert_eq!(plain.len(), 2);
+            for (a, b) in plain.into_iter().zip(fused) {
+                assert_eq!(a.k.dims(), b.k.dims());
+                for (x, y) in [(a.k, b.k), (a.v, b.v)] {
+                    let scale = x.clone().abs().max().into_scalar::<f32>();
+                    let err = (x - y).abs().max().into_scalar::<f32>();
+                    assert!(
+                        scale > 0.1 && err < 1e-5 * scale.max(1.0),
+                        "{err} of {scale}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The product of the weights is chosen for training batches and not for batch-1 sampling,
+    /// at the paper's MetaWorld sizes (128 tokens of 192 features, width 768, 12 blocks) and at
+    /// `small`'s (width 256, 4 blocks); tokens twice as wide as the width do not pay.
+    #[test]
+    fn the_product_of_the_weights_pays_for_many_tokens_only() {
+        assert!(fused_kv_pays(64 * 128, 128, 192, 768, 12));
+        assert!(!fused_kv_pays(128, 128, 192, 768, 12));
+        assert!(fused_kv_pays(64 * 128, 128, 192, 256, 4));
+        assert!(!fused_kv_pays(128, 128, 192, 256, 4));
+        assert!(!fused_kv_pays(64 * 128, 128, 512, 256, 4));
     }
 
     /// The block ablations: with AdaLN-Zero's zero modulation a DiT-X block and a DiT block are

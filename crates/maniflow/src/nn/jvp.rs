@@ -271,9 +271,10 @@ impl Ditx {
         if let Some(g) = &ctx.global {
             c = c.add(Dual::constant(g.clone()));
         }
+        let vis = self.embed_vis(ctx.tokens.clone());
         let context = match &self.vis_norm {
-            Some(norm) => adaptive_norm(norm, ctx.vis.clone(), &c),
-            None => Dual::constant(ctx.vis.clone()),
+            Some(norm) => adaptive_norm(norm, vis, &c),
+            None => Dual::constant(vis),
         };
         let mut h =
             linear(&self.input_emb, Dual::new(x, x_dot)).add(Dual::constant(self.pos_emb.val()));
