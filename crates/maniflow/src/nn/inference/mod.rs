@@ -146,7 +146,11 @@ struct Block {
     out_proj: PackedLinear,
     q: PackedLinear,
     q_norm: Option<Affine>,
-    kv: PackedLinear,
+    /// The key/value projection of embedded tokens (width -> 2 width); kept where something
+    /// else than the raw observation tokens reaches it (language tokens, or no `token_kv`).
+    kv: Option<PackedLinear>,
+    /// The key/value projection of the observation tokens straight from the raw tokens.
+    token_kv: Option<TokenKv>,
     k_norm: Option<Affine>,
     /// Attention through the weights (no `k_norm`): `Wk^T` (width -> width, no bias) and `Wv`
     /// (width -> width, with the value bias).
@@ -156,9 +160,68 @@ struct Block {
     adaln: PackedLinear,
 }
 
+/// One block's key/value projection of the observation tokens computed from the tokens as the
+/// encoder gives them, `X (We Wkv) + ((P + be) Wkv + bkv)` (as `Ditx::context_kv` does in
+/// training): for tokens narrower than the width, fewer multiply-adds and weight bytes than
+/// embedding them first and projecting the embedded tokens.
+#[derive(Debug, Clone)]
+struct TokenKv {
+    /// `We Wkv`: token_dim -> 2 width, no bias.
+    weight: PackedLinear,
+    /// `(P + be) Wkv + bkv` for every context position, `[max_context_len, 2 width]`.
+    offset: Vec<f32>,
+}
+
+/// DiT-X's context embedding as [`TokenKv`] needs it, when tokens are narrower than the width.
+struct ContextEmbedding {
+    /// `We`, `[token_dim, width]`.
+    weight: Tensor<2>,
+    /// `P + be`, `[max_context_len, width]`.
+    offset: Tensor<2>,
+}
+
+impl ContextEmbedding {
+    fn of(net: &Ditx) -> Option<Self> {
+        let emb = &net.vis_cond_obs_emb;
+        let [d, w] = emb.weight.dims();
+        (d < w).then(|| {
+            let mut offset = net.vis_cond_pos_embed.val().squeeze_dim::<2>(0);
+            if let Some(b) = &emb.bias {
+                offset = offset + b.val().unsqueeze::<2>();
+            }
+            Self {
+                weight: emb.weight.val(),
+                offset,
+            }
+        })
+    }
+
+    fn token_kv(&self, kv: &Linear, precision: WeightPrecision) -> TokenKv {
+        let wkv = kv.weight.val();
+        let fused = self.weight.clone().matmul(wkv.clone());
+        let mut offset = self.offset.clone().matmul(wkv);
+        if let Some(b) = &kv.bias {
+            offset = offset + b.val().unsqueeze::<2>();
+        }
+        let [d, two_w] = fused.dims();
+        TokenKv {
+            weight: PackedLinear::new(&host(&fused), d, two_w, None, precision),
+            offset: host(&offset),
+        }
+    }
+}
+
 impl Block {
-    /// Packs one of Burn's DiT-X blocks.
-    fn new(b: &super::ditx::DitxBlock, precision: WeightPrecision) -> Self {
+    /// Packs one of Burn's DiT-X blocks; with `emb`, the observation tokens' keys and values
+    /// come from the raw tokens, and the projection of embedded tokens is kept only for
+    /// language tokens (`language`).
+    fn new(
+        b: &super::ditx::DitxBlock,
+        precision: WeightPrecision,
+        emb: Option<&ContextEmbedding>,
+        language: bool,
+    ) -> Self {
+        let token_kv = emb.map(|e| e.token_kv(&b.cross_attn.kv, precision));
         Block {
             in_proj: pack(&b.self_attn.in_proj, precision),
             out_proj: pack(&b.self_attn.out_proj, precision),
@@ -167,7 +230,8 @@ impl Block {
                 gamma: param1(&n.gamma),
                 beta: n.beta.as_ref().map(param1),
             }),
-            kv: pack(&b.cross_attn.kv, precision),
+            kv: (token_kv.is_none() || language).then(|| pack(&b.cross_attn.kv, precision)),
+            token_kv,
             k_norm: b.cross_attn.k_norm.as_ref().map(|n| Affine {
                 gamma: param1(&n.gamma),
                 beta: n.beta.as_ref().map(param1),
@@ -374,10 +438,12 @@ fn time_mlp(enc: &TimestepEncoder, precision: WeightPrecision) -> HostMlp {
 impl DitxEngine {
     /// Copies and packs the weights of `net` (`precision` says how they are stored).
     pub fn new(net: &Ditx, precision: WeightPrecision) -> Self {
+        let emb = ContextEmbedding::of(net);
+        let language = net.lang_adaptor.is_some();
         let blocks = net
             .blocks
             .iter()
-            .map(|b| Block::new(b, precision))
+            .map(|b| Block::new(b, precision, emb.as_ref(), language))
             .collect();
         Self::with_blocks(net, blocks, n_heads(net), precision)
     }
@@ -386,9 +452,11 @@ impl DitxEngine {
     /// building the engine holds little more than one copy of the weights at any time.
     pub fn from_owned(mut net: Ditx, precision: WeightPrecision) -> Self {
         let n_head = n_heads(&net);
+        let emb = ContextEmbedding::of(&net);
+        let language = net.lang_adaptor.is_some();
         let blocks = std::mem::take(&mut net.blocks)
             .into_iter()
-            .map(|b| Block::new(&b, precision))
+            .map(|b| Block::new(&b, precision, emb.as_ref(), language))
             .collect();
         Self::with_blocks(&net, blocks, n_head, precision)
     }
@@ -481,31 +549,47 @@ impl DitxEngine {
                 .collect();
             layer.forward_team(&pooled, batch, team)
         });
-        let mut vis = self.context_emb.forward_team(tokens, batch * len, team);
-        for (r, row) in vis.chunks_exact_mut(w).enumerate() {
-            for (v, p) in row.iter_mut().zip(&self.context_pos_emb[(r % len) * w..]) {
-                *v += p;
-            }
-        }
-        let (vis, len) = match (lang, &self.lang_adaptor) {
-            (Some((lang, lang_len)), Some(adaptor)) => {
-                let l = adaptor.forward(lang, batch * lang_len, gelu_tanh, team);
-                let all: Vec<f32> = (0..batch)
-                    .flat_map(|b| {
-                        vis[b * len * w..(b + 1) * len * w]
-                            .iter()
-                            .chain(&l[b * lang_len * w..(b + 1) * lang_len * w])
-                            .copied()
-                    })
-                    .collect();
-                (all, len + lang_len)
-            }
-            _ => (vis, len),
+        let lang = match (lang, &self.lang_adaptor) {
+            (Some((lang, lang_len)), Some(adaptor)) => Some((
+                adaptor.forward(lang, batch * lang_len, gelu_tanh, team),
+                lang_len,
+            )),
+            _ => None,
+        };
+        let lang_len = lang.as_ref().map_or(0, |(_, n)| *n);
+        let obs_len = len;
+        let len = obs_len + lang_len;
+        // Row b of `first` (`first_len` rows each) followed by row b of `then` (`then_len`).
+        let interleave = |first: &[f32], first_len: usize, then: &[f32], then_len: usize, d| {
+            (0..batch)
+                .flat_map(|b| {
+                    first[b * first_len * d..(b + 1) * first_len * d]
+                        .iter()
+                        .chain(&then[b * then_len * d..(b + 1) * then_len * d])
+                        .copied()
+                })
+                .collect::<Vec<f32>>()
         };
         let through = batch == 1
             && steps * THROUGH_WEIGHTS_TOKENS_PER_STEP <= len
             && self.blocks.iter().all(|b| b.through.is_some());
-        if through {
+        let from_tokens = !through && self.blocks.iter().all(|b| b.token_kv.is_some());
+        let vis = (!from_tokens).then(|| {
+            let mut vis = self.context_emb.forward_team(tokens, batch * obs_len, team);
+            for (r, row) in vis.chunks_exact_mut(w).enumerate() {
+                for (v, p) in row
+                    .iter_mut()
+                    .zip(&self.context_pos_emb[(r % obs_len) * w..])
+                {
+                    *v += p;
+                }
+            }
+            match &lang {
+                Some((l, _)) => interleave(&vis, obs_len, l, lang_len, w),
+                None => vis,
+            }
+        });
+        if let (true, Some(vis)) = (through, &vis) {
             let x_t: Vec<f32> = (0..w)
                 .flat_map(|c| vis.iter().skip(c).step_by(w).copied())
                 .collect();
@@ -514,7 +598,7 @@ impl DitxEngine {
             };
             return HostContext {
                 kv: Vec::new(),
-                tokens: Some((as_linear(&x_t, w, len), as_linear(&vis, len, w))),
+                tokens: Some((as_linear(&x_t, w, len), as_linear(vis, len, w))),
                 len,
                 batch,
                 global,
@@ -524,7 +608,32 @@ impl DitxEngine {
             .blocks
             .iter()
             .map(|block| {
-                let kv = block.kv.forward_team(&vis, batch * len, team);
+                let embedded = |x: &[f32], rows| match &block.kv {
+                    Some(kv) => kv.forward_team(x, rows, team),
+                    None => unreachable!("blocks keep `kv` unless every token has `token_kv`"),
+                };
+                let kv = match (&vis, &block.token_kv) {
+                    (Some(vis), _) => embedded(vis, batch * len),
+                    (None, Some(tk)) => {
+                        let mut kv = tk.weight.forward_team(tokens, batch * obs_len, team);
+                        for (r, row) in kv.chunks_exact_mut(2 * w).enumerate() {
+                            let offset = &tk.offset[(r % obs_len) * 2 * w..][..2 * w];
+                            for (x, o) in row.iter_mut().zip(offset) {
+                                *x += o;
+                            }
+                        }
+                        match &lang {
+                            Some((l, _)) => {
+                                let l = embedded(l, batch * lang_len);
+                                interleave(&kv, obs_len, &l, lang_len, 2 * w)
+                            }
+                            None => kv,
+                        }
+                    }
+                    (None, None) => {
+                        unreachable!("`vis` is computed unless every block has `token_kv`")
+                    }
+                };
                 // [batch, len, (k | v), heads, head_dim] -> k, v: [batch, heads, len, head_dim]
                 let mut k = vec![0f32; batch * len * w];
                 let mut v = vec![0f32; batch * len * w];
