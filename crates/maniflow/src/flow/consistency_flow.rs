@@ -5,6 +5,12 @@
 //! (dt = 0, target x1 - x0); the rest trains self-consistency: the EMA teacher predicts the
 //! average velocity from t1 = min(t + dt, 1) over dt, extrapolates to x1_hat = x_t1 + (1 - t1) v1,
 //! and the online network at (x_t, t, dt) regresses (x1_hat - x_t) / (1 - t).
+//!
+//! With `prediction = "sample"` the networks output the chunk a step lands on instead of the
+//! average velocity (`u = (out - x_t) / (1 - t)`): flow rows regress x1 itself, consistency rows
+//! the teacher's `x1_hat` (its output, or `x_t1 = x1` where `t1 = 1`), and sampling follows the
+//! implied velocity. The same targets, weighted by `(1 - t)^2`: at high noise a regression
+//! target, which makes DiT-X read the object's position (docs/BENCHMARKS.md, issue 12).
 
 use burn::module::Module;
 use burn::tensor::Tensor;
@@ -12,8 +18,9 @@ use rand::{Rng, SeedableRng};
 
 use serde::{Deserialize, Serialize};
 
+use super::flow_matching::FlowPrediction;
 use super::meanflow::{interval_targets, Interval};
-use super::sampling::{euler_sample, DtMode};
+use super::sampling::{euler_sample, euler_sample_predicted_chunks, DtMode};
 use super::standard_normal;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::CachedNetwork;
@@ -55,6 +62,9 @@ pub struct ConsistencyFlowConfig {
     pub mode_s: f64,
     /// Target of the consistency rows: `teacher` (ManiFlow's, the paper's) or `meanflow`.
     pub consistency_target: ConsistencyTarget,
+    /// What the network outputs: the average velocity (the paper's) or the chunk it leads to
+    /// (`sample`; with the `teacher` target only).
+    pub prediction: FlowPrediction,
 }
 
 /// Where the consistency rows of a ManiFlow batch get their regression target.
@@ -89,6 +99,7 @@ impl Default for ConsistencyFlowConfig {
             lognorm_s: 1.0,
             mode_s: 1.29,
             consistency_target: ConsistencyTarget::Teacher,
+            prediction: FlowPrediction::Velocity,
         }
     }
 }
@@ -132,6 +143,15 @@ impl ObjectiveSettings for ConsistencyFlowConfig {
             ));
         }
         positive("objective.denoise_timesteps", self.denoise_timesteps)?;
+        if self.prediction == FlowPrediction::Sample
+            && self.consistency_target == ConsistencyTarget::Meanflow
+        {
+            return Err(Error::config(
+                "objective.prediction",
+                "\"sample\" works with consistency_target = \"teacher\" only (MeanFlow's \
+                 target is an average velocity)",
+            ));
+        }
         Ok(())
     }
 }
@@ -236,9 +256,15 @@ impl ConsistencyFlowObjective {
                 DtMode::Absolute => (draws.t[i] + draws.dt[i]).min(1.0),
             })
             .collect();
+        let sample = self.cfg.prediction == FlowPrediction::Sample;
         let mut targets = Vec::new();
         if nf > 0 {
-            targets.push(actions.clone().narrow(0, 0, nf) - x0.clone().narrow(0, 0, nf));
+            let x1 = actions.clone().narrow(0, 0, nf);
+            targets.push(if sample {
+                x1
+            } else {
+                x1 - x0.clone().narrow(0, 0, nf)
+            });
         }
         if nc > 0 {
             // Consistency rows: teacher step from t1 = min(t + dt, 1) with the same dt.
@@ -258,17 +284,25 @@ impl ConsistencyFlowObjective {
             let x0c = x0.narrow(0, nf, nc);
             let x1c = actions.narrow(0, nf, nc);
             let x_t1 = interpolate(x0c, x1c, t1_col.clone().reshape([nc, 1, 1]));
-            let v1 = teacher.forward(
+            let out = teacher.forward(
                 x_t1.clone(),
                 t1_col.clone(),
                 column(&teacher_dt, &device),
                 &teacher_ctx.rows(nf, nc),
             );
             let one_minus_t1 = t1_col.neg().add_scalar(1.0).reshape([nc, 1, 1]);
-            let x1_hat = x_t1 + v1 * one_minus_t1;
-            let x_tc = x_t.clone().narrow(0, nf, nc);
-            let one_minus_t = t3.narrow(0, nf, nc).neg().add_scalar(1.0).clamp_min(1e-4);
-            targets.push((x1_hat - x_tc) / one_minus_t);
+            if sample {
+                // The teacher's landing point, or x_t1 itself (= x1) where t1 = 1, as the
+                // velocity form's `x_t1 + 0 * v1`.
+                let inside = one_minus_t1.greater_elem(0.0).float();
+                let x1_hat = out * inside.clone() + x_t1 * inside.neg().add_scalar(1.0);
+                targets.push(x1_hat);
+            } else {
+                let x1_hat = x_t1 + out * one_minus_t1;
+                let x_tc = x_t.clone().narrow(0, nf, nc);
+                let one_minus_t = t3.narrow(0, nf, nc).neg().add_scalar(1.0).clamp_min(1e-4);
+                targets.push((x1_hat - x_tc) / one_minus_t);
+            }
         }
         (x_t, t, column(&dt_in, &device), Tensor::cat(targets, 0))
     }
@@ -381,7 +415,16 @@ impl Objective for ConsistencyFlowObjective {
     }
 
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
-        euler_sample(net, x0, steps, self.cfg.dt_mode)
+        match self.cfg.prediction {
+            FlowPrediction::Velocity => euler_sample(net, x0, steps, self.cfg.dt_mode),
+            FlowPrediction::Sample => {
+                let mode = self.cfg.dt_mode;
+                euler_sample_predicted_chunks(net, x0, steps, move |t_i, dt| match mode {
+                    DtMode::Relative => dt,
+                    DtMode::Absolute => t_i + dt,
+                })
+            }
+        }
     }
 }
 
@@ -518,6 +561,51 @@ mod tests {
             vec![0.0, 0.5]
         );
         let _ = teacher.num_params();
+    }
+
+    /// With sample prediction the flow rows regress x1 and the consistency rows the teacher's
+    /// output (its landing point), or x1 where `t + dt` reaches 1; sample prediction with the
+    /// MeanFlow target is refused by name.
+    #[test]
+    fn sample_prediction_targets_are_landing_points() {
+        let device = Device::flex();
+        let c = [0.5f32, -1.0];
+        let teacher = constant_velocity_net(c, &device);
+        let cfg = ConsistencyFlowConfig {
+            flow_batch_ratio: 1.0 / 3.0,
+            consistency_batch_ratio: 2.0 / 3.0,
+            prediction: FlowPrediction::Sample,
+            ..ConsistencyFlowConfig::default()
+        };
+        let obj = ConsistencyFlowObjective::new(&cfg);
+        // Row 0: flow. Row 1: t = 0.2, dt = 0.5 -> t1 = 0.7. Row 2: t = 0.6, dt = 0.5 -> t1 = 1.
+        let draws = ObjectiveDraws {
+            noise: vec![1.0, 2.0, -1.0, 0.5, 0.3, 0.3],
+            t: vec![0.3, 0.2, 0.6],
+            dt: vec![0.0, 0.5, 0.5],
+            n_flow: 1,
+        };
+        let x1 = vec![0.0f32, 1.0, 2.0, -2.0, 4.0, -3.0];
+        let actions = Tensor::<3>::from_data(TensorData::new(x1.clone(), [3, 1, 2]), &device);
+        let (_, _, _, target) = obj.inputs_and_targets(
+            Trunk::Ditx(&teacher),
+            Context::from_tokens(Tensor::zeros([3, 1, 3], &device)),
+            actions,
+            &draws,
+        );
+        let target = target.into_data().try_to_vec::<f32>().unwrap();
+        let want = [x1[0], x1[1], c[0], c[1], x1[4], x1[5]];
+        for (got, want) in target.iter().zip(want) {
+            assert!((got - want).abs() < 1e-5, "{target:?} vs {want:?}");
+        }
+        let err = ConsistencyFlowConfig {
+            consistency_target: ConsistencyTarget::Meanflow,
+            ..cfg
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("objective.prediction"), "{err}");
     }
 
     #[test]

@@ -13,7 +13,7 @@ use burn::tensor::Tensor;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
-use super::sampling::euler_sample_with;
+use super::sampling::{euler_sample_predicted_chunks, euler_sample_with};
 use super::standard_normal;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::CachedNetwork;
@@ -168,18 +168,7 @@ impl Objective for FlowMatchingObjective {
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         match self.prediction {
             FlowPrediction::Velocity => euler_sample_with(net, x0, steps, |_, _| 0.0),
-            FlowPrediction::Sample => {
-                // x <- x + dt (x1_hat - x) / (1 - t_i); t_i <= 1 - dt, so 1 - t_i >= dt > 0,
-                // and the last step lands on x1_hat exactly.
-                let dt = 1.0 / steps as f64;
-                let mut x = x0;
-                for i in 0..steps {
-                    let t_i = i as f64 / steps as f64;
-                    let x1_hat = net.forward(x.clone(), t_i, 0.0);
-                    x = x.clone() + (x1_hat - x) * (dt / (1.0 - t_i));
-                }
-                x
-            }
+            FlowPrediction::Sample => euler_sample_predicted_chunks(net, x0, steps, |_, _| 0.0),
         }
     }
 }

@@ -57,6 +57,29 @@ pub fn euler_sample_with(
     x
 }
 
+/// As [`euler_sample_with`] for a network that outputs the clean chunk `x1_hat` instead of the
+/// velocity (`prediction = "sample"`): each step follows the velocity it implies on the
+/// straight path, `x <- x + dt (x1_hat - x) / (1 - t_i)`. `t_i <= 1 - dt`, so the factor is at
+/// most 1, and the last step lands on that step's `x1_hat`.
+///
+/// # Shapes
+/// - x0: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
+pub fn euler_sample_predicted_chunks(
+    net: &mut CachedNetwork<'_>,
+    x0: Tensor<3>,
+    steps: usize,
+    step_input: impl Fn(f64, f64) -> f64,
+) -> Tensor<3> {
+    let dt = 1.0 / steps as f64;
+    let mut x = x0;
+    for i in 0..steps {
+        let t_i = i as f64 / steps as f64;
+        let x1_hat = net.forward(x.clone(), t_i, step_input(t_i, dt));
+        x = x.clone() + (x1_hat - x) * (dt / (1.0 - t_i));
+    }
+    x
+}
+
 /// The network's output for one observation at any (x, t, step input) during sampling: what
 /// every sampler (Euler, DDIM, the regression head) calls. The observation's context is
 /// prepared once: on Burn, DiT-X's cross-attention keys/values are computed at the first call
