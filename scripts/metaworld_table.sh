@@ -9,7 +9,9 @@
 #
 # Usage: scripts/metaworld_table.sh [OUT_DIR] [TASK...]
 # Env:   SEEDS=0,1,2 (training seeds; default 0)  EVAL_EVERY=40 (epochs: 4 evaluations over the
-#        160 epochs)  MANIFLOW_BIN=...
+#        160 epochs)  MANIFLOW_BIN=...  CONFIG=metaworld_cpu (a preset or a file)
+#        OVERRIDES='objective.kind="flow" objective.prediction="sample"' (extra `--set`s,
+#        space-separated key=value, each without spaces)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${1:-$ROOT/runs/metaworld}"
@@ -18,6 +20,9 @@ TASKS=("$@")
 [[ ${#TASKS[@]} -gt 0 ]] || TASKS=(reach button-press drawer-open door-open push hammer basketball assembly)
 SEEDS="${SEEDS:-0}"
 EVAL_EVERY="${EVAL_EVERY:-40}"
+CONFIG="${CONFIG:-metaworld_cpu}"
+overrides=()
+for kv in ${OVERRIDES:-}; do overrides+=(--set "$kv"); done
 BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
 [[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
 [[ -x "$ROOT/.venv-metaworld/bin/python" ]] || "$ROOT/scripts/setup_python.sh"
@@ -30,7 +35,7 @@ for task in "${TASKS[@]}"; do
   [[ -d "$dir/demos.zarr" ]] || "$BIN" demos --env "metaworld:$task" --episodes 10 --seed 0 --out "$dir/demos.zarr"
   t_demo=$(( $(date +%s) - start ))
   resume=(); [[ -d "$dir/run" ]] && resume=(--resume)
-  "$BIN" train --config metaworld_cpu --data "$dir/demos.zarr" --out "$dir/run" --seeds "$SEEDS" "${resume[@]}" \
+  "$BIN" train --config "$CONFIG" --data "$dir/demos.zarr" --out "$dir/run" --seeds "$SEEDS" "${resume[@]}" "${overrides[@]}" \
     --set "train.eval_env=\"metaworld:$task\"" --set "train.eval_every=$EVAL_EVERY" \
     --set "train.eval_steps=[1, 10]" --set train.eval_seed=1000 --set train.eval_episodes=20
   t_all=$(( $(date +%s) - start ))
