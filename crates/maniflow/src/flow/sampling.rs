@@ -47,14 +47,7 @@ pub fn euler_sample_with(
     steps: usize,
     step_input: impl Fn(f64, f64) -> f64,
 ) -> Tensor<3> {
-    let dt = 1.0 / steps as f64;
-    let mut x = x0;
-    for i in 0..steps {
-        let t_i = i as f64 / steps as f64;
-        let v = net.forward(x.clone(), t_i, step_input(t_i, dt));
-        x = x + v * dt;
-    }
-    x
+    integrate(net, x0, steps, step_input, |v, _, _| v)
 }
 
 /// As [`euler_sample_with`] for a network that outputs the clean chunk `x1_hat` instead of the
@@ -70,12 +63,26 @@ pub fn euler_sample_predicted_chunks(
     steps: usize,
     step_input: impl Fn(f64, f64) -> f64,
 ) -> Tensor<3> {
+    integrate(net, x0, steps, step_input, |x1_hat, x, t_i| {
+        (x1_hat - x.clone()) / (1.0 - t_i)
+    })
+}
+
+/// Euler steps `x <- x + dt velocity(out, x, t_i)` with `out` the network's output at
+/// `(x, t_i, step_input(t_i, dt))`, `t_i = i / steps`.
+fn integrate(
+    net: &mut CachedNetwork<'_>,
+    x0: Tensor<3>,
+    steps: usize,
+    step_input: impl Fn(f64, f64) -> f64,
+    velocity: impl Fn(Tensor<3>, &Tensor<3>, f64) -> Tensor<3>,
+) -> Tensor<3> {
     let dt = 1.0 / steps as f64;
     let mut x = x0;
     for i in 0..steps {
         let t_i = i as f64 / steps as f64;
-        let x1_hat = net.forward(x.clone(), t_i, step_input(t_i, dt));
-        x = x.clone() + (x1_hat - x) * (dt / (1.0 - t_i));
+        let out = net.forward(x.clone(), t_i, step_input(t_i, dt));
+        x = velocity(out, &x, t_i) * dt + x;
     }
     x
 }
