@@ -373,15 +373,10 @@ impl Ditx {
         self.vis_cond_obs_emb.forward(tokens) + self.vis_cond_pos_embed.val().narrow(1, 0, len)
     }
 
-    /// The `kv` projection of the embedded observation tokens, computed without embedding
-    /// them: `(X We + be + P) Wkv + bkv = X (We Wkv) + ((be + P) Wkv + bkv)`. With many
-    /// tokens and a token narrower than the width this needs far fewer operations, forward
-    /// and backward (see [`fused_kv_pays`]).
-    ///
-    /// # Shapes
-    /// - tokens: `[batch, context_len, token_dim]` -> `[batch, context_len, 2 width]`
-    fn fused_vis_kv(&self, kv: &Linear, tokens: Tensor<3>) -> Tensor<3> {
-        let len = tokens.dims()[1];
+    /// The two parts of [`Ditx::fused_vis_kv`] for a block's `kv` projection: the weight
+    /// `We Wkv` (`[token_dim, 2 width]`) and the offset `(P + be) Wkv + bkv` of the first `len`
+    /// context positions (`[len, 2 width]`).
+    pub fn token_kv_weights(&self, kv: &Linear, len: usize) -> (Tensor<2>, Tensor<2>) {
         let wkv = kv.weight.val();
         let fused = self.vis_cond_obs_emb.weight.val().matmul(wkv.clone());
         let mut offset = self
@@ -396,6 +391,18 @@ impl Ditx {
         if let Some(b) = &kv.bias {
             offset = offset + b.val().unsqueeze::<2>();
         }
+        (fused, offset)
+    }
+
+    /// The `kv` projection of the embedded observation tokens, computed without embedding
+    /// them: `(X We + be + P) Wkv + bkv = X (We Wkv) + ((be + P) Wkv + bkv)`. With many
+    /// tokens and a token narrower than the width this needs far fewer operations, forward
+    /// and backward (see [`fused_kv_pays`]).
+    ///
+    /// # Shapes
+    /// - tokens: `[batch, context_len, token_dim]` -> `[batch, context_len, 2 width]`
+    fn fused_vis_kv(&self, kv: &Linear, tokens: Tensor<3>) -> Tensor<3> {
+        let (fused, offset) = self.token_kv_weights(kv, tokens.dims()[1]);
         tokens.matmul(fused.unsqueeze::<3>()) + offset.unsqueeze::<3>()
     }
 

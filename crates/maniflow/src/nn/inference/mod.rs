@@ -172,56 +172,26 @@ struct TokenKv {
     offset: Vec<f32>,
 }
 
-/// DiT-X's context embedding as [`TokenKv`] needs it, when tokens are narrower than the width.
-struct ContextEmbedding {
-    /// `We`, `[token_dim, width]`.
-    weight: Tensor<2>,
-    /// `P + be`, `[max_context_len, width]`.
-    offset: Tensor<2>,
-}
-
-impl ContextEmbedding {
-    fn of(net: &Ditx) -> Option<Self> {
-        let emb = &net.vis_cond_obs_emb;
-        let [d, w] = emb.weight.dims();
-        (d < w).then(|| {
-            let mut offset = net.vis_cond_pos_embed.val().squeeze_dim::<2>(0);
-            if let Some(b) = &emb.bias {
-                offset = offset + b.val().unsqueeze::<2>();
-            }
-            Self {
-                weight: emb.weight.val(),
-                offset,
-            }
-        })
-    }
-
-    fn token_kv(&self, kv: &Linear, precision: WeightPrecision) -> TokenKv {
-        let wkv = kv.weight.val();
-        let fused = self.weight.clone().matmul(wkv.clone());
-        let mut offset = self.offset.clone().matmul(wkv);
-        if let Some(b) = &kv.bias {
-            offset = offset + b.val().unsqueeze::<2>();
-        }
-        let [d, two_w] = fused.dims();
-        TokenKv {
-            weight: PackedLinear::new(&host(&fused), d, two_w, None, precision),
-            offset: host(&offset),
-        }
-    }
-}
-
 impl Block {
-    /// Packs one of Burn's DiT-X blocks; with `emb`, the observation tokens' keys and values
-    /// come from the raw tokens, and the projection of embedded tokens is kept only for
-    /// language tokens (`language`).
+    /// Packs one of Burn's DiT-X blocks of `net`; where tokens are narrower than the width,
+    /// the observation tokens' keys and values come from the raw tokens, and the projection of
+    /// embedded tokens is kept only for language tokens (`language`).
     fn new(
         b: &super::ditx::DitxBlock,
         precision: WeightPrecision,
-        emb: Option<&ContextEmbedding>,
+        net: &Ditx,
         language: bool,
     ) -> Self {
-        let token_kv = emb.map(|e| e.token_kv(&b.cross_attn.kv, precision));
+        let [token_dim, width] = net.vis_cond_obs_emb.weight.dims();
+        let token_kv = (token_dim < width).then(|| {
+            let max_len = net.vis_cond_pos_embed.dims()[1];
+            let (fused, offset) = net.token_kv_weights(&b.cross_attn.kv, max_len);
+            let [d, two_w] = fused.dims();
+            TokenKv {
+                weight: PackedLinear::new(&host(&fused), d, two_w, None, precision),
+                offset: host(&offset),
+            }
+        });
         Block {
             in_proj: pack(&b.self_attn.in_proj, precision),
             out_proj: pack(&b.self_attn.out_proj, precision),
@@ -438,12 +408,11 @@ fn time_mlp(enc: &TimestepEncoder, precision: WeightPrecision) -> HostMlp {
 impl DitxEngine {
     /// Copies and packs the weights of `net` (`precision` says how they are stored).
     pub fn new(net: &Ditx, precision: WeightPrecision) -> Self {
-        let emb = ContextEmbedding::of(net);
         let language = net.lang_adaptor.is_some();
         let blocks = net
             .blocks
             .iter()
-            .map(|b| Block::new(b, precision, emb.as_ref(), language))
+            .map(|b| Block::new(b, precision, net, language))
             .collect();
         Self::with_blocks(net, blocks, n_heads(net), precision)
     }
@@ -452,11 +421,10 @@ impl DitxEngine {
     /// building the engine holds little more than one copy of the weights at any time.
     pub fn from_owned(mut net: Ditx, precision: WeightPrecision) -> Self {
         let n_head = n_heads(&net);
-        let emb = ContextEmbedding::of(&net);
         let language = net.lang_adaptor.is_some();
         let blocks = std::mem::take(&mut net.blocks)
             .into_iter()
-            .map(|b| Block::new(&b, precision, emb.as_ref(), language))
+            .map(|b| Block::new(&b, precision, &net, language))
             .collect();
         Self::with_blocks(&net, blocks, n_head, precision)
     }
