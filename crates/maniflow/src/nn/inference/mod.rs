@@ -146,11 +146,8 @@ struct Block {
     out_proj: PackedLinear,
     q: PackedLinear,
     q_norm: Option<Affine>,
-    /// The key/value projection of embedded tokens (width -> 2 width); kept where something
-    /// else than the raw observation tokens reaches it (language tokens, or no `token_kv`).
-    kv: Option<PackedLinear>,
-    /// The key/value projection of the observation tokens straight from the raw tokens.
-    token_kv: Option<TokenKv>,
+    /// Where the keys and values of the observation tokens come from.
+    observation_kv: ObservationKv,
     k_norm: Option<Affine>,
     /// Attention through the weights (no `k_norm`): `Wk^T` (width -> width, no bias) and `Wv`
     /// (width -> width, with the value bias).
@@ -158,6 +155,16 @@ struct Block {
     proj: PackedLinear,
     mlp: HostMlp,
     adaln: PackedLinear,
+}
+
+/// Where one block's cross-attention keys and values of the observation tokens come from.
+#[derive(Debug, Clone)]
+enum ObservationKv {
+    /// The key/value projection (width -> 2 width) of the embedded tokens: for tokens at
+    /// least as wide as the width.
+    Embedded(PackedLinear),
+    /// Straight from the raw tokens: for tokens narrower than the width.
+    FromTokens(TokenKv),
 }
 
 /// One block's key/value projection of the observation tokens computed from the tokens as the
@@ -172,27 +179,57 @@ struct TokenKv {
     offset: Vec<f32>,
 }
 
+impl TokenKv {
+    /// Keys and values `[rows, 2 width]` of `rows` raw tokens `[rows, token_dim]`, each batch
+    /// row's `obs_len` tokens at context positions 0, 1, ...
+    fn forward(&self, tokens: &[f32], rows: usize, obs_len: usize, team: &Team) -> Vec<f32> {
+        let mut kv = self.weight.forward_team(tokens, rows, team);
+        let two_w = self.weight.d_out();
+        for (r, row) in kv.chunks_exact_mut(two_w).enumerate() {
+            let offset = &self.offset[(r % obs_len) * two_w..][..two_w];
+            for (x, o) in row.iter_mut().zip(offset) {
+                *x += o;
+            }
+        }
+        kv
+    }
+}
+
+/// What a language policy's instruction tokens go through: the adaptor to the width, then
+/// every block's key/value projection of embedded tokens.
+#[derive(Debug)]
+struct LanguageContext {
+    /// `lang_adaptor` (instruction token embeddings -> width).
+    adaptor: HostMlp,
+    /// Per block: the key/value projection (width -> 2 width).
+    kv: Vec<PackedLinear>,
+}
+
 impl Block {
     /// Packs one of Burn's DiT-X blocks of `net`; where tokens are narrower than the width,
-    /// the observation tokens' keys and values come from the raw tokens, and the projection of
-    /// embedded tokens is kept only for language tokens (`language`).
+    /// the observation tokens' keys and values come from the raw tokens. Also returns the
+    /// block's key/value projection of embedded tokens when `language` asks for it (the
+    /// instruction tokens go through it).
     fn new(
         b: &super::ditx::DitxBlock,
         precision: WeightPrecision,
         net: &Ditx,
         language: bool,
-    ) -> Self {
+    ) -> (Self, Option<PackedLinear>) {
         let [token_dim, width] = net.vis_cond_obs_emb.weight.dims();
-        let token_kv = (token_dim < width).then(|| {
+        let observation_kv = if token_dim < width {
             let max_len = net.vis_cond_pos_embed.dims()[1];
             let (fused, offset) = net.token_kv_weights(&b.cross_attn.kv, max_len);
             let [d, two_w] = fused.dims();
-            TokenKv {
+            ObservationKv::FromTokens(TokenKv {
                 weight: PackedLinear::new(&host(&fused), d, two_w, None, precision),
                 offset: host(&offset),
-            }
-        });
-        Block {
+            })
+        } else {
+            ObservationKv::Embedded(pack(&b.cross_attn.kv, precision))
+        };
+        let language_kv = language.then(|| pack(&b.cross_attn.kv, precision));
+        let block = Block {
             in_proj: pack(&b.self_attn.in_proj, precision),
             out_proj: pack(&b.self_attn.out_proj, precision),
             q: pack(&b.cross_attn.q, precision),
@@ -200,8 +237,7 @@ impl Block {
                 gamma: param1(&n.gamma),
                 beta: n.beta.as_ref().map(param1),
             }),
-            kv: (token_kv.is_none() || language).then(|| pack(&b.cross_attn.kv, precision)),
-            token_kv,
+            observation_kv,
             k_norm: b.cross_attn.k_norm.as_ref().map(|n| Affine {
                 gamma: param1(&n.gamma),
                 beta: n.beta.as_ref().map(param1),
@@ -214,7 +250,8 @@ impl Block {
             proj: pack(&b.cross_attn.proj, precision),
             mlp: HostMlp::new(&b.mlp, precision),
             adaln: pack(&b.adaln_modulation, precision),
-        }
+        };
+        (block, language_kv)
     }
 }
 
@@ -353,8 +390,8 @@ pub struct DitxEngine {
     context_pos_emb: Vec<f32>,
     /// `global_cond` and its (observation steps, tokens per step).
     global_cond: Option<(PackedLinear, (usize, usize))>,
-    /// `lang_adaptor` (instruction token embeddings -> width), for language policies.
-    lang_adaptor: Option<HostMlp>,
+    /// The instruction tokens' path, for language policies.
+    language: Option<LanguageContext>,
     time_encoders: [HostMlp; 2],
     time_adaptor: PackedLinear,
     blocks: Vec<Block>,
@@ -413,7 +450,7 @@ impl DitxEngine {
             .blocks
             .iter()
             .map(|b| Block::new(b, precision, net, language))
-            .collect();
+            .unzip();
         Self::with_blocks(net, blocks, n_heads(net), precision)
     }
 
@@ -425,14 +462,15 @@ impl DitxEngine {
         let blocks = std::mem::take(&mut net.blocks)
             .into_iter()
             .map(|b| Block::new(&b, precision, &net, language))
-            .collect();
+            .unzip();
         Self::with_blocks(&net, blocks, n_head, precision)
     }
 
-    /// The engine of `net` with its blocks already packed (`net.blocks` is not read).
+    /// The engine of `net` with its blocks already packed (`net.blocks` is not read), and
+    /// their key/value projections for instruction tokens where `net` has a language adaptor.
     fn with_blocks(
         net: &Ditx,
-        blocks: Vec<Block>,
+        (blocks, language_kv): (Vec<Block>, Vec<Option<PackedLinear>>),
         n_head: usize,
         precision: WeightPrecision,
     ) -> Self {
@@ -453,10 +491,10 @@ impl DitxEngine {
                 .as_ref()
                 .zip(net.global_layout)
                 .map(|(l, layout)| (pack(l, precision), layout)),
-            lang_adaptor: net
-                .lang_adaptor
-                .as_ref()
-                .map(|m| HostMlp::new(m, precision)),
+            language: net.lang_adaptor.as_ref().map(|m| LanguageContext {
+                adaptor: HostMlp::new(m, precision),
+                kv: language_kv.into_iter().flatten().collect(),
+            }),
             time_encoders: [
                 time_mlp(&net.flow_timestep_encoder, precision),
                 time_mlp(&net.flow_target_t_encoder, precision),
@@ -517,14 +555,17 @@ impl DitxEngine {
                 .collect();
             layer.forward_team(&pooled, batch, team)
         });
-        let lang = match (lang, &self.lang_adaptor) {
-            (Some((lang, lang_len)), Some(adaptor)) => Some((
-                adaptor.forward(lang, batch * lang_len, gelu_tanh, team),
+        let lang = match (lang, &self.language) {
+            (Some((lang, lang_len)), Some(language)) => Some((
+                language
+                    .adaptor
+                    .forward(lang, batch * lang_len, gelu_tanh, team),
                 lang_len,
+                &language.kv,
             )),
             _ => None,
         };
-        let lang_len = lang.as_ref().map_or(0, |(_, n)| *n);
+        let lang_len = lang.as_ref().map_or(0, |(_, n, _)| *n);
         let obs_len = len;
         let len = obs_len + lang_len;
         // Row b of `first` (`first_len` rows each) followed by row b of `then` (`then_len`).
@@ -538,11 +579,8 @@ impl DitxEngine {
                 })
                 .collect::<Vec<f32>>()
         };
-        let through = batch == 1
-            && steps * THROUGH_WEIGHTS_TOKENS_PER_STEP <= len
-            && self.blocks.iter().all(|b| b.through.is_some());
-        let from_tokens = !through && self.blocks.iter().all(|b| b.token_kv.is_some());
-        let vis = (!from_tokens).then(|| {
+        // The observation tokens embedded to the width, with their positional embedding.
+        let embed = || {
             let mut vis = self.context_emb.forward_team(tokens, batch * obs_len, team);
             for (r, row) in vis.chunks_exact_mut(w).enumerate() {
                 for (v, p) in row
@@ -552,12 +590,16 @@ impl DitxEngine {
                     *v += p;
                 }
             }
-            match &lang {
-                Some((l, _)) => interleave(&vis, obs_len, l, lang_len, w),
-                None => vis,
-            }
-        });
-        if let (true, Some(vis)) = (through, &vis) {
+            vis
+        };
+        let through = batch == 1
+            && steps * THROUGH_WEIGHTS_TOKENS_PER_STEP <= len
+            && self.blocks.iter().all(|b| b.through.is_some());
+        if through {
+            let vis = match &lang {
+                Some((l, _, _)) => interleave(&embed(), obs_len, l, lang_len, w),
+                None => embed(),
+            };
             let x_t: Vec<f32> = (0..w)
                 .flat_map(|c| vis.iter().skip(c).step_by(w).copied())
                 .collect();
@@ -566,41 +608,34 @@ impl DitxEngine {
             };
             return HostContext {
                 kv: Vec::new(),
-                tokens: Some((as_linear(&x_t, w, len), as_linear(vis, len, w))),
+                tokens: Some((as_linear(&x_t, w, len), as_linear(&vis, len, w))),
                 len,
                 batch,
                 global,
             };
         }
+        // Embedded once, by the first block that projects the embedded tokens.
+        let mut embedded: Option<Vec<f32>> = None;
         let kv = self
             .blocks
             .iter()
-            .map(|block| {
-                let embedded = |x: &[f32], rows| match &block.kv {
-                    Some(kv) => kv.forward_team(x, rows, team),
-                    None => unreachable!("blocks keep `kv` unless every token has `token_kv`"),
+            .enumerate()
+            .map(|(l, block)| {
+                let obs = match &block.observation_kv {
+                    ObservationKv::Embedded(kv) => {
+                        let vis = embedded.get_or_insert_with(embed);
+                        kv.forward_team(vis, batch * obs_len, team)
+                    }
+                    ObservationKv::FromTokens(tk) => {
+                        tk.forward(tokens, batch * obs_len, obs_len, team)
+                    }
                 };
-                let kv = match (&vis, &block.token_kv) {
-                    (Some(vis), _) => embedded(vis, batch * len),
-                    (None, Some(tk)) => {
-                        let mut kv = tk.weight.forward_team(tokens, batch * obs_len, team);
-                        for (r, row) in kv.chunks_exact_mut(2 * w).enumerate() {
-                            let offset = &tk.offset[(r % obs_len) * 2 * w..][..2 * w];
-                            for (x, o) in row.iter_mut().zip(offset) {
-                                *x += o;
-                            }
-                        }
-                        match &lang {
-                            Some((l, _)) => {
-                                let l = embedded(l, batch * lang_len);
-                                interleave(&kv, obs_len, &l, lang_len, 2 * w)
-                            }
-                            None => kv,
-                        }
+                let kv = match &lang {
+                    Some((lang, _, lang_kv)) => {
+                        let lang = lang_kv[l].forward_team(lang, batch * lang_len, team);
+                        interleave(&obs, obs_len, &lang, lang_len, 2 * w)
                     }
-                    (None, None) => {
-                        unreachable!("`vis` is computed unless every block has `token_kv`")
-                    }
+                    None => obs,
                 };
                 // [batch, len, (k | v), heads, head_dim] -> k, v: [batch, heads, len, head_dim]
                 let mut k = vec![0f32; batch * len * w];
@@ -1127,7 +1162,13 @@ mod tests {
 
     #[test]
     fn engine_equals_burn_forward() {
-        let (err, size) = compare(&net(&cfg(), false, 3), WeightPrecision::F32);
+        let net = net(&cfg(), false, 3);
+        // Tokens 10 wide, width 80: keys and values straight from the raw tokens.
+        assert!(DitxEngine::new(&net, WeightPrecision::F32)
+            .blocks
+            .iter()
+            .all(|b| matches!(b.observation_kv, ObservationKv::FromTokens(_))));
+        let (err, size) = compare(&net, WeightPrecision::F32);
         assert!(
             size > 1e-2,
             "the perturbed network should not be near zero: {size}"
@@ -1180,6 +1221,33 @@ mod tests {
                 err < 1e-5 * size.max(1.0),
                 "batch {batch}: {err} (size {size})"
             );
+        }
+    }
+
+    #[test]
+    fn engine_equals_burn_forward_with_tokens_wider_than_the_width() {
+        // Tokens 10 wide, width 8: the keys and values come from the embedded tokens, with and
+        // without instruction tokens, computed (batch 2) and through the weights (batch 1).
+        for lang_feature_dim in [None, Some(12)] {
+            let cfg = DitxConfig {
+                n_emb: 8,
+                lang_feature_dim,
+                ..cfg()
+            };
+            for (batch, steps, seed) in [(2, 10, 10), (1, 1, 11)] {
+                let net = net(&cfg, true, seed);
+                let engine = DitxEngine::new(&net, WeightPrecision::F32);
+                assert!(engine
+                    .blocks
+                    .iter()
+                    .all(|b| matches!(b.observation_kv, ObservationKv::Embedded(_))));
+                let (err, size) = compare_with(&net, WeightPrecision::F32, batch, steps);
+                assert!(size > 1e-2, "{size}");
+                assert!(
+                    err < 1e-5 * size.max(1.0),
+                    "language {lang_feature_dim:?}, batch {batch}: {err} (size {size})"
+                );
+            }
         }
     }
 
