@@ -18,6 +18,7 @@
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 ENV="${ENV:-sim}"
+OBJECTIVE=()
 case "$ENV" in
   sim)
     OUT="${1:-$ROOT/runs/image_vs_pointcloud}"
@@ -29,6 +30,9 @@ case "$ENV" in
     DEMOS="${DEMOS:-10}" EPOCHS="${EPOCHS:-8}" BATCH="${BATCH:-64}" EPISODES="${EPISODES:-20}"
     TASKS="${TASKS:-button-press drawer-open door-open}" EVAL_SEED=1000
     CLOUD_CONFIG=metaworld_cpu IMAGE_CONFIG=metaworld_image_cpu
+    # Both arms with ManiFlow's objective, as measured (`metaworld_cpu`'s own is the
+    # clean-chunk flow target since issue 12; `metaworld_image_cpu`'s is ManiFlow's).
+    OBJECTIVE=(--set 'objective.kind="maniflow"')
     [[ -n "${MANIFLOW_PYTHON:-}" ]] || export MANIFLOW_PYTHON="$ROOT/.venv-metaworld/bin/python"
     [[ -x "$MANIFLOW_PYTHON" ]] || "$ROOT/scripts/setup_python.sh" ;;
   *) echo "ENV must be sim or metaworld (got $ENV)" >&2; exit 2 ;;
@@ -47,7 +51,8 @@ for task in $TASKS; do
     config=$CLOUD_CONFIG; [[ "$modality" == image ]] && config=$IMAGE_CONFIG
     run="$OUT/${task}_${modality}"
     if [[ ! -f "$run/checkpoints/LATEST" ]]; then
-      "$BIN" train --config "$ROOT/configs/$config.toml" --data "$data" --out "$run" "${budget[@]}"
+      "$BIN" train --config "$ROOT/configs/$config.toml" --data "$data" --out "$run" "${budget[@]}" \
+        ${OBJECTIVE[@]+"${OBJECTIVE[@]}"}
     fi
     for steps in 1 10; do
       report="$OUT/eval_${task}_${modality}_${steps}.json"

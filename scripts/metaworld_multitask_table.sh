@@ -47,8 +47,11 @@ multi() {
 single() {
   for task in "${TASKS[@]}"; do
     local start; start=$(date +%s)
+    # ManiFlow's objective, as the multi-task config's (`metaworld_cpu`'s own is the clean-chunk
+    # flow target since issue 12).
     [[ -f "$OUT/single/$task/checkpoints/LATEST" ]] || "$BIN" train --config metaworld_cpu \
-      --set "train.epochs=$EPOCHS" --data "$OUT/demos/$task.zarr" --out "$OUT/single/$task"
+      --set 'objective.kind="maniflow"' --set "train.epochs=$EPOCHS" --data "$OUT/demos/$task.zarr" \
+      --out "$OUT/single/$task"
     echo "{\"train_s\": $(( $(date +%s) - start ))}" > "$OUT/single/${task}_timing.json"
     for steps in 10 1; do
       "$BIN" eval --checkpoint "$OUT/single/$task" --env "metaworld:$task" --episodes 20 --seed 1000 \

@@ -1,17 +1,20 @@
 #!/usr/bin/env bash
 # Reproduces the MetaWorld single-task table of docs/BENCHMARKS.md under the papers' protocol:
-# for each task, 10 scripted-expert demonstrations (seeds 0..), ManiFlow trained with
-# configs/metaworld_cpu.toml once per training seed, evaluated closed-loop every EVAL_EVERY
-# epochs through the in-process policy server and the Python MetaWorld client (20 episodes,
-# seeds 1000-1019, fixed and disjoint from the demo seeds) at 1 and 10 Euler steps; the score is
-# the mean of the top-5 evaluations, then mean +- std over training seeds.
+# for each task, 10 scripted-expert demonstrations (seeds 0..), a policy trained with
+# configs/metaworld_cpu.toml (DiT-X, clean-chunk flow target) once per training seed, evaluated
+# closed-loop every EVAL_EVERY epochs through the in-process policy server and the Python
+# MetaWorld client (20 episodes, seeds 1000-1019, fixed and disjoint from the demo seeds) at 1
+# and 10 Euler steps; the score is the mean of the top-5 evaluations, then mean +- std over
+# training seeds.
 # Needs scripts/setup_python.sh first (it is run here if the venv is missing).
 #
 # Usage: scripts/metaworld_table.sh [OUT_DIR] [TASK...]
 # Env:   SEEDS=0,1,2 (training seeds; default 0)  EVAL_EVERY=40 (epochs: 4 evaluations over the
 #        160 epochs)  MANIFLOW_BIN=...  CONFIG=metaworld_cpu (a preset or a file)
-#        OVERRIDES='objective.kind="flow" objective.prediction="sample"' (extra `--set`s,
+#        OVERRIDES='objective.kind="maniflow"' (extra `--set`s, here ManiFlow's objective;
 #        space-separated key=value, each without spaces)
+#        TABLE_ONLY=1 (print the table of the runs already in OUT_DIR, train nothing; for
+#        tasks trained by several invocations side by side)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${1:-$ROOT/runs/metaworld}"
@@ -24,9 +27,10 @@ CONFIG="${CONFIG:-metaworld_cpu}"
 overrides=()
 for kv in ${OVERRIDES:-}; do overrides+=(--set "$kv"); done
 BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
-[[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
-[[ -x "$ROOT/.venv-metaworld/bin/python" ]] || "$ROOT/scripts/setup_python.sh"
 cd "$ROOT"
+if [[ "${TABLE_ONLY:-0}" != 1 ]]; then
+[[ -x "$BIN" ]] || cargo build --release -p maniflow-cli
+[[ -x "$ROOT/.venv-metaworld/bin/python" ]] || "$ROOT/scripts/setup_python.sh"
 mkdir -p "$OUT"
 for task in "${TASKS[@]}"; do
   dir="$OUT/$task"
@@ -42,6 +46,7 @@ for task in "${TASKS[@]}"; do
   echo "{\"task\": \"$task\", \"demo_s\": $t_demo, \"train_and_eval_s\": $(( t_all - t_demo )), \"total_s\": $t_all}" > "$dir/timing.json"
   echo "== $task: demos ${t_demo}s, training + periodic evaluation $(( t_all - t_demo ))s"
 done
+fi
 # One Markdown table from the runs' summary.json files.
 python3 - "$OUT" "${TASKS[@]}" <<'EOF'
 import json, sys
