@@ -161,8 +161,8 @@ struct Block {
 #[derive(Debug, Clone)]
 enum ObservationKv {
     /// The key/value projection (width -> 2 width) of the embedded tokens: for tokens at
-    /// least as wide as the width.
-    Embedded(PackedLinear),
+    /// least as wide as the width (shared with [`LanguageContext::kv`] in language policies).
+    Embedded(Arc<PackedLinear>),
     /// Straight from the raw tokens: for tokens narrower than the width.
     FromTokens(TokenKv),
 }
@@ -201,34 +201,44 @@ impl TokenKv {
 struct LanguageContext {
     /// `lang_adaptor` (instruction token embeddings -> width).
     adaptor: HostMlp,
-    /// Per block: the key/value projection (width -> 2 width).
-    kv: Vec<PackedLinear>,
+    /// Per block: the key/value projection (width -> 2 width), the very weights of the
+    /// block's [`ObservationKv::Embedded`] where it has them.
+    kv: Vec<Arc<PackedLinear>>,
 }
 
 impl Block {
     /// Packs one of Burn's DiT-X blocks of `net`; where tokens are narrower than the width,
     /// the observation tokens' keys and values come from the raw tokens. Also returns the
     /// block's key/value projection of embedded tokens when `language` asks for it (the
-    /// instruction tokens go through it).
+    /// instruction tokens go through it), packed once: where the observation tokens go
+    /// through it as well, both hold the same weights.
     fn new(
         b: &super::ditx::DitxBlock,
         precision: WeightPrecision,
         net: &Ditx,
         language: bool,
-    ) -> (Self, Option<PackedLinear>) {
+    ) -> (Self, Option<Arc<PackedLinear>>) {
         let [token_dim, width] = net.vis_cond_obs_emb.weight.dims();
-        let observation_kv = if token_dim < width {
+        let embedded_kv = || Arc::new(pack(&b.cross_attn.kv, precision));
+        let (observation_kv, language_kv) = if token_dim < width {
             let max_len = net.vis_cond_pos_embed.dims()[1];
             let (fused, offset) = net.token_kv_weights(&b.cross_attn.kv, max_len);
             let [d, two_w] = fused.dims();
-            ObservationKv::FromTokens(TokenKv {
+            let tokens = TokenKv {
                 weight: PackedLinear::new(&host(&fused), d, two_w, None, precision),
                 offset: host(&offset),
-            })
+            };
+            (
+                ObservationKv::FromTokens(tokens),
+                language.then(embedded_kv),
+            )
         } else {
-            ObservationKv::Embedded(pack(&b.cross_attn.kv, precision))
+            let kv = embedded_kv();
+            (
+                ObservationKv::Embedded(Arc::clone(&kv)),
+                language.then_some(kv),
+            )
         };
-        let language_kv = language.then(|| pack(&b.cross_attn.kv, precision));
         let block = Block {
             in_proj: pack(&b.self_attn.in_proj, precision),
             out_proj: pack(&b.self_attn.out_proj, precision),
@@ -470,7 +480,7 @@ impl DitxEngine {
     /// their key/value projections for instruction tokens where `net` has a language adaptor.
     fn with_blocks(
         net: &Ditx,
-        (blocks, language_kv): (Vec<Block>, Vec<Option<PackedLinear>>),
+        (blocks, language_kv): (Vec<Block>, Vec<Option<Arc<PackedLinear>>>),
         n_head: usize,
         precision: WeightPrecision,
     ) -> Self {
@@ -1237,10 +1247,16 @@ mod tests {
             for (batch, steps, seed) in [(2, 10, 10), (1, 1, 11)] {
                 let net = net(&cfg, true, seed);
                 let engine = DitxEngine::new(&net, WeightPrecision::F32);
-                assert!(engine
-                    .blocks
-                    .iter()
-                    .all(|b| matches!(b.observation_kv, ObservationKv::Embedded(_))));
+                for (l, block) in engine.blocks.iter().enumerate() {
+                    let ObservationKv::Embedded(kv) = &block.observation_kv else {
+                        panic!("block {l}: expected the embedded tokens' projection");
+                    };
+                    // The instruction tokens use the very same packed weights, not a copy.
+                    if let Some(language) = &engine.language {
+                        assert!(Arc::ptr_eq(kv, &language.kv[l]), "block {l}");
+                    }
+                }
+                assert_eq!(engine.language.is_some(), lang_feature_dim.is_some());
                 let (err, size) = compare_with(&net, WeightPrecision::F32, batch, steps);
                 assert!(size > 1e-2, "{size}");
                 assert!(
