@@ -10,7 +10,9 @@
 #
 # Usage: scripts/metaworld_table.sh [OUT_DIR] [TASK...]
 # Env:   SEEDS=0,1,2 (training seeds; default 0)  EVAL_EVERY=40 (epochs: 4 evaluations over the
-#        160 epochs)  MANIFLOW_BIN=...  CONFIG=metaworld_cpu (a preset or a file)
+#        160 epochs, all of them in the top-5 mean; EVAL_EVERY=10 gives 16, of which the best 5
+#        are a third, the proportion of DP3's released config, 15 evaluations over 3000 epochs;
+#        about 4x the evaluation time)  MANIFLOW_BIN=...  CONFIG=metaworld_cpu (a preset or a file)
 #        OVERRIDES='objective.kind="maniflow"' (extra `--set`s, here ManiFlow's objective;
 #        space-separated key=value, each without spaces)
 #        TABLE_ONLY=1 (print the table of the runs already in OUT_DIR, train nothing; for
