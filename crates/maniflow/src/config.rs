@@ -408,8 +408,11 @@ pub struct TrainConfig {
     pub val_every: usize,
     /// Checkpoint every this many epochs (the last epoch is always saved).
     pub checkpoint_every: usize,
-    /// Keep the best k checkpoints by validation loss (plus the last).
+    /// Keep the best k checkpoints by validation loss (plus the newest `keep_last`).
     pub keep_best: usize,
+    /// Keep the newest k checkpoints (at least 1: the one `--resume` starts from), e.g. to
+    /// evaluate every checkpoint of a run after training.
+    pub keep_last: usize,
     /// Write a metrics line every this many steps.
     pub log_every: usize,
     /// Closed-loop evaluation of the EMA policy every this many epochs (0: never); needs
@@ -451,6 +454,7 @@ impl Default for TrainConfig {
             val_every: 50,
             checkpoint_every: 500,
             keep_best: 1,
+            keep_last: 1,
             log_every: 1,
             eval_every: 0,
             eval_env: None,
@@ -795,6 +799,7 @@ impl Config {
         }
         positive("train.val_every", t.val_every)?;
         positive("train.checkpoint_every", t.checkpoint_every)?;
+        positive("train.keep_last", t.keep_last)?;
         positive("train.log_every", t.log_every)?;
         positive("train.eval_episodes", t.eval_episodes)?;
         if t.eval_steps.is_empty() {

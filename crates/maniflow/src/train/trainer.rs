@@ -493,14 +493,15 @@ fn write_index(ckpt_dir: &Path, index: &[IndexEntry]) -> Result<()> {
     )
 }
 
-/// Keeps the newest checkpoint plus the best `keep_best` by validation loss; deletes the rest.
-/// Only validated `step_NNNNNNN` names inside `ckpt_dir` are ever deleted; a NaN validation loss
-/// ranks last.
+/// Keeps the newest `keep_last` checkpoints (by step; `latest` always) plus the best
+/// `keep_best` by validation loss; deletes the rest. Only validated `step_NNNNNNN` names inside
+/// `ckpt_dir` are ever deleted; a NaN validation loss ranks last.
 fn prune(
     ckpt_dir: &Path,
     index: &mut Vec<IndexEntry>,
     latest: &str,
     keep_best: usize,
+    keep_last: usize,
 ) -> Result<()> {
     let mut ranked: Vec<&IndexEntry> = index
         .iter()
@@ -512,6 +513,9 @@ fn prune(
         .take(keep_best)
         .map(|e| e.name.clone())
         .collect();
+    let mut by_step: Vec<&IndexEntry> = index.iter().collect();
+    by_step.sort_by_key(|e| std::cmp::Reverse(e.step));
+    keep.extend(by_step.iter().take(keep_last).map(|e| e.name.clone()));
     keep.push(latest.to_string());
     let (kept, dropped): (Vec<IndexEntry>, Vec<IndexEntry>) =
         index.drain(..).partition(|e| keep.contains(&e.name));
@@ -861,7 +865,7 @@ pub fn train(
                 val_loss: last_val,
                 train_loss: Some(train_loss),
             });
-            prune(&ckpt_dir, &mut index, &name, t.keep_best)?;
+            prune(&ckpt_dir, &mut index, &name, t.keep_best, t.keep_last)?;
             on_event(TrainEvent::Checkpoint(&dir));
             summary.last_checkpoint = Some(dir);
             plot_losses(&metrics::read(&metrics_path)?, &out.join("loss.png"))?;
@@ -889,6 +893,49 @@ mod tests {
         let data = TrainingData::from_buffer(&buf, &cfg).unwrap();
         let batch = data.train_batch(0, 0);
         (TrainState::new(&cfg, &Device::flex()), batch)
+    }
+
+    /// Prunes checkpoint folders of steps 10, 20, .., 50 (validation losses `vals`, the newest
+    /// being LATEST) and returns the steps left, after checking that the folders on disk and
+    /// the index agree.
+    fn prune_steps(vals: [Option<f64>; 5], keep_best: usize, keep_last: usize) -> Vec<usize> {
+        let dir = tempfile::tempdir().unwrap();
+        let mut index: Vec<IndexEntry> = (1..=5)
+            .zip(vals)
+            .map(|(i, val_loss)| {
+                let name = checkpoint::checkpoint_name(10 * i);
+                std::fs::create_dir(dir.path().join(&name)).unwrap();
+                IndexEntry {
+                    name,
+                    step: 10 * i,
+                    val_loss,
+                    train_loss: None,
+                }
+            })
+            .collect();
+        let latest = checkpoint::checkpoint_name(50);
+        prune(dir.path(), &mut index, &latest, keep_best, keep_last).unwrap();
+        let mut on_disk: Vec<usize> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| {
+                checkpoint::parse_checkpoint_name(&e.unwrap().file_name().to_string_lossy())
+            })
+            .collect();
+        on_disk.sort();
+        let mut indexed: Vec<usize> = index.iter().map(|e| e.step).collect();
+        indexed.sort();
+        assert_eq!(on_disk, indexed);
+        indexed
+    }
+
+    #[test]
+    fn prune_keeps_the_newest_keep_last_and_the_best_keep_best() {
+        // Without validation losses only the newest `keep_last` stay.
+        assert_eq!(prune_steps([None; 5], 1, 1), vec![50]);
+        assert_eq!(prune_steps([None; 5], 1, 3), vec![30, 40, 50]);
+        // The best by validation loss are kept beside them; a NaN ranks last.
+        let vals = [Some(0.1), Some(f64::NAN), Some(0.5), Some(0.05), Some(0.9)];
+        assert_eq!(prune_steps(vals, 2, 2), vec![10, 40, 50]);
     }
 
     fn max_abs_diff(a: &BTreeMap<String, Tensor<1>>, b: &BTreeMap<String, Tensor<1>>) -> f64 {
