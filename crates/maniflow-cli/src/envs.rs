@@ -60,7 +60,8 @@ pub fn view_for(policy: &maniflow::Policy) -> SimView {
         Some(n) => SimView::Image(n),
         None => SimView::Cloud {
             rgb: features
-                .point_cloud()
+                .of_kind(maniflow::features::FeatureKind::PointCloud)
+                .next()
                 .is_some_and(|pc| policy.input_feature(pc).channels() == 6),
         },
     }

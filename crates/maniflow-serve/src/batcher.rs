@@ -19,6 +19,7 @@ use burn::tensor::Device;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
+use maniflow::features::FeatureValue;
 use maniflow::weights::HostTensor;
 use maniflow::{Observation, Policy, Prediction};
 
@@ -238,13 +239,14 @@ fn gather(rx: &Receiver<Job>, cfg: BatchConfig, load: &Load) -> Option<Vec<Job>>
 
 /// Jobs whose observations can be stacked (same feature shapes), in arrival order.
 fn group_by_shape(jobs: Vec<Job>) -> Vec<Vec<Job>> {
-    let mut groups: BTreeMap<Vec<(String, Vec<usize>)>, Vec<Job>> = BTreeMap::new();
+    // Texts (instructions) stack whatever they say; tensors only with equal shapes.
+    let mut groups: BTreeMap<Vec<(String, Option<Vec<usize>>)>, Vec<Job>> = BTreeMap::new();
     for job in jobs {
         let key = job
             .obs
             .features
             .iter()
-            .map(|(k, t)| (k.clone(), t.shape.clone()))
+            .map(|(k, v)| (k.clone(), v.tensor().map(|t| t.shape.clone())))
             .collect();
         groups.entry(key).or_default().push(job);
     }
@@ -288,30 +290,30 @@ fn noise_of(policy: &Policy, seed: u64) -> HostTensor {
     )
 }
 
-/// Concatenates batch-1 observations with equal shapes along the batch axis.
-/// Instructions are concatenated too: one per row when every observation carries one (a mix
+/// Concatenates batch-1 observations with equal shapes along the batch axis. Texts
+/// (instructions) are concatenated too: one per row when every observation carries one (a mix
 /// fails the batch, and each job is then predicted alone with its own error).
 fn stack<'a>(obs: impl Iterator<Item = &'a Observation>) -> Observation {
-    let mut out: BTreeMap<String, HostTensor> = BTreeMap::new();
-    let mut instructions = Vec::new();
+    let mut out: BTreeMap<String, FeatureValue> = BTreeMap::new();
     for o in obs {
-        instructions.extend(o.instructions.iter().cloned());
-        for (name, t) in &o.features {
-            match out.get_mut(name) {
-                Some(acc) => {
+        for (name, v) in &o.features {
+            match (out.get_mut(name), v) {
+                (Some(FeatureValue::Tensor(acc)), FeatureValue::Tensor(t)) => {
                     acc.shape[0] += t.shape[0];
                     acc.data.extend_from_slice(&t.data);
                 }
-                None => {
-                    out.insert(name.clone(), t.clone());
+                (Some(FeatureValue::Text(acc)), FeatureValue::Text(t)) => {
+                    acc.extend(t.iter().cloned());
+                }
+                // Grouping keeps values of one name alike; a mix is left as the first came.
+                (Some(_), _) => {}
+                (None, v) => {
+                    out.insert(name.clone(), v.clone());
                 }
             }
         }
     }
-    Observation {
-        features: out,
-        instructions,
-    }
+    Observation { features: out }
 }
 
 /// Concatenates tensors along their first axis.
@@ -359,8 +361,8 @@ mod tests {
         let a = Observation::from_features([("x", HostTensor::new(vec![1, 2], vec![1.0, 2.0]))]);
         let b = Observation::from_features([("x", HostTensor::new(vec![1, 2], vec![3.0, 4.0]))]);
         let s = stack([&a, &b].into_iter());
-        assert_eq!(s.features["x"].shape, vec![2, 2]);
-        assert_eq!(s.features["x"].data, vec![1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(s.get("x").unwrap().shape, vec![2, 2]);
+        assert_eq!(s.get("x").unwrap().data, vec![1.0, 2.0, 3.0, 4.0]);
         let pred = Prediction {
             action_pred: HostTensor::new(vec![2, 1, 2], vec![1.0, 2.0, 3.0, 4.0]),
             action: HostTensor::new(vec![2, 1, 1], vec![5.0, 6.0]),

@@ -18,7 +18,7 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, WebSocketConfig};
 use tungstenite::Message;
 
-use maniflow::features::{Feature, Storage};
+use maniflow::features::{Feature, Transport};
 use maniflow::rollout::EnvObs;
 use maniflow::weights::HostTensor;
 use maniflow::Policy;
@@ -81,18 +81,18 @@ struct Schema {
     features: Vec<Feature>,
     n_obs_steps: usize,
     action_dim: usize,
-    /// The language feature of a language-conditioned policy (its instruction is `prompt`).
-    language: Option<String>,
+    /// The features sent as text (a language policy's instruction): openpi's `prompt`.
+    texts: Vec<String>,
 }
 
 impl Schema {
     fn of(policy: &Policy) -> Self {
         let features = policy.features();
         Self {
-            language: features.language().map(|f| f.name.clone()),
+            texts: features.texts().map(|f| f.name.clone()).collect(),
             features: features
                 .iter()
-                .filter(|f| f.kind.spec().storage() != Storage::Instructions)
+                .filter(|f| f.kind.spec().transport() == Transport::Tensor)
                 .map(|f| policy.input_feature(f))
                 .collect(),
             n_obs_steps: policy.config.policy.n_obs_steps,
@@ -169,9 +169,10 @@ impl PolicyServer {
         // Every declared feature with the frame shape a request must send (point clouds with
         // the advertised point count; the policy takes any).
         let features = p.features();
+        let requires_prompt = features.texts().next().is_some();
         let observation = features
             .iter()
-            .filter(|f| f.kind.spec().storage() != Storage::Instructions)
+            .filter(|f| f.kind.spec().transport() == Transport::Tensor)
             .map(|f| {
                 let mut shape: Vec<Value> = p
                     .input_feature(f)
@@ -196,10 +197,7 @@ impl PolicyServer {
             // Requests may carry the whole history, `[n_obs_steps, ...]` per key, oldest first.
             ("accepts_history".into(), true.into()),
             // A language-conditioned policy reads the openpi `prompt` string as its instruction.
-            (
-                "requires_prompt".into(),
-                features.language().is_some().into(),
-            ),
+            ("requires_prompt".into(), requires_prompt.into()),
             ("actions_per_reply".into(), (n_out as i64).into()),
             (
                 "inference_steps".into(),
@@ -523,7 +521,7 @@ impl PolicyServer {
         } else {
             session.history.replace(frames);
         }
-        if let Some(feature) = &schema.language {
+        if let Some(feature) = schema.texts.first() {
             match wire::prompt(&req)? {
                 Some(p) => session.prompt = Some(p),
                 None if session.prompt.is_some() => {}
@@ -537,8 +535,10 @@ impl PolicyServer {
         }
         let t0 = Instant::now();
         let mut input = session.history.to_observation();
-        if schema.language.is_some() {
-            input.instructions.extend(session.prompt.clone());
+        if let Some(prompt) = &session.prompt {
+            for name in &schema.texts {
+                input = input.with_text(name.clone(), prompt.clone());
+            }
         }
         let seed = session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17);
         let pred = self.batcher.predict(input, seed)?;

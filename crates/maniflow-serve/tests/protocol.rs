@@ -570,7 +570,7 @@ fn language_policies_read_the_prompt() {
     normalizer.keys.insert("agent_pos".into(), identity(3));
     normalizer.keys.insert("action".into(), identity(2));
     let net = perturb(PolicyNet::new(&config, &device));
-    let encoder = maniflow::language::testing::WordHashEncoder {
+    let encoder = maniflow::features::text::testing::WordHashEncoder {
         width: 8,
         max_tokens: 8,
     };

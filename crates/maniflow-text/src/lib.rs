@@ -275,8 +275,8 @@ impl TextEncoder {
 }
 
 /// The policy's view of an encoder: token embeddings of an instruction
-/// ([`maniflow::language::InstructionEmbedder`] caches and shapes them).
-impl maniflow::language::TextEncoder for TextEncoder {
+/// ([`maniflow::features::text::InstructionEmbedder`] caches and shapes them).
+impl maniflow::features::text::TextEncoder for TextEncoder {
     fn width(&self) -> usize {
         TextEncoder::width(self)
     }

@@ -21,12 +21,13 @@
 //! Everything is backend-independent: the device (`Device::flex()` on CPU, `Device::cuda(0)`
 //! with the `cuda` feature) is chosen at run time.
 
+pub mod checks;
 pub mod config;
 pub mod data;
+pub mod encoders;
 pub mod error;
 pub mod features;
 pub mod flow;
-pub mod language;
 pub mod nn;
 pub mod policy;
 pub mod reference;

@@ -34,7 +34,7 @@ use burn::tensor::Device;
 use crate::config::{Config, Network};
 use crate::data::{ChannelNormalizer, Normalizer};
 use crate::error::{Error, Result};
-use crate::features::{keys, Features};
+use crate::features::{keys, FeatureKind};
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{load_into, HostTensor};
 
@@ -275,8 +275,11 @@ pub fn policy_from_state_dict(
     source: &Path,
     device: &Device,
 ) -> Result<Policy> {
-    let features = Features::from_config(config);
-    let cameras: Vec<String> = features.cameras().map(|f| f.name.clone()).collect();
+    let features = config.observation_features();
+    let cameras: Vec<String> = features
+        .of_kind(FeatureKind::Rgb)
+        .map(|f| f.name.clone())
+        .collect();
     let unet = config.policy.network == Network::Unet;
     let mut mapped = BTreeMap::new();
     for (name, t) in sd {
@@ -321,7 +324,7 @@ pub fn policy_from_state_dict(
     let net = PolicyNet::new(config, device);
     // The reference's context positional embedding has a row per possible token; only the
     // first `context_len` are ever used (`[:, :len]`).
-    let (context_len, _) = config.context_layout();
+    let context_len = config.context_layout().len();
     if let Some(pe) = mapped.get_mut("model.vis_cond_pos_embed") {
         if pe.shape.len() == 3 && pe.shape[1] > context_len {
             let w = pe.shape[2];
@@ -336,8 +339,9 @@ pub fn policy_from_state_dict(
         .collect();
     normalized.push(keys::ACTION.to_string());
     let normalizer = normalizer_from_state_dict(sd, &normalized, source)?;
-    let want = Features::from_config(config)
-        .point_cloud()
+    let want = features
+        .of_kind(FeatureKind::PointCloud)
+        .next()
         .map_or(0, |f| f.channels());
     let pc = normalizer
         .get(keys::POINT_CLOUD)

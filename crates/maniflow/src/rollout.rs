@@ -9,7 +9,7 @@ use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::features::{FeatureKind, Storage};
+use crate::features::{FeatureKind, Transport};
 use crate::policy::{Observation, Policy};
 use crate::weights::HostTensor;
 
@@ -230,8 +230,8 @@ pub fn check_compatible(spec: &EnvSpec, policy: &Policy) -> Result<()> {
     let p = &policy.config.policy;
     let mut problems = Vec::new();
     for f in policy.features().iter() {
-        if f.kind.spec().storage() == Storage::Instructions {
-            // Instructions come from `Env::instruction` at every reset.
+        if f.kind.spec().transport() == Transport::Text {
+            // Texts come from `Env::instruction` at every reset.
             continue;
         }
         let want = policy.input_feature(f);
@@ -385,23 +385,27 @@ pub fn evaluate(
         let first = env.reset(seed);
         check_frame(&first, None, &spec)?;
         history.reset(first);
-        let instruction = match policy.features().language() {
-            Some(f) => Some(env.instruction().ok_or_else(|| Error::Evaluation {
+        // Features sent as text get the episode's instruction.
+        let mut texts = Vec::new();
+        for f in policy.features().texts() {
+            let text = env.instruction().ok_or_else(|| Error::Evaluation {
                 env: spec.name.clone(),
                 reason: format!(
                     "the policy reads an instruction (feature `{}`) but the environment gives \
                      none",
                     f.name
                 ),
-            })?),
-            None => None,
-        };
+            })?;
+            texts.push((f.name.clone(), text));
+        }
         let mut queue: VecDeque<Vec<f32>> = VecDeque::new();
         let (mut success, mut length) = (false, 0);
         while length < max_steps {
             if queue.is_empty() {
                 let mut obs = history.to_observation();
-                obs.instructions.extend(instruction.clone());
+                for (name, text) in &texts {
+                    obs = obs.with_text(name.clone(), text.clone());
+                }
                 let t0 = Instant::now();
                 let pred = policy.predict(
                     &obs,

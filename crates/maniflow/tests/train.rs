@@ -150,7 +150,7 @@ fn tiny_policy_learns_saves_loads_and_acts() {
     assert_eq!(a.action.shape, vec![1, 3, 2]);
     // The CPU inference engine (the default) computes what Burn's ops compute; its bfloat16
     // weights stay within a percent of the action range. At 1 and at 10 steps.
-    use maniflow::nn::inference::InferencePath;
+    use maniflow::policy::InferencePath;
     for steps in [1, 10] {
         let act = |path| {
             policy

@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use anyhow::Result;
 use maniflow::data::{Batch, ChannelNormalizer, Normalizer};
-use maniflow::features::{keys, Features};
+use maniflow::features::keys;
 use maniflow::train::TrainState;
 use maniflow::weights::HostTensor;
 use maniflow::{Config, Observation, Policy};
@@ -43,8 +43,8 @@ pub struct Args {
     pub out: Option<PathBuf>,
     /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
     /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
-    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
-    pub inference: maniflow::nn::inference::InferencePath,
+    #[arg(long, default_value_t = maniflow::policy::InferencePath::Engine)]
+    pub inference: maniflow::policy::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: crate::device::DeviceArg,
@@ -176,16 +176,24 @@ pub fn run(args: Args) -> Result<()> {
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let mut rand_vec =
             |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
-        let features = Features::from_config(&cfg);
-        // Values per preprocessed frame of each feature (point clouds after FPS).
-        let frame_len = |f: &maniflow::features::Feature| f.kind.spec().input_len(f, &cfg);
+        let features = cfg.observation_features();
+        let settings = cfg.feature_settings();
+        // Each feature's network input per sample (point clouds after FPS).
         let batch = Batch {
             size: b,
             features: features
                 .iter()
-                .map(|f| (f.name.clone(), rand_vec(b * p.n_obs_steps * frame_len(f))))
+                .map(|f| {
+                    let mut shape = f.kind.spec().sample_shape(f, p.n_obs_steps, &settings);
+                    shape.insert(0, b);
+                    let values = rand_vec(shape.iter().product());
+                    (f.name.clone(), HostTensor::new(shape, values))
+                })
                 .collect(),
-            action: rand_vec(b * p.horizon * p.action_dim),
+            action: HostTensor::new(
+                vec![b, p.horizon, p.action_dim],
+                rand_vec(b * p.horizon * p.action_dim),
+            ),
         };
         // Inference first, in a process that has not trained: its peak RSS is the policy's.
         reset_peak_rss();
@@ -205,7 +213,7 @@ pub fn run(args: Args) -> Result<()> {
         // One observation of every feature (point clouds of exactly `fps_points` points).
         let obs = Observation::from_features(features.iter().map(|f| {
             let mut shape = vec![1, p.n_obs_steps];
-            shape.extend(f.kind.spec().example_frame(f, &cfg));
+            shape.extend(f.kind.spec().example_frame(f, &settings));
             let n = shape.iter().product();
             (f.name.clone(), HostTensor::new(shape, rand_vec(n)))
         }));

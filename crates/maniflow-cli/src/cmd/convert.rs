@@ -73,8 +73,11 @@ pub fn run(args: Args) -> Result<()> {
     let mut cfg = Config::load(&args.config, &args.set)?;
     let device = Device::flex();
     let (sd, _) = read_safetensors(&args.state_dict)?;
-    let features = maniflow::features::Features::from_config(&cfg);
-    let language = features.language().map(|f| f.name.clone());
+    let features = cfg.observation_features();
+    let language = features
+        .iter()
+        .find(|f| f.encoder.is_some())
+        .map(|f| f.name.clone());
     let carries_encoder = sd.keys().any(|k| k.starts_with("model.language_encoder."));
     let encoder_source = match (&language, carries_encoder, &args.text_encoder) {
         (Some(name), true, Some(source)) => {

@@ -13,7 +13,7 @@ pub mod text;
 pub mod train;
 
 use anyhow::Context;
-use maniflow::nn::inference::InferencePath;
+use maniflow::policy::InferencePath;
 use maniflow::train::checkpoint;
 use maniflow::{Error, Policy};
 
@@ -54,9 +54,9 @@ pub fn load_acting_policy(
 pub fn text_encoder(
     cfg: &maniflow::Config,
     checkpoint: Option<&std::path::Path>,
-) -> anyhow::Result<Option<std::sync::Arc<dyn maniflow::language::TextEncoder>>> {
-    let features = maniflow::features::Features::from_config(cfg);
-    let Some(f) = features.language() else {
+) -> anyhow::Result<Option<std::sync::Arc<dyn maniflow::features::text::TextEncoder>>> {
+    let features = cfg.observation_features();
+    let Some(f) = features.iter().find(|f| f.encoder.is_some()) else {
         return Ok(None);
     };
     let name = f.encoder.as_deref().unwrap_or_default();

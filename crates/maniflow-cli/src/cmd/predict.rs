@@ -4,6 +4,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
+use maniflow::features::{FeatureValue, Transport};
 use maniflow::train::checkpoint;
 use maniflow::weights::{read_safetensors, to_safetensors_bytes, write_atomic};
 use maniflow::{Error, Observation};
@@ -36,8 +37,8 @@ pub struct Args {
     pub out: PathBuf,
     /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
     /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
-    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
-    pub inference: maniflow::nn::inference::InferencePath,
+    #[arg(long, default_value_t = maniflow::policy::InferencePath::Engine)]
+    pub inference: maniflow::policy::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: crate::device::DeviceArg,
@@ -73,15 +74,22 @@ pub fn run(args: Args) -> Result<()> {
     }
     let (mut obs, _) = read_safetensors(&args.obs)?;
     let mut features = BTreeMap::new();
+    let mut reads_text = false;
     for f in policy.features().iter() {
-        if f.kind.spec().storage() != maniflow::features::Storage::Instructions {
-            features.insert(f.name.clone(), take(&mut obs, &f.name, &args.obs)?);
-        }
+        let value = match f.kind.spec().transport() {
+            Transport::Tensor => FeatureValue::Tensor(take(&mut obs, &f.name, &args.obs)?),
+            Transport::Text => {
+                reads_text = true;
+                FeatureValue::Text(args.prompt.clone())
+            }
+        };
+        features.insert(f.name.clone(), value);
     }
-    let obs = Observation {
-        features,
-        instructions: args.prompt.clone(),
-    };
+    anyhow::ensure!(
+        reads_text || args.prompt.is_empty(),
+        "--prompt: this policy reads no instruction (it has no language feature); leave it out"
+    );
+    let obs = Observation { features };
     let noise = match &args.noise {
         Some(p) => Some(take(&mut read_safetensors(p)?.0, "noise", p)?),
         None => None,

@@ -57,8 +57,8 @@ pub struct Args {
     pub idle_timeout_s: f64,
     /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
     /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
-    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
-    pub inference: maniflow::nn::inference::InferencePath,
+    #[arg(long, default_value_t = maniflow::policy::InferencePath::Engine)]
+    pub inference: maniflow::policy::InferencePath,
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: crate::device::DeviceArg,

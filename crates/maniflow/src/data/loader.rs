@@ -14,29 +14,30 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
 use super::normalizer::{ChannelNormalizer, Normalizer};
-use super::pointcloud::{crop, farthest_point_indices, gather};
 use super::replay_buffer::ReplayBuffer;
 use super::sampler::{split_episodes, SequenceSampler, Window};
 use crate::config::{Config, DataSampling};
 use crate::error::{Error, Result};
+use crate::features::frames::check_shape;
 use crate::features::kind::{BatchContext, FrameSource};
-use crate::features::Storage;
-use crate::features::{keys, Feature, FeatureKind, Features};
-use crate::language::InstructionEmbedder;
+use crate::features::text::InstructionEmbedder;
+use crate::features::{keys, FeatureFrames};
 use crate::rng::{stream_seed, Stream};
+use crate::weights::HostTensor;
 
-/// A batch of normalised samples, flattened in C order.
+/// A batch of normalised samples: every feature's network input and the action chunks, each a
+/// host tensor whose first axis is the sample.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Batch {
     /// Number of samples.
     pub size: usize,
-    /// Each observation feature by name, `[size, n_obs_steps, frame_len]` with the feature's
-    /// preprocessed frame (point clouds: `[fps_points, point_channels]`, see
-    /// `EncoderConfig::fps_points`; vectors: `[dim]`); a language feature once per sample,
-    /// `[size, tokens, width]` (the episode's instruction embedding).
-    pub features: BTreeMap<String, Vec<f32>>,
+    /// Each observation feature by name, `[size, ...]` as its kind's sample shape says:
+    /// `[size, n_obs_steps, frame_len]` per step (point clouds: `[fps_points, point_channels]`
+    /// flattened, see `EncoderConfig::fps_points`; vectors: `[dim]`), `[size, tokens, width]`
+    /// once per sample for a language feature (the episode's instruction embedding).
+    pub features: BTreeMap<String, HostTensor>,
     /// `[size, horizon, action_dim]`.
-    pub action: Vec<f32>,
+    pub action: HostTensor,
 }
 
 impl Batch {
@@ -49,9 +50,14 @@ impl Batch {
         (0..n)
             .map(|i| {
                 let rows = base + usize::from(i < extra);
-                let cut = |v: &Vec<f32>| {
-                    let per_row = v.len() / self.size.max(1);
-                    v[start * per_row..(start + rows) * per_row].to_vec()
+                let cut = |v: &HostTensor| {
+                    let per_row = v.data.len() / self.size.max(1);
+                    let mut shape = v.shape.clone();
+                    shape[0] = rows;
+                    HostTensor::new(
+                        shape,
+                        v.data[start * per_row..(start + rows) * per_row].to_vec(),
+                    )
                 };
                 let part = Batch {
                     size: rows,
@@ -67,117 +73,6 @@ impl Batch {
             })
             .collect()
     }
-}
-
-/// The preprocessed frames of one feature over the whole buffer.
-#[derive(Debug, Clone, PartialEq)]
-pub struct FeatureFrames {
-    /// Kind of the feature.
-    pub kind: FeatureKind,
-    /// Values per frame in a batch (images: `3 * h * w`).
-    pub frame_len: usize,
-    /// `[T, frame_len]`, normalised (empty for images).
-    pub data: Vec<f32>,
-    /// Images: `[T, h, w, 3]` pixels as stored, decoded (and augmented) per batch.
-    pub pixels: Vec<u8>,
-    /// Images: `[h, w]`.
-    pub image_hw: [usize; 2],
-    /// Language: the row of `data` (one embedding per distinct instruction) of every frame.
-    pub rows: Vec<u32>,
-}
-
-impl FeatureFrames {
-    /// Float frames `[T, frame_len]` of a feature of `kind`.
-    pub(crate) fn values(kind: FeatureKind, frame_len: usize, data: Vec<f32>) -> Self {
-        Self {
-            kind,
-            frame_len,
-            data,
-            pixels: Vec::new(),
-            image_hw: [0, 0],
-            rows: Vec::new(),
-        }
-    }
-}
-
-/// Reduces one raw frame `[n, c_in]` to `[k, c_out]`: crop, normalise (all stored channels), FPS
-/// on normalised xyz, keep the first `c_out` channels. Shared by training and inference.
-pub fn preprocess_points(
-    raw: &[f32],
-    c_in: usize,
-    c_out: usize,
-    k: usize,
-    cfg: &Config,
-    norm: &ChannelNormalizer,
-) -> Vec<f32> {
-    let mut pts = match (cfg.encoder.crop_min, cfg.encoder.crop_max) {
-        (Some(lo), Some(hi)) => {
-            let kept = crop(raw, c_in, lo, hi);
-            // An empty crop keeps the raw cloud rather than producing no tokens.
-            if kept.is_empty() {
-                raw.to_vec()
-            } else {
-                kept
-            }
-        }
-        _ => raw.to_vec(),
-    };
-    norm.normalize_in_place(&mut pts, c_in);
-    let idx = farthest_point_indices(&pts, c_in, k);
-    let sel = gather(&pts, c_in, &idx);
-    if c_in == c_out {
-        sel
-    } else {
-        sel.chunks(c_in)
-            .flat_map(|p| p[..c_out].iter().copied())
-            .collect()
-    }
-}
-
-/// The instruction embeddings of language feature `f`: one row per distinct instruction of
-/// the buffer, and the row of every frame.
-pub(crate) fn language_frames(
-    buf: &ReplayBuffer,
-    f: &Feature,
-    language: Option<&InstructionEmbedder>,
-) -> Result<FeatureFrames> {
-    let Some(embedder) = language else {
-        return Err(Error::Language {
-            name: f.name.clone(),
-            reason: format!(
-                "no text encoder was given to embed the instructions (features.{}.encoder)",
-                f.name
-            ),
-        });
-    };
-    if buf.instructions.len() != buf.n_episodes() {
-        return Err(Error::Dataset {
-            path: buf.path.clone(),
-            reason: format!(
-                "feature `{}` is language but the dataset has no instructions: its root \
-                 .zattrs needs `instruction` (one for every episode) or \
-                 `episode_instructions` (a list, one per episode)",
-                f.name
-            ),
-        });
-    }
-    let mut distinct: Vec<&str> = Vec::new();
-    let mut data = Vec::new();
-    let mut rows = Vec::with_capacity(buf.episode_ends.last().copied().unwrap_or(0));
-    for (e, text) in buf.instructions.iter().enumerate() {
-        let row = match distinct.iter().position(|d| d == text) {
-            Some(r) => r,
-            None => {
-                data.extend_from_slice(&embedder.embed(text)?);
-                distinct.push(text);
-                distinct.len() - 1
-            }
-        };
-        rows.extend(std::iter::repeat_n(row as u32, buf.episode_range(e).len()));
-    }
-    let mut frames = FeatureFrames::values(f.kind, embedder.frame_len(), data);
-    frames.rows = rows;
-    Ok(frames)
 }
 
 /// Normalised, preprocessed frames of a replay buffer plus its train / validation windows.
@@ -198,28 +93,6 @@ pub struct TrainingData {
     cfg: Config,
 }
 
-pub(crate) fn check_shape(
-    path: &Path,
-    key: &str,
-    shape: &[usize],
-    expected: &[Option<usize>],
-    what: &str,
-) -> Result<()> {
-    let ok = shape.len() == expected.len() + 1
-        && expected
-            .iter()
-            .zip(&shape[1..])
-            .all(|(e, s)| e.is_none_or(|e| e == *s));
-    if ok {
-        Ok(())
-    } else {
-        Err(Error::Dataset {
-            path: path.join("data").join(key),
-            reason: format!("shape {shape:?} does not match the config: expected [T, {what}]"),
-        })
-    }
-}
-
 impl TrainingData {
     /// Loads the buffer at `path`, checks its shapes against `cfg`, fits the normaliser and
     /// preprocesses every frame.
@@ -229,16 +102,8 @@ impl TrainingData {
 
     /// Reads the arrays of `path` the config's features and actions need.
     fn open(path: &Path, cfg: &Config) -> Result<ReplayBuffer> {
-        let features = Features::from_config(cfg);
-        let stored = |storage: Storage| -> Vec<&str> {
-            features
-                .iter()
-                .filter(|f| f.kind.spec().storage() == storage)
-                .map(|f| f.key.as_str())
-                .collect()
-        };
-        let image_keys = stored(Storage::Pixels);
-        let mut keys = stored(Storage::Values);
+        let features = cfg.observation_features();
+        let (mut keys, image_keys) = features.dataset_arrays();
         keys.push(&cfg.data.action_key);
         super::source::open_dataset(path, &keys, &image_keys)
     }
@@ -318,8 +183,13 @@ impl TrainingData {
         )?;
         let mut normalizer = Normalizer::default();
         let mut frames = BTreeMap::new();
-        let src = FrameSource { buf, cfg, language };
-        for f in Features::from_config(cfg).iter() {
+        let settings = cfg.feature_settings();
+        let src = FrameSource {
+            buf,
+            settings: &settings,
+            text: language,
+        };
+        for f in cfg.observation_features().iter() {
             let (frame, norm) = f.kind.spec().training_frames(f, &src)?;
             if let Some(norm) = norm {
                 normalizer.keys.insert(f.name.clone(), norm);
@@ -371,22 +241,23 @@ impl TrainingData {
             None => (None, None),
         };
         let p = &self.cfg.policy;
+        let settings = self.cfg.feature_settings();
+        let features = self.cfg.observation_features();
         let da = p.action_dim;
         let n = windows.len();
-        let mut features: BTreeMap<String, Vec<f32>> = self
-            .frames
+        // Every feature's shape per sample, and its values for the whole batch.
+        let mut out: BTreeMap<String, (Vec<usize>, Vec<f32>)> = features
             .iter()
-            .map(|(name, f)| {
-                (
-                    name.clone(),
-                    Vec::with_capacity(n * p.n_obs_steps * f.frame_len),
-                )
+            .map(|f| {
+                let shape = f.kind.spec().sample_shape(f, p.n_obs_steps, &settings);
+                let len: usize = shape.iter().product();
+                (f.name.clone(), (shape, Vec::with_capacity(n * len)))
             })
             .collect();
         let mut action = Vec::with_capacity(n * p.horizon * da);
         let mut mask_rng = mask_rng;
         for w in windows {
-            // Proprioception masking zeroes every low-dimensional feature of the sample.
+            // Proprioception masking zeroes every maskable feature of the sample.
             let masked = match mask_rng.as_deref_mut() {
                 Some(rng) if self.cfg.encoder.proprio_mask_prob > 0.0 => {
                     rng.random::<f64>() < self.cfg.encoder.proprio_mask_prob
@@ -394,32 +265,28 @@ impl TrainingData {
                 _ => false,
             };
             let mut ctx = BatchContext {
-                cfg: &self.cfg,
+                settings: &settings,
                 masked,
                 augment: aug_rng.as_deref_mut(),
             };
             for (name, f) in &self.frames {
-                let out = features.get_mut(name).expect("one buffer per feature");
-                let len = f.frame_len;
-                let spec = f.kind.spec();
-                if spec.storage() == Storage::Instructions {
-                    // One embedding per sample: the instruction of the window's episode.
-                    let row = f.rows[w.frames[0]] as usize;
-                    out.extend_from_slice(&f.data[row * len..(row + 1) * len]);
-                    continue;
-                }
-                for &t in &w.frames[..p.n_obs_steps] {
-                    spec.batch_frame(f, t, &mut ctx, out);
-                }
+                let (_, values) = out.get_mut(name).expect("one buffer per feature");
+                f.kind
+                    .spec()
+                    .batch_sample(f, &w.frames, p.n_obs_steps, &mut ctx, values);
             }
             for &t in &w.frames {
                 action.extend_from_slice(&self.action[t * da..(t + 1) * da]);
             }
         }
+        let with_batch = |shape: &[usize]| [&[n][..], shape].concat();
         Batch {
             size: n,
-            features,
-            action,
+            features: out
+                .into_iter()
+                .map(|(name, (shape, values))| (name, HostTensor::new(with_batch(&shape), values)))
+                .collect(),
+            action: HostTensor::new(vec![n, p.horizon, da], action),
         }
     }
 
@@ -608,16 +475,20 @@ mod tests {
         let (base, extra) = (batch.size / 5, batch.size % 5);
         let expected: Vec<usize> = (0..5).map(|i| base + usize::from(i < extra)).collect();
         assert_eq!(sizes, expected);
-        let joined = |f: &dyn Fn(&Batch) -> &Vec<f32>| -> Vec<f32> {
-            parts.iter().flat_map(|p| f(p).clone()).collect()
+        let joined = |f: &dyn Fn(&Batch) -> &HostTensor| -> Vec<f32> {
+            parts.iter().flat_map(|p| f(p).data.clone()).collect()
         };
-        assert_eq!(joined(&|p| &p.action), batch.action);
+        assert_eq!(joined(&|p| &p.action), batch.action.data);
+        for p in &parts {
+            assert_eq!(p.action.shape, vec![p.size, 4, 2]);
+        }
         for name in batch.features.keys() {
             assert_eq!(
                 joined(&|p| &p.features[name]),
-                batch.features[name],
+                batch.features[name].data,
                 "{name}"
             );
+            assert_eq!(parts[0].features[name].shape[0], parts[0].size, "{name}");
         }
         assert_eq!(batch.split(0).len(), 1);
         assert_eq!(batch.split(batch.size + 3).len(), batch.size);
@@ -685,12 +556,12 @@ mod tests {
         let a = data.train_batch(3, 1);
         assert_eq!(a, data.train_batch(3, 1));
         assert_ne!(a, data.train_batch(4, 1));
-        assert_eq!(a.action.len(), 32 * 4 * 2);
+        assert_eq!(a.action.shape, vec![32, 4, 2]);
         let points = &a.features["point_cloud"];
-        assert_eq!(points.len(), 32 * 2 * 16 * 3);
-        assert_eq!(a.features["agent_pos"].len(), 32 * 2 * 3);
-        assert!(a.action.iter().all(|v| (-1.0001..=1.0001).contains(v)));
-        assert!(points.iter().all(|v| (-1.0001..=1.0001).contains(v)));
+        assert_eq!(points.shape, vec![32, 2, 16 * 3]);
+        assert_eq!(a.features["agent_pos"].shape, vec![32, 2, 3]);
+        assert!(a.action.data.iter().all(|v| (-1.0001..=1.0001).contains(v)));
+        assert!(points.data.iter().all(|v| (-1.0001..=1.0001).contains(v)));
     }
 
     #[test]

@@ -2,6 +2,7 @@
 //! with its padding rules, the normaliser, point-cloud preprocessing and the background batch
 //! loader (SPEC section 5).
 
+pub mod config;
 pub mod image;
 pub mod loader;
 pub mod normalizer;

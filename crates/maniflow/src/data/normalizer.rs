@@ -7,11 +7,20 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::NormalizerMode;
 use crate::error::{Error, Result};
 
 /// Range below which a channel is treated as constant.
 pub const RANGE_EPS: f32 = 1e-4;
+
+/// Normaliser fitted on the replay buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NormalizerMode {
+    /// Each channel's [min, max] to [-1, 1].
+    Limits,
+    /// Each channel to zero mean, unit variance.
+    Gaussian,
+}
 
 /// Affine normaliser of one key, per last-dimension channel.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -2,6 +2,8 @@
 //! length. FPS starts at the first point and measures distance on xyz, like pytorch3d's
 //! `sample_farthest_points` used by the reference; it is deterministic.
 
+use super::normalizer::ChannelNormalizer;
+
 /// Keeps the points whose xyz lies inside the box `[lo, hi]`.
 ///
 /// `points` holds `channels` values per point; the result has the same layout.
@@ -58,6 +60,41 @@ pub fn gather(points: &[f32], channels: usize, idx: &[usize]) -> Vec<f32> {
     idx.iter()
         .flat_map(|&i| points[i * channels..(i + 1) * channels].iter().copied())
         .collect()
+}
+
+/// Reduces one raw frame `[n, c_in]` to `[k, c_out]`: crop, normalise (all stored channels), FPS
+/// on normalised xyz, keep the first `c_out` channels (an empty crop keeps the raw cloud).
+/// Shared by training and inference.
+pub fn preprocess_points(
+    raw: &[f32],
+    c_in: usize,
+    c_out: usize,
+    k: usize,
+    crop_box: Option<([f32; 3], [f32; 3])>,
+    norm: &ChannelNormalizer,
+) -> Vec<f32> {
+    let mut pts = match crop_box {
+        Some((lo, hi)) => {
+            let kept = crop(raw, c_in, lo, hi);
+            // An empty crop keeps the raw cloud rather than producing no tokens.
+            if kept.is_empty() {
+                raw.to_vec()
+            } else {
+                kept
+            }
+        }
+        None => raw.to_vec(),
+    };
+    norm.normalize_in_place(&mut pts, c_in);
+    let idx = farthest_point_indices(&pts, c_in, k);
+    let sel = gather(&pts, c_in, &idx);
+    if c_in == c_out {
+        sel
+    } else {
+        sel.chunks(c_in)
+            .flat_map(|p| p[..c_out].iter().copied())
+            .collect()
+    }
 }
 
 #[cfg(test)]

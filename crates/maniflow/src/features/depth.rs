@@ -1,54 +1,61 @@
-//! Depth images, `[height, width]`: declared, so configs and datasets can name them, but no
-//! encoder reads them in this version; a config that uses one is refused at load.
+//! Depth images, `[height, width]` float values (metres): read from a dataset array, normalised
+//! as one channel, a frame per observation step. No built-in encoder part reads them in this
+//! version (an encoder part that does is one file in `encoders/` and one registration line;
+//! the tests register one); a config that declares one without such a part is refused at load.
 
-use super::kind::{EncoderPart, FrameSource, Kind};
-use super::Feature;
-use crate::config::Config;
-use crate::data::loader::FeatureFrames;
+use super::frames::{check_shape, FeatureFrames};
+use super::kind::{fitted, FrameSource, Kind};
+use super::{Feature, FeatureSettings};
 use crate::data::ChannelNormalizer;
 use crate::error::{Error, Result};
 
 /// The `depth` kind.
 pub struct Depth;
 
-const NO_ENCODER: &str = "`depth` features have no encoder in this version yet (supported: \
-                          point_cloud, rgb, low_dim, language)";
-
-impl Depth {
-    fn unsupported(f: &Feature) -> Error {
-        Error::config(format!("features.{}.kind", f.name), NO_ENCODER)
-    }
-}
-
 impl Kind for Depth {
     fn frame_rank(&self) -> usize {
         2
     }
 
-    fn encoder(&self) -> Option<EncoderPart> {
-        None
-    }
-
-    fn check(&self, _f: &Feature) -> std::result::Result<(), (&'static str, String)> {
-        Err(("kind", NO_ENCODER.into()))
+    /// One channel: the depth value of every pixel.
+    fn normaliser_channels(&self, _f: &Feature) -> Option<Vec<usize>> {
+        Some(vec![1])
     }
 
     fn training_frames(
         &self,
         f: &Feature,
-        _src: &FrameSource<'_>,
+        src: &FrameSource<'_>,
     ) -> Result<(FeatureFrames, Option<ChannelNormalizer>)> {
-        Err(Self::unsupported(f))
+        let arr = src.buf.get(&f.key)?;
+        let [h, w] = [f.shape[0], f.shape[1]];
+        check_shape(
+            &src.buf.path,
+            &f.key,
+            &arr.shape,
+            &[Some(h), Some(w)],
+            &format!("{h}, {w} (feature `{}`)", f.name),
+        )?;
+        let norm = ChannelNormalizer::fit(&arr.data, 1, src.settings.normalizer);
+        norm.check_fitted().map_err(|reason| Error::Dataset {
+            path: src.buf.path.join("data").join(&f.key),
+            reason,
+        })?;
+        let mut values = arr.data.clone();
+        norm.normalize_in_place(&mut values, 1);
+        Ok((FeatureFrames::values(f.kind, h * w, values), Some(norm)))
     }
 
     fn preprocess(
         &self,
         f: &Feature,
-        _raw: &[f32],
+        raw: &[f32],
         _frame_shape: &[usize],
-        _norm: Option<&ChannelNormalizer>,
-        _cfg: &Config,
+        norm: Option<&ChannelNormalizer>,
+        _s: &FeatureSettings<'_>,
     ) -> Result<Vec<f32>> {
-        Err(Self::unsupported(f))
+        let mut v = raw.to_vec();
+        fitted(f, norm)?.normalize_in_place(&mut v, 1);
+        Ok(v)
     }
 }

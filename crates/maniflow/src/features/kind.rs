@@ -1,73 +1,100 @@
 //! What one kind of observation feature does at each seam: how its declaration is checked, how
-//! a dataset holds it, how training and inference turn its frames into network inputs, and how
+//! a dataset holds it, how often a sample holds it and how it travels (a tensor per step, a text
+//! per sample), how training and inference turn its values into network inputs, and how
 //! requests must send it. Every kind implements [`Kind`] in its own file of this module and is
 //! registered by one line of [`feature_kinds!`](crate::features) in `features/mod.rs`; the
-//! dataset reader, the loader, the policy, checkpoints and the server call these methods instead
-//! of matching on the kind.
+//! dataset reader, the loader, the policy, checkpoints, the rollout and the server call these
+//! methods instead of matching on the kind.
 
 use rand::rngs::StdRng;
 
-use super::Feature;
-use crate::config::Config;
-use crate::data::loader::FeatureFrames;
+use super::frames::FeatureFrames;
+use super::text::InstructionEmbedder;
+use super::{Feature, FeatureSettings, FeatureValue};
 use crate::data::{ChannelNormalizer, ReplayBuffer};
 use crate::error::{Error, Result};
-use crate::language::InstructionEmbedder;
+use crate::weights::HostTensor;
 
 /// How a dataset holds a feature's frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Storage {
-    /// A float array `[T, ...frame]` under `data/` (point clouds, vectors).
+    /// A float array `[T, ...frame]` under `data/` (point clouds, vectors, depth).
     Values,
     /// A uint8 array `[T, ...frame]` under `data/`, kept as uint8 until a batch is built
     /// (camera images).
     Pixels,
-    /// One text per episode in the dataset's attributes, embedded by the policy's text encoder;
-    /// never part of a request's tensors (instructions arrive as the request's prompt).
-    Instructions,
+    /// One text per episode in the dataset's attributes (instructions).
+    Texts,
 }
 
-/// Which of the policy's encoders reads a feature.
+/// How observations, requests and environments carry a feature's value.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum EncoderPart {
-    /// The PointNet (`nn::pointnet`): one point cloud, each point a token (or pooled).
-    PointNet,
-    /// The image encoder (`nn::image_encoder`): every camera, ResNet-18 feature tokens.
-    Image,
-    /// The state MLP of whichever encoder the policy has (joined to its tokens).
-    State,
-    /// DiT-X's language cross-attention: the instruction's token embeddings.
+pub enum Transport {
+    /// A tensor `[batch, steps, ...frame]` of raw values.
+    Tensor,
+    /// Text: one for the whole batch or one per batch row (an instruction; an openpi request's
+    /// `prompt`, an environment's [`instruction`](crate::rollout::Env::instruction)).
     Text,
+}
+
+/// How often one training sample holds a feature.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cadence {
+    /// One frame per observation step: `[n_obs_steps, frame_len]` per sample.
+    PerStep,
+    /// One value per sample (an episode's instruction): the kind's own per-sample shape.
+    PerSample,
+}
+
+/// What the network does with a feature's network input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// An encoder part reads it and makes context tokens of it (see [`crate::encoders`]).
+    Encoded,
+    /// It already is tokens, `[batch, tokens, width]`, which the trunk projects itself (DiT-X's
+    /// language path, `lang_adaptor`).
+    Tokens,
 }
 
 /// What the loader hands a kind to build its training frames.
 pub struct FrameSource<'a> {
     /// The replay buffer (its arrays are read by `Feature::key`).
     pub buf: &'a ReplayBuffer,
-    /// The policy's config.
-    pub cfg: &'a Config,
-    /// The text encoder of a language policy.
-    pub language: Option<&'a InstructionEmbedder>,
+    /// What the kinds need of the config.
+    pub settings: &'a FeatureSettings<'a>,
+    /// The text encoder of a feature sent as text.
+    pub text: Option<&'a InstructionEmbedder>,
 }
 
 /// Per-sample state of a training batch under construction.
 pub struct BatchContext<'a> {
-    /// The policy's config.
-    pub cfg: &'a Config,
+    /// What the kinds need of the config.
+    pub settings: &'a FeatureSettings<'a>,
     /// Whether this sample's proprioception is masked (`encoder.proprio_mask_prob`).
     pub masked: bool,
     /// Generator of the training augmentation; `None` for validation batches.
     pub augment: Option<&'a mut StdRng>,
 }
 
-/// The behaviour of one feature kind. Defaults describe a float vector read from a dataset
-/// array, normalised per channel, sent as is by requests.
+/// What a kind needs to turn a request's value of one feature into its network input.
+pub struct PreprocessContext<'a> {
+    /// What the kinds need of the config.
+    pub settings: &'a FeatureSettings<'a>,
+    /// The feature's fitted normaliser, when the kind has one.
+    pub normalizer: Option<&'a ChannelNormalizer>,
+    /// The feature's text encoder, when it is sent as text.
+    pub text: Option<&'a InstructionEmbedder>,
+    /// Observation steps the network reads (the first this many of the value's steps).
+    pub n_obs_steps: usize,
+    /// Batch rows of the observation.
+    pub batch: usize,
+}
+
+/// The behaviour of one feature kind. Defaults describe a float vector per observation step,
+/// read from a dataset array, normalised per channel, sent as a tensor, read by an encoder part.
 pub trait Kind: Send + Sync {
     /// Dimensions of one frame (`[dim]`: 1, `[points, channels]`: 2, `[h, w, 3]`: 3).
     fn frame_rank(&self) -> usize;
-
-    /// The encoder that reads it (`None`: no encoder yet; [`check`](Kind::check) refuses it).
-    fn encoder(&self) -> Option<EncoderPart>;
 
     /// Whether the first axis of a frame may be declared 0, meaning any length (point clouds:
     /// any number of points, reduced by FPS).
@@ -86,16 +113,40 @@ pub trait Kind: Send + Sync {
         Ok(())
     }
 
+    /// How observations and requests carry it.
+    fn transport(&self) -> Transport {
+        Transport::Tensor
+    }
+
+    /// How often a training sample holds it.
+    fn cadence(&self) -> Cadence {
+        Cadence::PerStep
+    }
+
+    /// Whether an encoder part reads it or the trunk takes it as tokens.
+    fn role(&self) -> Role {
+        Role::Encoded
+    }
+
     /// Shape of a typical raw frame, for synthetic observations (benchmarks): the declared
     /// shape by default.
-    fn example_frame(&self, f: &Feature, _cfg: &Config) -> Vec<usize> {
+    fn example_frame(&self, f: &Feature, _s: &FeatureSettings<'_>) -> Vec<usize> {
         f.shape.clone()
     }
 
     /// Values of one preprocessed frame, the network's input per observation step: the
     /// declared shape's by default.
-    fn input_len(&self, f: &Feature, _cfg: &Config) -> usize {
+    fn input_len(&self, f: &Feature, _s: &FeatureSettings<'_>) -> usize {
         f.shape.iter().product()
+    }
+
+    /// Shape of one sample's network input in a batch (the batch axis excluded):
+    /// `[n_obs_steps, input_len]` per step, the declared frame shape per sample.
+    fn sample_shape(&self, f: &Feature, n_obs_steps: usize, s: &FeatureSettings<'_>) -> Vec<usize> {
+        match self.cadence() {
+            Cadence::PerStep => vec![n_obs_steps, self.input_len(f, s)],
+            Cadence::PerSample => f.shape.clone(),
+        }
     }
 
     /// How a dataset holds the frames.
@@ -144,6 +195,22 @@ pub trait Kind: Send + Sync {
         }
     }
 
+    /// Appends one training sample's network input, the sample's window covering buffer frames
+    /// `window` (its first `n_obs_steps` are the observation): by default one
+    /// [`batch_frame`](Kind::batch_frame) per observation step.
+    fn batch_sample(
+        &self,
+        frames: &FeatureFrames,
+        window: &[usize],
+        n_obs_steps: usize,
+        ctx: &mut BatchContext<'_>,
+        out: &mut Vec<f32>,
+    ) {
+        for &t in &window[..n_obs_steps] {
+            self.batch_frame(frames, t, ctx, out);
+        }
+    }
+
     /// The network input of one raw observation frame `raw` of shape `frame_shape` at
     /// inference, as [`training_frames`](Kind::training_frames) preprocesses a stored frame.
     /// `norm` is the fitted normaliser when the kind has one (see [`fitted`]).
@@ -153,8 +220,45 @@ pub trait Kind: Send + Sync {
         raw: &[f32],
         frame_shape: &[usize],
         norm: Option<&ChannelNormalizer>,
-        cfg: &Config,
+        s: &FeatureSettings<'_>,
     ) -> Result<Vec<f32>>;
+
+    /// The network input of a whole observation's value of `f`, `[batch, ...sample_shape]`
+    /// (the value was checked against the declaration by the policy). By default the first
+    /// `n_obs_steps` frames of each row of a tensor, each [`preprocess`](Kind::preprocess)ed.
+    fn preprocess_value(
+        &self,
+        f: &Feature,
+        value: &FeatureValue,
+        ctx: &PreprocessContext<'_>,
+    ) -> Result<HostTensor> {
+        let FeatureValue::Tensor(t) = value else {
+            return Err(Error::Shape {
+                name: f.name.clone(),
+                expected: "a tensor".into(),
+                got: vec![],
+            });
+        };
+        let (b, n_obs) = (ctx.batch, ctx.n_obs_steps);
+        let steps = t.shape[1];
+        let frame: usize = t.shape[2..].iter().product();
+        let mut values = Vec::new();
+        for i in 0..b {
+            for s in 0..n_obs {
+                let off = (i * steps + s) * frame;
+                let raw = &t.data[off..off + frame];
+                values.extend(self.preprocess(
+                    f,
+                    raw,
+                    &t.shape[2..],
+                    ctx.normalizer,
+                    ctx.settings,
+                )?);
+            }
+        }
+        let len = values.len() / (b * n_obs).max(1);
+        Ok(HostTensor::new(vec![b, n_obs, len], values))
+    }
 }
 
 /// `norm`, or the error that feature `f` has no fitted normaliser (a policy whose normaliser

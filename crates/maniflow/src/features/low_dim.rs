@@ -1,10 +1,9 @@
 //! Low-dimensional vectors, `[dim]` (proprioception): normalised per channel and joined to the
 //! other features' tokens; zeroed in the samples that proprioception masking picks.
 
-use super::kind::{fitted, EncoderPart, FrameSource, Kind};
-use super::Feature;
-use crate::config::Config;
-use crate::data::loader::{check_shape, FeatureFrames};
+use super::frames::{check_shape, FeatureFrames};
+use super::kind::{fitted, FrameSource, Kind};
+use super::{Feature, FeatureSettings};
 use crate::data::ChannelNormalizer;
 use crate::error::{Error, Result};
 
@@ -14,10 +13,6 @@ pub struct LowDim;
 impl Kind for LowDim {
     fn frame_rank(&self) -> usize {
         1
-    }
-
-    fn encoder(&self) -> Option<EncoderPart> {
-        Some(EncoderPart::State)
     }
 
     fn maskable(&self) -> bool {
@@ -38,7 +33,7 @@ impl Kind for LowDim {
             &[Some(dim)],
             &format!("{dim} (feature `{}`)", f.name),
         )?;
-        let norm = ChannelNormalizer::fit(&st.data, dim, src.cfg.data.normalizer);
+        let norm = ChannelNormalizer::fit(&st.data, dim, src.settings.normalizer);
         norm.check_fitted().map_err(|reason| Error::Dataset {
             path: src.buf.path.join("data").join(&f.key),
             reason,
@@ -54,7 +49,7 @@ impl Kind for LowDim {
         raw: &[f32],
         _frame_shape: &[usize],
         norm: Option<&ChannelNormalizer>,
-        _cfg: &Config,
+        _s: &FeatureSettings<'_>,
     ) -> Result<Vec<f32>> {
         let mut v = raw.to_vec();
         fitted(f, norm)?.normalize_in_place(&mut v, f.channels());

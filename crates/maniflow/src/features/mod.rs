@@ -19,14 +19,19 @@
 //!
 //! A config without the table means what it always meant: a point cloud of
 //! `policy.point_channels` channels from `data.point_cloud_key` and a proprioception vector of
-//! `policy.agent_pos_dim` from `data.state_key` ([`Features::from_config`]).
+//! `policy.agent_pos_dim` from `data.state_key` (`Config::observation_features`).
+//!
+//! A feature's value travels as its kind says ([`kind::Transport`]): a tensor per observation
+//! step, or a text (an instruction) per sample; [`FeatureValue`] is either, and observations,
+//! batches, requests and environments carry every feature, language included, by its name.
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::nn::image_encoder::ImageEncoderConfig;
+use crate::weights::HostTensor;
 
 /// The standard names of observation features, actions and dataset arrays.
 pub mod keys {
@@ -59,7 +64,9 @@ pub mod keys {
     }
 }
 
+pub mod frames;
 pub mod kind;
+pub mod text;
 
 mod depth;
 mod language;
@@ -67,8 +74,9 @@ mod low_dim;
 mod point_cloud;
 mod rgb;
 
+pub use frames::FeatureFrames;
 use kind::feature_kinds;
-pub use kind::{EncoderPart, Kind, Storage};
+pub use kind::{Cadence, Kind, Role, Storage, Transport};
 
 // The registered feature kinds, in encoder order: `Variant = "name in configs" => its
 // `kind::Kind` implementation`. A new kind is its own file in this folder plus one line here.
@@ -82,8 +90,57 @@ feature_kinds! {
     /// `[dim]` vector, e.g. proprioception: normalised, joined to the other features' tokens.
     LowDim = "low_dim" => low_dim::LowDim,
     /// `[tokens, width]` instruction embedding: the token embeddings of a frozen text encoder
-    /// (see [`crate::language`]).
+    /// (see [`text`]).
     Language = "language" => language::Language,
+}
+
+/// What the feature kinds need of the rest of a config to build their frames
+/// (`Config::feature_settings`).
+#[derive(Debug, Clone, Copy)]
+pub struct FeatureSettings<'a> {
+    /// How fitted normalisers map values (`data.normalizer`).
+    pub normalizer: crate::data::normalizer::NormalizerMode,
+    /// Point-cloud preprocessing (`[encoder]`).
+    pub points: PointSettings,
+    /// Image preprocessing and augmentation (`[image_encoder]`).
+    pub image: &'a ImageEncoderConfig,
+}
+
+/// How point clouds are reduced before the encoder (`[encoder]`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointSettings {
+    /// Points farthest-point sampling keeps per frame (`EncoderConfig::fps_points`).
+    pub fps_points: usize,
+    /// The workspace box `(min, max)` of raw xyz that points are cropped to, if any.
+    pub crop: Option<([f32; 3], [f32; 3])>,
+}
+
+/// The value of one feature in an observation or a request, as its kind's
+/// [`Transport`] says.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FeatureValue {
+    /// Raw values `[batch, steps, ...frame]`.
+    Tensor(HostTensor),
+    /// Texts: one for the whole batch, or one per batch row (empty: none was given).
+    Text(Vec<String>),
+}
+
+impl FeatureValue {
+    /// The tensor, if the value is one.
+    pub fn tensor(&self) -> Option<&HostTensor> {
+        match self {
+            FeatureValue::Tensor(t) => Some(t),
+            FeatureValue::Text(_) => None,
+        }
+    }
+
+    /// The texts, if the value is text.
+    pub fn texts(&self) -> Option<&[String]> {
+        match self {
+            FeatureValue::Text(t) => Some(t),
+            FeatureValue::Tensor(_) => None,
+        }
+    }
 }
 
 /// One `[features.<name>]` table of a config.
@@ -182,32 +239,26 @@ pub struct Features {
 }
 
 impl Features {
-    /// The features `cfg` declares, or, without a `[features]` table, the point cloud and
-    /// proprioception of `policy.point_channels` / `policy.agent_pos_dim` (the meaning of every
-    /// config written before the table existed).
-    pub fn from_config(cfg: &Config) -> Self {
-        if cfg.features.is_empty() {
-            let p = &cfg.policy;
-            return Self {
-                list: vec![
-                    Feature {
-                        name: keys::POINT_CLOUD.into(),
-                        kind: FeatureKind::PointCloud,
-                        shape: vec![0, p.point_channels.unwrap_or(3)],
-                        key: cfg.data.point_cloud_key.clone(),
-                        encoder: None,
-                    },
-                    Feature {
-                        name: keys::AGENT_POS.into(),
-                        kind: FeatureKind::LowDim,
-                        shape: vec![p.agent_pos_dim.unwrap_or(9)],
-                        key: cfg.data.state_key.clone(),
-                        encoder: None,
-                    },
-                ],
-            };
+    /// A point cloud of `point_channels` channels read from dataset array `cloud_key` and a
+    /// proprioception vector of `state_dim` read from `state_key`, as `point_cloud` and
+    /// `agent_pos` (what a config without a `[features]` table declares).
+    pub fn point_cloud_and_state(
+        point_channels: usize,
+        cloud_key: &str,
+        state_dim: usize,
+        state_key: &str,
+    ) -> Self {
+        let mut cloud = Feature::new(
+            keys::POINT_CLOUD,
+            FeatureKind::PointCloud,
+            vec![0, point_channels],
+        );
+        cloud.key = cloud_key.into();
+        let mut state = Feature::new(keys::AGENT_POS, FeatureKind::LowDim, vec![state_dim]);
+        state.key = state_key.into();
+        Self {
+            list: vec![cloud, state],
         }
-        Self::from_specs(&cfg.features)
     }
 
     /// Resolves declared tables (no validation; see [`Features::validate`]).
@@ -295,14 +346,8 @@ impl Features {
             spec.check(f)
                 .map_err(|(field, reason)| Error::config(key(field), reason))?;
         }
-        // Which encoders the declaration feeds decides which network the policy has.
-        let count = |part: EncoderPart| self.read_by(part).count();
-        let (clouds, images, vectors) = (
-            count(EncoderPart::PointNet),
-            count(EncoderPart::Image),
-            count(EncoderPart::State),
-        );
-        if count(EncoderPart::Text) > 1 {
+        let tokens: Vec<&Feature> = self.tokens_inputs().collect();
+        if tokens.len() > 1 {
             return Err(Error::config(
                 "features",
                 format!(
@@ -311,55 +356,7 @@ impl Features {
                 ),
             ));
         }
-        if images > 0 {
-            if clouds > 0 || vectors > 1 {
-                return Err(Error::config(
-                    "features",
-                    format!(
-                        "an image policy reads rgb features and at most one low_dim feature \
-                         (no point cloud); declared: {}",
-                        self.names().join(", ")
-                    ),
-                ));
-            }
-            let rgb: Vec<&Feature> = self.cameras().collect();
-            if let Some(f) = rgb.iter().find(|f| f.shape != rgb[0].shape) {
-                return Err(Error::config(
-                    format!("features.{}.shape", f.name),
-                    format!(
-                        "every camera must have the same image size: {:?} vs `{}` {:?}",
-                        f.shape, rgb[0].name, rgb[0].shape
-                    ),
-                ));
-            }
-        } else if clouds != 1 || vectors != 1 {
-            return Err(Error::config(
-                "features",
-                format!(
-                    "the point-cloud encoder needs exactly one point_cloud feature and one \
-                     low_dim feature (joined to every point token); declared: {}",
-                    self.names().join(", ")
-                ),
-            ));
-        }
         Ok(())
-    }
-
-    /// Whether the policy reads images (and no point cloud).
-    pub fn is_image_policy(&self) -> bool {
-        self.cameras().next().is_some()
-    }
-
-    /// The features encoder `part` reads, in encoder order.
-    pub fn read_by(&self, part: EncoderPart) -> impl Iterator<Item = &Feature> {
-        self.list
-            .iter()
-            .filter(move |f| f.kind.spec().encoder() == Some(part))
-    }
-
-    /// The cameras the image encoder reads, in encoder order.
-    pub fn cameras(&self) -> impl Iterator<Item = &Feature> {
-        self.read_by(EncoderPart::Image)
     }
 
     /// The features of `kind`, in encoder order.
@@ -377,21 +374,43 @@ impl Features {
         self.list.iter().find(|f| f.name == name)
     }
 
-    /// The point cloud the PointNet reads (a validated point-cloud policy has exactly one).
-    pub fn point_cloud(&self) -> Option<&Feature> {
-        self.read_by(EncoderPart::PointNet).next()
+    /// The feature the trunk reads as tokens ([`Role::Tokens`]: a language feature's
+    /// instruction embeddings), if any (at most one in a validated config).
+    pub fn tokens_input(&self) -> Option<&Feature> {
+        self.tokens_inputs().next()
     }
 
-    /// The language (instruction) feature, if the policy is language-conditioned (at most one
-    /// in a validated config).
-    pub fn language(&self) -> Option<&Feature> {
-        self.read_by(EncoderPart::Text).next()
+    fn tokens_inputs(&self) -> impl Iterator<Item = &Feature> {
+        self.list
+            .iter()
+            .filter(|f| f.kind.spec().role() == Role::Tokens)
     }
 
-    /// The low-dimensional (proprioception) feature the state MLP reads (at most one in a
-    /// validated config).
-    pub fn low_dim(&self) -> Option<&Feature> {
-        self.read_by(EncoderPart::State).next()
+    /// The features read by an encoder part ([`Role::Encoded`]), in encoder order.
+    pub fn encoded(&self) -> impl Iterator<Item = &Feature> {
+        self.list
+            .iter()
+            .filter(|f| f.kind.spec().role() == Role::Encoded)
+    }
+
+    /// The features whose values travel as text ([`Transport::Text`]: instructions).
+    pub fn texts(&self) -> impl Iterator<Item = &Feature> {
+        self.list
+            .iter()
+            .filter(|f| f.kind.spec().transport() == Transport::Text)
+    }
+
+    /// The dataset arrays the features are read from: `(float arrays, uint8 arrays)` (texts
+    /// come from the dataset's attributes).
+    pub fn dataset_arrays(&self) -> (Vec<&str>, Vec<&str>) {
+        let stored = |storage: Storage| -> Vec<&str> {
+            self.list
+                .iter()
+                .filter(|f| f.kind.spec().storage() == storage)
+                .map(|f| f.key.as_str())
+                .collect()
+        };
+        (stored(Storage::Values), stored(Storage::Pixels))
     }
 
     /// Feature names, in encoder order.
@@ -403,6 +422,7 @@ impl Features {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::Config;
 
     #[test]
     fn every_registered_kind_is_named_once_and_parses_back() {
@@ -429,13 +449,19 @@ mod tests {
     #[test]
     fn a_config_without_features_means_point_cloud_and_proprioception() {
         let cfg = Config::load("tiny", &[]).unwrap();
-        let f = Features::from_config(&cfg);
+        let f = cfg.observation_features();
         assert_eq!(f.names(), vec!["point_cloud", "agent_pos"]);
-        assert_eq!(f.point_cloud().unwrap().shape, vec![0, 3]);
-        assert_eq!(f.point_cloud().unwrap().key, "point_cloud");
-        assert_eq!(f.low_dim().unwrap().key, "state");
         assert_eq!(
-            f.low_dim().unwrap().shape,
+            f.of_kind(FeatureKind::PointCloud).next().unwrap().shape,
+            vec![0, 3]
+        );
+        assert_eq!(
+            f.of_kind(FeatureKind::PointCloud).next().unwrap().key,
+            "point_cloud"
+        );
+        assert_eq!(f.of_kind(FeatureKind::LowDim).next().unwrap().key, "state");
+        assert_eq!(
+            f.of_kind(FeatureKind::LowDim).next().unwrap().shape,
             vec![cfg.policy.agent_pos_dim.unwrap()]
         );
     }
@@ -445,9 +471,12 @@ mod tests {
         let text = "[features.wrist]\nkind = \"low_dim\"\nshape = [4]\nkey = \"state\"\n\
                     [features.cloud]\nkind = \"point_cloud\"\nshape = [0, 6]\n";
         let cfg = Config::from_toml_str(text, "f.toml", &[]).unwrap();
-        let f = Features::from_config(&cfg);
+        let f = cfg.observation_features();
         assert_eq!(f.names(), vec!["cloud", "wrist"]);
-        let (pc, ld) = (f.point_cloud().unwrap(), f.low_dim().unwrap());
+        let (pc, ld) = (
+            f.of_kind(FeatureKind::PointCloud).next().unwrap(),
+            f.of_kind(FeatureKind::LowDim).next().unwrap(),
+        );
         assert_eq!(pc.key, "cloud");
         assert!(pc.check_frame_shape(&[17, 6]).is_ok());
         assert_eq!(pc.check_frame_shape(&[17, 3]).unwrap_err(), "[points, 6]");
@@ -462,7 +491,6 @@ mod tests {
                 "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 4]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n",
                 "features.pc.shape",
             ),
-            ("[features.cam]\nkind = \"depth\"\nshape = [84, 84]\n", "features.cam.kind"),
             (
                 "[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\n[features.s]\nkind = \"low_dim\"\nshape = [2]\n[features.l]\nkind = \"language\"\nshape = [8, 32]\n",
                 "features.l.encoder",

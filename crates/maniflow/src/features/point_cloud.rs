@@ -1,10 +1,10 @@
 //! Point clouds, `[points, 3 or 6]` xyz (+ rgb): cropped to the workspace box, normalised per
 //! channel, reduced by farthest-point sampling to `encoder.fps_points()`, then the PointNet.
 
-use super::kind::{fitted, EncoderPart, FrameSource, Kind};
-use super::Feature;
-use crate::config::Config;
-use crate::data::loader::{preprocess_points, FeatureFrames};
+use super::frames::FeatureFrames;
+use super::kind::{fitted, FrameSource, Kind};
+use super::{Feature, FeatureSettings};
+use crate::data::pointcloud::preprocess_points;
 use crate::data::ChannelNormalizer;
 use crate::error::{Error, Result};
 
@@ -14,10 +14,6 @@ pub struct PointCloud;
 impl Kind for PointCloud {
     fn frame_rank(&self) -> usize {
         2
-    }
-
-    fn encoder(&self) -> Option<EncoderPart> {
-        Some(EncoderPart::PointNet)
     }
 
     fn any_length(&self) -> bool {
@@ -35,13 +31,13 @@ impl Kind for PointCloud {
     }
 
     /// A cloud of exactly the points FPS keeps.
-    fn example_frame(&self, f: &Feature, cfg: &Config) -> Vec<usize> {
-        vec![cfg.encoder.fps_points(), f.channels()]
+    fn example_frame(&self, f: &Feature, s: &FeatureSettings<'_>) -> Vec<usize> {
+        vec![s.points.fps_points, f.channels()]
     }
 
     /// `[fps_points, channels]` after FPS.
-    fn input_len(&self, f: &Feature, cfg: &Config) -> usize {
-        cfg.encoder.fps_points() * f.channels()
+    fn input_len(&self, f: &Feature, s: &FeatureSettings<'_>) -> usize {
+        s.points.fps_points * f.channels()
     }
 
     /// The model may read xyz of a 6-channel cloud: the normaliser keeps the stored channels.
@@ -91,9 +87,9 @@ impl Kind for PointCloud {
                 pc.shape, f.name, f.shape[0]
             )));
         }
-        let norm = ChannelNormalizer::fit(&pc.data, c_in, src.cfg.data.normalizer);
+        let norm = ChannelNormalizer::fit(&pc.data, c_in, src.settings.normalizer);
         norm.check_fitted().map_err(&bad)?;
-        let k = src.cfg.encoder.fps_points();
+        let k = src.settings.points.fps_points;
         let mut points = Vec::with_capacity(pc.shape[0] * k * channels);
         for t in 0..pc.shape[0] {
             points.extend(preprocess_points(
@@ -101,7 +97,7 @@ impl Kind for PointCloud {
                 c_in,
                 channels,
                 k,
-                src.cfg,
+                src.settings.points.crop,
                 &norm,
             ));
         }
@@ -117,15 +113,15 @@ impl Kind for PointCloud {
         raw: &[f32],
         frame_shape: &[usize],
         norm: Option<&ChannelNormalizer>,
-        cfg: &Config,
+        s: &FeatureSettings<'_>,
     ) -> Result<Vec<f32>> {
-        let k = cfg.encoder.fps_points();
+        let k = s.points.fps_points;
         Ok(preprocess_points(
             raw,
             frame_shape[1],
             f.channels(),
             k,
-            cfg,
+            s.points.crop,
             fitted(f, norm)?,
         ))
     }

@@ -2,11 +2,10 @@
 //! by a fixed 1/255 (no fitted normaliser), augmented while training (random crop, rotation,
 //! colour jitter; centre crop at inference), then the ResNet-18 image encoder.
 
-use super::kind::{BatchContext, EncoderPart, FrameSource, Kind, Storage};
-use super::Feature;
-use crate::config::Config;
+use super::frames::FeatureFrames;
+use super::kind::{BatchContext, FrameSource, Kind, Storage};
+use super::{Feature, FeatureSettings};
 use crate::data::image::{augment_image, preprocess_image};
-use crate::data::loader::FeatureFrames;
 use crate::data::ChannelNormalizer;
 use crate::error::{Error, Result};
 
@@ -16,10 +15,6 @@ pub struct Rgb;
 impl Kind for Rgb {
     fn frame_rank(&self) -> usize {
         3
-    }
-
-    fn encoder(&self) -> Option<EncoderPart> {
-        Some(EncoderPart::Image)
     }
 
     fn check(&self, f: &Feature) -> std::result::Result<(), (&'static str, String)> {
@@ -77,7 +72,7 @@ impl Kind for Rgb {
         let [h, w] = frames.image_hw;
         let len = frames.frame_len;
         let px = &frames.pixels[t * len..(t + 1) * len];
-        let ie = &ctx.cfg.image_encoder;
+        let ie = ctx.settings.image;
         out.extend(match ctx.augment.as_deref_mut() {
             Some(rng) if ie.augment => augment_image(px, h, w, ie, rng),
             _ => preprocess_image(px, h, w, ie),
@@ -90,13 +85,8 @@ impl Kind for Rgb {
         raw: &[f32],
         _frame_shape: &[usize],
         _norm: Option<&ChannelNormalizer>,
-        cfg: &Config,
+        s: &FeatureSettings<'_>,
     ) -> Result<Vec<f32>> {
-        Ok(preprocess_image(
-            raw,
-            f.shape[0],
-            f.shape[1],
-            &cfg.image_encoder,
-        ))
+        Ok(preprocess_image(raw, f.shape[0], f.shape[1], s.image))
     }
 }

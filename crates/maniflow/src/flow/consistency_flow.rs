@@ -28,7 +28,7 @@ use super::{
     column, interpolate, lift, straight_path, two_part_mse, LossInputs, LossParts, Objective,
     ObjectiveSettings, ObjectiveSpec,
 };
-use crate::config::{finite, positive, unit_interval};
+use crate::checks::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
 use crate::nn::trunk::{Context, Trunk};
 

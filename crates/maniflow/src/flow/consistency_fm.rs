@@ -23,7 +23,7 @@ use super::{
     column, interpolate, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
     ObjectiveSpec,
 };
-use crate::config::{finite, positive};
+use crate::checks::{finite, positive};
 use crate::error::{Error, Result};
 
 /// Settings of Consistency Flow Matching (`[objective]` with `kind = "consistency_fm"`).

@@ -17,7 +17,7 @@ use super::CachedNetwork;
 use super::{
     column, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec,
 };
-use crate::config::positive;
+use crate::checks::positive;
 use crate::error::{Error, Result};
 
 /// The beta schedule of the forward process.

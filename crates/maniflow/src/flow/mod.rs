@@ -276,8 +276,8 @@ pub(crate) mod test_nets {
     use burn::module::Param;
     use burn::tensor::{Device, Tensor};
 
-    use crate::config::DitxConfig;
     use crate::nn::ditx::Ditx;
+    use crate::nn::ditx::DitxConfig;
 
     /// A network whose output is the constant velocity `v` everywhere (action dim 2, horizon 1,
     /// token dim 3, one context token): zero weights except the last bias.

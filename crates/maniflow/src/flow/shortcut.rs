@@ -27,7 +27,7 @@ use super::{
     column, lift, straight_path, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
     ObjectiveSpec,
 };
-use crate::config::{finite, unit_interval};
+use crate::checks::{finite, unit_interval};
 use crate::error::{Error, Result};
 use crate::nn::trunk::{Context, Trunk};
 

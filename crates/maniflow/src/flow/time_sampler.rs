@@ -6,7 +6,7 @@ use rand_distr::{Beta, Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use super::ConsistencyFlowConfig;
-use crate::config::{finite, not_positive};
+use crate::checks::{finite, not_positive};
 use crate::error::{Error, Result};
 
 /// Distribution of the flow time t (ablation Table "Time Scheduler").

@@ -17,7 +17,8 @@ use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::resnet::{ResNet18, RESNET18_CHANNELS};
-use crate::features::Feature;
+use crate::checks::all_finite;
+use crate::error::{Error, Result};
 
 /// How the feature maps become context tokens.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -71,6 +72,40 @@ impl Default for ImageEncoderConfig {
 }
 
 impl ImageEncoderConfig {
+    /// Checks the `[image_encoder]` section (of an image policy), naming the
+    /// `image_encoder.<key>` at fault.
+    pub fn validate(&self) -> Result<()> {
+        all_finite([
+            ("image_encoder.crop_ratio", self.crop_ratio),
+            ("image_encoder.rotation_degrees", self.rotation_degrees),
+        ])?;
+        if !(self.crop_ratio > 0.0 && self.crop_ratio <= 1.0) {
+            return Err(Error::config(
+                "image_encoder.crop_ratio",
+                "must be in (0, 1]",
+            ));
+        }
+        for (key, v, max) in [
+            (
+                "image_encoder.rotation_degrees",
+                self.rotation_degrees,
+                180.0,
+            ),
+            ("image_encoder.brightness", self.brightness, 1.0),
+            ("image_encoder.contrast", self.contrast, 1.0),
+            ("image_encoder.saturation", self.saturation, 1.0),
+            ("image_encoder.hue", self.hue, 0.5),
+        ] {
+            if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                return Err(Error::config(
+                    key,
+                    format!("must be in [0, {max}], got {v}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// `(tokens per observation history, token width)` for `cameras` image features of
     /// `[h, w, 3]`, `n_obs_steps` steps and a proprioception of `state_dim` (0: none).
     pub fn layout(
@@ -112,20 +147,22 @@ pub struct ImageEncoder {
 }
 
 impl ImageEncoder {
-    /// Builds the encoder for `cameras` (rgb features of one shape) and `state` (a low_dim
-    /// feature, optional).
+    /// Builds the encoder for the image inputs `cameras` (their keys in the input map of
+    /// [`ImageEncoder::tokens`], every one `[image_hw, 3]`) and the proprioception input
+    /// `state` (optional).
     pub fn new(
-        cameras: &[&Feature],
-        state: Option<&Feature>,
+        cameras: &[&str],
+        image_hw: [usize; 2],
+        state: Option<&str>,
         cfg: &ImageEncoderConfig,
         device: &Device,
     ) -> Self {
         let n = if cfg.share_backbone { 1 } else { cameras.len() };
         Self {
             backbones: (0..n).map(|_| ResNet18::new(device)).collect(),
-            cameras: cameras.iter().map(|f| f.name.clone()).collect(),
-            image_hw: [cameras[0].shape[0], cameras[0].shape[1]],
-            state: state.map(|f| f.name.clone()),
+            cameras: cameras.iter().map(|c| c.to_string()).collect(),
+            image_hw,
+            state: state.map(str::to_string),
             tokens: cfg.tokens,
         }
     }
@@ -194,21 +231,16 @@ impl ImageEncoder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::features::FeatureKind;
     use burn::tensor::Distribution;
 
     #[test]
     fn token_layouts_match_their_declared_sizes() {
         let device = Device::flex();
-        let cams = [
-            Feature::new("front", FeatureKind::Rgb, vec![32, 32, 3]),
-            Feature::new("wrist", FeatureKind::Rgb, vec![32, 32, 3]),
-        ];
-        let state = Feature::new("agent_pos", FeatureKind::LowDim, vec![5]);
+        let cams = ["front", "wrist"];
         let mut inputs = BTreeMap::new();
-        for c in &cams {
+        for c in cams {
             inputs.insert(
-                c.name.clone(),
+                c.to_string(),
                 Tensor::<3>::random(
                     [2, 2, 3 * 32 * 32],
                     Distribution::Uniform(0.0, 1.0),
@@ -220,14 +252,13 @@ mod tests {
             "agent_pos".to_string(),
             Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device),
         );
-        let refs: Vec<&Feature> = cams.iter().collect();
         for tokens in [ImageTokens::Avg, ImageTokens::Spatial] {
             let cfg = ImageEncoderConfig {
                 tokens,
                 share_backbone: true,
                 ..ImageEncoderConfig::default()
             };
-            let enc = ImageEncoder::new(&refs, Some(&state), &cfg, &device);
+            let enc = ImageEncoder::new(&cams, [32, 32], Some("agent_pos"), &cfg, &device);
             let (n, width) = cfg.layout(2, [32, 32], 2, 5);
             let out = enc.tokens(&inputs);
             assert_eq!(out.dims(), [2, n, width], "{tokens:?}");

@@ -18,7 +18,7 @@ use super::ditx::{AdaptiveLayerNorm, Ditx, DitxBlock};
 use super::embedding::{sinusoidal_freqs, TimestepEncoder};
 use super::trunk::Context;
 use super::Mlp;
-use crate::config::BlockKind;
+use crate::nn::ditx::BlockKind;
 
 /// A value and its tangent (directional derivative), same shape.
 #[derive(Debug, Clone)]
@@ -292,7 +292,7 @@ impl Ditx {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::DitxConfig;
+    use crate::nn::ditx::DitxConfig;
     use crate::weights::tests_support::Perturb;
     use burn::module::Module;
     use burn::tensor::{Device, Distribution};
@@ -330,11 +330,11 @@ mod tests {
                 ..base.clone()
             },
             DitxConfig {
-                block: crate::config::BlockKind::Mdt,
+                block: crate::nn::ditx::BlockKind::Mdt,
                 ..base.clone()
             },
             DitxConfig {
-                block: crate::config::BlockKind::Dit,
+                block: crate::nn::ditx::BlockKind::Dit,
                 ..base
             },
         ];

@@ -8,9 +8,153 @@ use burn::tensor::{Device, Tensor};
 
 use std::collections::BTreeMap;
 
+use serde::{Deserialize, Serialize};
+
 use super::{linear, Init};
-use crate::config::{EncoderConfig, FinalNorm};
-use crate::features::Feature;
+use crate::checks::{all_finite, bounded, positive, unit_interval};
+use crate::error::{Error, Result};
+
+/// Normalisation applied in the final projection of the point encoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FinalNorm {
+    /// Linear projection followed by LayerNorm (paper default).
+    Layernorm,
+    /// Plain linear projection.
+    None,
+}
+
+/// DP3-style pointwise PointNet encoder with a proprioception MLP (SPEC section 4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EncoderConfig {
+    /// Point tokens per observation step; clouds with more points are reduced by FPS. With
+    /// `pointwise = false`, the points pooled into the step's one token.
+    pub context_points: usize,
+    /// Width of each point feature.
+    pub output_dim: usize,
+    /// Hidden and output widths of the proprioception MLP (ReLU between layers).
+    pub state_mlp: Vec<usize>,
+    /// LayerNorm after each PointNet linear layer.
+    pub use_layernorm: bool,
+    /// Normalisation after the final projection.
+    pub final_norm: FinalNorm,
+    /// Probability of zeroing the proprioception of a training sample.
+    pub proprio_mask_prob: f64,
+    /// Lower corner of the workspace crop box (raw xyz); `None` disables cropping.
+    pub crop_min: Option<[f32; 3]>,
+    /// Upper corner of the workspace crop box (raw xyz).
+    pub crop_max: Option<[f32; 3]>,
+    /// Points of each step pooled into one extra, permutation-invariant token (0: none, the
+    /// paper's setting): FPS keeps `max(context_points, global_points)` points, the first
+    /// `context_points` of them are the point tokens (FPS is greedy, so they are exactly the
+    /// FPS-`context_points` selection), and the max over all their PointNet features, with the
+    /// proprioception feature, is appended as one token (DP3's global feature). Point tokens
+    /// chosen by FPS change order and position from frame to frame; the pooled token does not
+    /// (see docs/BENCHMARKS.md, MetaWorld diagnosis).
+    pub global_points: usize,
+    /// Every point is a token (ManiFlow, the default); `false` is DP3's encoder: the PointNet
+    /// features of the step's `context_points` points are max-pooled, then projected, into one
+    /// token per step.
+    pub pointwise: bool,
+}
+
+impl Default for EncoderConfig {
+    fn default() -> Self {
+        Self {
+            context_points: 64,
+            output_dim: 128,
+            state_mlp: vec![64, 64],
+            use_layernorm: true,
+            final_norm: FinalNorm::Layernorm,
+            proprio_mask_prob: 0.0,
+            crop_min: None,
+            crop_max: None,
+            global_points: 0,
+            pointwise: true,
+        }
+    }
+}
+
+impl EncoderConfig {
+    /// Context tokens per observation step: the point tokens, plus the pooled one if enabled
+    /// (one pooled token alone when not `pointwise`).
+    pub fn tokens_per_step(&self) -> usize {
+        if !self.pointwise {
+            return 1;
+        }
+        self.context_points + usize::from(self.global_points > 0)
+    }
+
+    /// Points FPS keeps per step: the point tokens, or more for the pooled token.
+    pub fn fps_points(&self) -> usize {
+        self.context_points.max(self.global_points)
+    }
+
+    /// Width of one context token: point feature + proprioception feature.
+    pub fn token_dim(&self) -> usize {
+        self.output_dim + self.state_mlp.last().copied().unwrap_or(0)
+    }
+}
+
+impl EncoderConfig {
+    /// Checks the `[encoder]` section, naming the `encoder.<key>` at fault.
+    pub fn validate(&self) -> Result<()> {
+        let mut floats = vec![(
+            "encoder.proprio_mask_prob".to_string(),
+            self.proprio_mask_prob,
+        )];
+        for (name, corner) in [
+            ("encoder.crop_min", self.crop_min),
+            ("encoder.crop_max", self.crop_max),
+        ] {
+            for (i, v) in corner.iter().flatten().enumerate() {
+                floats.push((format!("{name}[{i}]"), *v as f64));
+            }
+        }
+        all_finite(floats)?;
+        bounded("encoder.context_points", self.context_points, 65_536)?;
+        bounded("encoder.global_points", self.global_points, 65_536)?;
+        bounded("encoder.output_dim", self.output_dim, 8192)?;
+        for &w in &self.state_mlp {
+            bounded("encoder.state_mlp", w, 8192)?;
+        }
+        positive("encoder.context_points", self.context_points)?;
+        positive("encoder.output_dim", self.output_dim)?;
+        if self.state_mlp.is_empty() || self.state_mlp.contains(&0) {
+            return Err(Error::config(
+                "encoder.state_mlp",
+                "must be a non-empty list of positive widths",
+            ));
+        }
+        unit_interval("encoder.proprio_mask_prob", self.proprio_mask_prob, true)?;
+        match (self.crop_min, self.crop_max) {
+            (Some(lo), Some(hi)) => {
+                if (0..3).any(|i| lo[i] >= hi[i]) {
+                    return Err(Error::config(
+                        "encoder.crop_min",
+                        format!("each of {lo:?} must be below crop_max {hi:?}"),
+                    ));
+                }
+            }
+            (None, None) => {}
+            _ => {
+                return Err(Error::config(
+                    "encoder.crop_max",
+                    "crop_min and crop_max must be given together",
+                ))
+            }
+        }
+        if !self.pointwise && self.global_points > 0 {
+            return Err(Error::config(
+                "encoder.global_points",
+                "must be 0 with encoder.pointwise = false (that encoder is already one pooled \
+                 token per step)",
+            ));
+        }
+        Ok(())
+    }
+}
 
 /// One PointNet stage: `Linear`, optional LayerNorm, optional ReLU.
 #[derive(Module, Debug)]
@@ -138,10 +282,16 @@ pub struct ObsEncoder {
 }
 
 impl ObsEncoder {
-    /// Builds the encoder for the `points` feature (3 or 6 channels) and the `state` feature
-    /// (proprioception).
-    pub fn new(points: &Feature, state: &Feature, cfg: &EncoderConfig, device: &Device) -> Self {
-        let (point_channels, agent_pos_dim) = (points.channels(), state.channels());
+    /// Builds the encoder for the point-cloud input `points` = (name, 3 or 6 channels) and the
+    /// proprioception input `state` = (name, dimension), the names being their keys in the
+    /// input map of [`ObsEncoder::tokens`].
+    pub fn new(
+        points: (&str, usize),
+        state: (&str, usize),
+        cfg: &EncoderConfig,
+        device: &Device,
+    ) -> Self {
+        let (point_channels, agent_pos_dim) = (points.1, state.1);
         let mut state_mlp = Vec::new();
         let mut d_in = agent_pos_dim;
         for &w in &cfg.state_mlp {
@@ -153,7 +303,7 @@ impl ObsEncoder {
             state_mlp,
             context_points: cfg.context_points,
             global_token: cfg.global_points > 0,
-            inputs: (points.name.clone(), state.name.clone()),
+            inputs: (points.0.to_string(), state.0.to_string()),
             point_channels,
             pointwise: cfg.pointwise,
         }
@@ -222,14 +372,10 @@ impl ObsEncoder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::features::FeatureKind;
     use burn::tensor::Distribution;
 
-    fn features(channels: usize, dim: usize) -> (Feature, Feature) {
-        (
-            Feature::new("point_cloud", FeatureKind::PointCloud, vec![0, channels]),
-            Feature::new("agent_pos", FeatureKind::LowDim, vec![dim]),
-        )
+    fn features(channels: usize, dim: usize) -> ((&'static str, usize), (&'static str, usize)) {
+        (("point_cloud", channels), ("agent_pos", dim))
     }
 
     #[test]
@@ -241,7 +387,7 @@ mod tests {
             ..EncoderConfig::default()
         };
         let (pc, st) = features(3, 5);
-        let enc = ObsEncoder::new(&pc, &st, &cfg, &device);
+        let enc = ObsEncoder::new(pc, st, &cfg, &device);
         let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);
         let out = enc.forward(pts, pos);
@@ -263,7 +409,7 @@ mod tests {
             ..EncoderConfig::default()
         };
         let (pc, st) = features(3, 5);
-        let enc = ObsEncoder::new(&pc, &st, &cfg, &device);
+        let enc = ObsEncoder::new(pc, st, &cfg, &device);
         let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);
         let out = enc.forward(pts.clone(), pos);
@@ -322,7 +468,7 @@ mod tests {
             ..EncoderConfig::default()
         };
         let (pc, st) = features(3, 5);
-        let enc = ObsEncoder::new(&pc, &st, &cfg, &device);
+        let enc = ObsEncoder::new(pc, st, &cfg, &device);
         let pts = Tensor::<4>::random([2, 2, 7, 3], Distribution::Normal(0.0, 1.0), &device);
         let pos = Tensor::<3>::random([2, 2, 5], Distribution::Normal(0.0, 1.0), &device);
         let out = enc.forward(pts.clone(), pos);

@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::Config;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
-use crate::features::{keys, Features};
+use crate::features::keys;
 use crate::policy::{Policy, PolicyNet};
 use crate::weights::{
     load_into_owned, read_safetensors, read_text_bounded, to_safetensors_bytes, write_atomic,
@@ -211,7 +211,7 @@ fn read_config(dir: &Path) -> Result<(Config, Normalizer)> {
     )?;
     let normalizer: Normalizer = serde_json::from_str(&read_text("normalizer.json")?)
         .map_err(|e| ckpt_err(&dir.join("normalizer.json"), e.to_string()))?;
-    let features = Features::from_config(&config);
+    let features = config.observation_features();
     // Every normalised feature (images are scaled by a fixed 1/255) and the actions.
     let channels: Vec<(String, Vec<usize>)> = features
         .iter()

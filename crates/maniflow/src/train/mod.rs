@@ -3,6 +3,7 @@
 
 pub mod adamw;
 pub mod checkpoint;
+pub mod config;
 pub mod ema;
 pub mod metrics;
 pub mod plot;

@@ -24,13 +24,12 @@ use super::schedule::cosine_with_warmup;
 use crate::config::Config;
 use crate::data::{Batch, BatchLoader, TrainingData};
 use crate::error::{Error, Result};
-use crate::features::{Features, Storage};
+use crate::features::text::{InstructionEmbedder, TextEncoder};
 use crate::flow::{LossInputs, LossParts, Objective};
-use crate::language::{InstructionEmbedder, TextEncoder};
 use crate::nn::trunk::Trunk;
 use crate::policy::{FeatureTensors, Policy, PolicyNet};
 use crate::rng::{stream_seed, Stream};
-use crate::weights::load_into;
+use crate::weights::{load_into, HostTensor};
 
 /// Closed-loop evaluation of a policy during training with the given number of Euler steps:
 /// returns its success rate.
@@ -151,38 +150,22 @@ struct IndexEntry {
     train_loss: Option<f64>,
 }
 
-/// The batch as network inputs (every feature `[size, n_obs_steps, frame_len]`, a language
-/// feature `[size, tokens, width]`) and actions
-/// `[size, horizon, action_dim]` on `device`.
-fn batch_tensors(b: &Batch, cfg: &Config, device: &Device) -> (FeatureTensors, Tensor<3>) {
-    let p = &cfg.policy;
-    let features = Features::from_config(cfg);
+/// The batch as network inputs (each feature's host tensor, `[size, n_obs_steps, frame_len]`
+/// or, for a language feature, `[size, tokens, width]`) and actions `[size, horizon,
+/// action_dim]` on `device`.
+fn batch_tensors(b: &Batch, device: &Device) -> (FeatureTensors, Tensor<3>) {
+    let tensor = |t: &HostTensor| -> Tensor<3> {
+        let dims: [usize; 3] = t.shape[..]
+            .try_into()
+            .expect("the loader builds rank-3 batch tensors (see Kind::sample_shape)");
+        Tensor::from_data(TensorData::new(t.data.clone(), dims), device)
+    };
     let inputs = b
         .features
         .iter()
-        .map(|(name, values)| {
-            let shape = match features.get(name) {
-                // One instruction embedding per sample.
-                Some(f) if f.kind.spec().storage() == Storage::Instructions => {
-                    [b.size, f.shape[0], f.shape[1]]
-                }
-                _ => [
-                    b.size,
-                    p.n_obs_steps,
-                    values.len() / (b.size * p.n_obs_steps).max(1),
-                ],
-            };
-            (
-                name.clone(),
-                Tensor::from_data(TensorData::new(values.clone(), shape), device),
-            )
-        })
+        .map(|(name, t)| (name.clone(), tensor(t)))
         .collect();
-    let actions = Tensor::from_data(
-        TensorData::new(b.action.clone(), [b.size, p.horizon, p.action_dim]),
-        device,
-    );
-    (inputs, actions)
+    (inputs, tensor(&b.action))
 }
 
 /// Loss of one batch. `online` may be on the autodiff device (training) or plain (validation).
@@ -191,11 +174,10 @@ fn batch_loss(
     teacher: Trunk<'_>,
     objective: &dyn Objective,
     batch: &Batch,
-    cfg: &Config,
     seed: u64,
     device: &Device,
 ) -> LossParts {
-    let (inputs, actions) = batch_tensors(batch, cfg, device);
+    let (inputs, actions) = batch_tensors(batch, device);
     objective.loss(LossInputs {
         online: online.trunk(),
         teacher,
@@ -298,7 +280,6 @@ impl TrainState {
             teacher.trunk(),
             self.objective.as_ref(),
             batch,
-            &self.cfg,
             stream_seed(t.seed, Stream::Objective, step as u64, 0),
             &self.ad,
         );
@@ -324,7 +305,7 @@ impl TrainState {
             .collect();
         let replicas: Vec<&PolicyNet> = std::iter::once(&self.online).chain(&copies).collect();
         let objective = self.objective.as_ref();
-        let (cfg, ad) = (&self.cfg, &self.ad);
+        let ad = &self.ad;
         let forward = |i: usize, part: &Batch, net: &PolicyNet| {
             let dropout_seed = stream_seed(t.seed, Stream::Dropout, step as u64, i as u64);
             crate::nn::dropout::with_seed(dropout_seed, || {
@@ -333,7 +314,6 @@ impl TrainState {
                     teacher.trunk(),
                     objective,
                     part,
-                    cfg,
                     stream_seed(t.seed, Stream::Objective, step as u64, i as u64),
                     ad,
                 )
@@ -453,7 +433,6 @@ fn validation_loss(
             teacher,
             objective,
             b,
-            cfg,
             stream_seed(cfg.train.seed, Stream::Validation, i as u64, 0),
             device,
         );
@@ -649,13 +628,18 @@ pub fn train(
     on_event: &mut dyn FnMut(TrainEvent),
 ) -> Result<TrainSummary> {
     cfg.validate()?;
-    let language = match (Features::from_config(cfg).language(), &opts.text_encoder) {
+    let features = cfg.observation_features();
+    let language = match (
+        features.iter().find(|f| f.encoder.is_some()),
+        &opts.text_encoder,
+    ) {
         (Some(f), Some(enc)) => Some(Arc::new(InstructionEmbedder::new(enc.clone(), f)?)),
         (Some(f), None) => {
             return Err(Error::Language {
                 name: f.name.clone(),
                 reason: format!(
-                    "training a language policy needs its text encoder (features.{}.encoder)",
+                    "training a policy that reads text needs its text encoder \
+                     (features.{}.encoder)",
                     f.name
                 ),
             })

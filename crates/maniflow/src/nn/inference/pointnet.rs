@@ -155,8 +155,7 @@ mod tests {
     use super::super::host;
     use super::super::team::TeamPool;
     use super::*;
-    use crate::config::EncoderConfig;
-    use crate::features::{Feature, FeatureKind};
+    use crate::nn::pointnet::EncoderConfig;
     use burn::module::Module;
     use burn::tensor::{Device, Distribution, Tensor};
 
@@ -169,9 +168,8 @@ mod tests {
                 global_points,
                 ..EncoderConfig::default()
             };
-            let pc = Feature::new("point_cloud", FeatureKind::PointCloud, vec![0, 3]);
-            let st = Feature::new("agent_pos", FeatureKind::LowDim, vec![5]);
-            let enc = ObsEncoder::new(&pc, &st, &cfg, &device)
+            let (pc, st) = (("point_cloud", 3), ("agent_pos", 5));
+            let enc = ObsEncoder::new(pc, st, &cfg, &device)
                 .map(&mut crate::weights::tests_support::Perturb { std: 0.1, seed: 9 });
             let n_in = cfg.fps_points();
             let points =

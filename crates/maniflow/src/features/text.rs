@@ -1,6 +1,6 @@
-//! Language conditioning: an instruction ("open the drawer") becomes the token embeddings of a
-//! frozen text encoder, which DiT-X projects (`lang_adaptor`) and appends to its cross-attention
-//! context, as the authors' language-conditioned policies do.
+//! Text encoders for features sent as text: an instruction ("open the drawer") becomes the
+//! token embeddings of a frozen text encoder, which DiT-X projects (`lang_adaptor`) and appends
+//! to its cross-attention context, as the authors' language-conditioned policies do.
 //!
 //! A policy declares a `language` feature of shape `[tokens, width]`; the encoder's output for
 //! one instruction (`[n, width]`) is cut or zero-padded to `tokens` rows, so that every
@@ -14,8 +14,8 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
+use super::Feature;
 use crate::error::{Error, Result};
-use crate::features::Feature;
 use crate::weights::HostTensor;
 
 /// A frozen text encoder, as the policy sees it.
@@ -79,6 +79,11 @@ impl InstructionEmbedder {
     /// Values of one instruction's embedding, `[tokens * width]`.
     pub fn frame_len(&self) -> usize {
         self.tokens * self.width
+    }
+
+    /// Name of the feature it embeds for.
+    pub fn feature(&self) -> &str {
+        &self.feature
     }
 
     /// `[tokens, width]` of the feature.

@@ -1,5 +1,9 @@
-//! The policy: observation encoder + DiT-X velocity network + normaliser + config. A checkpoint
-//! holds all four, so a checkpoint alone is enough to act.
+//! The policy: encoder parts + trunk (DiT-X or DP3's U-Net) + normaliser + config. A
+//! checkpoint holds all four, so a checkpoint alone is enough to act. [`net`] holds the
+//! trainable network, [`engine`] how an acting policy computes on the CPU.
+
+pub mod engine;
+pub mod net;
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
@@ -9,171 +13,27 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::config::{Config, Network};
+pub use self::engine::{InferencePath, PolicyEngine};
+pub use self::net::PolicyNet;
+use crate::config::Config;
 use crate::data::Normalizer;
+pub use crate::encoders::FeatureTensors;
 use crate::error::{Error, Result};
-use crate::features::{keys, Feature, Features, Storage};
+use crate::features::kind::PreprocessContext;
+use crate::features::text::{InstructionEmbedder, TextEncoder};
+use crate::features::{keys, Feature, FeatureValue, Features, Transport};
 use crate::flow::CachedNetwork;
-use crate::language::{InstructionEmbedder, TextEncoder};
-use crate::nn::ditx::Ditx;
-use crate::nn::image_encoder::ImageEncoder;
-use crate::nn::inference::{InferencePath, PolicyEngine};
-use crate::nn::pointnet::ObsEncoder;
-use crate::nn::trunk::{Context, Trunk};
-use crate::nn::unet::ConditionalUnet1d;
 use crate::weights::HostTensor;
 
-/// Network inputs: every observation feature, normalised and preprocessed, as
-/// `[batch, n_obs_steps, frame_len]` by feature name (point clouds: `frame_len = fps_points *
-/// point_channels`; vectors: their width); a language feature as `[batch, tokens, width]`.
-pub type FeatureTensors = BTreeMap<String, Tensor<3>>;
-
-/// The trainable part of the policy. Parameter paths start with `obs_encoder.` and `model.`,
-/// like the reference's state_dict.
-///
-/// Encoders are parts: each yields context tokens from its features, and [`PolicyNet::encode`]
-/// concatenates them along the token axis (DiT-X's learned positional embedding then gives every
-/// token of every part its own position). A new encoder part is one more `Option` field here,
-/// so that the checkpoint paths of the existing parts stay as they are.
-#[derive(Module, Debug)]
-pub struct PolicyNet {
-    /// Point cloud + proprioception encoder (DP3's, pointwise), for point-cloud policies.
-    pub obs_encoder: Option<ObsEncoder>,
-    /// ResNet-18 image encoder (+ proprioception), for image policies.
-    pub image_encoder: Option<ImageEncoder>,
-    /// DiT-X velocity network (`policy.network = "ditx"`).
-    pub model: Option<Ditx>,
-    /// DP3's conditional U-Net (`policy.network = "unet"`).
-    pub unet: Option<ConditionalUnet1d>,
-    /// Name of the language feature whose instruction embeddings DiT-X reads, if any.
-    #[module(skip)]
-    pub language: Option<String>,
-}
-
-impl PolicyNet {
-    /// Builds a freshly initialised network for `cfg` on `device`.
-    pub fn new(cfg: &Config, device: &Device) -> Self {
-        let p = &cfg.policy;
-        let features = Features::from_config(cfg);
-        let (context_len, token_dim) = cfg.context_layout();
-        let cameras: Vec<&Feature> = features.cameras().collect();
-        let (obs_encoder, image_encoder) = match (features.point_cloud(), features.low_dim()) {
-            (Some(pc), Some(state)) if cameras.is_empty() => {
-                (Some(ObsEncoder::new(pc, state, &cfg.encoder, device)), None)
-            }
-            (_, state) => (
-                None,
-                Some(ImageEncoder::new(
-                    &cameras,
-                    state,
-                    &cfg.image_encoder,
-                    device,
-                )),
-            ),
-        };
-        let language = features.language();
-        let (model, unet) = match p.network {
-            Network::Ditx => {
-                let mut model_cfg = cfg.model.clone();
-                model_cfg.lang_feature_dim = language.map(|f| f.channels());
-                let net = Ditx::new(
-                    &model_cfg,
-                    p.action_dim,
-                    p.horizon,
-                    token_dim,
-                    context_len,
-                    device,
-                );
-                let net = if cfg.model.global_cond {
-                    net.with_global_cond(
-                        p.n_obs_steps,
-                        cfg.encoder.tokens_per_step(),
-                        token_dim,
-                        device,
-                    )
-                } else {
-                    net
-                };
-                (Some(net), None)
-            }
-            Network::Unet => (
-                None,
-                Some(ConditionalUnet1d::new(
-                    &cfg.unet,
-                    p.action_dim,
-                    context_len * token_dim,
-                    device,
-                )),
-            ),
-        };
-        Self {
-            obs_encoder,
-            image_encoder,
-            model,
-            unet,
-            language: language.map(|f| f.name.clone()),
-        }
-    }
-
-    /// Whether the network holds its velocity network (an acting policy's engine may have
-    /// taken DiT-X out, see [`Policy::with_inference`]).
-    pub fn has_trunk(&self) -> bool {
-        self.model.is_some() || self.unet.is_some()
-    }
-
-    /// The velocity / noise network the objective trains.
-    pub fn trunk(&self) -> Trunk<'_> {
-        match (&self.model, &self.unet) {
-            (Some(net), _) => Trunk::Ditx(net),
-            (None, Some(net)) => Trunk::Unet(net),
-            (None, None) => unreachable!(
-                "PolicyNet::new builds one trunk; only an acting engine takes it (see has_trunk)"
-            ),
-        }
-    }
-
-    /// Context tokens of a batch of (normalised, preprocessed) observation histories: the
-    /// tokens of every encoder part, concatenated.
-    ///
-    /// # Shapes
-    /// - inputs: see [`FeatureTensors`]
-    /// - output: `[batch, context_len, token_dim]` (`context_len = n_obs_steps *
-    ///   tokens_per_step`)
-    pub fn encode_tokens(&self, inputs: &FeatureTensors) -> Tensor<3> {
-        let mut parts = Vec::with_capacity(2);
-        if let Some(e) = &self.obs_encoder {
-            parts.push(e.tokens(inputs));
-        }
-        if let Some(e) = &self.image_encoder {
-            parts.push(e.tokens(inputs));
-        }
-        Tensor::cat(parts, 1)
-    }
-
-    /// The context of a batch: the encoders' tokens ([`PolicyNet::encode_tokens`]) and, for a
-    /// language-conditioned policy, the instruction embeddings `[batch, tokens, width]` of its
-    /// language feature, which DiT-X projects itself.
-    pub fn encode(&self, inputs: &FeatureTensors) -> Context {
-        Context {
-            tokens: self.encode_tokens(inputs),
-            lang: self
-                .language
-                .as_ref()
-                .and_then(|name| inputs.get(name).cloned()),
-        }
-    }
-}
-
-/// A batch of raw (unnormalised) observation histories: one tensor per feature, each
-/// `[batch, steps, ...frame shape]` (point clouds `[batch, steps, points, 3 or 6]`, vectors
-/// `[batch, steps, dim]`), with `steps >= n_obs_steps` (the first `n_obs_steps` are used).
+/// A batch of raw (unnormalised) observation histories: one value per feature, by name. A
+/// tensor feature is `[batch, steps, ...frame shape]` (point clouds `[batch, steps, points, 3
+/// or 6]`, vectors `[batch, steps, dim]`) with `steps >= n_obs_steps` (the first
+/// `n_obs_steps` are used); a text feature (a language policy's instruction) is one text for
+/// the whole batch or one per row.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Observation {
-    /// Tensors by feature name.
-    pub features: BTreeMap<String, HostTensor>,
-    /// The instruction of a language-conditioned policy: one for the whole batch, or one per
-    /// batch row (empty for a policy without language).
-    pub instructions: Vec<String>,
+    /// Values by feature name.
+    pub features: BTreeMap<String, FeatureValue>,
 }
 
 impl Observation {
@@ -182,19 +42,32 @@ impl Observation {
         pairs: impl IntoIterator<Item = (S, HostTensor)>,
     ) -> Self {
         Self {
-            features: pairs.into_iter().map(|(k, v)| (k.into(), v)).collect(),
-            instructions: Vec::new(),
+            features: pairs
+                .into_iter()
+                .map(|(k, v)| (k.into(), FeatureValue::Tensor(v)))
+                .collect(),
         }
     }
 
-    /// The same observation with `instruction` for every batch row.
-    pub fn with_instruction(mut self, instruction: impl Into<String>) -> Self {
-        self.instructions = vec![instruction.into()];
+    /// The same observation with text feature `name` set to `text` for every batch row.
+    pub fn with_text(mut self, name: impl Into<String>, text: impl Into<String>) -> Self {
+        self.features
+            .insert(name.into(), FeatureValue::Text(vec![text.into()]));
         self
     }
 
-    /// The tensor of feature `name`.
+    /// Sets feature `name` to the tensor `t`.
+    pub fn insert_tensor(&mut self, name: impl Into<String>, t: HostTensor) {
+        self.features.insert(name.into(), FeatureValue::Tensor(t));
+    }
+
+    /// The tensor of feature `name`, if it has a tensor value.
     pub fn get(&self, name: &str) -> Option<&HostTensor> {
+        self.features.get(name).and_then(FeatureValue::tensor)
+    }
+
+    /// The value of feature `name`.
+    pub fn value(&self, name: &str) -> Option<&FeatureValue> {
         self.features.get(name)
     }
 }
@@ -211,7 +84,7 @@ pub struct Prediction {
 
 /// A policy ready to act: the network on a plain (non-autodiff) device, its normaliser and config.
 ///
-/// On the CPU, DiT-X runs on the inference engine ([`crate::nn::inference`]) built from the
+/// On the CPU, DiT-X runs on the inference engine ([`crate::nn::inference`], see [`engine`]) built from the
 /// network on first use (see [`Policy::with_inference`]); the network is read-only after
 /// construction so that the engine never goes stale.
 #[derive(Debug, Clone)]
@@ -227,8 +100,9 @@ pub struct Policy {
     /// The engine built from `net` for `inference` once needed (`None`: the engine does not
     /// compute this network), shared by clones: `net` never changes.
     engine: Arc<OnceLock<Option<PolicyEngine>>>,
-    /// Instruction embeddings of a language policy (see [`Policy::with_text_encoder`]).
-    language: Option<Arc<InstructionEmbedder>>,
+    /// The text encoder of each feature sent as text, by feature name (see
+    /// [`Policy::with_text_encoder`]).
+    text: BTreeMap<String, Arc<InstructionEmbedder>>,
 }
 
 fn shape_err(name: &str, expected: String, got: &[usize]) -> Error {
@@ -249,66 +123,31 @@ impl Policy {
             net,
             inference: InferencePath::default(),
             engine: Arc::new(OnceLock::new()),
-            language: None,
+            text: BTreeMap::new(),
         }
     }
 
     /// The same policy reading its instructions through `encoder` (a language policy needs one
-    /// to act; the feature's `encoder` key says which). Its width must be the feature's.
-    pub fn with_text_encoder(self, encoder: Arc<dyn TextEncoder>) -> Result<Self> {
-        let features = self.features();
-        let Some(f) = features.language() else {
-            return Ok(self);
-        };
-        let embedder = Arc::new(InstructionEmbedder::new(encoder, f)?);
-        Ok(self.with_instruction_embedder(embedder))
+    /// to act; the feature's `encoder` key says which): every feature that names a text
+    /// encoder gets one. Its width must be the feature's.
+    pub fn with_text_encoder(mut self, encoder: Arc<dyn TextEncoder>) -> Result<Self> {
+        for f in self.features().iter().filter(|f| f.encoder.is_some()) {
+            let embedder = Arc::new(InstructionEmbedder::new(encoder.clone(), f)?);
+            self.text.insert(f.name.clone(), embedder);
+        }
+        Ok(self)
     }
 
-    /// The same policy with a shared instruction cache (the trainer hands its own to the
-    /// policies it evaluates).
+    /// The same policy with a shared instruction cache for the feature it was made for (the
+    /// trainer hands its own to the policies it evaluates).
     pub fn with_instruction_embedder(mut self, embedder: Arc<InstructionEmbedder>) -> Self {
-        self.language = Some(embedder);
+        self.text.insert(embedder.feature().to_string(), embedder);
         self
     }
 
-    /// The language feature's instruction embeddings, if a text encoder is attached.
-    pub fn instruction_embedder(&self) -> Option<&Arc<InstructionEmbedder>> {
-        self.language.as_ref()
-    }
-
-    /// The instruction embeddings of `obs`'s batch of `b`, `[b, tokens, width]` flattened:
-    /// the language feature `f` needs an instruction (one for the batch or one per row) and a
-    /// text encoder.
-    fn instruction_values(&self, f: &Feature, obs: &Observation, b: usize) -> Result<Vec<f32>> {
-        let err = |reason: String| Error::Language {
-            name: f.name.clone(),
-            reason,
-        };
-        let Some(embedder) = &self.language else {
-            return Err(err(format!(
-                "no text encoder is attached to the policy (it reads instructions with `{}`)",
-                f.encoder.as_deref().unwrap_or("?")
-            )));
-        };
-        let texts = &obs.instructions;
-        if texts.is_empty() {
-            return Err(err(
-                "the policy is language-conditioned: send the instruction (`prompt` in a \
-                 request)"
-                    .into(),
-            ));
-        }
-        if texts.len() != 1 && texts.len() != b {
-            return Err(err(format!(
-                "{} instructions for a batch of {b}: send one, or one per row",
-                texts.len()
-            )));
-        }
-        let mut values = Vec::with_capacity(b * embedder.frame_len());
-        for i in 0..b {
-            values.extend_from_slice(&embedder.embed(&texts[i.min(texts.len() - 1)])?);
-        }
-        Ok(values)
+    /// The instruction embeddings of feature `name`, if a text encoder is attached for it.
+    pub fn instruction_embedder(&self, name: &str) -> Option<&Arc<InstructionEmbedder>> {
+        self.text.get(name)
     }
 
     /// The same policy with DiT-X running on `path` on the CPU (Burn's own ops, or the engine
@@ -373,7 +212,7 @@ impl Policy {
 
     /// The observation features this policy reads.
     pub fn features(&self) -> Features {
-        Features::from_config(&self.config)
+        self.config.observation_features()
     }
 
     /// `feature` as a request or environment must send it: point clouds with the channel
@@ -392,8 +231,8 @@ impl Policy {
         let p = &self.config.policy;
         let mut batch: Option<usize> = None;
         for f in self.features().iter() {
-            if f.kind.spec().storage() == Storage::Instructions {
-                // An instruction, not a tensor (see `Policy::preprocess`).
+            if f.kind.spec().transport() == Transport::Text {
+                // Text, checked where it is embedded (see `Policy::preprocess`).
                 continue;
             }
             // The frame as a request must send it (point clouds with the data's channels).
@@ -443,39 +282,34 @@ impl Policy {
     ///   vectors `[batch, n_obs_steps, dim]`, the instruction's embedding `[batch, tokens,
     ///   width]`
     pub fn preprocess(&self, obs: &Observation, device: &Device) -> Result<FeatureTensors> {
-        let b = self.check_observation(obs)?;
-        let n_obs = self.config.policy.n_obs_steps;
+        let batch = self.check_observation(obs)?;
+        let settings = self.config.feature_settings();
+        let no_text = FeatureValue::Text(Vec::new());
         let mut out = FeatureTensors::new();
         for f in self.features().iter() {
             let spec = f.kind.spec();
-            if spec.storage() == Storage::Instructions {
-                let values = self.instruction_values(f, obs, b)?;
-                let [tokens, width] = [f.shape[0], f.shape[1]];
-                out.insert(
-                    f.name.clone(),
-                    Tensor::from_data(TensorData::new(values, [b, tokens, width]), device),
-                );
-                continue;
-            }
-            let t = &obs.features[&f.name];
-            let norm = match spec.normaliser_channels(f) {
+            let normalizer = match spec.normaliser_channels(f) {
                 Some(_) => Some(self.normalizer.get(&f.name)?),
                 None => None,
             };
-            let steps = t.shape[1];
-            let frame: usize = t.shape[2..].iter().product();
-            let mut values = Vec::new();
-            for i in 0..b {
-                for s in 0..n_obs {
-                    let off = (i * steps + s) * frame;
-                    let raw = &t.data[off..off + frame];
-                    values.extend(spec.preprocess(f, raw, &t.shape[2..], norm, &self.config)?);
-                }
-            }
-            let len = values.len() / (b * n_obs);
+            let ctx = PreprocessContext {
+                settings: &settings,
+                normalizer,
+                text: self.text.get(&f.name).map(|e| &**e),
+                n_obs_steps: self.config.policy.n_obs_steps,
+                batch,
+            };
+            // A tensor feature is present (checked above); a missing text is an empty one.
+            let value = obs.value(&f.name).unwrap_or(&no_text);
+            let t = spec.preprocess_value(f, value, &ctx)?;
+            let dims: [usize; 3] = t.shape[..].try_into().map_err(|_| Error::Shape {
+                name: f.name.clone(),
+                expected: "a network input of rank 3 ([batch, steps or tokens, values])".into(),
+                got: t.shape.clone(),
+            })?;
             out.insert(
                 f.name.clone(),
-                Tensor::from_data(TensorData::new(values, [b, n_obs, len]), device),
+                Tensor::from_data(TensorData::new(t.data, dims), device),
             );
         }
         Ok(out)
