@@ -53,12 +53,27 @@ impl HostTensor {
     }
 }
 
-struct Collector {
-    path: Vec<String>,
-    out: BTreeMap<String, HostTensor>,
+/// What [`visit_paths`] does at each float parameter of a module, told its dotted path
+/// (`model.blocks.0.mlp.fc1.weight`).
+pub(crate) trait VisitPath {
+    /// Called once per float parameter, in module order.
+    fn visit<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>);
 }
 
-impl ModuleVisitor for Collector {
+/// What [`map_paths`] does to each float parameter of a module, told its dotted path.
+pub(crate) trait MapPath {
+    /// The parameter's new value (or the parameter itself, to keep it).
+    fn map<const D: usize>(&mut self, path: &str, param: Param<Tensor<D>>) -> Param<Tensor<D>>;
+}
+
+/// The one module visitor and mapper that tracks parameter paths: it hands every float
+/// parameter with its dotted path to a [`VisitPath`] or [`MapPath`].
+struct Paths<A> {
+    path: Vec<String>,
+    at: A,
+}
+
+impl<A: VisitPath> ModuleVisitor for Paths<A> {
     fn enter_module(&mut self, name: &str, _container_type: &str) {
         self.path.push(name.to_string());
     }
@@ -68,41 +83,11 @@ impl ModuleVisitor for Collector {
     }
 
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.out
-            .insert(self.path.join("."), HostTensor::from_tensor(&param.val()));
+        self.at.visit(&self.path.join("."), param);
     }
 }
 
-/// Every float parameter of `module` by dotted path.
-pub fn collect<M: Module>(module: &M) -> BTreeMap<String, HostTensor> {
-    let mut c = Collector {
-        path: Vec::new(),
-        out: BTreeMap::new(),
-    };
-    module.visit(&mut c);
-    c.out
-}
-
-/// Applies `f(path, tensor) -> Option<new value>` to every float parameter, keeping gradient
-/// tracking as it was.
-pub(crate) struct PathMapper<F> {
-    path: Vec<String>,
-    f: F,
-}
-
-impl<F> PathMapper<F> {
-    pub(crate) fn new(f: F) -> Self {
-        Self {
-            path: Vec::new(),
-            f,
-        }
-    }
-}
-
-/// What a [`PathMapper`] callback returns for one parameter.
-pub(crate) type Replacement = Option<HostTensor>;
-
-impl<F: FnMut(&str, &[usize]) -> Replacement> ModuleMapper for PathMapper<F> {
+impl<A: MapPath> ModuleMapper for Paths<A> {
     fn enter_module(&mut self, name: &str, _container_type: &str) {
         self.path.push(name.to_string());
     }
@@ -112,9 +97,53 @@ impl<F: FnMut(&str, &[usize]) -> Replacement> ModuleMapper for PathMapper<F> {
     }
 
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let name = self.path.join(".");
+        self.at.map(&self.path.join("."), param)
+    }
+}
+
+/// Hands every float parameter of `module` with its path to `at`; returns `at`.
+pub(crate) fn visit_paths<M: Module, A: VisitPath>(module: &M, at: A) -> A {
+    let mut paths = Paths {
+        path: Vec::new(),
+        at,
+    };
+    module.visit(&mut paths);
+    paths.at
+}
+
+/// Maps every float parameter of `module` with `at`, told its path; returns the new module.
+pub(crate) fn map_paths<M: Module, A: MapPath>(module: M, at: A) -> M {
+    module.map(&mut Paths {
+        path: Vec::new(),
+        at,
+    })
+}
+
+struct Collector(BTreeMap<String, HostTensor>);
+
+impl VisitPath for Collector {
+    fn visit<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>) {
+        self.0
+            .insert(path.to_string(), HostTensor::from_tensor(&param.val()));
+    }
+}
+
+/// Every float parameter of `module` by dotted path.
+pub fn collect<M: Module>(module: &M) -> BTreeMap<String, HostTensor> {
+    visit_paths(module, Collector(BTreeMap::new())).0
+}
+
+/// Applies `f(path, shape) -> Option<new value>` to every float parameter, keeping gradient
+/// tracking as it was.
+struct Replace<F>(F);
+
+/// What a [`Replace`] callback returns for one parameter.
+type Replacement = Option<HostTensor>;
+
+impl<F: FnMut(&str, &[usize]) -> Replacement> MapPath for Replace<F> {
+    fn map<const D: usize>(&mut self, path: &str, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let shape = param.lazy_shape().to_vec();
-        match (self.f)(&name, &shape) {
+        match (self.0)(path, &shape) {
             Some(new) => param.map(|old| {
                 let device = old.device();
                 let req = old.is_require_grad();
@@ -154,8 +183,9 @@ pub fn load_into_owned<M: Module>(
     source: &Path,
 ) -> Result<M> {
     let mut problems = Vec::new();
-    let module = module.map(&mut PathMapper::new(
-        |name: &str, shape: &[usize]| match tensors.get(name) {
+    let module = map_paths(
+        module,
+        Replace(|name: &str, shape: &[usize]| match tensors.get(name) {
             Some(t) if t.shape == shape => tensors.remove(name),
             Some(t) => {
                 problems.push(format!(
@@ -168,8 +198,8 @@ pub fn load_into_owned<M: Module>(
                 problems.push(format!("missing tensor `{name}` (shape {shape:?})"));
                 None
             }
-        },
-    ));
+        }),
+    );
     // What is left was not taken: of the wrong shape (named above) or unexpected.
     for name in tensors.keys() {
         if !problems.iter().any(|p| p.contains(&format!("`{name}`"))) {

@@ -5,10 +5,10 @@
 
 use std::collections::BTreeMap;
 
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::module::{Module, Param};
 use burn::tensor::{Device, Gradients, Tensor};
 
-use crate::weights::HostTensor;
+use crate::weights::{map_paths, visit_paths, HostTensor, MapPath, VisitPath};
 
 /// AdamW hyperparameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,43 +43,29 @@ pub struct AdamW {
 }
 
 struct GradGrab<'a> {
-    path: Vec<String>,
     grads: &'a Gradients,
     out: BTreeMap<String, Tensor<1>>,
 }
 
-impl ModuleVisitor for GradGrab<'_> {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.path.pop();
-    }
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+impl VisitPath for GradGrab<'_> {
+    fn visit<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>) {
         if let Some(g) = param.val().grad(self.grads) {
             let n = g.shape().num_elements();
-            self.out.insert(self.path.join("."), g.reshape([n]));
+            self.out.insert(path.to_string(), g.reshape([n]));
         }
     }
 }
 
 struct Step<'a> {
-    path: Vec<String>,
     grads: &'a BTreeMap<String, Tensor<1>>,
     opt: &'a mut AdamW,
     lr: f64,
     grad_scale: f64,
 }
 
-impl ModuleMapper for Step<'_> {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.path.pop();
-    }
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let name = self.path.join(".");
+impl MapPath for Step<'_> {
+    fn map<const D: usize>(&mut self, path: &str, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let name = path.to_string();
         let Some(g) = self.grads.get(&name).cloned() else {
             return param;
         };
@@ -143,13 +129,14 @@ impl AdamW {
 
     /// Gradients of every parameter of `module`, by path, on the plain device.
     pub fn gradients<M: Module>(module: &M, grads: &Gradients) -> BTreeMap<String, Tensor<1>> {
-        let mut g = GradGrab {
-            path: Vec::new(),
-            grads,
-            out: BTreeMap::new(),
-        };
-        module.visit(&mut g);
-        g.out
+        visit_paths(
+            module,
+            GradGrab {
+                grads,
+                out: BTreeMap::new(),
+            },
+        )
+        .out
     }
 
     /// Global L2 norm of a set of gradients.
@@ -190,13 +177,15 @@ impl AdamW {
             Some(max) if norm > max => max / (norm + 1e-6),
             _ => 1.0,
         };
-        let module = module.map(&mut Step {
-            path: Vec::new(),
-            grads,
-            opt: self,
-            lr,
-            grad_scale,
-        });
+        let module = map_paths(
+            module,
+            Step {
+                grads,
+                opt: self,
+                lr,
+                grad_scale,
+            },
+        );
         self.step += 1;
         (module, norm)
     }

@@ -4,8 +4,10 @@
 
 use std::collections::BTreeMap;
 
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::module::{Module, Param};
 use burn::tensor::Tensor;
+
+use crate::weights::{map_paths, visit_paths, MapPath, VisitPath};
 
 /// EMA warm-up settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -31,43 +33,26 @@ impl EmaSchedule {
 }
 
 /// Collects a module's float parameters (on the plain device) by path.
-struct Grab {
-    path: Vec<String>,
-    out: BTreeMap<String, Tensor<1>>,
-}
+struct Grab(BTreeMap<String, Tensor<1>>);
 
-impl ModuleVisitor for Grab {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.path.pop();
-    }
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+impl VisitPath for Grab {
+    fn visit<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>) {
         let t = param.val().inner();
         let n = t.shape().num_elements();
-        self.out.insert(self.path.join("."), t.reshape([n]));
+        self.0.insert(path.to_string(), t.reshape([n]));
     }
 }
 
 struct Blend<'a> {
-    path: Vec<String>,
     online: &'a BTreeMap<String, Tensor<1>>,
     decay: f64,
 }
 
-impl ModuleMapper for Blend<'_> {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.push(name.to_string());
-    }
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.path.pop();
-    }
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let name = self.path.join(".");
+impl MapPath for Blend<'_> {
+    fn map<const D: usize>(&mut self, name: &str, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let online = self
             .online
-            .get(&name)
+            .get(name)
             .unwrap_or_else(|| panic!("EMA and online networks differ at `{name}`"))
             .clone();
         let decay = self.decay;
@@ -81,16 +66,14 @@ impl ModuleMapper for Blend<'_> {
 /// `ema <- decay * ema + (1 - decay) * online`, parameter by parameter (matched by path).
 /// `ema` lives on the plain device; `online` may be on the autodiff device.
 pub fn update<M: Module>(ema: M, online: &M, decay: f64) -> M {
-    let mut grab = Grab {
-        path: Vec::new(),
-        out: BTreeMap::new(),
-    };
-    online.visit(&mut grab);
-    ema.map(&mut Blend {
-        path: Vec::new(),
-        online: &grab.out,
-        decay,
-    })
+    let grab = visit_paths(online, Grab(BTreeMap::new()));
+    map_paths(
+        ema,
+        Blend {
+            online: &grab.0,
+            decay,
+        },
+    )
 }
 
 #[cfg(test)]
