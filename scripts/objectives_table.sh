@@ -37,7 +37,7 @@ mkdir -p "$OUT"
 data="$OUT/${TASK}_demos.zarr"
 if [[ ! -d "$data" ]]; then
   if [[ "$ENV" == sim ]]; then
-    "$BIN" sim demos --task "$TASK" --episodes "$DEMOS" --seed 0 --out "$data"
+    "$BIN" demos --env "sim:$TASK" --episodes "$DEMOS" --seed 0 --out "$data"
   else
     "$BIN" demos --env "metaworld:$TASK" --episodes "$DEMOS" --seed 0 --out "$data"
   fi

@@ -25,7 +25,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Generate a small demo dataset, train the tiny policy on it, predict (the main job).
+    /// Record demos in the built-in sim, train ManiFlow and a regression baseline on them,
+    /// evaluate both closed-loop and print a table (the main job).
     Quickstart(cmd::quickstart::Args),
     /// Train a policy on a zarr replay buffer.
     Train(cmd::train::Args),
@@ -36,16 +37,13 @@ enum Command {
     Data(cmd::data::Command),
     /// Expert demonstrations from `sim:<task>` or `metaworld:<task>` as a zarr replay buffer.
     Demos(cmd::demos::Args),
-    /// Built-in simulator tools (scripted-expert demonstrations).
-    #[command(subcommand)]
-    Sim(cmd::sim::Command),
-    /// Closed-loop evaluation of a checkpoint in an environment.
+    /// Closed-loop evaluation of a checkpoint in one or more environments (JSON report).
     Eval(cmd::eval::Args),
     /// Serve a checkpoint over the openpi WebSocket protocol.
     Serve(cmd::serve::Args),
     /// Build a checkpoint from the authors' PyTorch state_dict.
     ConvertReference(cmd::convert::Args),
-    /// Time one training step and batch-1 inference.
+    /// Time one training step and batch-1 inference, with memory and the bandwidth bound.
     Bench(cmd::bench::Args),
     /// Encode one text with a frozen text encoder (token and sentence embeddings).
     TextEncode(cmd::text::EncodeArgs),
@@ -85,7 +83,6 @@ fn main() {
         Command::Train(a) => cmd::train::run(a),
         Command::Predict(a) => cmd::predict::run(a),
         Command::Data(c) => cmd::data::run(c),
-        Command::Sim(c) => cmd::sim::run(c),
         Command::Demos(a) => cmd::demos::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Serve(a) => cmd::serve::run(a),

@@ -44,6 +44,26 @@ fn write_tensors(path: &Path, tensors: &[(&str, HostTensor)]) {
     std::fs::write(path, to_safetensors_bytes(&map, None)).unwrap();
 }
 
+/// The help says what each command does: quickstart's main job, every preset `train --config`
+/// takes (from `maniflow::config::PRESETS`), and one command for demonstrations (`demos`; the
+/// old `sim demos` is gone).
+#[test]
+fn help_describes_the_commands_and_lists_every_preset() {
+    let top = ok(&["--help"]);
+    assert!(
+        top.contains("regression baseline") && !top.contains("tiny policy"),
+        "{top}"
+    );
+    assert!(!top.contains("\n  sim "), "{top}");
+    let train = ok(&["train", "--help"]);
+    for (name, _) in maniflow::config::PRESETS {
+        assert!(train.contains(name), "`{name}` missing from:\n{train}");
+    }
+    fails(&["sim", "demos", "--task", "push"]);
+    let demos = ok(&["demos", "--help"]);
+    assert!(demos.contains("sim:<task>"), "{demos}");
+}
+
 #[test]
 fn synth_train_predict_and_bad_inputs() {
     let dir = tempfile::tempdir().unwrap();

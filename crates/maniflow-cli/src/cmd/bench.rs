@@ -41,13 +41,9 @@ pub struct Args {
     /// Write the results as JSON here.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
-    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
-    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
-    pub inference: maniflow::nn::inference::InferencePath,
-    /// Device: cpu or cuda[:N].
-    #[arg(long, default_value = "cpu")]
-    pub device: crate::device::DeviceArg,
+    /// Where the policy runs (`--inference`, `--device`).
+    #[command(flatten)]
+    pub runtime: super::Runtime,
 }
 
 /// Sums `data` with 16 independent partial sums (so that it streams at full speed).
@@ -132,18 +128,18 @@ pub fn run(args: Args) -> Result<()> {
         !args.steps.is_empty() && !args.steps.contains(&0),
         "--steps must list Euler step counts of at least 1, e.g. 1,2,10"
     );
-    let device = args.device.device.clone();
+    let device = args.runtime.device.device.clone();
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
     let mut results = Vec::new();
     println!(
         "device {}, {threads} hardware threads, features: x86-v4={} mimalloc={}, engine SIMD {:?}, inference {}",
-        args.device,
+        args.runtime.device,
         cfg!(feature = "x86-v4"),
         cfg!(feature = "mimalloc"),
         maniflow::nn::inference::kernels::Simd::detect(),
-        args.inference,
+        args.runtime.inference,
     );
     let workers = rayon::current_num_threads();
     let bandwidth = [
@@ -201,7 +197,8 @@ pub fn run(args: Args) -> Result<()> {
         normalizer
             .keys
             .insert(keys::ACTION.into(), identity_normalizer(p.action_dim));
-        let policy = Policy::new(cfg.clone(), normalizer, net).with_inference(args.inference)?;
+        let policy =
+            Policy::new(cfg.clone(), normalizer, net).with_inference(args.runtime.inference)?;
         // One observation of every feature (point clouds of exactly `fps_points` points).
         let obs = Observation::from_features(features.iter().map(|f| {
             let mut shape = vec![1, p.n_obs_steps];
@@ -230,7 +227,7 @@ pub fn run(args: Args) -> Result<()> {
         let infer_rss = peak_rss_mib();
         println!(
             "{name}: inference ({}) peak RSS {}",
-            args.inference,
+            args.runtime.inference,
             mib(infer_rss)
         );
         // The roofline of one sampling step: the weights it reads, at the measured bandwidth,
@@ -289,11 +286,11 @@ pub fn run(args: Args) -> Result<()> {
             "config": name, "parameters": n_params, "train_batch": b,
             "train_step_median_s": train_med, "train_step_p90_s": train_p90, "inference": infer,
             "train_peak_rss_mib": train_rss, "inference_peak_rss_mib": infer_rss,
-            "inference_path": args.inference.to_string(), "roofline": roofline,
+            "inference_path": args.runtime.inference.to_string(), "roofline": roofline,
         }));
     }
     if let Some(out) = &args.out {
-        let doc = serde_json::json!({"device": args.device.name, "threads": threads,
+        let doc = serde_json::json!({"device": args.runtime.device.name, "threads": threads,
             "bandwidth": bandwidth, "results": results});
         std::fs::write(out, serde_json::to_string_pretty(&doc)?)?;
         println!("wrote {}", out.display());

@@ -14,7 +14,8 @@ pub struct Args {
     /// Successful episodes to record.
     #[arg(long)]
     pub episodes: usize,
-    /// Seed of the first episode.
+    /// Seed of the first episode (episode seeds are consecutive; failed sim episodes are
+    /// skipped).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Output `.zarr` folder (must not exist).
@@ -37,10 +38,12 @@ pub fn run(a: Args) -> Result<()> {
         let view = a.modality.view(a.rgb);
         let stats = super::sim::write_demos(task, a.episodes, a.seed, &a.out, view, true)?;
         println!(
-            "wrote {} ({} episodes, {} frames)",
+            "wrote {} ({} episodes, {} frames; expert solved {}/{} attempts)",
             a.out.display(),
             a.episodes,
-            stats.frames
+            stats.frames,
+            a.episodes,
+            stats.attempts
         );
         Ok(())
     } else if let Some(task) = a.env.strip_prefix("metaworld:") {

@@ -31,13 +31,9 @@ pub struct Args {
     /// JSON report.
     #[arg(long)]
     pub out: PathBuf,
-    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
-    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
-    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
-    pub inference: maniflow::nn::inference::InferencePath,
-    /// Device: cpu or cuda[:N].
-    #[arg(long, default_value = "cpu")]
-    pub device: crate::device::DeviceArg,
+    /// Where the policy runs (`--inference`, `--device`).
+    #[command(flatten)]
+    pub runtime: super::Runtime,
 }
 
 impl Args {
@@ -80,9 +76,8 @@ pub fn run_eval(
 /// `eval --env metaworld:<task>`: serves the checkpoint on a free loopback port and runs the
 /// project's MetaWorld client against it.
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
-    let device = args.device.device.clone();
-    let (policy, steps) =
-        super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
+    let device = args.runtime.device.device.clone();
+    let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
     let evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
     let report = evaluator.run(task, args.episodes, args.seed, &args.out, false)?;
     println!(
@@ -104,9 +99,8 @@ fn run_tasks(args: &Args) -> Result<()> {
             crate::envs::make(env, crate::envs::SimView::Cloud { rgb: false })?;
         }
     }
-    let device = args.device.device.clone();
-    let (policy, steps) =
-        super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
+    let device = args.runtime.device.device.clone();
+    let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
     let settings = args.settings(steps);
     // Every built-in task must produce what the policy reads before any task runs.
     for env in args.env.iter().filter(|e| !e.starts_with("metaworld:")) {
@@ -194,11 +188,10 @@ pub fn run(args: Args) -> Result<()> {
     if let Some(task) = env.strip_prefix("metaworld:") {
         return run_metaworld(&args, task);
     }
-    let device = args.device.device.clone();
+    let device = args.runtime.device.device.clone();
     // Resolve the environment before loading anything, so a typo fails fast.
     crate::envs::make(&env, crate::envs::SimView::Cloud { rgb: false })?;
-    let (policy, steps) =
-        super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
+    let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
     let settings = args.settings(steps);
     let report = run_eval(&policy, &env, &settings, &device, true)
         .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;

@@ -17,6 +17,31 @@ use maniflow::nn::inference::InferencePath;
 use maniflow::train::checkpoint;
 use maniflow::{Error, Policy};
 
+/// Where a command runs a policy: the DiT-X inference path and the device (flattened into
+/// `eval`, `predict`, `serve` and `bench`).
+#[derive(clap::Args, Debug)]
+pub struct Runtime {
+    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
+    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
+    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
+    pub inference: maniflow::nn::inference::InferencePath,
+    /// Device: cpu or cuda[:N].
+    #[arg(long, default_value = "cpu")]
+    pub device: crate::device::DeviceArg,
+}
+
+impl Runtime {
+    /// The acting policy of `checkpoint` on this device and inference path, with its step
+    /// count ([`load_acting_policy`]).
+    pub fn acting_policy(
+        &self,
+        checkpoint: &std::path::Path,
+        steps: Option<usize>,
+    ) -> anyhow::Result<(Policy, usize)> {
+        load_acting_policy(checkpoint, steps, self.inference, &self.device.device)
+    }
+}
+
 /// The acting (EMA) policy of a checkpoint or run folder, and the Euler step count to use:
 /// `steps`, or the checkpoint's `policy.num_inference_steps`; DiT-X runs on `inference` on the
 /// CPU.
@@ -76,6 +101,15 @@ pub fn text_encoder(
     Ok(Some(std::sync::Arc::new(enc)))
 }
 
+/// The names of the built-in config presets (`maniflow::config::PRESETS`), comma-separated.
+pub fn preset_names() -> String {
+    maniflow::config::PRESETS
+        .iter()
+        .map(|(name, _)| *name)
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// A one-line fix for the errors users commonly hit.
 pub fn hint(err: &anyhow::Error) -> Option<String> {
     let lib = err.chain().find_map(|e| e.downcast_ref::<Error>())?;
@@ -85,11 +119,7 @@ pub fn hint(err: &anyhow::Error) -> Option<String> {
         Error::Config { key, .. } => format!("fix `{key}` in the config file or pass --set {key}=VALUE"),
         Error::ConfigParse { .. } => format!(
             "see configs/*.toml for every key and its default; presets: {}",
-            maniflow::config::PRESETS
-                .iter()
-                .map(|(name, _)| *name)
-                .collect::<Vec<_>>()
-                .join(", ")
+            preset_names()
         ),
         Error::Dataset { .. } => "`maniflow data inspect PATH` lists the episodes, keys and shapes of a replay buffer".into(),
         Error::Shape { .. } => "the checkpoint's config.toml gives the expected shapes (policy.* and encoder.*)".into(),

@@ -34,13 +34,9 @@ pub struct Args {
     /// Output file: `action_pred` [B, horizon, action_dim] and `action` [B, n_action_steps, action_dim].
     #[arg(long)]
     pub out: PathBuf,
-    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
-    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
-    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
-    pub inference: maniflow::nn::inference::InferencePath,
-    /// Device: cpu or cuda[:N].
-    #[arg(long, default_value = "cpu")]
-    pub device: crate::device::DeviceArg,
+    /// Where the policy runs (`--inference`, `--device`).
+    #[command(flatten)]
+    pub runtime: super::Runtime,
 }
 
 fn take(
@@ -63,10 +59,10 @@ fn take(
 /// Runs `maniflow predict`.
 pub fn run(args: Args) -> Result<()> {
     anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
-    let device = args.device.device.clone();
+    let device = args.runtime.device.device.clone();
     let dir = checkpoint::resolve(&args.checkpoint)?;
     let mut policy = checkpoint::load_policy(&dir, &device)
-        .and_then(|p| p.with_inference(args.inference))
+        .and_then(|p| p.with_inference(args.runtime.inference))
         .with_context(|| format!("loading {}", dir.display()))?;
     if let Some(enc) = super::text_encoder(&policy.config, Some(&dir))? {
         policy = policy.with_text_encoder(enc)?;

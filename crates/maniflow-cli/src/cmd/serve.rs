@@ -55,26 +55,21 @@ pub struct Args {
     /// Seconds a connection may stay silent before the server closes it.
     #[arg(long, default_value_t = 600.0)]
     pub idle_timeout_s: f64,
-    /// DiT-X on the CPU: `engine` (f32 weights, the default), `engine-bf16` (bfloat16 weights:
-    /// about half the time per step, about 3 significant digits) or `burn` (Burn's own ops).
-    #[arg(long, default_value_t = maniflow::nn::inference::InferencePath::Engine)]
-    pub inference: maniflow::nn::inference::InferencePath,
-    /// Device: cpu or cuda[:N].
-    #[arg(long, default_value = "cpu")]
-    pub device: crate::device::DeviceArg,
+    /// Where the policy runs (`--inference`, `--device`).
+    #[command(flatten)]
+    pub runtime: super::Runtime,
 }
 
 /// Builds the server for `args` (shared with `eval --env metaworld:...`).
 pub fn build(args: &Args) -> Result<PolicyServer> {
     anyhow::ensure!(args.steps != Some(0), "--steps must be at least 1");
-    let device = args.device.device.clone();
+    let device = args.runtime.device.device.clone();
     let execution = match args.execution.as_str() {
         "chunk" => Execution::Chunk,
         "ensemble" => Execution::Ensemble { k: args.ensemble_k },
         other => bail!("unknown --execution `{other}` (expected chunk or ensemble)"),
     };
-    let (policy, steps) =
-        super::load_acting_policy(&args.checkpoint, args.steps, args.inference, &device)?;
+    let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
     anyhow::ensure!(args.max_batch >= 1, "--max-batch must be at least 1");
     anyhow::ensure!(args.max_queue >= 1, "--max-queue must be at least 1");
     anyhow::ensure!(

@@ -1,7 +1,8 @@
-//! `maniflow sim`: scripted-expert demonstrations from the built-in simulator.
+//! Scripted-expert demonstrations from the built-in simulator (`maniflow demos --env
+//! sim:<task>`, and the quickstart's data).
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use maniflow::data::{ArrayF32, ArrayU8, ReplayBuffer};
@@ -9,36 +10,6 @@ use maniflow::features::{keys, Storage};
 
 use crate::envs::SimView;
 use maniflow_sim::record_expert;
-
-/// Simulator subcommands.
-#[derive(clap::Subcommand, Debug)]
-pub enum Command {
-    /// Record successful scripted-expert episodes as a zarr replay buffer (DP3 layout).
-    Demos(DemosArgs),
-}
-
-/// Arguments of `maniflow sim demos`.
-#[derive(clap::Args, Debug)]
-pub struct DemosArgs {
-    /// Task name (see `maniflow sim demos --task list`).
-    #[arg(long)]
-    pub task: String,
-    /// Successful episodes to record.
-    #[arg(long)]
-    pub episodes: usize,
-    /// Seed of the first episode (episode seeds are consecutive).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Output `.zarr` folder (must not exist).
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Record xyz + rgb points.
-    #[arg(long)]
-    pub rgb: bool,
-    /// What the demonstrations observe: `point_cloud` or `image` (84 x 84 RGB camera).
-    #[arg(long, value_enum, default_value_t = Modality::PointCloud)]
-    pub modality: Modality,
-}
 
 /// The visual observation of recorded demonstrations.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,25 +27,6 @@ impl Modality {
         match self {
             Modality::PointCloud => SimView::Cloud { rgb },
             Modality::Image => SimView::Image(crate::envs::SIM_IMAGE),
-        }
-    }
-}
-
-/// Runs a `maniflow sim` subcommand.
-pub fn run(cmd: Command) -> Result<()> {
-    match cmd {
-        Command::Demos(a) => {
-            let view = a.modality.view(a.rgb);
-            let stats = write_demos(&a.task, a.episodes, a.seed, &a.out, view, true)?;
-            println!(
-                "wrote {} ({} episodes, {} frames; expert solved {}/{} attempts)",
-                a.out.display(),
-                a.episodes,
-                stats.frames,
-                a.episodes,
-                stats.attempts
-            );
-            Ok(())
         }
     }
 }

@@ -9,13 +9,19 @@ use maniflow::train::{train, TrainEvent, TrainOptions, TrainSummary};
 use maniflow::weights::write_atomic;
 use maniflow::Config;
 
+/// The help of `train --config`, listing the presets.
+fn config_help() -> String {
+    format!(
+        "Config file or preset name ({}). With --resume, defaults to the run folder's config.toml",
+        super::preset_names()
+    )
+}
+
 /// Arguments of `maniflow train`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Config file or preset name (tiny, small, sim, sim_image, metaworld, metaworld_cpu, adroit,
-    /// dexart, robotwin1, robotwin2; the list is `maniflow::config::PRESETS`).
-    /// With --resume, defaults to the run folder's config.toml.
-    #[arg(long)]
+    // The help names every preset of `maniflow::config::PRESETS`.
+    #[arg(long, value_name = "FILE|PRESET", help = config_help())]
     pub config: Option<String>,
     /// Override a config key, e.g. --set model.n_layer=4 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
