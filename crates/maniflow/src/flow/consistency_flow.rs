@@ -22,49 +22,41 @@ use super::flow_matching::FlowPrediction;
 use super::meanflow::{interval_targets, Interval};
 use super::sampling::{euler_sample, euler_sample_predicted_chunks, DtMode};
 use super::standard_normal;
-use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
+use super::time_sampler::{sampler_settings, TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::CachedNetwork;
 use super::{
-    column, interpolate, lift, straight_path, two_part_mse, LossInputs, LossParts, Objective,
-    ObjectiveSettings, ObjectiveSpec,
+    column, interpolate, regress, straight_path, two_part_mse, LossInputs, LossParts, Objective,
+    ObjectiveSettings, ObjectiveSpec, Regression,
 };
 use crate::config::{finite, positive, unit_interval};
 use crate::error::{Error, Result};
 use crate::nn::trunk::{Context, Trunk};
 
-/// Settings of the ManiFlow objective (`[objective]` with `kind = "maniflow"`, SPEC section 2).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ConsistencyFlowConfig {
-    /// Fraction of each batch used for flow matching (the first rows).
-    pub flow_batch_ratio: f64,
-    /// Fraction used for consistency training (the last rows).
-    pub consistency_batch_ratio: f64,
-    /// T of the discrete consistency time grid.
-    pub denoise_timesteps: usize,
-    /// Time sampler of the flow-matching part.
-    pub t_sampler_flow: TimeSamplerKind,
-    /// Time sampler of the consistency part.
-    pub t_sampler_consistency: TimeSamplerKind,
-    /// How dt is fed to the network.
-    pub dt_mode: DtMode,
-    /// Beta sampler alpha.
-    pub beta_alpha: f64,
-    /// Beta sampler beta.
-    pub beta_beta: f64,
-    /// Beta sampler scale (cut-off below 1).
-    pub beta_scale: f64,
-    /// Logit-normal location.
-    pub lognorm_m: f64,
-    /// Logit-normal scale.
-    pub lognorm_s: f64,
-    /// Mode sampler scale.
-    pub mode_s: f64,
-    /// Target of the consistency rows: `teacher` (ManiFlow's, the paper's) or `meanflow`.
-    pub consistency_target: ConsistencyTarget,
-    /// What the network outputs: the average velocity (the paper's) or the chunk it leads to
-    /// (`sample`; with the `teacher` target only).
-    pub prediction: FlowPrediction,
+sampler_settings! {
+    /// Settings of the ManiFlow objective (`[objective]` with `kind = "maniflow"`, SPEC section
+    /// 2).
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields, default)]
+    pub struct ConsistencyFlowConfig {
+        /// Fraction of each batch used for flow matching (the first rows).
+        pub flow_batch_ratio: f64,
+        /// Fraction used for consistency training (the last rows).
+        pub consistency_batch_ratio: f64,
+        /// T of the discrete consistency time grid.
+        pub denoise_timesteps: usize,
+        /// Time sampler of the flow-matching part.
+        pub t_sampler_flow: TimeSamplerKind,
+        /// Time sampler of the consistency part.
+        pub t_sampler_consistency: TimeSamplerKind,
+        /// How dt is fed to the network.
+        pub dt_mode: DtMode,
+    } {
+        /// Target of the consistency rows: `teacher` (ManiFlow's, the paper's) or `meanflow`.
+        pub consistency_target: ConsistencyTarget,
+        /// What the network outputs: the average velocity (the paper's) or the chunk it leads
+        /// to (`sample`; with the `teacher` target only).
+        pub prediction: FlowPrediction,
+    }
 }
 
 /// Where the consistency rows of a ManiFlow batch get their regression target.
@@ -85,37 +77,23 @@ pub enum ConsistencyTarget {
 
 impl Default for ConsistencyFlowConfig {
     fn default() -> Self {
-        Self {
+        sampler_settings!(@defaults Self {
             flow_batch_ratio: 0.75,
             consistency_batch_ratio: 0.25,
             denoise_timesteps: 10,
             t_sampler_flow: TimeSamplerKind::Beta,
             t_sampler_consistency: TimeSamplerKind::Discrete,
             dt_mode: DtMode::Relative,
-            beta_alpha: 1.0,
-            beta_beta: 1.5,
-            beta_scale: 0.999,
-            lognorm_m: 0.0,
-            lognorm_s: 1.0,
-            mode_s: 1.29,
             consistency_target: ConsistencyTarget::Teacher,
             prediction: FlowPrediction::Velocity,
-        }
+        })
     }
 }
 
 impl ConsistencyFlowConfig {
     /// The parameters of both time samplers.
     pub fn sampler_params(&self) -> TimeSamplerParams {
-        TimeSamplerParams {
-            beta_alpha: self.beta_alpha,
-            beta_beta: self.beta_beta,
-            beta_scale: self.beta_scale,
-            lognorm_m: self.lognorm_m,
-            lognorm_s: self.lognorm_s,
-            mode_s: self.mode_s,
-            discrete_steps: self.denoise_timesteps,
-        }
+        self.time_sampler_params(self.denoise_timesteps)
     }
 }
 
@@ -380,38 +358,33 @@ impl Objective for ConsistencyFlowObjective {
     /// MeanFlow target, the online network's JVP; no gradient either way), and regresses the
     /// online network's velocity onto them.
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
-        let device = inputs.actions.device();
-        let plain = device.clone().inner();
-        let [b, h, a] = inputs.actions.dims();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(inputs.seed);
-        let draws = self.draw(&mut rng, b, h * a);
-        let actions = inputs.actions.inner().to_device(&plain);
-        let (x_t, t, dt_in, target) = match self.cfg.consistency_target {
-            ConsistencyTarget::Teacher => {
-                self.inputs_and_targets(inputs.teacher, inputs.context.detached(), actions, &draws)
-            }
-            ConsistencyTarget::Meanflow => {
-                // The online network's current weights, off the autodiff graph.
-                let Trunk::Ditx(online) = inputs.online else {
-                    unreachable!(
-                        "config validation refuses ManiFlow on a network without a step input"
+        let (pred, target, n_flow) = regress(inputs, |batch| {
+            let [b, h, a] = batch.dims();
+            let mut rng = rand::rngs::StdRng::seed_from_u64(batch.seed);
+            let draws = self.draw(&mut rng, b, h * a);
+            let context = batch.context.detached();
+            let (x, t, step, target) = match self.cfg.consistency_target {
+                ConsistencyTarget::Teacher => {
+                    self.inputs_and_targets(batch.teacher, context, batch.actions, &draws)
+                }
+                ConsistencyTarget::Meanflow => {
+                    // The online network's current weights, off the autodiff graph.
+                    let Trunk::Ditx(online) = batch.online else {
+                        unreachable!(
+                            "config validation refuses ManiFlow on a network without a step input"
+                        )
+                    };
+                    self.meanflow_inputs_and_targets(
+                        &online.valid(),
+                        context,
+                        batch.actions,
+                        &draws,
                     )
-                };
-                self.meanflow_inputs_and_targets(
-                    &online.valid(),
-                    inputs.context.detached(),
-                    actions,
-                    &draws,
-                )
-            }
-        };
-        let pred = inputs.online.forward(
-            lift(x_t, &device),
-            lift(t, &device),
-            lift(dt_in, &device),
-            &inputs.context,
-        );
-        self.loss_parts(pred, lift(target, &device), draws.n_flow)
+                }
+            };
+            (Regression { x, t, step, target }, draws.n_flow)
+        });
+        self.loss_parts(pred, target, n_flow)
     }
 
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {

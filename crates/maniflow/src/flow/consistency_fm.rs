@@ -20,8 +20,8 @@ use super::sampling::euler_sample_with;
 use super::standard_normal;
 use super::CachedNetwork;
 use super::{
-    column, interpolate, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
-    ObjectiveSpec,
+    column, interpolate, lift, regress, LossInputs, LossPart, LossParts, Objective,
+    ObjectiveSettings, ObjectiveSpec, Regression,
 };
 use crate::config::{finite, positive};
 use crate::error::{Error, Result};
@@ -111,53 +111,59 @@ impl Objective for ConsistencyFmObjective {
         &["f", "v"]
     }
 
+    /// The online velocity `v_t` regresses the EMA velocity `v_r` (the `v` part); the `f` part
+    /// compares the segment-end predictions made from them.
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
         let device = inputs.actions.device();
-        let plain = device.clone().inner();
         let [b, h, a] = inputs.actions.dims();
-        let (noise, t) = self.draw(inputs.seed, b, h * a);
         let delta = self.cfg.delta as f32;
-        let r: Vec<f32> = t.iter().map(|t| (t + delta).min(1.0)).collect();
-        let s: Vec<f32> = t.iter().map(|&t| self.segment_end(t)).collect();
-        let col = |v: &[f32]| column(v, &plain);
-        let x1 = inputs.actions.inner().to_device(&plain);
-        let x0 = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
-        let at = |v: &[f32]| interpolate(x0.clone(), x1.clone(), col(v).reshape([b, 1, 1]));
-        let (x_t, x_r, x_s) = (at(&t), at(&r), at(&s));
-        let zeros = Tensor::<1>::zeros([b], &plain);
-        // EMA side, no gradient: f at r (or the exact segment end at and past the boundary).
-        let v_r = inputs.teacher.forward(
-            x_r.clone(),
-            col(&r),
-            zeros.clone(),
-            &inputs.context.detached(),
-        );
-        let boundary = self.cfg.boundary as f32;
-        let past: Vec<f32> = r.iter().map(|r| f32::from(*r >= boundary)).collect();
-        let past3 = col(&past).reshape([b, 1, 1]);
-        let s_minus_r: Vec<f32> = s.iter().zip(&r).map(|(s, r)| s - r).collect();
-        let f_r_euler = x_r + v_r.clone() * col(&s_minus_r).reshape([b, 1, 1]);
-        let f_r = f_r_euler * (past3.clone().neg() + 1.0) + x_s * past3;
-        // Velocity term only well inside a segment and before the boundary.
-        let keep: Vec<f32> = t
-            .iter()
-            .zip(&s)
-            .map(|(t, s)| f32::from(*t < boundary && s - t > 1.01 * delta))
-            .collect();
-        let n_keep = keep.iter().filter(|k| **k > 0.0).count();
-        // Online side.
-        let v_t = inputs.online.forward(
-            lift(x_t.clone(), &device),
-            lift(col(&t), &device),
-            lift(zeros, &device),
-            &inputs.context,
-        );
-        let s_minus_t: Vec<f32> = s.iter().zip(&t).map(|(s, t)| s - t).collect();
-        let f_t =
-            lift(x_t, &device) + v_t.clone() * lift(col(&s_minus_t).reshape([b, 1, 1]), &device);
+        // Online side: v_t; its target is the EMA side's v_r (masked below).
+        let (v_t, v_r, (x_t, s_minus_t, f_r, keep, n_keep)) = regress(inputs, |batch| {
+            let (noise, t) = self.draw(batch.seed, b, h * a);
+            let r: Vec<f32> = t.iter().map(|t| (t + delta).min(1.0)).collect();
+            let s: Vec<f32> = t.iter().map(|&t| self.segment_end(t)).collect();
+            let x1 = batch.actions;
+            let plain = x1.device();
+            let col = |v: &[f32]| column(v, &plain);
+            let x0 = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
+            let at = |v: &[f32]| interpolate(x0.clone(), x1.clone(), col(v).reshape([b, 1, 1]));
+            let (x_t, x_r, x_s) = (at(&t), at(&r), at(&s));
+            let zeros = Tensor::<1>::zeros([b], &plain);
+            // EMA side, no gradient: f at r (or the exact segment end at and past the boundary).
+            let v_r = batch.teacher.forward(
+                x_r.clone(),
+                col(&r),
+                zeros.clone(),
+                &batch.context.detached(),
+            );
+            let boundary = self.cfg.boundary as f32;
+            let past: Vec<f32> = r.iter().map(|r| f32::from(*r >= boundary)).collect();
+            let past3 = col(&past).reshape([b, 1, 1]);
+            let s_minus_r: Vec<f32> = s.iter().zip(&r).map(|(s, r)| s - r).collect();
+            let f_r_euler = x_r + v_r.clone() * col(&s_minus_r).reshape([b, 1, 1]);
+            let f_r = f_r_euler * (past3.clone().neg() + 1.0) + x_s * past3;
+            // Velocity term only well inside a segment and before the boundary.
+            let keep: Vec<f32> = t
+                .iter()
+                .zip(&s)
+                .map(|(t, s)| f32::from(*t < boundary && s - t > 1.01 * delta))
+                .collect();
+            let n_keep = keep.iter().filter(|k| **k > 0.0).count();
+            let s_minus_t: Vec<f32> = s.iter().zip(&t).map(|(s, t)| s - t).collect();
+            let online = Regression {
+                x: x_t.clone(),
+                t: col(&t),
+                step: zeros,
+                target: v_r,
+            };
+            let s_minus_t = col(&s_minus_t).reshape([b, 1, 1]);
+            let keep3 = col(&keep).reshape([b, 1, 1]);
+            (online, (x_t, s_minus_t, f_r, keep3, n_keep))
+        });
+        let f_t = lift(x_t, &device) + v_t.clone() * lift(s_minus_t, &device);
         let loss_f = (f_t - lift(f_r, &device)).square().mean();
-        let keep3 = lift(col(&keep).reshape([b, 1, 1]), &device);
-        let sq_v = (v_t - lift(v_r, &device)).square() * keep3;
+        let keep3 = lift(keep, &device);
+        let sq_v = (v_t - v_r).square() * keep3;
         let loss_v = if n_keep == 0 {
             sq_v.sum() * 0.0
         } else {
@@ -201,8 +207,7 @@ impl ObjectiveSpec for ConsistencyFmObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::flow::test_nets::constant_velocity_net;
-    use crate::nn::trunk::{Context, Trunk};
+    use crate::flow::test_nets::{constant_velocity_net, loss_on, two_chunks};
     use burn::tensor::Device;
 
     #[test]
@@ -227,10 +232,7 @@ mod tests {
             ..ConsistencyFmConfig::default()
         };
         let obj = ConsistencyFmObjective::new(&cfg);
-        let actions = Tensor::<3>::from_data(
-            TensorData::new(vec![0.1f32, -0.2, 0.4, 0.9], [2, 1, 2]),
-            &device,
-        );
+        let actions = two_chunks([0.1, -0.2, 0.4, 0.9], &device);
         let (noise, t) = obj.draw(9, 2, 2);
         let x1 = [0.1f32, -0.2, 0.4, 0.9];
         let mut want = 0f64;
@@ -241,13 +243,7 @@ mod tests {
             let d = (t[row] - r) * (x1[i] - noise[i]) + (r - t[row]) * v[i % 2];
             want += (d as f64).powi(2) / 4.0;
         }
-        let parts = obj.loss(LossInputs {
-            online: Trunk::Ditx(&net),
-            teacher: Trunk::Ditx(&net),
-            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
-            actions,
-            seed: 9,
-        });
+        let parts = loss_on(&obj, &net, actions, 9);
         let got = parts.values();
         assert_eq!(got[0].0, "f");
         assert!(

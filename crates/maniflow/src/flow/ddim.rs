@@ -15,7 +15,8 @@ use serde::{Deserialize, Serialize};
 use super::standard_normal;
 use super::CachedNetwork;
 use super::{
-    column, lift, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec,
+    column, mse_part, regress, LossInputs, LossParts, Objective, ObjectiveSettings, ObjectiveSpec,
+    Regression,
 };
 use crate::config::positive;
 use crate::error::{Error, Result};
@@ -168,36 +169,27 @@ impl Objective for DdimObjective {
 
     /// `|net(x_k, k / T, 0) - target|^2` with target e (epsilon) or a (sample).
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
-        let device = inputs.actions.device();
-        let plain = device.clone().inner();
-        let [b, h, a] = inputs.actions.dims();
-        let (noise, k) = self.draw(inputs.seed, b, h * a);
-        let clean = inputs.actions.inner().to_device(&plain);
-        let e = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
-        let col = |f: &dyn Fn(usize) -> f64| {
-            column(&k.iter().map(|&k| f(k) as f32).collect::<Vec<_>>(), &plain)
-        };
-        let sa = col(&|k| self.alpha_bar(k).sqrt()).reshape([b, 1, 1]);
-        let sn = col(&|k| (1.0 - self.alpha_bar(k)).sqrt()).reshape([b, 1, 1]);
-        let x_k = clean.clone() * sa + e.clone() * sn;
-        let t = col(&|k| k as f64 / self.cfg.num_train_timesteps as f64);
-        let target = match self.cfg.prediction {
-            Prediction::Epsilon => e,
-            Prediction::Sample => clean,
-        };
-        let pred = inputs.online.forward(
-            lift(x_k, &device),
-            lift(t, &device),
-            lift(Tensor::zeros([b], &plain), &device),
-            &inputs.context,
-        );
-        LossParts {
-            parts: vec![LossPart {
-                name: "mse",
-                mean: (pred - lift(target, &device)).square().mean(),
-                count: b * h * a,
-            }],
-        }
+        let (pred, target, ()) = regress(inputs, |batch| {
+            let [b, h, a] = batch.dims();
+            let (noise, k) = self.draw(batch.seed, b, h * a);
+            let clean = batch.actions;
+            let plain = clean.device();
+            let e = Tensor::<3>::from_data(TensorData::new(noise, [b, h, a]), &plain);
+            let col = |f: &dyn Fn(usize) -> f64| {
+                column(&k.iter().map(|&k| f(k) as f32).collect::<Vec<_>>(), &plain)
+            };
+            let sa = col(&|k| self.alpha_bar(k).sqrt()).reshape([b, 1, 1]);
+            let sn = col(&|k| (1.0 - self.alpha_bar(k)).sqrt()).reshape([b, 1, 1]);
+            let x = clean.clone() * sa + e.clone() * sn;
+            let t = col(&|k| k as f64 / self.cfg.num_train_timesteps as f64);
+            let step = Tensor::zeros([b], &plain);
+            let target = match self.cfg.prediction {
+                Prediction::Epsilon => e,
+                Prediction::Sample => clean,
+            };
+            (Regression { x, t, step, target }, ())
+        });
+        mse_part("mse", pred, target)
     }
 
     fn check_steps(&self, steps: usize) -> std::result::Result<(), String> {
@@ -269,8 +261,7 @@ impl ObjectiveSpec for DdimObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::flow::test_nets::constant_velocity_net;
-    use crate::nn::trunk::{Context, Trunk};
+    use crate::flow::test_nets::{constant_velocity_net, loss_on, sampled, two_chunks};
     use burn::tensor::Device;
 
     #[test]
@@ -308,34 +299,19 @@ mod tests {
         let v = [0.5f32, -1.0];
         let net = constant_velocity_net(v, &device);
         let obj = DdimObjective::new(&DdimConfig::default());
-        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
-        let x0 = Tensor::<3>::from_data(TensorData::new(vec![0.3f32, 3.0], [1, 1, 2]), &device);
-        let got = obj
-            .sample(&mut CachedNetwork::new(&net, &ctx), x0, 1)
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap();
+        let got = sampled(&obj, &net, [0.3, 3.0], 1);
         let a0 = obj.alpha_bar(0);
         let want0 = ((0.3 - (1.0 - a0).sqrt() * 0.5) / a0.sqrt()) as f32;
         assert!((got[0] - want0).abs() < 1e-5, "{got:?} vs {want0}");
         assert_eq!(got[1], 1.0, "clipped");
         // Training: the loss of a network predicting the constant v is |v - e|^2.
-        let actions = Tensor::<3>::from_data(
-            TensorData::new(vec![0.1f32, -0.2, 0.4, 0.9], [2, 1, 2]),
-            &device,
-        );
+        let actions = two_chunks([0.1, -0.2, 0.4, 0.9], &device);
         let (noise, _) = obj.draw(5, 2, 2);
         let want: f64 = (0..4)
             .map(|i| ((v[i % 2] - noise[i]) as f64).powi(2))
             .sum::<f64>()
             / 4.0;
-        let parts = obj.loss(LossInputs {
-            online: Trunk::Ditx(&net),
-            teacher: Trunk::Ditx(&net),
-            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
-            actions,
-            seed: 5,
-        });
+        let parts = loss_on(&obj, &net, actions, 5);
         assert!((parts.values()[0].1 - want).abs() < 1e-5);
     }
 }

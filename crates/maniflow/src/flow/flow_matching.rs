@@ -15,11 +15,11 @@ use serde::{Deserialize, Serialize};
 
 use super::sampling::{euler_sample_predicted_chunks, euler_sample_with};
 use super::standard_normal;
-use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
+use super::time_sampler::{sampler_settings, TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::CachedNetwork;
 use super::{
-    lift, straight_path, LossInputs, LossPart, LossParts, Objective, ObjectiveSettings,
-    ObjectiveSpec,
+    mse_part, regress, straight_path, LossInputs, LossParts, Objective, ObjectiveSettings,
+    ObjectiveSpec, Regression,
 };
 use crate::error::{Error, Result};
 
@@ -33,59 +33,36 @@ pub enum FlowPrediction {
     Sample,
 }
 
-/// Settings of flow matching (`[objective]` with `kind = "flow"`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct FlowMatchingConfig {
-    /// Distribution of t (default: ManiFlow's flow-row sampler, so that the comparison isolates
-    /// the consistency rows).
-    pub t_sampler: TimeSamplerKind,
-    /// Beta sampler alpha.
-    pub beta_alpha: f64,
-    /// Beta sampler beta.
-    pub beta_beta: f64,
-    /// Beta sampler scale (cut-off below 1).
-    pub beta_scale: f64,
-    /// Logit-normal location.
-    pub lognorm_m: f64,
-    /// Logit-normal scale.
-    pub lognorm_s: f64,
-    /// Mode sampler scale.
-    pub mode_s: f64,
-    /// T of the `discrete` sampler's grid.
-    pub discrete_steps: usize,
-    /// What the network outputs: the velocity, or the clean chunk.
-    pub prediction: FlowPrediction,
+sampler_settings! {
+    /// Settings of flow matching (`[objective]` with `kind = "flow"`).
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields, default)]
+    pub struct FlowMatchingConfig {
+        /// Distribution of t (default: ManiFlow's flow-row sampler, so that the comparison
+        /// isolates the consistency rows).
+        pub t_sampler: TimeSamplerKind,
+    } {
+        /// T of the `discrete` sampler's grid.
+        pub discrete_steps: usize,
+        /// What the network outputs: the velocity, or the clean chunk.
+        pub prediction: FlowPrediction,
+    }
 }
 
 impl Default for FlowMatchingConfig {
     fn default() -> Self {
-        Self {
+        sampler_settings!(@defaults Self {
             t_sampler: TimeSamplerKind::Beta,
-            beta_alpha: 1.0,
-            beta_beta: 1.5,
-            beta_scale: 0.999,
-            lognorm_m: 0.0,
-            lognorm_s: 1.0,
-            mode_s: 1.29,
             discrete_steps: 10,
             prediction: FlowPrediction::Velocity,
-        }
+        })
     }
 }
 
 impl FlowMatchingConfig {
     /// The parameters of the time sampler.
     pub fn sampler_params(&self) -> TimeSamplerParams {
-        TimeSamplerParams {
-            beta_alpha: self.beta_alpha,
-            beta_beta: self.beta_beta,
-            beta_scale: self.beta_scale,
-            lognorm_m: self.lognorm_m,
-            lognorm_s: self.lognorm_s,
-            mode_s: self.mode_s,
-            discrete_steps: self.discrete_steps,
-        }
+        self.time_sampler_params(self.discrete_steps)
     }
 }
 
@@ -136,29 +113,19 @@ impl Objective for FlowMatchingObjective {
     /// `|v(x_t, t, 0) - (x1 - x0)|^2` averaged over the batch, `x_t = (1 - t) x0 + t x1`; with
     /// sample prediction `|x1_hat(x_t, t, 0) - x1|^2`.
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
-        let device = inputs.actions.device();
-        let plain = device.clone().inner();
-        let [b, h, a] = inputs.actions.dims();
-        let (noise, t) = self.draw(inputs.seed, b, h * a);
-        let x1 = inputs.actions.inner().to_device(&plain);
-        let (x0, t, x_t) = straight_path(&noise, &t, &x1);
-        let target = match self.prediction {
-            FlowPrediction::Velocity => x1 - x0,
-            FlowPrediction::Sample => x1,
-        };
-        let pred = inputs.online.forward(
-            lift(x_t, &device),
-            lift(t, &device),
-            lift(Tensor::zeros([b], &plain), &device),
-            &inputs.context,
-        );
-        LossParts {
-            parts: vec![LossPart {
-                name: "flow",
-                mean: (pred - lift(target, &device)).square().mean(),
-                count: b * h * a,
-            }],
-        }
+        let (pred, target, ()) = regress(inputs, |batch| {
+            let [b, h, a] = batch.dims();
+            let (noise, t) = self.draw(batch.seed, b, h * a);
+            let x1 = batch.actions;
+            let (x0, t, x) = straight_path(&noise, &t, &x1);
+            let step = Tensor::zeros([b], &x1.device());
+            let target = match self.prediction {
+                FlowPrediction::Velocity => x1 - x0,
+                FlowPrediction::Sample => x1,
+            };
+            (Regression { x, t, step, target }, ())
+        });
+        mse_part("flow", pred, target)
     }
 
     fn reads_step_input(&self) -> bool {
@@ -187,9 +154,8 @@ impl ObjectiveSpec for FlowMatchingObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::flow::test_nets::constant_velocity_net;
-    use crate::nn::trunk::{Context, Trunk};
-    use burn::tensor::{Device, TensorData};
+    use crate::flow::test_nets::{constant_velocity_net, loss_on, sampled, two_chunks};
+    use burn::tensor::Device;
 
     #[test]
     fn loss_is_the_velocity_error_against_x1_minus_x0() {
@@ -197,10 +163,7 @@ mod tests {
         let v = [0.5f32, -1.0];
         let net = constant_velocity_net(v, &device);
         let obj = FlowMatchingObjective::new(&FlowMatchingConfig::default());
-        let actions = Tensor::<3>::from_data(
-            TensorData::new(vec![0.0f32, 1.0, 2.0, -2.0], [2, 1, 2]),
-            &device,
-        );
+        let actions = two_chunks([0.0, 1.0, 2.0, -2.0], &device);
         let (noise, t) = obj.draw(7, 2, 2);
         assert!(t.iter().all(|t| (0.0..=0.999).contains(t)));
         let x1 = [0.0f32, 1.0, 2.0, -2.0];
@@ -208,13 +171,7 @@ mod tests {
             .map(|i| ((v[i % 2] - (x1[i] - noise[i])) as f64).powi(2))
             .sum::<f64>()
             / 4.0;
-        let parts = obj.loss(LossInputs {
-            online: Trunk::Ditx(&net),
-            teacher: Trunk::Ditx(&net),
-            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
-            actions,
-            seed: 7,
-        });
+        let parts = loss_on(&obj, &net, actions, 7);
         let got = parts.values();
         assert_eq!(got[0].0, "flow");
         assert!((got[0].1 - want).abs() < 1e-5, "{got:?} vs {want}");
@@ -226,14 +183,8 @@ mod tests {
         let device = Device::flex();
         let net = constant_velocity_net([0.5, -1.0], &device);
         let obj = FlowMatchingObjective::new(&FlowMatchingConfig::default());
-        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
-        let x0 = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0], [1, 1, 2]), &device);
         for steps in [1, 4] {
-            let x = obj
-                .sample(&mut CachedNetwork::new(&net, &ctx), x0.clone(), steps)
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap();
+            let x = sampled(&obj, &net, [1.0, 2.0], steps);
             assert!(
                 (x[0] - 1.5).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5,
                 "{x:?}"
@@ -241,28 +192,28 @@ mod tests {
         }
     }
 
+    /// A network that always predicts the chunk `[0.5, -1]`, and flow matching with sample
+    /// prediction.
+    fn sample_predicting(device: &Device) -> (crate::nn::ditx::Ditx, FlowMatchingObjective) {
+        let net = constant_velocity_net([0.5, -1.0], device);
+        let obj = FlowMatchingObjective::new(&FlowMatchingConfig {
+            prediction: FlowPrediction::Sample,
+            ..FlowMatchingConfig::default()
+        });
+        (net, obj)
+    }
+
     /// With sample prediction the loss is the error of the network's output against the clean
     /// chunk itself, whatever the noise and t.
     #[test]
     fn sample_prediction_loss_is_the_error_against_x1() {
         let device = Device::flex();
-        let c = [0.5f32, -1.0];
-        let net = constant_velocity_net(c, &device);
-        let obj = FlowMatchingObjective::new(&FlowMatchingConfig {
-            prediction: FlowPrediction::Sample,
-            ..FlowMatchingConfig::default()
-        });
+        let (net, obj) = sample_predicting(&device);
         let x1 = [0.0f32, 1.0, 2.0, -2.0];
-        let actions = Tensor::<3>::from_data(TensorData::new(x1.to_vec(), [2, 1, 2]), &device);
+        let actions = two_chunks(x1, &device);
         // (0.5 - 0)^2 + (-1 - 1)^2 + (0.5 - 2)^2 + (-1 + 2)^2 = 0.25 + 4 + 2.25 + 1, over 4.
         let want = 7.5 / 4.0;
-        let parts = obj.loss(LossInputs {
-            online: Trunk::Ditx(&net),
-            teacher: Trunk::Ditx(&net),
-            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
-            actions,
-            seed: 7,
-        });
+        let parts = loss_on(&obj, &net, actions, 7);
         let got = parts.values();
         assert!((got[0].1 - want).abs() < 1e-5, "{got:?} vs {want}");
     }
@@ -274,20 +225,9 @@ mod tests {
     #[test]
     fn sample_prediction_sampling_lands_on_the_predicted_chunk() {
         let device = Device::flex();
-        let c = [0.5f32, -1.0];
-        let net = constant_velocity_net(c, &device);
-        let obj = FlowMatchingObjective::new(&FlowMatchingConfig {
-            prediction: FlowPrediction::Sample,
-            ..FlowMatchingConfig::default()
-        });
-        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
-        let x0 = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0], [1, 1, 2]), &device);
+        let (net, obj) = sample_predicting(&device);
         for steps in [1, 2, 4, 10] {
-            let x = obj
-                .sample(&mut CachedNetwork::new(&net, &ctx), x0.clone(), steps)
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap();
+            let x = sampled(&obj, &net, [1.0, 2.0], steps);
             assert!(
                 (x[0] - 0.5).abs() < 1e-5 && (x[1] + 1.0).abs() < 1e-5,
                 "{steps} steps: {x:?}"

@@ -24,8 +24,8 @@ use super::sampling::euler_sample;
 use super::standard_normal;
 use super::time_sampler::{TimeSampler, TimeSamplerKind, TimeSamplerParams};
 use super::{
-    column, lift, straight_path, CachedNetwork, DtMode, LossInputs, LossPart, LossParts, Objective,
-    ObjectiveSettings, ObjectiveSpec,
+    column, regress, straight_path, CachedNetwork, DtMode, LossInputs, LossPart, LossParts,
+    Objective, ObjectiveSettings, ObjectiveSpec, Regression,
 };
 use crate::error::{Error, Result};
 use crate::nn::ditx::Ditx;
@@ -270,30 +270,27 @@ impl Objective for MeanFlowObjective {
     /// Draws noise, t and s from `seed`, builds the targets with the online network's JVP
     /// (current weights, no gradient), and regresses the online network onto them.
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
-        let device = inputs.actions.device();
-        let plain = device.clone().inner();
-        let [b, h, a] = inputs.actions.dims();
-        let draws = self.draw(inputs.seed, b, h * a);
-        // The online network's current weights, off the autodiff graph.
-        let frozen = match inputs.online {
-            Trunk::Ditx(net) => net.valid(),
-            Trunk::Unet(_) => {
-                unreachable!("config validation refuses MeanFlow on a network without a step input")
-            }
-        };
-        let (x_t, t, s, target) = self.inputs_and_targets(
-            Trunk::Ditx(&frozen),
-            inputs.context.detached(),
-            inputs.actions.inner().to_device(&plain),
-            &draws,
-        );
-        let pred = inputs.online.forward(
-            lift(x_t, &device),
-            lift(t, &device),
-            lift(s, &device),
-            &inputs.context,
-        );
-        self.loss_parts(pred, lift(target, &device), draws.n_flow)
+        let (pred, target, n_flow) = regress(inputs, |batch| {
+            let [b, h, a] = batch.dims();
+            let draws = self.draw(batch.seed, b, h * a);
+            // The online network's current weights, off the autodiff graph.
+            let frozen = match batch.online {
+                Trunk::Ditx(net) => net.valid(),
+                Trunk::Unet(_) => {
+                    unreachable!(
+                        "config validation refuses MeanFlow on a network without a step input"
+                    )
+                }
+            };
+            let (x, t, step, target) = self.inputs_and_targets(
+                Trunk::Ditx(&frozen),
+                batch.context.detached(),
+                batch.actions,
+                &draws,
+            );
+            (Regression { x, t, step, target }, draws.n_flow)
+        });
+        self.loss_parts(pred, target, n_flow)
     }
 
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {

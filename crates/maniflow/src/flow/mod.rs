@@ -128,6 +128,22 @@ pub fn two_part_mse(
     LossParts { parts }
 }
 
+/// The squared error of `pred` vs `target` as one part named `name`: the mean over every
+/// element.
+///
+/// # Shapes
+/// - pred, target: `[batch, horizon, action_dim]`
+pub fn mse_part(name: &'static str, pred: Tensor<3>, target: Tensor<3>) -> LossParts {
+    let [b, h, a] = pred.dims();
+    LossParts {
+        parts: vec![LossPart {
+            name,
+            mean: (pred - target).square().mean(),
+            count: b * h * a,
+        }],
+    }
+}
+
 /// What an objective needs to compute the training loss of one batch.
 #[derive(Debug)]
 pub struct LossInputs<'a> {
@@ -203,6 +219,77 @@ pub fn within_step_limit(steps: usize) -> std::result::Result<(), String> {
     Ok(())
 }
 
+/// One batch of [`LossInputs`] as an objective builds its regression from it: the actions
+/// moved off the autodiff graph onto the plain device, the networks, the online context (take
+/// [`Context::detached`] for targets) and the seed.
+#[derive(Debug)]
+pub(crate) struct Batch<'a> {
+    /// The online network (on the training device).
+    pub online: Trunk<'a>,
+    /// The frozen teacher (the EMA network), on the plain device.
+    pub teacher: Trunk<'a>,
+    /// The online encoder's context, on the training device.
+    pub context: &'a Context,
+    /// Normalised action chunks `[batch, horizon, action_dim]` on the plain device.
+    pub actions: Tensor<3>,
+    /// Seed of every random draw of this loss.
+    pub seed: u64,
+}
+
+impl Batch<'_> {
+    /// `[batch, horizon, action_dim]` of the actions.
+    pub fn dims(&self) -> [usize; 3] {
+        self.actions.dims()
+    }
+}
+
+/// What the online network is trained on in one batch, on the plain device: its inputs
+/// (points `x`, times `t`, step input `step`) and the regression target (no gradient).
+#[derive(Debug)]
+pub(crate) struct Regression {
+    /// Points on the path, `[batch, horizon, action_dim]`.
+    pub x: Tensor<3>,
+    /// Times, `[batch]`.
+    pub t: Tensor<1>,
+    /// Step input (dt, step size, or 0), `[batch]`.
+    pub step: Tensor<1>,
+    /// Target, `[batch, horizon, action_dim]`.
+    pub target: Tensor<3>,
+}
+
+/// The frame of every regressing objective's loss: `build` makes the draws, inputs and
+/// targets of the batch on the plain device (and anything the loss parts need, `E`); the
+/// online network's prediction at those inputs is returned with the target, both on the
+/// training device, for the objective to split into its loss parts.
+pub(crate) fn regress<E>(
+    inputs: LossInputs<'_>,
+    build: impl FnOnce(Batch<'_>) -> (Regression, E),
+) -> (Tensor<3>, Tensor<3>, E) {
+    let device = inputs.actions.device();
+    let plain = device.clone().inner();
+    let LossInputs {
+        online,
+        teacher,
+        context,
+        actions,
+        seed,
+    } = inputs;
+    let (r, extra) = build(Batch {
+        online,
+        teacher,
+        context: &context,
+        actions: actions.inner().to_device(&plain),
+        seed,
+    });
+    let pred = online.forward(
+        lift(r.x, &device),
+        lift(r.t, &device),
+        lift(r.step, &device),
+        &context,
+    );
+    (pred, lift(r.target, &device), extra)
+}
+
 /// The settings table of one objective kind: parsed from `[objective]` (unknown keys rejected)
 /// and validated with errors that name the key.
 pub trait ObjectiveSettings:
@@ -276,8 +363,10 @@ pub(crate) mod test_nets {
     use burn::module::Param;
     use burn::tensor::{Device, Tensor};
 
+    use super::{CachedNetwork, LossInputs, LossParts, Objective};
     use crate::config::DitxConfig;
     use crate::nn::ditx::Ditx;
+    use crate::nn::trunk::{Context, Trunk};
 
     /// A network whose output is the constant velocity `v` everywhere (action dim 2, horizon 1,
     /// token dim 3, one context token): zero weights except the last bias.
@@ -309,5 +398,46 @@ pub(crate) mod test_nets {
         };
         Ditx::new(&cfg, 2, 1, 3, 1, device)
             .map(&mut crate::weights::tests_support::Perturb { std: 0.3, seed })
+    }
+
+    /// Two chunks of horizon 1 and action dim 2, `[2, 1, 2]`, from `values` in C order.
+    pub(crate) fn two_chunks(values: [f32; 4], device: &Device) -> Tensor<3> {
+        Tensor::from_data(
+            burn::tensor::TensorData::new(values.to_vec(), [2, 1, 2]),
+            device,
+        )
+    }
+
+    /// The loss of `obj` on `actions` (`[batch, 1, 2]`) with `net` as both the online and the
+    /// teacher network and one zero context token per row.
+    pub(crate) fn loss_on(
+        obj: &dyn Objective,
+        net: &Ditx,
+        actions: Tensor<3>,
+        seed: u64,
+    ) -> LossParts {
+        let b = actions.dims()[0];
+        obj.loss(LossInputs {
+            online: Trunk::Ditx(net),
+            teacher: Trunk::Ditx(net),
+            context: Context::from_tokens(Tensor::zeros([b, 1, 3], &actions.device())),
+            actions,
+            seed,
+        })
+    }
+
+    /// What `obj` samples from the noise `x0` (one chunk, `[1, 1, 2]`) in `steps` steps of
+    /// `net` with a zero context token, as values.
+    pub(crate) fn sampled(obj: &dyn Objective, net: &Ditx, x0: [f32; 2], steps: usize) -> Vec<f32> {
+        let device = Device::flex();
+        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
+        let x0 = Tensor::<3>::from_data(
+            burn::tensor::TensorData::new(x0.to_vec(), [1, 1, 2]),
+            &device,
+        );
+        obj.sample(&mut CachedNetwork::new(net, &ctx), x0, steps)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
     }
 }

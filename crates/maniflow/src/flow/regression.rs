@@ -6,7 +6,7 @@ use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::CachedNetwork;
-use super::{LossInputs, LossPart, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
+use super::{mse_part, LossInputs, LossParts, Objective, ObjectiveSettings, ObjectiveSpec};
 use crate::error::Result;
 
 /// Settings of the regression baseline (`[objective]` with `kind = "regression"`): none.
@@ -45,19 +45,12 @@ impl Objective for RegressionObjective {
 
     /// MSE of the predicted chunk to the actions (no random draws, no teacher).
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
-        let [b, h, a] = inputs.actions.dims();
         let x = inputs.actions.zeros_like();
         let pred = Self::head(
             &mut CachedNetwork::from_context(inputs.online, inputs.context),
             x,
         );
-        LossParts {
-            parts: vec![LossPart {
-                name: "mse",
-                mean: (pred - inputs.actions).square().mean(),
-                count: b * h * a,
-            }],
-        }
+        mse_part("mse", pred, inputs.actions)
     }
 
     /// The regressed chunk; `x0` only gives the shape, `steps` is ignored.
@@ -85,8 +78,7 @@ impl ObjectiveSpec for RegressionObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::flow::test_nets::constant_velocity_net;
-    use crate::nn::trunk::{Context, Trunk};
+    use crate::flow::test_nets::{constant_velocity_net, loss_on, sampled};
     use burn::tensor::Device;
 
     #[test]
@@ -94,25 +86,13 @@ mod tests {
         let device = Device::flex();
         let net = constant_velocity_net([0.5, -1.0], &device);
         let actions = Tensor::<3>::from_floats([[[1.5, 0.0]], [[0.5, -2.0]]], &device);
-        let parts = RegressionObjective.loss(LossInputs {
-            online: Trunk::Ditx(&net),
-            teacher: Trunk::Ditx(&net),
-            context: Context::from_tokens(Tensor::zeros([2, 1, 3], &device)),
-            actions,
-            seed: 0,
-        });
+        let parts = loss_on(&RegressionObjective, &net, actions, 0);
         // Errors (1, 1), (0, 1): mean of the squares over 4 values = 3 / 4.
         let values = parts.values();
         assert_eq!(values.len(), 1);
         assert!((values[0].1 - 0.75).abs() < 1e-6, "{values:?}");
-        let ctx = net.embed_context(Tensor::zeros([1, 1, 3], &device), None);
         for (noise, steps) in [(3.0f32, 1), (-7.0, 10)] {
-            let x0 = Tensor::<3>::from_floats([[[noise, noise]]], &device);
-            let a = RegressionObjective
-                .sample(&mut CachedNetwork::new(&net, &ctx), x0, steps)
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap();
+            let a = sampled(&RegressionObjective, &net, [noise, noise], steps);
             assert_eq!(a, vec![0.5, -1.0]);
         }
         assert!(!RegressionObjective.is_generative());

@@ -24,8 +24,8 @@ use super::sampling::euler_sample_with;
 use super::standard_normal;
 use super::CachedNetwork;
 use super::{
-    column, lift, straight_path, two_part_mse, LossInputs, LossParts, Objective, ObjectiveSettings,
-    ObjectiveSpec,
+    column, regress, straight_path, two_part_mse, LossInputs, LossParts, Objective,
+    ObjectiveSettings, ObjectiveSpec, Regression,
 };
 use crate::config::{finite, unit_interval};
 use crate::error::{Error, Result};
@@ -176,28 +176,18 @@ impl Objective for ShortcutObjective {
     }
 
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
-        let device = inputs.actions.device();
-        let plain = device.clone().inner();
-        let [b, h, a] = inputs.actions.dims();
-        let draws = self.draw(inputs.seed, b, h * a);
-        let (x_t, t, step, target) = self.inputs_and_targets(
-            inputs.teacher,
-            inputs.context.detached(),
-            inputs.actions.inner().to_device(&plain),
-            &draws,
-        );
-        let pred = inputs.online.forward(
-            lift(x_t, &device),
-            lift(t, &device),
-            lift(step, &device),
-            &inputs.context,
-        );
-        two_part_mse(
-            pred,
-            lift(target, &device),
-            ["flow", "shortcut"],
-            draws.n_flow,
-        )
+        let (pred, target, n_flow) = regress(inputs, |batch| {
+            let [b, h, a] = batch.dims();
+            let draws = self.draw(batch.seed, b, h * a);
+            let (x, t, step, target) = self.inputs_and_targets(
+                batch.teacher,
+                batch.context.detached(),
+                batch.actions,
+                &draws,
+            );
+            (Regression { x, t, step, target }, draws.n_flow)
+        });
+        two_part_mse(pred, target, ["flow", "shortcut"], n_flow)
     }
 
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
@@ -231,8 +221,8 @@ impl ObjectiveSpec for ShortcutObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::flow::test_nets::constant_velocity_net;
-    use burn::tensor::{Device, TensorData};
+    use crate::flow::test_nets::{constant_velocity_net, sampled, two_chunks};
+    use burn::tensor::Device;
 
     #[test]
     fn draws_put_steps_on_powers_of_two_and_t_on_their_grid() {
@@ -280,10 +270,7 @@ mod tests {
             step: vec![0.25, 0.5],
             n_flow: 1,
         };
-        let actions = Tensor::<3>::from_data(
-            TensorData::new(vec![0.0f32, 1.0, 2.0, -2.0], [2, 1, 2]),
-            &device,
-        );
+        let actions = two_chunks([0.0, 1.0, 2.0, -2.0], &device);
         let ctx = Context::from_tokens(Tensor::<3>::zeros([2, 1, 3], &device));
         let (x_t, _t, step, target) =
             obj.inputs_and_targets(Trunk::Ditx(&teacher), ctx, actions, &draws);
@@ -299,14 +286,8 @@ mod tests {
             vec![0.25, 0.5]
         );
         // Sampling integrates the constant field over unit time at any step count.
-        let ctx = teacher.embed_context(Tensor::zeros([1, 1, 3], &device), None);
-        let x0 = Tensor::<3>::from_data(TensorData::new(vec![1.0f32, 2.0], [1, 1, 2]), &device);
         for steps in [1, 2, 8] {
-            let x = obj
-                .sample(&mut CachedNetwork::new(&teacher, &ctx), x0.clone(), steps)
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap();
+            let x = sampled(&obj, &teacher, [1.0, 2.0], steps);
             assert!(
                 (x[0] - 1.5).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5,
                 "{x:?}"

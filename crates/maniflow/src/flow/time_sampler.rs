@@ -27,23 +27,81 @@ pub enum TimeSamplerKind {
     Discrete,
 }
 
-/// The parameters of every sampler kind (each kind reads its own).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TimeSamplerParams {
-    /// Beta alpha.
-    pub beta_alpha: f64,
-    /// Beta beta.
-    pub beta_beta: f64,
-    /// Beta upper cut-off.
-    pub beta_scale: f64,
-    /// Logit-normal location.
-    pub lognorm_m: f64,
-    /// Logit-normal scale.
-    pub lognorm_s: f64,
-    /// Mode sampler scale.
-    pub mode_s: f64,
-    /// T of the discrete grid.
-    pub discrete_steps: usize,
+/// Declares a struct with the time samplers' parameter fields (`beta_alpha`, `beta_beta`,
+/// `beta_scale`, `lognorm_m`, `lognorm_s`, `mode_s`, documented here once) between the fields
+/// of its first and its second brace group. An objective's settings declared this way (without
+/// `@fields`) also get `time_sampler_params(discrete_steps)`, their [`TimeSamplerParams`];
+/// `sampler_settings!(@defaults Self { other fields })` builds one with the samplers' default
+/// parameters (Beta(1, 1.5) cut at 0.999, logit-normal (0, 1), mode scale 1.29).
+///
+/// A macro rather than a `#[serde(flatten)]` field: serde's `deny_unknown_fields` does not work
+/// with `flatten`, and every settings table must reject an unknown key by name.
+macro_rules! sampler_settings {
+    (@defaults $name:ident { $($fields:tt)* }) => {
+        $name {
+            $($fields)*
+            beta_alpha: 1.0,
+            beta_beta: 1.5,
+            beta_scale: 0.999,
+            lognorm_m: 0.0,
+            lognorm_s: 1.0,
+            mode_s: 1.29,
+        }
+    };
+    (@fields $(#[$meta:meta])* $vis:vis struct $name:ident { $($before:tt)* } { $($after:tt)* }) => {
+        $(#[$meta])*
+        $vis struct $name {
+            $($before)*
+            /// Beta sampler alpha.
+            pub beta_alpha: f64,
+            /// Beta sampler beta.
+            pub beta_beta: f64,
+            /// Beta sampler scale (cut-off below 1).
+            pub beta_scale: f64,
+            /// Logit-normal location.
+            pub lognorm_m: f64,
+            /// Logit-normal scale.
+            pub lognorm_s: f64,
+            /// Mode sampler scale.
+            pub mode_s: f64,
+            $($after)*
+        }
+    };
+    ($(#[$meta:meta])* $vis:vis struct $name:ident { $($before:tt)* } { $($after:tt)* }) => {
+        $crate::flow::time_sampler::sampler_settings! {
+            @fields $(#[$meta])* $vis struct $name { $($before)* } { $($after)* }
+        }
+
+        impl $name {
+            /// The time samplers' parameters of these settings, with `discrete_steps` as T
+            /// of the discrete grid.
+            fn time_sampler_params(
+                &self,
+                discrete_steps: usize,
+            ) -> $crate::flow::time_sampler::TimeSamplerParams {
+                $crate::flow::time_sampler::TimeSamplerParams {
+                    beta_alpha: self.beta_alpha,
+                    beta_beta: self.beta_beta,
+                    beta_scale: self.beta_scale,
+                    lognorm_m: self.lognorm_m,
+                    lognorm_s: self.lognorm_s,
+                    mode_s: self.mode_s,
+                    discrete_steps,
+                }
+            }
+        }
+    };
+}
+pub(crate) use sampler_settings;
+
+sampler_settings! {
+    @fields
+    /// The parameters of every sampler kind (each kind reads its own).
+    #[derive(Debug, Clone, Copy, PartialEq)]
+    pub struct TimeSamplerParams {} {
+        /// T of the discrete grid.
+        pub discrete_steps: usize,
+    }
 }
 
 impl TimeSamplerParams {
