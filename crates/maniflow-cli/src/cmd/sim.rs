@@ -5,8 +5,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use maniflow::data::{ArrayF32, ArrayU8, ReplayBuffer};
-use maniflow::features::{keys, Storage};
+use maniflow::data::{ArrayF32, ReplayBuffer};
+use maniflow::features::{keys, StoredArray};
 
 use crate::envs::SimView;
 use maniflow_sim::record_expert;
@@ -103,15 +103,13 @@ pub fn write_demos(
         shape.extend(&f.shape);
         let data = values.remove(&f.name).unwrap_or_default();
         let key = keys::data_key_of(&f.name).to_string();
-        if f.kind.spec().storage() == Storage::Pixels {
-            // Rendered pixels are integers in 0-255: stored as uint8, as the DP3 layout does.
-            let data = data
-                .iter()
-                .map(|v| v.round().clamp(0.0, 255.0) as u8)
-                .collect();
-            images.insert(key, ArrayU8 { shape, data });
-        } else {
-            arrays.insert(key, arr(shape, data));
+        match StoredArray::of(f.kind, shape, data) {
+            StoredArray::Pixels(a) => {
+                images.insert(key, a);
+            }
+            StoredArray::Values(a) => {
+                arrays.insert(key, a);
+            }
         }
     }
     arrays.insert(

@@ -143,6 +143,37 @@ impl FeatureValue {
     }
 }
 
+/// One recorded array of a dataset, as a feature of its kind is stored
+/// ([`Kind::storage`]): float values, or pixels as uint8.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StoredArray {
+    /// A float array `[T, ...frame]`.
+    Values(crate::data::ArrayF32),
+    /// A uint8 array `[T, ...frame]` (values rounded and clamped to 0-255).
+    Pixels(crate::data::ArrayU8),
+}
+
+impl StoredArray {
+    /// Recorded frames `[T, ...frame]` (`shape`) of a feature of `kind`, as its kind stores
+    /// them (rendered pixels are integers in 0-255: uint8, as the DP3 layout stores images).
+    pub fn of(kind: FeatureKind, shape: Vec<usize>, data: Vec<f32>) -> Self {
+        match kind.spec().storage() {
+            Storage::Pixels => StoredArray::Pixels(crate::data::ArrayU8 {
+                shape,
+                data: data
+                    .iter()
+                    .map(|v| v.round().clamp(0.0, 255.0) as u8)
+                    .collect(),
+            }),
+            Storage::Values | Storage::Texts => StoredArray::Values(crate::data::ArrayF32 {
+                shape,
+                data,
+                stored_dtype: "float32".into(),
+            }),
+        }
+    }
+}
+
 /// One `[features.<name>]` table of a config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
