@@ -137,8 +137,13 @@ mod tests {
         assert_eq!(batch.features["depth"].shape, vec![8, 2, 20]);
         let device = Device::flex();
         let mut state = TrainState::new(&cfg, &device);
-        let g = state.gradients(&batch, 1);
-        // The part's weights get a gradient: its tokens reach the loss.
+        // AdaLN-Zero starts DiT-X at zero output, so the encoder's first gradient is zero; after
+        // a few steps the part's weights get a gradient: its tokens reach the loss.
+        for step in 1..=3 {
+            let out = state.step(&batch, step, 1e-2);
+            assert!(out.losses.iter().all(|(_, v)| v.is_finite()));
+        }
+        let g = state.gradients(&batch, 4);
         let row = &g.grads["test_depth.row.weight"];
         let norm = crate::weights::HostTensor::from_tensor(row)
             .data
@@ -146,7 +151,7 @@ mod tests {
             .map(|v| v * v)
             .sum::<f32>();
         assert!(norm > 0.0 && norm.is_finite(), "{norm}");
-        let out = state.apply(g, 1, 1e-3);
+        let out = state.apply(g, 4, 1e-2);
         assert!(out.losses.iter().all(|(_, v)| v.is_finite()));
         // The policy acts on a raw depth observation.
         let policy = Policy::new(cfg.clone(), data.normalizer.clone(), state.ema.clone());
