@@ -9,6 +9,8 @@ pub mod pointcloud;
 pub mod replay_buffer;
 pub mod sampler;
 pub mod source;
+mod zarr_read;
+mod zarr_write;
 
 pub use loader::{Batch, BatchLoader, TrainingData};
 pub use normalizer::{ChannelNormalizer, Normalizer};
