@@ -1,10 +1,11 @@
-//! `maniflow data`: inspect a replay buffer, or write the synthetic demo dataset.
+//! `maniflow data`: inspect a dataset (in any format of `maniflow::data::source::SOURCES`), or
+//! write the synthetic demo dataset.
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 use maniflow::data::loader::synthetic_buffer;
-use maniflow::data::ReplayBuffer;
+use maniflow::data::{describe_dataset, ReplayBuffer};
 
 /// Dataset subcommands.
 #[derive(clap::Subcommand, Debug)]
@@ -76,25 +77,23 @@ pub fn run(cmd: Command) -> Result<()> {
 }
 
 fn inspect(path: &std::path::Path) -> Result<()> {
-    let buf = ReplayBuffer::open(path, &[])?;
-    let lens: Vec<usize> = (0..buf.n_episodes())
-        .map(|i| buf.episode_range(i).len())
-        .collect();
+    let summary = describe_dataset(path)?;
+    let lens = &summary.episode_lengths;
     println!("{}", path.display());
     println!(
         "episodes: {}  frames: {}  length min/mean/max: {}/{:.1}/{}",
-        buf.n_episodes(),
-        buf.episode_ends.last().unwrap(),
+        lens.len(),
+        summary.frames(),
         lens.iter().min().unwrap(),
         lens.iter().sum::<usize>() as f64 / lens.len() as f64,
         lens.iter().max().unwrap()
     );
-    for (key, arr) in &buf.arrays {
+    for arr in &summary.arrays {
         println!(
-            "data/{key}: shape {:?} dtype {}",
-            arr.shape, arr.stored_dtype
+            "data/{}: shape {:?} dtype {}",
+            arr.key, arr.shape, arr.dtype
         );
-        let mm = arr.channel_min_max();
+        let mm = &arr.channel_min_max;
         if mm.len() <= 32 {
             let fmt: Vec<String> = mm
                 .iter()
@@ -110,18 +109,14 @@ fn inspect(path: &std::path::Path) -> Result<()> {
             );
         }
     }
-    if !buf.instructions.is_empty() {
-        let mut distinct: Vec<(&str, usize)> = Vec::new();
-        for text in &buf.instructions {
-            match distinct.iter_mut().find(|(t, _)| *t == text.as_str()) {
-                Some((_, n)) => *n += 1,
-                None => distinct.push((text.as_str(), 1)),
-            }
-        }
-        println!("instructions: {} distinct", distinct.len());
-        for (text, n) in &distinct {
+    if !summary.instructions.is_empty() {
+        println!("instructions: {} distinct", summary.instructions.len());
+        for (text, n) in &summary.instructions {
             println!("  {text:?}: {n} episodes");
         }
+    }
+    for warning in &summary.warnings {
+        eprintln!("warning: {warning}");
     }
     Ok(())
 }

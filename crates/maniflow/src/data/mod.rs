@@ -16,4 +16,6 @@ pub use loader::{Batch, BatchLoader, TrainingData};
 pub use normalizer::{ChannelNormalizer, Normalizer};
 pub use replay_buffer::{ArrayF32, ArrayU8, ReplayBuffer};
 pub use sampler::{SequenceSampler, Window};
-pub use source::{open_dataset, DatasetSource, ZarrSource};
+pub use source::{
+    describe_dataset, open_dataset, ArraySummary, DatasetSource, DatasetSummary, ZarrSource,
+};

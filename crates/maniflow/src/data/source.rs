@@ -1,6 +1,7 @@
 //! Dataset sources: the formats demonstrations are read from. Each source reads the arrays a
 //! config needs (one per observation feature, plus the actions) and the episode boundaries into
-//! a [`ReplayBuffer`], so the loader never knows the format on disk.
+//! a [`ReplayBuffer`], so the loader never knows the format on disk; and each describes a
+//! dataset as a [`DatasetSummary`], so `maniflow data inspect` never knows it either.
 //!
 //! To add a format (e.g. LeRobot v3): write one module with a type implementing
 //! [`DatasetSource`], then add it to [`SOURCES`].
@@ -21,6 +22,77 @@ pub trait DatasetSource: Sync {
     /// Reads the arrays `keys` (every array when empty), the `uint8` image arrays
     /// `image_keys` and the episode ends of `path`.
     fn read(&self, path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<ReplayBuffer>;
+
+    /// Describes the dataset at `path` (what `maniflow data inspect` prints). By default every
+    /// array is read ([`read`](Self::read) with no keys) and summarised; a source that can
+    /// describe a dataset more cheaply, or that passes arrays over (saying so in
+    /// [`DatasetSummary::warnings`]), overrides it.
+    fn describe(&self, path: &Path) -> Result<DatasetSummary> {
+        Ok(DatasetSummary::of_buffer(&self.read(path, &[], &[])?))
+    }
+}
+
+/// A dataset described for people: its episodes, its arrays with their shapes, dtypes and
+/// per-channel ranges, and its instructions.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct DatasetSummary {
+    /// Frames of every episode, in order.
+    pub episode_lengths: Vec<usize>,
+    /// Every array, in key order.
+    pub arrays: Vec<ArraySummary>,
+    /// The distinct instructions, in order of first appearance, with how many episodes carry
+    /// each; empty when the dataset has none.
+    pub instructions: Vec<(String, usize)>,
+    /// What the source passed over or doubts, for the user to see (none for zarr buffers).
+    pub warnings: Vec<String>,
+}
+
+/// One array of a [`DatasetSummary`].
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ArraySummary {
+    /// The array's key (`data/<key>` in a zarr buffer).
+    pub key: String,
+    /// Shape, time first.
+    pub shape: Vec<usize>,
+    /// The dtype stored on disk (`float32`, `float64`, ...).
+    pub dtype: String,
+    /// Minimum and maximum of every channel (last dimension).
+    pub channel_min_max: Vec<(f32, f32)>,
+}
+
+impl DatasetSummary {
+    /// The summary of a buffer holding every array of its dataset.
+    pub fn of_buffer(buf: &ReplayBuffer) -> Self {
+        let mut instructions: Vec<(String, usize)> = Vec::new();
+        for text in &buf.instructions {
+            match instructions.iter_mut().find(|(t, _)| t == text) {
+                Some((_, n)) => *n += 1,
+                None => instructions.push((text.clone(), 1)),
+            }
+        }
+        DatasetSummary {
+            episode_lengths: (0..buf.n_episodes())
+                .map(|i| buf.episode_range(i).len())
+                .collect(),
+            arrays: buf
+                .arrays
+                .iter()
+                .map(|(key, arr)| ArraySummary {
+                    key: key.clone(),
+                    shape: arr.shape.clone(),
+                    dtype: arr.stored_dtype.clone(),
+                    channel_min_max: arr.channel_min_max(),
+                })
+                .collect(),
+            instructions,
+            warnings: Vec::new(),
+        }
+    }
+
+    /// Frames of all episodes together.
+    pub fn frames(&self) -> usize {
+        self.episode_lengths.iter().sum()
+    }
 }
 
 /// Zarr v2 replay buffers in the Diffusion Policy / DP3 layout (`data/<key>`,
@@ -62,17 +134,65 @@ pub fn open_dataset(path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<R
             ),
         });
     }
-    let source = SOURCES
+    source_for(path).read(path, keys, image_keys)
+}
+
+/// Describes the dataset at `path` (see [`DatasetSource::describe`]) with the first source that
+/// recognises it; a path no source recognises is described as zarr, whose reader names what is
+/// missing.
+pub fn describe_dataset(path: &Path) -> Result<DatasetSummary> {
+    source_for(path).describe(path)
+}
+
+/// The first source that recognises `path`, else zarr.
+fn source_for(path: &Path) -> &'static dyn DatasetSource {
+    SOURCES
         .iter()
         .find(|s| s.recognises(path))
         .copied()
-        .unwrap_or(&ZarrSource);
-    source.read(path, keys, image_keys)
+        .unwrap_or(&ZarrSource)
 }
 
 #[cfg(test)]
 mod tests {
+    use std::collections::BTreeMap;
+
     use super::*;
+    use crate::data::replay_buffer::tests::arr;
+
+    #[test]
+    fn a_zarr_buffer_is_described_through_its_source() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("demo.zarr");
+        let mut arrays = BTreeMap::new();
+        arrays.insert("action".to_string(), arr(vec![5, 2], |i| i as f32));
+        let instructions: Vec<String> = ["push", "pull", "push"].map(String::from).to_vec();
+        ReplayBuffer::write_with_images(
+            &path,
+            &[2, 3, 5],
+            &arrays,
+            &BTreeMap::new(),
+            &instructions,
+        )
+        .unwrap();
+        let summary = describe_dataset(&path).unwrap();
+        assert_eq!(summary.episode_lengths, vec![2, 1, 2]);
+        assert_eq!(summary.frames(), 5);
+        assert_eq!(
+            summary.arrays,
+            vec![ArraySummary {
+                key: "action".into(),
+                shape: vec![5, 2],
+                dtype: "float32".into(),
+                channel_min_max: vec![(0.0, 8.0), (1.0, 9.0)],
+            }]
+        );
+        assert_eq!(
+            summary.instructions,
+            vec![("push".to_string(), 2), ("pull".to_string(), 1)]
+        );
+        assert!(summary.warnings.is_empty());
+    }
 
     #[test]
     fn a_missing_dataset_names_the_formats() {
