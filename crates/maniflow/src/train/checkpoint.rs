@@ -17,6 +17,10 @@
 //! Names are trusted only in the form `step_NNNNNNN` (see [`checkpoint_name`]): `LATEST` and
 //! `index.json` entries of any other form are rejected, so a crafted run folder cannot make
 //! pruning or loading reach outside it. Every file is read with a size bound.
+//!
+//! `checkpoints/index.json` lists a run's checkpoints with their losses; pruning keeps the
+//! newest and the best of them, and a resumed run first repairs what a kill left behind
+//! (see `recover_resume_point`).
 
 use std::path::{Path, PathBuf};
 
@@ -24,6 +28,7 @@ use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
+use super::trainer::TrainEvent;
 use crate::config::Config;
 use crate::data::Normalizer;
 use crate::error::{Error, Result};
@@ -321,4 +326,231 @@ pub fn load_policy(path: &Path, device: &Device) -> Result<Policy> {
     let (ema, _) = read_safetensors(&file)?;
     let net = load_into_owned(PolicyNet::new(&config, device), ema, &file)?;
     Ok(Policy::new(config, normalizer, net))
+}
+
+/// One checkpoint of a run's `checkpoints/index.json`: its folder name, step and losses (what
+/// pruning ranks by).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub(crate) struct IndexEntry {
+    pub(crate) name: String,
+    pub(crate) step: usize,
+    pub(crate) val_loss: Option<f64>,
+    pub(crate) train_loss: Option<f64>,
+}
+
+/// The entries of `index.json` at `path` (none when it does not exist); every name must be a
+/// checkpoint folder name.
+pub(crate) fn read_index(path: &Path) -> Result<Vec<IndexEntry>> {
+    if !path.is_file() {
+        return Ok(Vec::new());
+    }
+    let text = crate::weights::read_text_bounded(path, 16 << 20)?;
+    let bad = |reason: String| Error::Checkpoint {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let index: Vec<IndexEntry> = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    for e in &index {
+        if parse_checkpoint_name(&e.name).is_none() {
+            return Err(bad(format!(
+                "entry `{}` is not a checkpoint folder name (expected e.g. step_0000930)",
+                e.name
+            )));
+        }
+    }
+    Ok(index)
+}
+
+/// Replaces `<ckpt_dir>/index.json` with `index`, atomically.
+fn write_index(ckpt_dir: &Path, index: &[IndexEntry]) -> Result<()> {
+    crate::weights::write_atomic(
+        &ckpt_dir.join("index.json"),
+        serde_json::to_string_pretty(index)
+            .expect("index json")
+            .as_bytes(),
+    )
+}
+
+/// Keeps the newest `keep_last` checkpoints (by step; `latest` always) plus the best
+/// `keep_best` by validation loss; deletes the rest. Only validated `step_NNNNNNN` names inside
+/// `ckpt_dir` are ever deleted; a NaN validation loss ranks last.
+pub(crate) fn prune(
+    ckpt_dir: &Path,
+    index: &mut Vec<IndexEntry>,
+    latest: &str,
+    keep_best: usize,
+    keep_last: usize,
+) -> Result<()> {
+    let mut ranked: Vec<&IndexEntry> = index
+        .iter()
+        .filter(|e| e.val_loss.is_some_and(|v| !v.is_nan()))
+        .collect();
+    ranked.sort_by(|a, b| a.val_loss.unwrap().total_cmp(&b.val_loss.unwrap()));
+    let mut keep: Vec<String> = ranked
+        .iter()
+        .take(keep_best)
+        .map(|e| e.name.clone())
+        .collect();
+    let mut by_step: Vec<&IndexEntry> = index.iter().collect();
+    by_step.sort_by_key(|e| std::cmp::Reverse(e.step));
+    keep.extend(by_step.iter().take(keep_last).map(|e| e.name.clone()));
+    keep.push(latest.to_string());
+    let (kept, dropped): (Vec<IndexEntry>, Vec<IndexEntry>) =
+        index.drain(..).partition(|e| keep.contains(&e.name));
+    *index = kept;
+    write_index(ckpt_dir, index)?;
+    for e in dropped {
+        if parse_checkpoint_name(&e.name).is_some() {
+            let _ = std::fs::remove_dir_all(ckpt_dir.join(&e.name));
+        }
+    }
+    Ok(())
+}
+
+/// The checkpoint a resumed run continues from, after repairing what a kill can leave behind:
+/// a complete `step_N` folder that LATEST does not name yet (killed between the rename and the
+/// LATEST update) is published; folders missing from `index.json` are indexed (so pruning sees
+/// them); temporary files and partial folders are removed. `None` (with a note) when the run
+/// was killed before its first checkpoint: training starts over.
+pub(crate) fn recover_resume_point(
+    ckpt_dir: &Path,
+    on_event: &mut dyn FnMut(TrainEvent),
+) -> Result<Option<Checkpoint>> {
+    let complete = complete_checkpoints(ckpt_dir)?;
+    let latest_file = ckpt_dir.join("LATEST");
+    let named = if latest_file.symlink_metadata().is_ok() {
+        Some(read_latest(&latest_file)?)
+    } else {
+        None
+    };
+    if let Ok(entries) = std::fs::read_dir(ckpt_dir) {
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().to_string();
+            let p = entry.path();
+            if name.starts_with('.') && (name.ends_with(".partial") || name.contains(".tmp-")) {
+                let _ = if p.is_dir() {
+                    std::fs::remove_dir_all(&p)
+                } else {
+                    std::fs::remove_file(&p)
+                };
+            }
+        }
+    }
+    let Some((_, newest)) = complete.last().cloned() else {
+        on_event(TrainEvent::Note(format!(
+            "--resume: no complete checkpoint in {}; starting over",
+            ckpt_dir.display()
+        )));
+        return Ok(None);
+    };
+    if named.as_deref() != Some(newest.as_str()) {
+        on_event(TrainEvent::Note(format!(
+            "--resume: LATEST named {}, but {newest} is newer and complete; published it",
+            named.as_deref().unwrap_or("nothing")
+        )));
+        set_latest(ckpt_dir, &newest)?;
+    }
+    let ck = load(&ckpt_dir.join(&newest))?;
+    let mut index = read_index(&ckpt_dir.join("index.json"))?;
+    index.retain(|e| complete.iter().any(|(_, n)| *n == e.name));
+    for (step, name) in &complete {
+        if !index.iter().any(|e| e.name == *name) {
+            let state = read_state(&ckpt_dir.join(name)).ok();
+            index.push(IndexEntry {
+                name: name.clone(),
+                step: *step,
+                val_loss: state.as_ref().and_then(|s| s.val_loss),
+                train_loss: state.as_ref().and_then(|s| s.train_loss),
+            });
+        }
+    }
+    index.sort_by_key(|e| e.step);
+    write_index(ckpt_dir, &index)?;
+    Ok(Some(ck))
+}
+
+/// Every AdamW moment (`m.<path>` / `v.<path>`) must belong to a parameter and hold as many
+/// values (stored flat).
+pub(crate) fn check_moments(
+    moments: &std::collections::BTreeMap<String, crate::weights::HostTensor>,
+    net: &PolicyNet,
+    source: &Path,
+) -> Result<()> {
+    let params: std::collections::BTreeMap<String, Vec<usize>> = crate::weights::collect(net)
+        .into_iter()
+        .map(|(k, t)| (k, t.shape))
+        .collect();
+    let bad = |reason: String| Error::Checkpoint {
+        path: source.to_path_buf(),
+        reason,
+    };
+    for (key, t) in moments {
+        let name = key
+            .strip_prefix("m.")
+            .or_else(|| key.strip_prefix("v."))
+            .ok_or_else(|| {
+                bad(format!(
+                    "`{key}` is not an AdamW moment (m.<param> or v.<param>)"
+                ))
+            })?;
+        // Moments are stored flat: `[numel]` of their parameter.
+        match params.get(name) {
+            Some(shape) if t.shape == [shape.iter().product::<usize>()] => {}
+            Some(shape) => {
+                return Err(bad(format!(
+                    "`{key}` has shape {:?}, expected [{}] (the parameter's {shape:?}, flat)",
+                    t.shape,
+                    shape.iter().product::<usize>()
+                )))
+            }
+            None => return Err(bad(format!("`{key}` names no parameter of the network"))),
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Prunes checkpoint folders of steps 10, 20, .., 50 (validation losses `vals`, the newest
+    /// being LATEST) and returns the steps left, after checking that the folders on disk and
+    /// the index agree.
+    fn prune_steps(vals: [Option<f64>; 5], keep_best: usize, keep_last: usize) -> Vec<usize> {
+        let dir = tempfile::tempdir().unwrap();
+        let mut index: Vec<IndexEntry> = (1..=5)
+            .zip(vals)
+            .map(|(i, val_loss)| {
+                let name = checkpoint_name(10 * i);
+                std::fs::create_dir(dir.path().join(&name)).unwrap();
+                IndexEntry {
+                    name,
+                    step: 10 * i,
+                    val_loss,
+                    train_loss: None,
+                }
+            })
+            .collect();
+        let latest = checkpoint_name(50);
+        prune(dir.path(), &mut index, &latest, keep_best, keep_last).unwrap();
+        let mut on_disk: Vec<usize> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| parse_checkpoint_name(&e.unwrap().file_name().to_string_lossy()))
+            .collect();
+        on_disk.sort();
+        let mut indexed: Vec<usize> = index.iter().map(|e| e.step).collect();
+        indexed.sort();
+        assert_eq!(on_disk, indexed);
+        indexed
+    }
+
+    #[test]
+    fn prune_keeps_the_newest_keep_last_and_the_best_keep_best() {
+        // Without validation losses only the newest `keep_last` stay.
+        assert_eq!(prune_steps([None; 5], 1, 1), vec![50]);
+        assert_eq!(prune_steps([None; 5], 1, 3), vec![30, 40, 50]);
+        // The best by validation loss are kept beside them; a NaN ranks last.
+        let vals = [Some(0.1), Some(f64::NAN), Some(0.5), Some(0.05), Some(0.9)];
+        assert_eq!(prune_steps(vals, 2, 2), vec![10, 40, 50]);
+    }
 }

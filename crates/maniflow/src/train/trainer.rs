@@ -13,10 +13,12 @@ use std::time::Instant;
 use burn::module::{Module, ModuleMapper, Param};
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
 use super::adamw::{AdamW, AdamWConfig};
-use super::checkpoint::{self, CheckpointState};
+use super::checkpoint::{
+    self, check_moments, prune, read_index, recover_resume_point, CheckpointState, IndexEntry,
+};
 use super::ema::{self, EmaSchedule};
 use super::metrics::{self, MetricsLine, MetricsWriter};
 use super::plot::plot_losses;
@@ -141,14 +143,6 @@ pub struct TrainSummary {
     pub final_train_loss: f64,
     /// Seconds of training in total.
     pub elapsed_s: f64,
-}
-
-#[derive(Debug, Clone, Default, Serialize, Deserialize)]
-struct IndexEntry {
-    name: String,
-    step: usize,
-    val_loss: Option<f64>,
-    train_loss: Option<f64>,
 }
 
 /// The batch as network inputs (every feature `[size, n_obs_steps, frame_len]`, a language
@@ -463,174 +457,6 @@ fn validation_loss(
     Some(total / n as f64)
 }
 
-fn read_index(path: &Path) -> Result<Vec<IndexEntry>> {
-    if !path.is_file() {
-        return Ok(Vec::new());
-    }
-    let text = crate::weights::read_text_bounded(path, 16 << 20)?;
-    let bad = |reason: String| Error::Checkpoint {
-        path: path.to_path_buf(),
-        reason,
-    };
-    let index: Vec<IndexEntry> = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-    for e in &index {
-        if checkpoint::parse_checkpoint_name(&e.name).is_none() {
-            return Err(bad(format!(
-                "entry `{}` is not a checkpoint folder name (expected e.g. step_0000930)",
-                e.name
-            )));
-        }
-    }
-    Ok(index)
-}
-
-fn write_index(ckpt_dir: &Path, index: &[IndexEntry]) -> Result<()> {
-    crate::weights::write_atomic(
-        &ckpt_dir.join("index.json"),
-        serde_json::to_string_pretty(index)
-            .expect("index json")
-            .as_bytes(),
-    )
-}
-
-/// Keeps the newest `keep_last` checkpoints (by step; `latest` always) plus the best
-/// `keep_best` by validation loss; deletes the rest. Only validated `step_NNNNNNN` names inside
-/// `ckpt_dir` are ever deleted; a NaN validation loss ranks last.
-fn prune(
-    ckpt_dir: &Path,
-    index: &mut Vec<IndexEntry>,
-    latest: &str,
-    keep_best: usize,
-    keep_last: usize,
-) -> Result<()> {
-    let mut ranked: Vec<&IndexEntry> = index
-        .iter()
-        .filter(|e| e.val_loss.is_some_and(|v| !v.is_nan()))
-        .collect();
-    ranked.sort_by(|a, b| a.val_loss.unwrap().total_cmp(&b.val_loss.unwrap()));
-    let mut keep: Vec<String> = ranked
-        .iter()
-        .take(keep_best)
-        .map(|e| e.name.clone())
-        .collect();
-    let mut by_step: Vec<&IndexEntry> = index.iter().collect();
-    by_step.sort_by_key(|e| std::cmp::Reverse(e.step));
-    keep.extend(by_step.iter().take(keep_last).map(|e| e.name.clone()));
-    keep.push(latest.to_string());
-    let (kept, dropped): (Vec<IndexEntry>, Vec<IndexEntry>) =
-        index.drain(..).partition(|e| keep.contains(&e.name));
-    *index = kept;
-    write_index(ckpt_dir, index)?;
-    for e in dropped {
-        if checkpoint::parse_checkpoint_name(&e.name).is_some() {
-            let _ = std::fs::remove_dir_all(ckpt_dir.join(&e.name));
-        }
-    }
-    Ok(())
-}
-
-/// The checkpoint a resumed run continues from, after repairing what a kill can leave behind:
-/// a complete `step_N` folder that LATEST does not name yet (killed between the rename and the
-/// LATEST update) is published; folders missing from `index.json` are indexed (so pruning sees
-/// them); temporary files and partial folders are removed. `None` (with a note) when the run
-/// was killed before its first checkpoint: training starts over.
-fn recover_resume_point(
-    ckpt_dir: &Path,
-    on_event: &mut dyn FnMut(TrainEvent),
-) -> Result<Option<checkpoint::Checkpoint>> {
-    let complete = checkpoint::complete_checkpoints(ckpt_dir)?;
-    let latest_file = ckpt_dir.join("LATEST");
-    let named = if latest_file.symlink_metadata().is_ok() {
-        Some(checkpoint::read_latest(&latest_file)?)
-    } else {
-        None
-    };
-    if let Ok(entries) = std::fs::read_dir(ckpt_dir) {
-        for entry in entries.flatten() {
-            let name = entry.file_name().to_string_lossy().to_string();
-            let p = entry.path();
-            if name.starts_with('.') && (name.ends_with(".partial") || name.contains(".tmp-")) {
-                let _ = if p.is_dir() {
-                    std::fs::remove_dir_all(&p)
-                } else {
-                    std::fs::remove_file(&p)
-                };
-            }
-        }
-    }
-    let Some((_, newest)) = complete.last().cloned() else {
-        on_event(TrainEvent::Note(format!(
-            "--resume: no complete checkpoint in {}; starting over",
-            ckpt_dir.display()
-        )));
-        return Ok(None);
-    };
-    if named.as_deref() != Some(newest.as_str()) {
-        on_event(TrainEvent::Note(format!(
-            "--resume: LATEST named {}, but {newest} is newer and complete; published it",
-            named.as_deref().unwrap_or("nothing")
-        )));
-        checkpoint::set_latest(ckpt_dir, &newest)?;
-    }
-    let ck = checkpoint::load(&ckpt_dir.join(&newest))?;
-    let mut index = read_index(&ckpt_dir.join("index.json"))?;
-    index.retain(|e| complete.iter().any(|(_, n)| *n == e.name));
-    for (step, name) in &complete {
-        if !index.iter().any(|e| e.name == *name) {
-            let state = checkpoint::read_state(&ckpt_dir.join(name)).ok();
-            index.push(IndexEntry {
-                name: name.clone(),
-                step: *step,
-                val_loss: state.as_ref().and_then(|s| s.val_loss),
-                train_loss: state.as_ref().and_then(|s| s.train_loss),
-            });
-        }
-    }
-    index.sort_by_key(|e| e.step);
-    write_index(ckpt_dir, &index)?;
-    Ok(Some(ck))
-}
-
-/// Every AdamW moment (`m.<path>` / `v.<path>`) must belong to a parameter and hold as many
-/// values (stored flat).
-fn check_moments(
-    moments: &std::collections::BTreeMap<String, crate::weights::HostTensor>,
-    net: &PolicyNet,
-    source: &Path,
-) -> Result<()> {
-    let params: std::collections::BTreeMap<String, Vec<usize>> = crate::weights::collect(net)
-        .into_iter()
-        .map(|(k, t)| (k, t.shape))
-        .collect();
-    let bad = |reason: String| Error::Checkpoint {
-        path: source.to_path_buf(),
-        reason,
-    };
-    for (key, t) in moments {
-        let name = key
-            .strip_prefix("m.")
-            .or_else(|| key.strip_prefix("v."))
-            .ok_or_else(|| {
-                bad(format!(
-                    "`{key}` is not an AdamW moment (m.<param> or v.<param>)"
-                ))
-            })?;
-        // Moments are stored flat: `[numel]` of their parameter.
-        match params.get(name) {
-            Some(shape) if t.shape == [shape.iter().product::<usize>()] => {}
-            Some(shape) => {
-                return Err(bad(format!(
-                    "`{key}` has shape {:?}, expected [{}] (the parameter's {shape:?}, flat)",
-                    t.shape,
-                    shape.iter().product::<usize>()
-                )))
-            }
-            None => return Err(bad(format!("`{key}` names no parameter of the network"))),
-        }
-    }
-    Ok(())
-}
-
 fn same_section<T: PartialEq + Serialize>(a: &T, b: &T, name: &str, ckpt: &Path) -> Result<()> {
     if a == b {
         Ok(())
@@ -893,49 +719,6 @@ mod tests {
         let data = TrainingData::from_buffer(&buf, &cfg).unwrap();
         let batch = data.train_batch(0, 0);
         (TrainState::new(&cfg, &Device::flex()), batch)
-    }
-
-    /// Prunes checkpoint folders of steps 10, 20, .., 50 (validation losses `vals`, the newest
-    /// being LATEST) and returns the steps left, after checking that the folders on disk and
-    /// the index agree.
-    fn prune_steps(vals: [Option<f64>; 5], keep_best: usize, keep_last: usize) -> Vec<usize> {
-        let dir = tempfile::tempdir().unwrap();
-        let mut index: Vec<IndexEntry> = (1..=5)
-            .zip(vals)
-            .map(|(i, val_loss)| {
-                let name = checkpoint::checkpoint_name(10 * i);
-                std::fs::create_dir(dir.path().join(&name)).unwrap();
-                IndexEntry {
-                    name,
-                    step: 10 * i,
-                    val_loss,
-                    train_loss: None,
-                }
-            })
-            .collect();
-        let latest = checkpoint::checkpoint_name(50);
-        prune(dir.path(), &mut index, &latest, keep_best, keep_last).unwrap();
-        let mut on_disk: Vec<usize> = std::fs::read_dir(dir.path())
-            .unwrap()
-            .filter_map(|e| {
-                checkpoint::parse_checkpoint_name(&e.unwrap().file_name().to_string_lossy())
-            })
-            .collect();
-        on_disk.sort();
-        let mut indexed: Vec<usize> = index.iter().map(|e| e.step).collect();
-        indexed.sort();
-        assert_eq!(on_disk, indexed);
-        indexed
-    }
-
-    #[test]
-    fn prune_keeps_the_newest_keep_last_and_the_best_keep_best() {
-        // Without validation losses only the newest `keep_last` stay.
-        assert_eq!(prune_steps([None; 5], 1, 1), vec![50]);
-        assert_eq!(prune_steps([None; 5], 1, 3), vec![30, 40, 50]);
-        // The best by validation loss are kept beside them; a NaN ranks last.
-        let vals = [Some(0.1), Some(f64::NAN), Some(0.5), Some(0.05), Some(0.9)];
-        assert_eq!(prune_steps(vals, 2, 2), vec![10, 40, 50]);
     }
 
     fn max_abs_diff(a: &BTreeMap<String, Tensor<1>>, b: &BTreeMap<String, Tensor<1>>) -> f64 {
