@@ -237,10 +237,13 @@ fn gather(rx: &Receiver<Job>, cfg: BatchConfig, load: &Load) -> Option<Vec<Job>>
     Some(jobs)
 }
 
+/// What decides whether two observations stack: every feature's name and its tensor's shape
+/// (`None` for a text, which stacks whatever it says).
+type StackKey = Vec<(String, Option<Vec<usize>>)>;
+
 /// Jobs whose observations can be stacked (same feature shapes), in arrival order.
 fn group_by_shape(jobs: Vec<Job>) -> Vec<Vec<Job>> {
-    // Texts (instructions) stack whatever they say; tensors only with equal shapes.
-    let mut groups: BTreeMap<Vec<(String, Option<Vec<usize>>)>, Vec<Job>> = BTreeMap::new();
+    let mut groups: BTreeMap<StackKey, Vec<Job>> = BTreeMap::new();
     for job in jobs {
         let key = job
             .obs

@@ -10,9 +10,13 @@ pub mod pointcloud;
 pub mod replay_buffer;
 pub mod sampler;
 pub mod source;
+mod zarr_read;
+mod zarr_write;
 
 pub use loader::{Batch, BatchLoader, TrainingData};
 pub use normalizer::{ChannelNormalizer, Normalizer};
 pub use replay_buffer::{ArrayF32, ArrayU8, ReplayBuffer};
 pub use sampler::{SequenceSampler, Window};
-pub use source::{open_dataset, DatasetSource, ZarrSource};
+pub use source::{
+    describe_dataset, open_dataset, ArraySummary, DatasetSource, DatasetSummary, ZarrSource,
+};

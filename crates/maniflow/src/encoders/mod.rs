@@ -93,6 +93,8 @@ pub(crate) use with_encoder_parts;
 macro_rules! part_list {
     ($( $(#[doc = $doc:literal])* $(#[cfg($cfg:meta)])? $field:ident : $net:ty => $part:path, )*) => {
         /// Every registered part, in context order.
+        // One push per entry, so that an entry may carry a `#[cfg(...)]`.
+        #[allow(clippy::vec_init_then_push)]
         pub fn registered() -> Vec<&'static dyn PartSpec> {
             let mut parts: Vec<&'static dyn PartSpec> = Vec::new();
             $( $(#[cfg($cfg)])? parts.push(&$part); )*

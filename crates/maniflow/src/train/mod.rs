@@ -1,10 +1,12 @@
-//! Training: AdamW with decay groups, cosine schedule with warm-up, EMA of the weights,
-//! checkpoints written atomically, metrics and plots, and the loop that ties them together.
+//! Training: its config section, AdamW with decay groups, cosine schedule with warm-up, EMA of
+//! the weights, checkpoints written atomically (with their index and pruning), metrics, plots
+//! and progress events, and the loop that ties them together.
 
 pub mod adamw;
 pub mod checkpoint;
 pub mod config;
 pub mod ema;
+pub mod events;
 pub mod metrics;
 pub mod plot;
 pub mod protocol;
@@ -12,6 +14,5 @@ pub mod schedule;
 pub mod trainer;
 
 pub use checkpoint::{Checkpoint, CheckpointState};
-pub use trainer::{
-    train, StepLog, StepOutcome, TrainEvent, TrainOptions, TrainState, TrainSummary,
-};
+pub use events::{StepLog, TrainEvent};
+pub use trainer::{train, StepOutcome, TrainOptions, TrainState, TrainSummary};

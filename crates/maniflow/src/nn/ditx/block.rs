@@ -141,4 +141,3 @@ impl AdaptiveLayerNorm {
         layer_norm_plain(x, 1e-5) * gamma + beta
     }
 }
-

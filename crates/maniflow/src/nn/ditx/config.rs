@@ -149,4 +149,3 @@ impl DitxConfig {
         Ok(())
     }
 }
-
