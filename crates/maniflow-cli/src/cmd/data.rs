@@ -15,7 +15,8 @@ pub enum Command {
         /// The `.zarr` folder.
         path: PathBuf,
     },
-    /// Write the synthetic reaching dataset used by `quickstart` and the tests.
+    /// Write the synthetic point-reaching dataset (a point cloud, the state and the velocity
+    /// actions of a point moving to a goal; the tests and the `tiny` config use it).
     Synth {
         /// Output `.zarr` folder (must not exist).
         #[arg(long)]
