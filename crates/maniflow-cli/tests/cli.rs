@@ -1,40 +1,13 @@
 //! The `maniflow` binary end to end: data -> train -> predict, reference conversion, and the
 //! errors users get for bad input (with nothing already written lost).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use maniflow::weights::{read_safetensors, to_safetensors_bytes, HostTensor};
 
 mod common;
-use common::{fails, maniflow, ok, s};
+use common::{convert_fixture, convert_fixture_with, fails, fixture, maniflow, ok, s};
 use std::process::Command;
-
-fn fixture(case: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../maniflow/tests/fixtures/parity")
-        .join(case)
-}
-
-/// Converts the reference fixture in `fx` into a checkpoint at `out`.
-fn convert_fixture(fx: &Path, out: &Path) {
-    convert_fixture_with(fx, out, &[]);
-}
-
-/// As [`convert_fixture`], with more arguments.
-fn convert_fixture_with(fx: &Path, out: &Path, extra: &[&str]) {
-    let (sd, cfg) = (fx.join("state_dict.safetensors"), fx.join("config.toml"));
-    let mut args = vec![
-        "convert-reference",
-        "--state-dict",
-        s(&sd),
-        "--config",
-        s(&cfg),
-        "--out",
-        s(out),
-    ];
-    args.extend_from_slice(extra);
-    ok(&args);
-}
 
 fn write_tensors(path: &Path, tensors: &[(&str, HostTensor)]) {
     let map = tensors
@@ -212,6 +185,22 @@ fn synth_train_predict_and_bad_inputs() {
         s(&dir.path().join("x.safetensors")),
     ]);
     assert!(e.contains("missing tensor `point_cloud`"), "{e}");
+    // An instruction for a policy that reads none is refused, not ignored.
+    let e = fails(&[
+        "predict",
+        "--checkpoint",
+        s(&run),
+        "--obs",
+        s(&obs),
+        "--prompt",
+        "push left",
+        "--out",
+        s(&dir.path().join("x.safetensors")),
+    ]);
+    assert!(
+        e.contains("--prompt") && e.contains("no language feature"),
+        "{e}"
+    );
     // A truncated weights file in a copy of the checkpoint.
     let copy = dir.path().join("ckpt_copy");
     std::fs::create_dir(&copy).unwrap();
@@ -657,148 +646,6 @@ fn a_bad_device_is_refused_with_the_command_line_before_anything_runs() {
     }
     let text = fails(&["bench", "--configs", "tiny", "--device", "cuda:1"]);
     assert!(text.contains("--features cuda"), "{text}");
-}
-
-/// Issue 10: the connection cap follows the open-file limit. Under `ulimit -n 48` the server
-/// holds at most 48 - 16 = 32 connections whatever `--max-connections` says: the 33rd upgrade
-/// gets HTTP 503, `/healthz` still answers at the cap, and a slot frees when a client leaves.
-#[test]
-fn serve_caps_connections_at_the_open_file_limit() {
-    use std::io::{Read, Write};
-    let dir = tempfile::tempdir().unwrap();
-    let ckpt = dir.path().join("ref");
-    convert_fixture(&fixture("xyz"), &ckpt);
-    let mut cmd = Command::new("sh");
-    cmd.args([
-        "-c",
-        "ulimit -n 48 && exec \"$0\" serve --checkpoint \"$1\" --port 0 --max-connections 1000",
-        env!("CARGO_BIN_EXE_maniflow"),
-        s(&ckpt),
-    ]);
-    let (mut child, port, _out) = start_server(cmd);
-    // A WebSocket upgrade by hand; returns the socket and the status line of the answer.
-    let upgrade = || {
-        let mut c = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
-        c.set_read_timeout(Some(std::time::Duration::from_secs(10)))
-            .unwrap();
-        c.write_all(
-            b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n\
-              Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
-        )
-        .unwrap();
-        let mut head = Vec::new();
-        let mut byte = [0u8; 1];
-        while !head.ends_with(b"\r\n\r\n") && c.read(&mut byte).is_ok_and(|n| n == 1) {
-            head.push(byte[0]);
-        }
-        let status = String::from_utf8_lossy(&head)
-            .lines()
-            .next()
-            .unwrap_or("")
-            .to_string();
-        (c, status)
-    };
-    let mut open = Vec::new();
-    for i in 0..32 {
-        let (c, status) = upgrade();
-        assert!(status.contains(" 101 "), "connection {i}: {status:?}");
-        open.push(c);
-    }
-    let (_, status) = upgrade();
-    assert!(status.contains(" 503 "), "past the cap: {status:?}");
-    let mut health = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
-    health
-        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
-        .unwrap();
-    let mut answer = String::new();
-    health.read_to_string(&mut answer).unwrap();
-    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
-    drop(open.pop());
-    let started = std::time::Instant::now();
-    loop {
-        let (c, status) = upgrade();
-        if status.contains(" 101 ") {
-            drop(c);
-            break;
-        }
-        assert!(
-            started.elapsed() < std::time::Duration::from_secs(5),
-            "no slot freed: {status:?}"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(100));
-    }
-    drop(open);
-    // SAFETY: sending a signal to our own child process.
-    unsafe { libc::kill(child.0.id() as i32, libc::SIGTERM) };
-    let status = child.0.wait().unwrap();
-    assert!(status.success(), "serve exited with {status:?}");
-}
-
-/// A child process killed when the test ends, passed or failed (a failing assertion must not
-/// leave a server running).
-struct KillOnDrop(std::process::Child);
-
-/// Starts `cmd` (a `maniflow serve` on port 0) and reads the port from its first line; also
-/// the rest of its standard output.
-fn start_server(
-    mut cmd: Command,
-) -> (
-    KillOnDrop,
-    u16,
-    std::io::BufReader<std::process::ChildStdout>,
-) {
-    use std::io::BufRead;
-    let mut child = cmd.stdout(std::process::Stdio::piped()).spawn().unwrap();
-    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
-    let child = KillOnDrop(child);
-    let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    let port: u16 = line
-        .split("ws://127.0.0.1:")
-        .nth(1)
-        .and_then(|r| r.split('/').next())
-        .and_then(|p| p.parse().ok())
-        .unwrap_or_else(|| panic!("no port in {line:?}"));
-    (child, port, out)
-}
-
-impl Drop for KillOnDrop {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-/// Issue 10: `maniflow serve` stops on SIGTERM (exit 0, a summary line) instead of dying
-/// mid-request; bad server limits are refused before anything starts.
-#[test]
-fn serve_stops_cleanly_on_sigterm() {
-    use std::io::{Read, Write};
-    let dir = tempfile::tempdir().unwrap();
-    let fx = fixture("xyz");
-    let ckpt = dir.path().join("ref");
-    convert_fixture(&fx, &ckpt);
-    let e = fails(&["serve", "--checkpoint", s(&ckpt), "--max-batch", "0"]);
-    assert!(e.contains("--max-batch"), "{e}");
-    let e = fails(&["serve", "--checkpoint", s(&ckpt), "--idle-timeout-s", "nan"]);
-    assert!(e.contains("--idle-timeout-s"), "{e}");
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_maniflow"));
-    cmd.args(["serve", "--checkpoint", s(&ckpt), "--port", "0"]);
-    let (mut child, port, mut out) = start_server(cmd);
-    let mut health = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
-    health
-        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
-        .unwrap();
-    let mut answer = String::new();
-    health.read_to_string(&mut answer).unwrap();
-    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
-    // SAFETY: sending a signal to our own child process.
-    unsafe { libc::kill(child.0.id() as i32, libc::SIGTERM) };
-    let status = child.0.wait().unwrap();
-    let mut rest = String::new();
-    out.read_to_string(&mut rest).unwrap();
-    assert!(status.success(), "serve exited with {status:?}: {rest}");
-    assert!(rest.contains("stopped: 0 requests served"), "{rest}");
 }
 
 #[test]

@@ -102,9 +102,11 @@ impl PolicyEngine {
         net.model.as_ref().is_some_and(DitxEngine::supports) && !pooled
     }
 
+    /// The point-cloud encoder on the engine, when it is the policy's only encoder part (other
+    /// parts, and several parts side by side, run on Burn's ops and hand their tokens over).
     fn obs_encoder(net: &PolicyNet, precision: WeightPrecision) -> Option<HostObsEncoder> {
-        match (&net.obs_encoder, &net.image_encoder) {
-            (Some(enc), None) => Some(HostObsEncoder::new(enc, precision)),
+        match &net.obs_encoder {
+            Some(enc) if net.part_count() == 1 => Some(HostObsEncoder::new(enc, precision)),
             _ => None,
         }
     }
