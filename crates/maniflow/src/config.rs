@@ -344,25 +344,14 @@ impl Config {
         }
         let features = self.observation_features();
         features.validate()?;
-        crate::encoders::check(&features)?;
-        let parts = self.context_layout();
-        if parts.parts.iter().any(|p| p.0 == "image") {
-            self.image_encoder.validate()?;
-        }
-        if self.model.global_cond && (parts.parts.len() != 1 || parts.parts[0].0 != "point cloud") {
-            return Err(Error::config(
-                "model.global_cond",
-                "feeds the pooled point-cloud token into c: it needs the point-cloud encoder as \
-                 the policy's only encoder part (an image policy has no pooled token)",
-            ));
-        }
+        crate::encoders::check(&features, &self.part_settings())?;
         Ok(())
     }
 
     /// DiT-X's options against what the encoders give it: language tokens for its language
     /// path, a pooled token for `global_cond`, cross-attention for the instruction.
     fn check_model_inputs(&self) -> Result<()> {
-        let (m, e) = (&self.model, &self.encoder);
+        let m = &self.model;
         let features = self.observation_features();
         match (features.tokens_input(), m.lang_feature_dim) {
             (Some(f), Some(d)) if d != f.channels() => {
@@ -398,11 +387,12 @@ impl Config {
                 ));
             }
         }
-        if m.global_cond && e.pointwise && e.global_points == 0 {
+        if m.global_cond && !crate::encoders::has_pooled_token(&features, &self.part_settings()) {
             return Err(Error::config(
                 "model.global_cond",
-                "needs a pooled token: set encoder.global_points (e.g. 512), or use DP3's pooled \
-                 encoder (encoder.pointwise = false)",
+                "needs a pooled token from the policy's only encoder part: with a point cloud, \
+                 set encoder.global_points (e.g. 512) or use DP3's pooled encoder \
+                 (encoder.pointwise = false); an image policy (or several parts) has none",
             ));
         }
         Ok(())

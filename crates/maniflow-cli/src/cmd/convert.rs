@@ -74,10 +74,7 @@ pub fn run(args: Args) -> Result<()> {
     let device = Device::flex();
     let (sd, _) = read_safetensors(&args.state_dict)?;
     let features = cfg.observation_features();
-    let language = features
-        .iter()
-        .find(|f| f.encoder.is_some())
-        .map(|f| f.name.clone());
+    let language = features.text_encoded().next().map(|f| f.name.clone());
     let carries_encoder = sd.keys().any(|k| k.starts_with("model.language_encoder."));
     let encoder_source = match (&language, carries_encoder, &args.text_encoder) {
         (Some(name), true, Some(source)) => {

@@ -81,7 +81,7 @@ pub fn text_encoder(
     checkpoint: Option<&std::path::Path>,
 ) -> anyhow::Result<Option<std::sync::Arc<dyn maniflow::features::text::TextEncoder>>> {
     let features = cfg.observation_features();
-    let Some(f) = features.iter().find(|f| f.encoder.is_some()) else {
+    let Some(f) = features.text_encoded().next() else {
         return Ok(None);
     };
     let name = f.encoder.as_deref().unwrap_or_default();

@@ -104,12 +104,14 @@ pub fn write_demos(
         let data = values.remove(&f.name).unwrap_or_default();
         let key = keys::data_key_of(&f.name).to_string();
         match StoredArray::of(f.kind, shape, data) {
-            StoredArray::Pixels(a) => {
+            Some(StoredArray::Pixels(a)) => {
                 images.insert(key, a);
             }
-            StoredArray::Values(a) => {
+            Some(StoredArray::Values(a)) => {
                 arrays.insert(key, a);
             }
+            // Texts are the episodes' instructions, written to the attributes below.
+            None => {}
         }
     }
     arrays.insert(

@@ -90,6 +90,8 @@ pub struct TrainingData {
     pub val: SequenceSampler,
     /// Number of episodes in the buffer.
     pub n_episodes: usize,
+    /// Each feature's network input per sample in a batch (its kind's sample shape).
+    sample_shapes: BTreeMap<String, Vec<usize>>,
     cfg: Config,
 }
 
@@ -183,6 +185,7 @@ impl TrainingData {
         )?;
         let mut normalizer = Normalizer::default();
         let mut frames = BTreeMap::new();
+        let mut sample_shapes = BTreeMap::new();
         let settings = cfg.feature_settings();
         let src = FrameSource {
             buf,
@@ -195,6 +198,8 @@ impl TrainingData {
                 normalizer.keys.insert(f.name.clone(), norm);
             }
             frames.insert(f.name.clone(), frame);
+            let shape = f.kind.spec().sample_shape(f, p.n_obs_steps, &settings);
+            sample_shapes.insert(f.name.clone(), shape);
         }
         let ac_norm = ChannelNormalizer::fit(&ac.data, p.action_dim, mode);
         ac_norm.check_fitted().map_err(|reason| Error::Dataset {
@@ -219,6 +224,7 @@ impl TrainingData {
             train,
             val,
             n_episodes: buf.n_episodes(),
+            sample_shapes,
             cfg: cfg.clone(),
         })
     }
@@ -242,16 +248,17 @@ impl TrainingData {
         };
         let p = &self.cfg.policy;
         let settings = self.cfg.feature_settings();
-        let features = self.cfg.observation_features();
         let da = p.action_dim;
         let n = windows.len();
-        // Every feature's shape per sample, and its values for the whole batch.
-        let mut out: BTreeMap<String, (Vec<usize>, Vec<f32>)> = features
+        // Every feature's values for the whole batch.
+        let mut out: BTreeMap<&str, Vec<f32>> = self
+            .sample_shapes
             .iter()
-            .map(|f| {
-                let shape = f.kind.spec().sample_shape(f, p.n_obs_steps, &settings);
-                let len: usize = shape.iter().product();
-                (f.name.clone(), (shape, Vec::with_capacity(n * len)))
+            .map(|(name, shape)| {
+                (
+                    name.as_str(),
+                    Vec::with_capacity(n * shape.iter().product::<usize>()),
+                )
             })
             .collect();
         let mut action = Vec::with_capacity(n * p.horizon * da);
@@ -270,7 +277,7 @@ impl TrainingData {
                 augment: aug_rng.as_deref_mut(),
             };
             for (name, f) in &self.frames {
-                let (_, values) = out.get_mut(name).expect("one buffer per feature");
+                let values = out.get_mut(name.as_str()).expect("one buffer per feature");
                 f.kind
                     .spec()
                     .batch_sample(f, &w.frames, p.n_obs_steps, &mut ctx, values);
@@ -284,7 +291,10 @@ impl TrainingData {
             size: n,
             features: out
                 .into_iter()
-                .map(|(name, (shape, values))| (name, HostTensor::new(with_batch(&shape), values)))
+                .map(|(name, values)| {
+                    let shape = with_batch(&self.sample_shapes[name]);
+                    (name.to_string(), HostTensor::new(shape, values))
+                })
                 .collect(),
             action: HostTensor::new(vec![n, p.horizon, da], action),
         }

@@ -24,7 +24,8 @@ impl PartSpec for ImagePart {
         matches!(f.kind, FeatureKind::Rgb | FeatureKind::LowDim)
     }
 
-    fn check(&self, features: &Features) -> Result<()> {
+    fn check(&self, features: &Features, s: &PartSettings<'_>) -> Result<()> {
+        s.image.validate()?;
         if features.of_kind(FeatureKind::LowDim).count() > 1 {
             return Err(Error::config(
                 "features",

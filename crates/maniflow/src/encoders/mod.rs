@@ -52,8 +52,15 @@ pub trait PartSpec: Sync {
     /// Whether this part, when present, reads feature `f`.
     fn reads(&self, f: &Feature) -> bool;
 
-    /// What the part requires of the features when present, naming the key at fault.
-    fn check(&self, features: &Features) -> Result<()>;
+    /// What the part requires of the features and of its own settings when present, naming
+    /// the key at fault.
+    fn check(&self, features: &Features, s: &PartSettings<'_>) -> Result<()>;
+
+    /// Whether the part's tokens include one pooled token per observation step, last in each
+    /// step's group, that `model.global_cond` can feed into the condition c.
+    fn pooled_token(&self, _s: &PartSettings<'_>) -> bool {
+        false
+    }
 
     /// `(context tokens, token width)` the part gives when present.
     fn layout(&self, features: &Features, s: &PartSettings<'_>) -> (usize, usize);
@@ -181,7 +188,11 @@ pub fn layout(features: &Features, s: &PartSettings<'_>) -> ContextLayout {
 
 /// Checks that the features make at least one part, satisfy every present part's rules, and
 /// that every feature an encoder must read is read by a present part.
-pub fn check_with(parts: &[&dyn PartSpec], features: &Features) -> Result<()> {
+pub fn check_with(
+    parts: &[&dyn PartSpec],
+    features: &Features,
+    s: &PartSettings<'_>,
+) -> Result<()> {
     let present: Vec<&&dyn PartSpec> = parts.iter().filter(|p| p.present(features)).collect();
     let names = || {
         parts
@@ -204,7 +215,7 @@ pub fn check_with(parts: &[&dyn PartSpec], features: &Features) -> Result<()> {
         ));
     }
     for p in &present {
-        p.check(features)?;
+        p.check(features, s)?;
     }
     if let Some(f) = features
         .encoded()
@@ -229,8 +240,16 @@ pub fn check_with(parts: &[&dyn PartSpec], features: &Features) -> Result<()> {
 }
 
 /// [`check_with`] under the registered parts.
-pub fn check(features: &Features) -> Result<()> {
-    check_with(&registered(), features)
+pub fn check(features: &Features, s: &PartSettings<'_>) -> Result<()> {
+    check_with(&registered(), features, s)
+}
+
+/// Whether the policy's context offers `model.global_cond` its pooled token: one present part
+/// only, and that part gives one per step.
+pub fn has_pooled_token(features: &Features, s: &PartSettings<'_>) -> bool {
+    let parts = registered();
+    let mut present = parts.iter().filter(|p| p.present(features));
+    matches!((present.next(), present.next()), (Some(p), None) if p.pooled_token(s))
 }
 
 #[cfg(test)]
@@ -257,21 +276,22 @@ mod tests {
             .into_iter()
             .filter(|p| p.name() != "test depth rows")
             .collect();
-        let e = check_with(&built_in, &f).unwrap_err().to_string();
+        let s = c.part_settings();
+        let e = check_with(&built_in, &f, &s).unwrap_err().to_string();
         assert!(e.contains("features"), "{e}");
         // A point cloud policy with an extra depth feature: the depth feature is named.
         let c = cfg("[features.pc]\nkind = \"point_cloud\"\nshape = [0, 3]\n\
                      [features.s]\nkind = \"low_dim\"\nshape = [2]\n\
                      [features.cam]\nkind = \"depth\"\nshape = [8, 6]\n")
         .unwrap();
-        let e = check_with(&built_in, &c.observation_features())
+        let e = check_with(&built_in, &c.observation_features(), &c.part_settings())
             .unwrap_err()
             .to_string();
         assert!(
             e.contains("features.cam.kind") && e.contains("depth"),
             "{e}"
         );
-        assert!(check(&c.observation_features()).is_ok());
+        assert!(check(&c.observation_features(), &c.part_settings()).is_ok());
     }
 
     #[test]

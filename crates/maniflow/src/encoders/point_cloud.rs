@@ -33,7 +33,12 @@ impl PartSpec for PointCloudPart {
         matches!(f.kind, FeatureKind::PointCloud | FeatureKind::LowDim)
     }
 
-    fn check(&self, features: &Features) -> Result<()> {
+    /// The pooled token: `encoder.global_points`, or DP3's pooled encoder (one token a step).
+    fn pooled_token(&self, s: &PartSettings<'_>) -> bool {
+        s.encoder.global_points > 0 || !s.encoder.pointwise
+    }
+
+    fn check(&self, features: &Features, _s: &PartSettings<'_>) -> Result<()> {
         let count = |k| features.of_kind(k).count();
         if count(FeatureKind::PointCloud) != 1 || count(FeatureKind::LowDim) != 1 {
             return Err(Error::config(

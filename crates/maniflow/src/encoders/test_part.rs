@@ -41,7 +41,7 @@ impl PartSpec for DepthRowsPart {
         f.kind == FeatureKind::Depth
     }
 
-    fn check(&self, features: &Features) -> Result<()> {
+    fn check(&self, features: &Features, _s: &PartSettings<'_>) -> Result<()> {
         if features.of_kind(FeatureKind::Depth).count() != 1 {
             return Err(Error::config(
                 "features",

@@ -155,9 +155,11 @@ pub enum StoredArray {
 
 impl StoredArray {
     /// Recorded frames `[T, ...frame]` (`shape`) of a feature of `kind`, as its kind stores
-    /// them (rendered pixels are integers in 0-255: uint8, as the DP3 layout stores images).
-    pub fn of(kind: FeatureKind, shape: Vec<usize>, data: Vec<f32>) -> Self {
-        match kind.spec().storage() {
+    /// them (rendered pixels are integers in 0-255: uint8, as the DP3 layout stores images);
+    /// `None` for a kind stored as texts in the dataset's attributes, not as an array.
+    pub fn of(kind: FeatureKind, shape: Vec<usize>, data: Vec<f32>) -> Option<Self> {
+        Some(match kind.spec().storage() {
+            Storage::Texts => return None,
             Storage::Pixels => StoredArray::Pixels(crate::data::ArrayU8 {
                 shape,
                 data: data
@@ -165,12 +167,12 @@ impl StoredArray {
                     .map(|v| v.round().clamp(0.0, 255.0) as u8)
                     .collect(),
             }),
-            Storage::Values | Storage::Texts => StoredArray::Values(crate::data::ArrayF32 {
+            Storage::Values => StoredArray::Values(crate::data::ArrayF32 {
                 shape,
                 data,
                 stored_dtype: "float32".into(),
             }),
-        }
+        })
     }
 }
 
@@ -422,6 +424,12 @@ impl Features {
         self.list
             .iter()
             .filter(|f| f.kind.spec().role() == Role::Encoded)
+    }
+
+    /// The features that name a text encoder (`features.<name>.encoder`: a language
+    /// feature), which a policy or a training run must load.
+    pub fn text_encoded(&self) -> impl Iterator<Item = &Feature> {
+        self.list.iter().filter(|f| f.encoder.is_some())
     }
 
     /// The features whose values travel as text ([`Transport::Text`]: instructions).

@@ -131,7 +131,7 @@ impl Policy {
     /// to act; the feature's `encoder` key says which): every feature that names a text
     /// encoder gets one. Its width must be the feature's.
     pub fn with_text_encoder(mut self, encoder: Arc<dyn TextEncoder>) -> Result<Self> {
-        for f in self.features().iter().filter(|f| f.encoder.is_some()) {
+        for f in self.features().text_encoded() {
             let embedder = Arc::new(InstructionEmbedder::new(encoder.clone(), f)?);
             self.text.insert(f.name.clone(), embedder);
         }

@@ -395,10 +395,7 @@ pub fn train(
 ) -> Result<TrainSummary> {
     cfg.validate()?;
     let features = cfg.observation_features();
-    let language = match (
-        features.iter().find(|f| f.encoder.is_some()),
-        &opts.text_encoder,
-    ) {
+    let language = match (features.text_encoded().next(), &opts.text_encoder) {
         (Some(f), Some(enc)) => Some(Arc::new(InstructionEmbedder::new(enc.clone(), f)?)),
         (Some(f), None) => {
             return Err(Error::Language {
