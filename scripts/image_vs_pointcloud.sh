@@ -41,7 +41,7 @@ BIN="${MANIFLOW_BIN:-$ROOT/target/release/maniflow}"
 [[ -x "$BIN" ]] || (cd "$ROOT" && cargo build --release -p maniflow-cli)
 mkdir -p "$OUT"
 budget=(--set "train.epochs=$EPOCHS" --set "train.batch_size=$BATCH" --set "train.lr=5.0e-4"
-        --set "train.warmup_steps=100" --set "train.checkpoint_every=$EPOCHS"
+        --set "train.warmup_steps=100"
         --set "train.val_every=$EPOCHS")
 for task in $TASKS; do
   for modality in point_cloud image; do

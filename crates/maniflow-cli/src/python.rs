@@ -5,10 +5,18 @@ use std::process::Command;
 
 use anyhow::{bail, Context, Result};
 
+/// `$MANIFLOW_PYTHON` when it is set to something (empty or blank counts as unset, as for
+/// most tools' variables, never as a path).
+pub fn from_env() -> Option<String> {
+    std::env::var("MANIFLOW_PYTHON")
+        .ok()
+        .filter(|p| !p.trim().is_empty())
+}
+
 /// The Python interpreter of `.venv-metaworld`: `$MANIFLOW_PYTHON`, or the venv found in the
 /// current directory or one of its parents.
 pub fn interpreter() -> Result<PathBuf> {
-    if let Ok(p) = std::env::var("MANIFLOW_PYTHON") {
+    if let Some(p) = from_env() {
         return Ok(PathBuf::from(p));
     }
     let cwd = std::env::current_dir()?;

@@ -61,6 +61,29 @@ fn synth_train_predict_and_bad_inputs() {
     ]);
     assert!(run.join("metrics.jsonl").is_file() && run.join("loss.png").is_file());
     let latest = std::fs::read_to_string(run.join("checkpoints/LATEST")).unwrap();
+    // Issue 32: a resume with nothing left to train says so (it claimed "trained N steps" with
+    // a NaN loss), and leaves the run as it was.
+    let metrics_before = std::fs::read(run.join("metrics.jsonl")).unwrap();
+    let resumed = ok(&[
+        "train",
+        "--config",
+        "tiny",
+        "--set",
+        "train.epochs=3",
+        "--data",
+        s(&data),
+        "--out",
+        s(&run),
+        "--resume",
+    ]);
+    assert!(
+        resumed.contains("nothing to train") && !resumed.contains("NaN"),
+        "{resumed}"
+    );
+    assert_eq!(
+        std::fs::read(run.join("metrics.jsonl")).unwrap(),
+        metrics_before
+    );
 
     // Predict: deterministic with --noise, shapes as documented.
     let obs = dir.path().join("obs.safetensors");
@@ -185,6 +208,21 @@ fn synth_train_predict_and_bad_inputs() {
         s(&dir.path().join("x.safetensors")),
     ]);
     assert!(e.contains("missing tensor `point_cloud`"), "{e}");
+    // Issue 32: an output into a missing folder names the output and the folder (it named a
+    // temporary file).
+    let e = fails(&[
+        "predict",
+        "--checkpoint",
+        s(&run),
+        "--obs",
+        s(&obs),
+        "--out",
+        s(&dir.path().join("nowhere/x.safetensors")),
+    ]);
+    assert!(
+        e.contains("nowhere/x.safetensors") && e.contains("does not exist") && !e.contains(".tmp-"),
+        "{e}"
+    );
     // An instruction for a policy that reads none is refused, not ignored.
     let e = fails(&[
         "predict",

@@ -53,6 +53,38 @@ fn serve_caps_connections_at_the_open_file_limit() {
     }
     let (_, status) = upgrade();
     assert!(status.contains(" 503 "), "past the cap: {status:?}");
+    // Issue 32: silent sockets at the cap under this descriptor limit made `/healthz` time out
+    // (each held the accept thread, then the descriptors ran out). Now the health probe is
+    // answered at once and every silent socket gets its 503.
+    let silent: Vec<_> = (0..80)
+        .map(|_| std::net::TcpStream::connect(("127.0.0.1", port)).unwrap())
+        .collect();
+    let started = std::time::Instant::now();
+    let mut health = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    health
+        .set_read_timeout(Some(std::time::Duration::from_secs(5)))
+        .unwrap();
+    health
+        .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut answer = String::new();
+    health.read_to_string(&mut answer).unwrap();
+    assert!(answer.starts_with("HTTP/1.1 200"), "{answer}");
+    let took = started.elapsed();
+    assert!(
+        took < std::time::Duration::from_secs(2),
+        "/healthz took {took:?}"
+    );
+    for mut c in silent {
+        c.set_read_timeout(Some(std::time::Duration::from_secs(5)))
+            .unwrap();
+        let mut answer = String::new();
+        let _ = c.read_to_string(&mut answer);
+        assert!(
+            answer.is_empty() || answer.starts_with("HTTP/1.1 503"),
+            "{answer}"
+        );
+    }
     let mut health = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
     health
         .write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")

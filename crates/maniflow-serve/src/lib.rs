@@ -7,7 +7,9 @@
 //! each chunk or, with temporal ensembling, one smoothed action per request. Requests of many
 //! clients are batched into one forward pass ([`batcher`]); `/metrics` exposes the counters.
 
+mod admission;
 pub mod batcher;
+mod http;
 pub mod metrics;
 pub mod server;
 pub mod session;

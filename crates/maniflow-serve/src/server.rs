@@ -1,13 +1,15 @@
-//! The WebSocket policy server. Connection threads (at most `max_connections`) decode
-//! requests and keep each client's observation history; one inference thread runs the
-//! requests that arrive within a short window as one batch ([`crate::batcher`]). `GET /healthz`
-//! and `GET /metrics` (Prometheus text) answer on the same port. A malformed request gets a
+//! The WebSocket policy server. Connection threads (at most `max_connections`, at most
+//! `max_per_client` per peer address) decode requests and keep each client's observation
+//! history; one inference thread runs the requests that arrive within a short window as one
+//! batch ([`crate::batcher`]). `GET /healthz` and `GET /metrics` (Prometheus text) answer on the
+//! same port, also when every slot is taken ([`crate::admission`]). A malformed request gets a
 //! text frame and close code 1011; a full queue or connection table gets a "busy" answer;
-//! silent connections are closed after a timeout; [`PolicyServer::serve`] returns after the
-//! stop flag is set and the open connections have finished their requests.
+//! silent connections are closed after a timeout; once the stop flag is set,
+//! [`PolicyServer::serve`] stops accepting at once, lets every connection finish the request it
+//! is in and close with code 1001, and returns.
 
 use std::io::{Read, Write};
-use std::net::{TcpListener, TcpStream};
+use std::net::{IpAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, RwLock};
 use std::time::{Duration, Instant};
@@ -23,7 +25,9 @@ use maniflow::rollout::EnvObs;
 use maniflow::weights::HostTensor;
 use maniflow::Policy;
 
+use crate::admission::{PeerSlot, PeerTable, WaitingRoom};
 use crate::batcher::{BatchConfig, Batcher, SubmitError};
+use crate::http::{self, Request, HEAD_BYTES};
 use crate::metrics::Metrics;
 use crate::session::{Execution, Session};
 use crate::wire::{self, NdArray, WireError};
@@ -33,6 +37,12 @@ const POLL: Duration = Duration::from_millis(100);
 /// File descriptors kept free for the listener, health checks and the process's own files when
 /// the connection cap is derived from the descriptor limit.
 const RESERVED_FDS: usize = 16;
+/// Most refused connections waiting for their request head at once (fewer under a low
+/// descriptor limit).
+const MAX_WAITING: usize = 64;
+/// How long [`PolicyServer::serve`] waits, after the stop, for connections to finish their
+/// requests before it returns anyway.
+const STOP_GRACE: Duration = Duration::from_secs(5);
 
 /// Server settings.
 #[derive(Debug, Clone)]
@@ -50,15 +60,24 @@ pub struct ServerConfig {
     /// Most open WebSocket connections (also capped by the process's descriptor limit); more
     /// are answered with HTTP 503.
     pub max_connections: usize,
+    /// Most open connections from one peer address (a quarter of the default cap: one client
+    /// that opens sockets and goes silent cannot take every slot).
+    pub max_per_client: usize,
     /// Time a new connection has to complete its HTTP / WebSocket handshake.
     pub handshake_timeout: Duration,
-    /// A connection without a request for this long is closed (close code 1001).
+    /// Time a connection has, after the handshake, to send its first request (a client builds
+    /// its environment in a few seconds; a socket that never asks is closed, code 1001).
+    pub first_request_timeout: Duration,
+    /// A connection that has sent requests and then none for this long is closed (close code
+    /// 1001). A control loop asks several times a second; an operator resetting a scene
+    /// between episodes pauses for minutes at most.
     pub idle_timeout: Duration,
 }
 
 impl ServerConfig {
     /// Settings with the default limits: 16 MiB requests, batches of up to 64 requests within
-    /// 2 ms, 256 connections, a 10 s handshake and a 10 min idle timeout.
+    /// 2 ms, 256 connections (64 per peer address), a 10 s handshake, 30 s to the first request
+    /// and a 5 min idle timeout.
     pub fn new(steps: usize, execution: Execution) -> Self {
         Self {
             steps,
@@ -67,8 +86,10 @@ impl ServerConfig {
             n_points: -1,
             batch: BatchConfig::default(),
             max_connections: 256,
+            max_per_client: 64,
             handshake_timeout: Duration::from_secs(10),
-            idle_timeout: Duration::from_secs(600),
+            first_request_timeout: Duration::from_secs(30),
+            idle_timeout: Duration::from_secs(300),
         }
     }
 }
@@ -109,6 +130,8 @@ pub struct PolicyServer {
     /// Euler steps per inference (starts as `cfg.steps`; see [`PolicyServer::swap`]).
     steps: Arc<AtomicUsize>,
     batcher: Batcher,
+    /// Open connections per peer address.
+    peers: Arc<PeerTable>,
     /// Counters (also on `GET /metrics`).
     pub stats: Arc<Metrics>,
 }
@@ -144,6 +167,7 @@ impl PolicyServer {
             cfg,
             steps,
             batcher,
+            peers: Arc::default(),
             stats,
         }
     }
@@ -214,77 +238,102 @@ impl PolicyServer {
         ])
     }
 
-    /// Serves connections from `listener` until `stop` is set, then lets the open connections
-    /// finish the request they are in (each closes with code 1001 at its next idle poll) and
-    /// returns once they are closed (at most 30 s after the stop).
+    /// Serves connections from `listener` until `stop` is set; then stops accepting at once,
+    /// lets the open connections finish the request they are in (each closes with code 1001)
+    /// and returns once they are closed (at most [`STOP_GRACE`] after the stop).
+    ///
+    /// The loop never waits on a client: connections over the cap or the per-client limit go
+    /// to a [`WaitingRoom`] it polls, and when the process runs out of descriptors the oldest
+    /// waiting connection is answered to free one.
     pub fn serve(self: Arc<Self>, listener: TcpListener, stop: Arc<AtomicBool>) {
         listener
             .set_nonblocking(true)
             .expect("non-blocking listener");
-        let cap = self.cfg.max_connections.min(descriptor_budget());
+        let fds = descriptor_budget();
+        let cap = self.cfg.max_connections.min(fds);
+        // Under a low descriptor limit the waiting room takes what the open slots leave.
+        let mut waiting =
+            WaitingRoom::new(MAX_WAITING.min((fds - cap).saturating_add(RESERVED_FDS / 2)));
         while !stop.load(Ordering::Relaxed) {
-            match listener.accept() {
-                Ok((stream, _)) => {
-                    let _ = stream.set_nonblocking(false);
-                    let _ = stream.set_nodelay(true);
-                    if self.stats.active.load(Ordering::SeqCst) >= cap {
-                        self.refuse_connection(stream, cap);
-                        continue;
+            let mut accepted = false;
+            loop {
+                match listener.accept() {
+                    Ok((stream, peer)) => {
+                        accepted = true;
+                        self.admit(stream, peer.ip(), cap, &mut waiting, &stop);
                     }
-                    self.stats.active.fetch_add(1, Ordering::SeqCst);
-                    let (me, stop) = (self.clone(), stop.clone());
-                    // A thread that cannot be created (resource limits) drops this connection;
-                    // the server keeps accepting.
-                    if std::thread::Builder::new()
-                        .name("maniflow-conn".into())
-                        .spawn(move || {
-                            me.handle(stream, &stop);
-                            me.stats.active.fetch_sub(1, Ordering::SeqCst);
-                        })
-                        .is_err()
-                    {
-                        self.stats.active.fetch_sub(1, Ordering::SeqCst);
-                        std::thread::sleep(Duration::from_millis(20));
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                    Err(e) => {
+                        // Out of descriptors: answer a waiting connection to free one; other
+                        // transient failures: wait, keep serving.
+                        let out_of_fds =
+                            matches!(e.raw_os_error(), Some(libc::EMFILE | libc::ENFILE));
+                        if !(out_of_fds && waiting.refuse_oldest(&self.stats)) {
+                            std::thread::sleep(Duration::from_millis(20));
+                        }
+                        break;
                     }
                 }
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    std::thread::sleep(Duration::from_millis(2))
-                }
-                // Out of descriptors or another transient failure: wait, keep serving.
-                Err(_) => std::thread::sleep(Duration::from_millis(20)),
+            }
+            waiting.poll(&self.stats);
+            if !accepted {
+                std::thread::sleep(Duration::from_millis(2));
             }
         }
-        let deadline = Instant::now() + Duration::from_secs(30);
+        drop(listener);
+        waiting.refuse_all(&self.stats);
+        let deadline = Instant::now() + STOP_GRACE;
         while self.stats.active.load(Ordering::SeqCst) > 0 && Instant::now() < deadline {
             std::thread::sleep(Duration::from_millis(10));
         }
     }
 
-    /// Over the connection cap: health and metrics requests are still answered; anything else
-    /// gets HTTP 503.
-    fn refuse_connection(&self, stream: TcpStream, cap: usize) {
-        let _ = stream.set_write_timeout(Some(Duration::from_millis(500)));
-        if self.answer_http(&stream, Duration::from_millis(200)) {
-            return;
+    /// Gives a new connection from `peer` its thread, or sends it to the waiting room when the
+    /// server holds `cap` connections or `peer` its per-client limit.
+    fn admit(
+        self: &Arc<Self>,
+        stream: TcpStream,
+        peer: IpAddr,
+        cap: usize,
+        waiting: &mut WaitingRoom,
+        stop: &Arc<AtomicBool>,
+    ) {
+        let _ = stream.set_nonblocking(false);
+        let _ = stream.set_nodelay(true);
+        if self.stats.active.load(Ordering::SeqCst) >= cap {
+            let reason = format!("{cap} connections open (the limit)");
+            return waiting.push(stream, reason, &self.stats);
         }
-        self.stats.busy.fetch_add(1, Ordering::Relaxed);
-        let body = format!("maniflow server busy: {cap} connections open (the limit)\n");
-        let mut s = &stream;
-        let _ = s.write_all(
-            format!(
-                "HTTP/1.1 503 Service Unavailable\r\ncontent-type: text/plain\r\n\
-                 content-length: {}\r\nretry-after: 1\r\nconnection: close\r\n\r\n{body}",
-                body.len()
-            )
-            .as_bytes(),
-        );
+        let limit = self.cfg.max_per_client;
+        let Some(slot) = self.peers.claim(peer, limit) else {
+            let reason = format!("{limit} connections open from {peer} (the per-client limit)");
+            return waiting.push(stream, reason, &self.stats);
+        };
+        self.stats.active.fetch_add(1, Ordering::SeqCst);
+        let (me, stop) = (self.clone(), stop.clone());
+        // A thread that cannot be created (resource limits) drops this connection; the server
+        // keeps accepting.
+        if std::thread::Builder::new()
+            .name("maniflow-conn".into())
+            .spawn(move || {
+                me.handle(stream, &stop, slot);
+                me.stats.active.fetch_sub(1, Ordering::SeqCst);
+            })
+            .is_err()
+        {
+            self.stats.active.fetch_sub(1, Ordering::SeqCst);
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 
-    fn handle(&self, stream: TcpStream, stop: &AtomicBool) {
+    /// Runs one connection: health and metrics answers, or the WebSocket session, until the
+    /// client leaves, a request is refused, the connection idles out or the server stops.
+    /// `_slot` holds the peer's slot until the connection ends.
+    fn handle(&self, stream: TcpStream, stop: &Arc<AtomicBool>, _slot: PeerSlot) {
         let timeout = self.cfg.handshake_timeout;
         let deadline = Instant::now() + timeout;
         let _ = stream.set_write_timeout(Some(timeout));
-        if self.answer_http(&stream, timeout.min(Duration::from_secs(2))) {
+        if self.answer_http(&stream, timeout.min(Duration::from_secs(2)), stop) {
             return;
         }
         let ws_cfg = WebSocketConfig::default()
@@ -293,6 +342,7 @@ impl PolicyServer {
         let conn = Connection {
             tcp: stream,
             handshake_deadline: Some(deadline),
+            stop: stop.clone(),
         };
         let Ok(mut ws) = tungstenite::accept_with_config(conn, Some(ws_cfg)) else {
             return;
@@ -310,7 +360,13 @@ impl PolicyServer {
         let mut session = Session::new(n_obs);
         let mut prev_total: Option<f64> = None;
         let mut last_request = Instant::now();
+        let mut asked = false;
         loop {
+            // The stop is seen between requests, also under a steady stream of them.
+            if stop.load(Ordering::Relaxed) {
+                close(&mut ws, CloseCode::Away, "server shutting down");
+                return;
+            }
             let msg = match ws.read() {
                 Ok(m) => m,
                 Err(tungstenite::Error::Io(e))
@@ -323,7 +379,12 @@ impl PolicyServer {
                         close(&mut ws, CloseCode::Away, "server shutting down");
                         return;
                     }
-                    if last_request.elapsed() >= self.cfg.idle_timeout {
+                    let limit = if asked {
+                        self.cfg.idle_timeout
+                    } else {
+                        self.cfg.first_request_timeout
+                    };
+                    if last_request.elapsed() >= limit {
                         self.stats.idle_closed.fetch_add(1, Ordering::Relaxed);
                         close(&mut ws, CloseCode::Away, "idle timeout");
                         return;
@@ -344,6 +405,7 @@ impl PolicyServer {
             };
             let started = Instant::now();
             last_request = started;
+            asked = true;
             let bytes = match msg {
                 Message::Binary(b) => b,
                 Message::Text(_) => {
@@ -402,48 +464,44 @@ impl PolicyServer {
     }
 
     /// Answers `GET /healthz` and `GET /metrics` (without a WebSocket upgrade) and returns
-    /// true if it did. Waits at most `wait` for the request head.
-    fn answer_http(&self, stream: &TcpStream, wait: Duration) -> bool {
-        let mut buf = [0u8; 1024];
-        let _ = stream.set_read_timeout(Some(wait));
+    /// true if it did, or if the server stopped before the request head arrived. Waits at most
+    /// `wait` for the request head.
+    fn answer_http(&self, stream: &TcpStream, wait: Duration, stop: &AtomicBool) -> bool {
+        let mut buf = [0u8; HEAD_BYTES];
+        let _ = stream.set_read_timeout(Some(POLL.min(wait)));
         // The request line may arrive in several TCP segments: peek until the end of the
         // headers (or a full buffer, or `wait`) before deciding what the request is.
         let started = Instant::now();
         let mut n = 0;
         loop {
             match stream.peek(&mut buf) {
-                Ok(0) | Err(_) => break,
+                Ok(0) => break,
                 Ok(k) => n = k,
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(_) => break,
             }
-            let head = &buf[..n];
-            let complete = head.windows(4).any(|w| w == b"\r\n\r\n");
-            if complete || n == buf.len() || started.elapsed() > wait {
+            if stop.load(Ordering::Relaxed) {
+                return true;
+            }
+            if http::head_complete(&buf[..n]) || started.elapsed() > wait {
                 break;
             }
-            std::thread::sleep(Duration::from_millis(2));
+            if n > 0 {
+                std::thread::sleep(Duration::from_millis(2));
+            }
         }
-        let head = String::from_utf8_lossy(&buf[..n]).to_ascii_lowercase();
-        if head.contains("upgrade: websocket") {
-            return false;
-        }
-        let (status, body) = if head.starts_with("get /healthz") {
-            ("200 OK", "OK\n".to_string())
-        } else if head.starts_with("get /metrics") {
-            ("200 OK", self.stats.render())
-        } else {
-            return false;
+        let body = match http::classify(&buf[..n]) {
+            Request::Health => "OK\n".to_string(),
+            Request::Metrics => self.stats.render(),
+            Request::Upgrade | Request::Other => return false,
         };
-        let mut s = stream;
         let mut sink = vec![0u8; n];
-        let _ = s.read(&mut sink);
-        let _ = s.write_all(
-            format!(
-                "HTTP/1.1 {status}\r\ncontent-type: text/plain; version=0.0.4\r\n\
-                 content-length: {}\r\nconnection: close\r\n\r\n{body}",
-                body.len()
-            )
-            .as_bytes(),
-        );
+        let _ = (&*stream).read(&mut sink);
+        http::respond(stream, "200 OK", "", &body);
         true
     }
 
@@ -571,37 +629,63 @@ impl PolicyServer {
     }
 }
 
-/// Sends a close frame with `code` and flushes (errors ignored: the peer may be gone).
+/// How long [`close`] waits for the client's answering close frame.
+const CLOSE_WAIT: Duration = Duration::from_secs(1);
+
+/// Sends a close frame with `code`, then reads (and drops) what the client still sends until
+/// its answering close frame, for at most [`CLOSE_WAIT`], or until it sends nothing for one
+/// [`POLL`]: closing the socket with a request of the client unread would reset the connection,
+/// and the client could lose the close frame. Errors are ignored: the peer may be gone.
 fn close(ws: &mut tungstenite::WebSocket<Connection>, code: CloseCode, reason: &str) {
     let _ = ws.close(Some(CloseFrame {
         code,
         reason: reason.to_string().into(),
     }));
     let _ = ws.flush();
+    let deadline = Instant::now() + CLOSE_WAIT;
+    while Instant::now() < deadline {
+        if ws.read().is_err() {
+            // Closed, gone, or silent for a poll interval.
+            return;
+        }
+    }
 }
 
 /// A client's socket, with an overall deadline on the WebSocket handshake: until the handshake
-/// is done, every read waits at most until the deadline and fails after it, so a client that
-/// sends its handshake a byte at a time cannot hold a connection past `handshake_timeout`.
+/// is done, every read waits at most until the deadline (or the server's stop) and fails after
+/// it, so a client that sends its handshake a byte at a time cannot hold a connection past
+/// `handshake_timeout`, nor the server's stop.
 struct Connection {
     tcp: TcpStream,
     /// Set during the handshake, `None` after it.
     handshake_deadline: Option<Instant>,
+    /// The server's stop flag.
+    stop: Arc<AtomicBool>,
 }
 
 impl Read for Connection {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-        if let Some(deadline) = self.handshake_deadline {
+        let Some(deadline) = self.handshake_deadline else {
+            return self.tcp.read(buf);
+        };
+        loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() {
+            if left.is_zero() || self.stop.load(Ordering::Relaxed) {
                 return Err(std::io::Error::new(
                     std::io::ErrorKind::TimedOut,
                     "the WebSocket handshake took longer than the handshake timeout",
                 ));
             }
-            self.tcp.set_read_timeout(Some(left))?;
+            self.tcp.set_read_timeout(Some(left.min(POLL)))?;
+            match self.tcp.read(buf) {
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                r => return r,
+            }
         }
-        self.tcp.read(buf)
     }
 }
 

@@ -4,135 +4,20 @@
 //! the connection cap, the idle timeout and the graceful stop.
 
 use std::io::{Read, Write};
-use std::net::{TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::net::TcpStream;
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use burn::tensor::Device;
-use maniflow::data::{ChannelNormalizer, Normalizer};
+use maniflow::data::Normalizer;
 use maniflow::{Config, Policy, PolicyNet};
 use maniflow_serve::wire::{self, NdArray};
-use maniflow_serve::{Execution, PolicyServer, ServerConfig};
+use maniflow_serve::{Execution, ServerConfig};
 use rmpv::Value;
 use tungstenite::Message;
 
-fn identity(c: usize) -> ChannelNormalizer {
-    ChannelNormalizer {
-        scale: vec![1.0; c],
-        offset: vec![0.0; c],
-        min: vec![-1.0; c],
-        max: vec![1.0; c],
-        mean: vec![0.0; c],
-        std: vec![1.0; c],
-    }
-}
-
-fn start(execution: Execution) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
-    start_with(execution, false)
-}
-
-/// The tiny config behind a server; with `perturbed`, every weight is set to a non-trivial
-/// value so that actions depend on the observation history (a fresh network predicts exactly 0
-/// whatever it sees).
-fn start_with(execution: Execution, perturbed: bool) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
-    serve(tiny_policy(perturbed), execution, 2)
-}
-
-/// `policy` behind a server on a free loopback port, answering with `steps` steps.
-fn serve(
-    policy: Policy,
-    execution: Execution,
-    steps: usize,
-) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
-    let cfg = ServerConfig {
-        max_message_bytes: 1 << 16,
-        n_points: 20,
-        ..ServerConfig::new(steps, execution)
-    };
-    let (port, stop, server, _) = serve_with(policy, cfg);
-    (port, stop, server)
-}
-
-/// `policy` behind a server with settings `cfg`; also the thread running `serve`.
-fn serve_with(
-    policy: Policy,
-    cfg: ServerConfig,
-) -> (
-    u16,
-    Arc<AtomicBool>,
-    Arc<PolicyServer>,
-    std::thread::JoinHandle<()>,
-) {
-    let server = Arc::new(PolicyServer::new(policy, Device::flex(), cfg));
-    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
-    let port = listener.local_addr().unwrap().port();
-    let stop = Arc::new(AtomicBool::new(false));
-    let (s, st) = (server.clone(), stop.clone());
-    let thread = std::thread::spawn(move || s.serve(listener, st));
-    (port, stop, server, thread)
-}
-
-/// The tiny policy with identity normalisers; with `perturbed`, every weight set to a
-/// non-trivial value.
-fn tiny_policy(perturbed: bool) -> Policy {
-    let device = Device::flex();
-    let config = Config::load("tiny", &[]).unwrap();
-    let mut normalizer = Normalizer::default();
-    normalizer.keys.insert("point_cloud".into(), identity(3));
-    normalizer.keys.insert("agent_pos".into(), identity(3));
-    normalizer.keys.insert("action".into(), identity(2));
-    let mut net = PolicyNet::new(&config, &device);
-    if perturbed {
-        net = perturb(net);
-    }
-    Policy::new(config, normalizer, net)
-}
-
-/// `net` with every weight set to a non-trivial value.
-fn perturb(net: PolicyNet) -> PolicyNet {
-    let mut tensors = maniflow::weights::collect(&net);
-    for (k, t) in tensors.values_mut().enumerate() {
-        for (i, x) in t.data.iter_mut().enumerate() {
-            *x = (0.37 * i as f32 + k as f32).sin() * 0.3;
-        }
-    }
-    maniflow::weights::load_into(net, &tensors, std::path::Path::new("perturbed")).unwrap()
-}
-
-/// One request of client `c` at step `i`: a cloud and a state that differ by client and step.
-fn client_obs(c: usize, i: usize) -> Vec<u8> {
-    let pc: Vec<f32> = (0..60)
-        .map(|k| ((k * 7 + c * 13 + i * 3) % 11) as f32 * 0.05)
-        .collect();
-    let ap: Vec<f32> = (0..3).map(|k| 0.1 * (c + k + i) as f32).collect();
-    wire::pack(&Value::Map(vec![
-        ("point_cloud".into(), wire::f32_array(&[20, 3], &pc)),
-        ("agent_pos".into(), wire::f32_array(&[3], &ap)),
-    ]))
-}
-
-/// The replies of client `c` to its 4 requests, each as the f32 actions.
-fn client_run(port: u16, c: usize) -> Vec<Vec<f32>> {
-    let (mut ws, _) = connect(port);
-    (0..4)
-        .map(|i| {
-            ws.send(Message::Binary(client_obs(c, i).into())).unwrap();
-            let r = reply(&mut ws).unwrap();
-            let a = NdArray::from_value(map_get(&r, "actions"), "actions").unwrap();
-            a.to_f32("actions").unwrap()
-        })
-        .collect()
-}
-
-/// HTTP GET `path` on the server; the whole response.
-fn http_get(port: u16, path: &str) -> String {
-    let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
-    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes())
-        .unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    out
-}
+mod common;
+use common::*;
 
 /// Issue 10: concurrent clients are served in shared batches, and each gets the actions it
 /// would get alone (its own history and noise).
@@ -182,6 +67,7 @@ fn connection_cap_idle_timeout_and_graceful_stop() {
     let cfg = ServerConfig {
         n_points: 20,
         max_connections: 2,
+        first_request_timeout: std::time::Duration::from_millis(400),
         idle_timeout: std::time::Duration::from_millis(400),
         ..ServerConfig::new(1, Execution::Chunk)
     };
@@ -270,44 +156,6 @@ fn slow_or_silent_handshakes_are_dropped_at_the_handshake_timeout() {
     drop(ws);
     stop.store(true, Ordering::Relaxed);
     thread.join().unwrap();
-}
-
-type Ws = tungstenite::WebSocket<tungstenite::stream::MaybeTlsStream<TcpStream>>;
-
-fn connect(port: u16) -> (Ws, Value) {
-    let (mut ws, _) = tungstenite::connect(format!("ws://127.0.0.1:{port}/")).unwrap();
-    let meta = match ws.read().unwrap() {
-        Message::Binary(b) => rmpv::decode::read_value(&mut &b[..]).unwrap(),
-        other => panic!("expected a binary metadata frame, got {other:?}"),
-    };
-    (ws, meta)
-}
-
-fn obs(points: usize, agent: usize) -> Vec<u8> {
-    let pc: Vec<f32> = (0..points * 3).map(|i| (i % 7) as f32 * 0.1).collect();
-    let ap: Vec<f32> = vec![0.2; agent];
-    wire::pack(&Value::Map(vec![
-        ("point_cloud".into(), wire::f32_array(&[points, 3], &pc)),
-        ("agent_pos".into(), wire::f32_array(&[agent], &ap)),
-        ("prompt".into(), "push".into()),
-    ]))
-}
-
-fn map_get<'a>(v: &'a Value, key: &str) -> &'a Value {
-    v.as_map()
-        .unwrap()
-        .iter()
-        .find(|(k, _)| k.as_str() == Some(key))
-        .map(|(_, v)| v)
-        .unwrap_or_else(|| panic!("no `{key}` in {v}"))
-}
-
-fn reply(ws: &mut Ws) -> Result<Value, String> {
-    match ws.read().unwrap() {
-        Message::Binary(b) => Ok(rmpv::decode::read_value(&mut &b[..]).unwrap()),
-        Message::Text(t) => Err(t.to_string()),
-        other => panic!("unexpected {other:?}"),
-    }
 }
 
 #[test]

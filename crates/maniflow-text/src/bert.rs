@@ -107,6 +107,12 @@ impl Bert {
                 });
             }
         }
+        if !(config.layer_norm_eps.is_finite() && config.layer_norm_eps >= 0.0) {
+            return Err(Error::Config {
+                key: "layer_norm_eps".into(),
+                reason: format!("{} is not a finite number >= 0", config.layer_norm_eps),
+            });
+        }
         let h = config.hidden_size;
         let p = if w.has("bert.embeddings.word_embeddings.weight") {
             "bert."

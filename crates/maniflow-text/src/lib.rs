@@ -119,10 +119,12 @@ impl TextEncoder {
     /// Loads the encoder of a Hugging Face model folder. A missing file is an error naming
     /// every missing one; `config.json`'s `model_type` picks the architecture (`t5` or `bert`).
     pub fn load(dir: &Path) -> Result<Self> {
+        // A name that exists but is not a regular file (a folder, a link to a device) is not
+        // "missing": reading it says what it is.
         let missing: Vec<&str> = REQUIRED_FILES
             .iter()
             .copied()
-            .filter(|f| !dir.join(f).is_file())
+            .filter(|f| dir.join(f).symlink_metadata().is_err())
             .collect();
         if !missing.is_empty() {
             return Err(file_err(
@@ -182,10 +184,36 @@ impl TextEncoder {
                 .and_then(|v| v.as_u64())
                 .map(|v| v as usize),
         ];
-        let max_tokens = limits.into_iter().flatten().min().unwrap_or(512).max(2);
+        let max_tokens = limits.into_iter().flatten().min().unwrap_or(512);
         let tokenizer_path = dir.join("tokenizer.json");
-        let mut tokenizer = tokenizers::Tokenizer::from_file(&tokenizer_path)
+        let tokenizer_text = read_text_bounded(&tokenizer_path, MAX_TEXT_BYTES)?;
+        let mut tokenizer: tokenizers::Tokenizer = tokenizer_text
+            .parse()
             .map_err(|e| file_err(&tokenizer_path, format!("not a tokenizer ({e})")))?;
+        // The special tokens the tokenizer wraps every text in ([CLS] .. [SEP] for BERT, `</s>`
+        // for T5) must leave room for at least one token of the text itself.
+        let special = tokenizer
+            .get_post_processor()
+            .map(|p| tokenizers::PostProcessor::added_tokens(p, false))
+            .unwrap_or(0);
+        if max_tokens <= special {
+            let (file, key) = match limits {
+                [Some(m), ..] if m == max_tokens => {
+                    (config_path.clone(), "max_position_embeddings")
+                }
+                [_, Some(m), _] if m == max_tokens => {
+                    (dir.join("tokenizer_config.json"), "model_max_length")
+                }
+                _ => (dir.join("sentence_bert_config.json"), "max_seq_length"),
+            };
+            return Err(file_err(
+                &file,
+                format!(
+                    "`{key}` is {max_tokens}: the tokenizer adds {special} special token(s) to every text, so at least {} are needed",
+                    special + 1
+                ),
+            ));
+        }
         tokenizer.with_padding(None);
         tokenizer
             .with_truncation(Some(tokenizers::TruncationParams {
@@ -251,11 +279,29 @@ impl TextEncoder {
                 ),
             ));
         }
+        if ids.len() > self.max_tokens {
+            return Err(file_err(
+                &tokenizer_path,
+                format!(
+                    "{text:?} gives {} tokens after truncation to {}: the tokenizer's truncation does not hold",
+                    ids.len(),
+                    self.max_tokens
+                ),
+            ));
+        }
         let truncated = !encoding.get_overflowing().is_empty();
         let data = match &self.model {
             Model::Bert(m) => m.forward(&ids),
             Model::T5(m) => m.forward(&ids),
         };
+        if data.iter().any(|v| !v.is_finite()) {
+            return Err(file_err(
+                &self.dir.join("model.safetensors"),
+                format!(
+                    "the encoder's output for {text:?} is not finite (weights too large for f32?)"
+                ),
+            ));
+        }
         let w = self.width();
         let n = ids.len();
         let mut sentence = vec![0.0f32; w];

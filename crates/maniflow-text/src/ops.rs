@@ -53,6 +53,15 @@ impl Weights {
                 ),
             });
         }
+        if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Weights {
+                path: self.source.clone(),
+                reason: format!(
+                    "tensor `{name}` holds a non-finite value ({} at flat index {i})",
+                    t.data[i]
+                ),
+            });
+        }
         Ok(t.data)
     }
 

@@ -124,6 +124,12 @@ impl T5Encoder {
         positive("d_model", config.d_model)?;
         positive("num_heads", config.num_heads)?;
         positive("d_kv", config.d_kv)?;
+        if !(config.layer_norm_epsilon.is_finite() && config.layer_norm_epsilon >= 0.0) {
+            return Err(Error::Config {
+                key: "layer_norm_epsilon".into(),
+                reason: format!("{} is not a finite number >= 0", config.layer_norm_epsilon),
+            });
+        }
         // Buckets: half per direction, half of those exact, the rest logarithmic up to
         // max_distance (which must lie beyond the exact ones).
         let exact = config.relative_attention_num_buckets / 4;
@@ -136,7 +142,17 @@ impl T5Encoder {
                 ),
             });
         }
-        let (d, inner, f) = (config.d_model, config.num_heads * config.d_kv, config.d_ff);
+        let inner = config
+            .num_heads
+            .checked_mul(config.d_kv)
+            .ok_or_else(|| Error::Config {
+                key: "d_kv".into(),
+                reason: format!(
+                    "num_heads {} x d_kv {} overflows",
+                    config.num_heads, config.d_kv
+                ),
+            })?;
+        let (d, f) = (config.d_model, config.d_ff);
         let embed = w.take(
             &["shared.weight", "encoder.embed_tokens.weight"],
             &[config.vocab_size, d],

@@ -529,6 +529,22 @@ mod tests {
         }
     }
 
+    /// Issue 32: the CPU presets checkpointed every 400 epochs against 20-160, so a killed
+    /// MetaWorld run resumed from nothing. Every preset now checkpoints at least twice, so a run
+    /// killed in its second half resumes from a checkpoint.
+    #[test]
+    fn every_preset_checkpoints_before_the_end_of_its_training() {
+        for (name, _) in PRESETS {
+            let t = Config::load(name, &[]).unwrap().train;
+            assert!(
+                2 * t.checkpoint_every <= t.epochs,
+                "{name}: train.checkpoint_every = {} with train.epochs = {}",
+                t.checkpoint_every,
+                t.epochs
+            );
+        }
+    }
+
     #[test]
     fn paper_defaults() {
         let c = Config::default();

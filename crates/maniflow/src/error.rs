@@ -37,6 +37,14 @@ pub enum Error {
         /// What was wrong and what was expected.
         reason: String,
     },
+    /// A training metrics file (`metrics.jsonl`) holds something other than metrics records.
+    #[error("metrics file {path}: {reason}")]
+    Metrics {
+        /// The file.
+        path: PathBuf,
+        /// Which line, and what is wrong with it.
+        reason: String,
+    },
     /// A checkpoint folder is incomplete or inconsistent.
     #[error("checkpoint {path}: {reason}")]
     Checkpoint {

@@ -443,23 +443,37 @@ pub fn half_to_f32(h: u16) -> f32 {
     half::f16::from_bits(h).to_f32()
 }
 
-/// Writes bytes to `path` atomically: a temporary file in the same folder, fsync, rename.
+/// Writes bytes to `path` atomically: a temporary file in the same folder, fsync, rename. Errors
+/// name `path` (a missing folder as such); the temporary file never outlives a failure.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
     let parent = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
+    if !parent.is_dir() {
+        return Err(Error::io(
+            path,
+            std::io::Error::new(
+                std::io::ErrorKind::NotFound,
+                format!("the folder {} does not exist", parent.display()),
+            ),
+        ));
+    }
     let tmp = parent.join(format!(
         ".{}.tmp-{}",
         path.file_name().unwrap_or_default().to_string_lossy(),
         std::process::id()
     ));
-    let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    f.write_all(bytes)
-        .and_then(|_| f.sync_all())
-        .map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    let written = std::fs::File::create(&tmp).and_then(|mut f| {
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    });
+    written.map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::io(path, e)
+    })
 }
 
 #[cfg(test)]
@@ -622,5 +636,31 @@ mod tests {
         assert_eq!(half_to_f32(0x0001), 2f32.powi(-24)); // smallest subnormal
         assert_eq!(half_to_f32(0x7c00), f32::INFINITY);
         assert!(half_to_f32(0x7e00).is_nan());
+    }
+
+    /// Issue 32: a write into a missing folder names the file and the folder (it named the
+    /// temporary file), and a failed write leaves no temporary file behind.
+    #[test]
+    fn atomic_writes_name_the_target_and_leave_nothing_on_failure() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("missing/out.json");
+        let e = write_atomic(&target, b"{}").unwrap_err().to_string();
+        assert!(
+            e.contains("out.json") && e.contains("does not exist") && !e.contains(".tmp-"),
+            "{e}"
+        );
+        // The rename fails (the target is a non-empty folder): the temporary file goes.
+        let blocked = dir.path().join("blocked");
+        std::fs::create_dir(&blocked).unwrap();
+        std::fs::write(blocked.join("x"), "x").unwrap();
+        let e = write_atomic(&blocked, b"{}").unwrap_err().to_string();
+        assert!(e.contains("blocked"), "{e}");
+        let names: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .collect();
+        assert_eq!(names, vec!["blocked".to_string()]);
+        write_atomic(&dir.path().join("ok.json"), b"{}").unwrap();
+        assert_eq!(std::fs::read(dir.path().join("ok.json")).unwrap(), b"{}");
     }
 }

@@ -255,6 +255,67 @@ fn resume_continues_exactly() {
     }
 }
 
+/// Issue 32: a kill during pruning left a half-deleted `step_N` folder under its final name,
+/// never indexed nor removed. Deletions now rename first; a resume removes such a folder (left
+/// by an earlier version) and what a killed deletion leaves under its temporary name.
+#[test]
+fn a_resume_removes_what_a_kill_during_pruning_left_behind() {
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let data = dataset(dir.path());
+    let cfg = |epochs: usize| {
+        Config::load(
+            "tiny",
+            &[
+                format!("train.epochs={epochs}"),
+                "train.checkpoint_every=1".into(),
+                "train.keep_best=0".into(),
+            ],
+        )
+        .unwrap()
+    };
+    let run = dir.path().join("run");
+    train(&cfg(2), &mut options(&data, &run, false), &mut |_| {}).unwrap();
+    let ckpts = run.join("checkpoints");
+    // A folder whose deletion was killed after state.json went (an earlier version deleted in
+    // place), and one killed under the temporary name.
+    let half = ckpts.join(checkpoint::checkpoint_name(0));
+    std::fs::create_dir(&half).unwrap();
+    std::fs::write(half.join("config.toml"), "x").unwrap();
+    let hidden = ckpts.join(format!(".{}.deleting", checkpoint::checkpoint_name(2)));
+    std::fs::create_dir(&hidden).unwrap();
+    std::fs::write(hidden.join("ema.safetensors"), "x").unwrap();
+    let mut notes = Vec::new();
+    train(&cfg(3), &mut options(&data, &run, true), &mut |e| {
+        if let TrainEvent::Note(n) = e {
+            notes.push(n)
+        }
+    })
+    .unwrap();
+    assert!(!half.exists() && !hidden.exists());
+    assert!(
+        notes
+            .iter()
+            .any(|n| n.contains("step_0000000") && n.contains("removed")),
+        "{notes:?}"
+    );
+    let mut left: Vec<String> = std::fs::read_dir(&ckpts)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    left.sort();
+    let newest = checkpoint::complete_checkpoints(&ckpts).unwrap();
+    assert_eq!(newest.len(), 1, "{left:?}");
+    assert_eq!(
+        left,
+        vec![
+            "LATEST".to_string(),
+            "index.json".into(),
+            newest[0].1.clone()
+        ]
+    );
+}
+
 /// Issue 10, defects 1 and 4: a crafted run folder cannot make resume delete or read outside
 /// it, a checkpoint renamed into place but not yet published is published on resume (and
 /// pruned normally afterwards), and a run killed before its first checkpoint starts over.

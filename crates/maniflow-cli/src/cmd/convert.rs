@@ -53,19 +53,25 @@ fn write_text_encoder(
         .collect();
     let tmp = dir.with_extension("partial");
     let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    for f in ["config.json", "tokenizer.json"] {
-        std::fs::copy(source.join(f), tmp.join(f))
-            .with_context(|| format!("--text-encoder: copying {}", source.join(f).display()))?;
+    let written = (|| -> Result<()> {
+        std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        for f in ["config.json", "tokenizer.json"] {
+            std::fs::copy(source.join(f), tmp.join(f))
+                .with_context(|| format!("--text-encoder: copying {}", source.join(f).display()))?;
+        }
+        std::fs::write(
+            tmp.join("model.safetensors"),
+            maniflow::weights::to_safetensors_bytes(&weights, None),
+        )
+        .with_context(|| format!("writing {}", dir.display()))?;
+        maniflow_text::TextEncoder::load(&tmp).context("the converted text encoder")?;
+        std::fs::rename(&tmp, dir).with_context(|| format!("writing {}", dir.display()))
+    })();
+    // A failure leaves nothing behind under the temporary name.
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
     }
-    std::fs::write(
-        tmp.join("model.safetensors"),
-        maniflow::weights::to_safetensors_bytes(&weights, None),
-    )
-    .with_context(|| format!("writing {}", tmp.display()))?;
-    maniflow_text::TextEncoder::load(&tmp).context("the converted text encoder")?;
-    std::fs::rename(&tmp, dir).with_context(|| format!("writing {}", dir.display()))?;
-    Ok(())
+    written
 }
 
 /// Runs `maniflow convert-reference`.

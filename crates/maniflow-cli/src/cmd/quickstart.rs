@@ -82,10 +82,7 @@ fn train_run(
     };
     let summary = super::train::train_with_progress(&cfg, &mut opts)
         .with_context(|| format!("training {name}"))?;
-    eprintln!(
-        "   {} steps, {:.0} s, final train loss {:.4}",
-        summary.final_step, summary.elapsed_s, summary.final_train_loss
-    );
+    eprintln!("   {}", super::train::summary_line(&summary));
     Ok(run)
 }
 

@@ -52,8 +52,15 @@ pub struct Args {
     /// Most open connections (further ones get HTTP 503); also capped by `ulimit -n`.
     #[arg(long, default_value_t = 256)]
     pub max_connections: usize,
-    /// Seconds a connection may stay silent before the server closes it.
-    #[arg(long, default_value_t = 600.0)]
+    /// Most open connections from one client address (further ones get HTTP 503).
+    #[arg(long, default_value_t = 64)]
+    pub max_per_client: usize,
+    /// Seconds a new connection has to send its first request before the server closes it.
+    #[arg(long, default_value_t = 30.0)]
+    pub first_request_timeout_s: f64,
+    /// Seconds a connection that has sent requests may then stay silent before the server
+    /// closes it (a control loop asks several times a second; a scene reset pauses minutes).
+    #[arg(long, default_value_t = 300.0)]
     pub idle_timeout_s: f64,
     /// Where the policy runs (`--inference`, `--device`).
     #[command(flatten)]
@@ -77,6 +84,10 @@ pub fn build(args: &Args) -> Result<PolicyServer> {
         "--max-connections must be at least 1"
     );
     anyhow::ensure!(
+        args.max_per_client >= 1,
+        "--max-per-client must be at least 1"
+    );
+    anyhow::ensure!(
         args.max_message_mib >= 1 && args.max_message_mib <= 4096,
         "--max-message-mib must be in [1, 4096]"
     );
@@ -97,6 +108,12 @@ pub fn build(args: &Args) -> Result<PolicyServer> {
             workers: args.inference_workers,
         },
         max_connections: args.max_connections,
+        max_per_client: args.max_per_client,
+        first_request_timeout: seconds(
+            "--first-request-timeout-s",
+            args.first_request_timeout_s,
+            86_400.0,
+        )?,
         idle_timeout: seconds("--idle-timeout-s", args.idle_timeout_s, 86_400.0)?,
         ..ServerConfig::new(steps, execution)
     };
@@ -110,7 +127,8 @@ extern "C" fn on_signal(_: libc::c_int) {
     SIGNALLED.store(true, Ordering::SeqCst);
 }
 
-/// Runs `maniflow serve` until SIGTERM or SIGINT, then finishes the requests in flight.
+/// Runs `maniflow serve` until SIGTERM or SIGINT; then stops accepting, finishes the requests
+/// in flight, closes every connection with code 1001 and returns.
 pub fn run(args: Args) -> Result<()> {
     let server = Arc::new(build(&args)?);
     let listener = TcpListener::bind((args.host.as_str(), args.port))

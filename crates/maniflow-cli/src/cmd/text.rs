@@ -90,7 +90,7 @@ pub fn run(cmd: Command) -> Result<()> {
                 .unwrap_or_else(|| install::encoders_dir().join(install::DEFAULT_ENCODER));
             let python = args
                 .python
-                .or_else(|| std::env::var("MANIFLOW_PYTHON").ok())
+                .or_else(crate::python::from_env)
                 .unwrap_or_else(|| "python3".into());
             println!(
                 "installing {} ({}) into {}",

@@ -358,15 +358,7 @@ fn train_one(
         let names: Vec<String> = data.iter().map(|d| d.display().to_string()).collect();
         format!("training on {}", names.join(", "))
     })?;
-    println!(
-        "trained {} steps in {:.1} s: final train loss {:.4}, best val loss {}",
-        summary.final_step,
-        summary.elapsed_s,
-        summary.final_train_loss,
-        summary
-            .best_val_loss
-            .map_or("n/a".into(), |v| format!("{v:.4}"))
-    );
+    println!("{}", summary_line(&summary));
     if let Some(c) = &summary.last_checkpoint {
         println!("checkpoint: {}", c.display());
     }
@@ -395,6 +387,33 @@ fn print_scores(scores: &[RunScore]) {
             100.0 * s.best,
             100.0 * s.top5_mean
         );
+    }
+}
+
+/// What a training call did, in one line: the steps it took (not those of the runs it resumed),
+/// or that the schedule was already complete.
+pub(crate) fn summary_line(summary: &maniflow::train::TrainSummary) -> String {
+    let taken = summary.final_step - summary.start_step;
+    match summary.final_train_loss {
+        Some(loss) if taken > 0 => {
+            let resumed = if summary.start_step > 0 {
+                format!(" (steps {}..{})", summary.start_step, summary.final_step)
+            } else {
+                String::new()
+            };
+            format!(
+                "trained {taken} steps{resumed} in {:.1} s: final train loss {loss:.4}, best val loss {}",
+                summary.elapsed_s,
+                summary
+                    .best_val_loss
+                    .map_or("n/a".into(), |v| format!("{v:.4}"))
+            )
+        }
+        _ => format!(
+            "nothing to train: the run is at step {} and its schedule ends there (raise \
+             train.epochs to train on)",
+            summary.final_step
+        ),
     }
 }
 

@@ -43,7 +43,7 @@ pub struct DatasetSummary {
     /// The distinct instructions, in order of first appearance, with how many episodes carry
     /// each; empty when the dataset has none.
     pub instructions: Vec<(String, usize)>,
-    /// What the source passed over or doubts, for the user to see (none for zarr buffers).
+    /// What the source passed over or doubts, for the user to see.
     pub warnings: Vec<String>,
 }
 
@@ -111,6 +111,19 @@ impl DatasetSource for ZarrSource {
 
     fn read(&self, path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<ReplayBuffer> {
         ReplayBuffer::open_with_images(path, keys, image_keys)
+    }
+
+    /// Every readable array, and a warning for each entry of `data/` passed over (a zarr v3
+    /// array, a link loop, a folder that is not an array).
+    fn describe(&self, path: &Path) -> Result<DatasetSummary> {
+        let mut summary = DatasetSummary::of_buffer(&self.read(path, &[], &[])?);
+        let (_, skipped) = super::zarr_read::scan_data(path)?;
+        summary.warnings.extend(
+            skipped
+                .into_iter()
+                .map(|(name, why)| format!("data/{name} {why}; passed over")),
+        );
+        Ok(summary)
     }
 }
 
@@ -192,6 +205,42 @@ mod tests {
             vec![("push".to_string(), 2), ("pull".to_string(), 1)]
         );
         assert!(summary.warnings.is_empty());
+    }
+
+    /// Issue 32: `data inspect` passed over a zarr v3 array and a link loop without a word. Each
+    /// is now a warning saying why, and asking for such an array names the reason too.
+    #[cfg(unix)]
+    #[test]
+    fn entries_of_data_that_are_not_v2_arrays_are_named_with_the_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("demo.zarr");
+        let mut arrays = BTreeMap::new();
+        arrays.insert("action".to_string(), arr(vec![5, 2], |i| i as f32));
+        ReplayBuffer::write_with_images(&path, &[5], &arrays, &BTreeMap::new(), &[]).unwrap();
+        let v3 = path.join("data/state");
+        std::fs::create_dir(&v3).unwrap();
+        std::fs::write(v3.join("zarr.json"), r#"{"zarr_format": 3}"#).unwrap();
+        std::os::unix::fs::symlink("loop", path.join("data/loop")).unwrap();
+        let summary = describe_dataset(&path).unwrap();
+        assert_eq!(summary.arrays.len(), 1);
+        assert_eq!(summary.warnings.len(), 2, "{:?}", summary.warnings);
+        assert!(
+            summary.warnings[0].starts_with("data/loop cannot be followed"),
+            "{:?}",
+            summary.warnings
+        );
+        assert!(
+            summary.warnings[1].starts_with("data/state is a zarr v3 array"),
+            "{:?}",
+            summary.warnings
+        );
+        let e = open_dataset(&path, &["state"], &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("missing key `data/state`") && e.contains("zarr v3"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -273,16 +273,47 @@ fn read_u8_array(
 
 /// Names of the arrays under `data/` of the buffer at `path` (folders holding a `.zarray`).
 pub(super) fn list_keys(path: &Path) -> Result<Vec<String>> {
+    Ok(scan_data(path)?.0)
+}
+
+/// The array names under `data/`, and the entries passed over with the reason.
+pub(super) type DataListing = (Vec<String>, Vec<(String, String)>);
+
+/// The arrays under `data/` of the buffer at `path` (folders holding a `.zarray`), sorted, and
+/// for every other entry that is not a hidden file why it is passed over: a zarr v3 array
+/// (`zarr.json`), a link that cannot be followed (a loop, a dangling target), a folder that is
+/// not an array.
+pub(super) fn scan_data(path: &Path) -> Result<DataListing> {
     let data = path.join("data");
     let entries = std::fs::read_dir(&data)
         .map_err(|e| dataset_err(path, format!("no `data/` group: {e}")))?;
-    let mut keys: Vec<String> = entries
-        .filter_map(|e| e.ok())
-        .filter(|e| e.path().join(".zarray").is_file())
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
+    let (mut keys, mut skipped) = (Vec::new(), Vec::new());
+    for entry in entries {
+        let entry = entry.map_err(|e| dataset_err(&data, format!("cannot list: {e}")))?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        let p = entry.path();
+        if p.join(".zarray").is_file() {
+            keys.push(name);
+            continue;
+        }
+        if name.starts_with('.') {
+            continue;
+        }
+        let why = match std::fs::metadata(&p) {
+            Err(e) => format!("cannot be followed ({e})"),
+            Ok(_) if p.join("zarr.json").is_file() => {
+                "is a zarr v3 array (zarr.json); maniflow reads zarr v2 arrays (.zarray): \
+                 convert it with zarr-python's `zarr.convert` or rewrite it in v2 format"
+                    .to_string()
+            }
+            Ok(m) if m.is_dir() => "holds no .zarray (not a zarr v2 array)".to_string(),
+            Ok(_) => "is a file, not an array folder".to_string(),
+        };
+        skipped.push((name, why));
+    }
     keys.sort();
-    Ok(keys)
+    skipped.sort();
+    Ok((keys, skipped))
 }
 
 /// Opens the buffer at `path` and loads `keys` (all of `data/` when empty) and the `uint8` image
@@ -311,7 +342,7 @@ pub(super) fn open(path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<Re
     if episode_ends.is_empty() {
         return Err(dataset_err(&path.join("meta/episode_ends"), "no episodes"));
     }
-    let available = list_keys(path)?;
+    let (available, skipped) = scan_data(path)?;
     let wanted: Vec<String> = if keys.is_empty() {
         available.clone()
     } else {
@@ -319,15 +350,22 @@ pub(super) fn open(path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<Re
     };
     let total = *episode_ends.last().unwrap();
     let mut arrays = BTreeMap::new();
+    let missing = |kind: &str, key: &str| {
+        let why = skipped
+            .iter()
+            .find(|(name, _)| name == key)
+            .map_or(String::new(), |(_, why)| format!("; `data/{key}` {why}"));
+        dataset_err(
+            path,
+            format!(
+                "missing {kind}`data/{key}` (available: {}){why}",
+                available.join(", ")
+            ),
+        )
+    };
     for key in wanted {
         if !available.contains(&key) {
-            return Err(dataset_err(
-                path,
-                format!(
-                    "missing key `data/{key}` (available: {})",
-                    available.join(", ")
-                ),
-            ));
+            return Err(missing("key ", &key));
         }
         let arr = read_array(&store, path, &format!("/data/{key}"), Some(total))?;
         if let Some(i) = arr.data.iter().position(|v| !v.is_finite()) {
@@ -345,13 +383,7 @@ pub(super) fn open(path: &Path, keys: &[&str], image_keys: &[&str]) -> Result<Re
     let mut images = BTreeMap::new();
     for &key in image_keys {
         if !available.iter().any(|k| k == key) {
-            return Err(dataset_err(
-                path,
-                format!(
-                    "missing image key `data/{key}` (available: {})",
-                    available.join(", ")
-                ),
-            ));
+            return Err(missing("image key ", key));
         }
         let arr = read_u8_array(&store, path, &format!("/data/{key}"), Some(total))?;
         images.insert(key.to_string(), arr);

@@ -100,12 +100,12 @@ pub(super) fn write(
             )?;
         }
         Ok(())
-    })();
-    if let Err(e) = result {
+    })()
+    .and_then(|()| std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e)));
+    if result.is_err() {
         let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
     }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    result
 }
 
 /// Writes one instruction per episode into the root `.zattrs` of the buffer at `root`:

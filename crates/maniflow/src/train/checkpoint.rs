@@ -126,6 +126,25 @@ pub fn save(
     ));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    // A failed write (a full disk, say) leaves nothing behind: the partial folder goes.
+    write_files(&tmp, config, normalizer, online, ema, optimizer, state)
+        .and_then(|()| std::fs::rename(&tmp, dir).map_err(|e| Error::io(dir, e)))
+        .inspect_err(|_| {
+            let _ = std::fs::remove_dir_all(&tmp);
+        })
+}
+
+/// Writes every file of a checkpoint into the (temporary) folder `tmp` and makes them durable.
+#[allow(clippy::too_many_arguments)]
+fn write_files(
+    tmp: &Path,
+    config: &Config,
+    normalizer: &Normalizer,
+    online: &PolicyNet,
+    ema: &PolicyNet,
+    optimizer: &std::collections::BTreeMap<String, HostTensor>,
+    state: &CheckpointState,
+) -> Result<()> {
     let write = |name: &str, bytes: &[u8]| -> Result<()> {
         let p = tmp.join(name);
         std::fs::write(&p, bytes).map_err(|e| Error::io(&p, e))
@@ -175,13 +194,13 @@ pub fn save(
             .as_bytes(),
     )?;
     // Make the files durable before the rename publishes them.
-    for entry in std::fs::read_dir(&tmp).map_err(|e| Error::io(&tmp, e))? {
-        let p = entry.map_err(|e| Error::io(&tmp, e))?.path();
+    for entry in std::fs::read_dir(tmp).map_err(|e| Error::io(tmp, e))? {
+        let p = entry.map_err(|e| Error::io(tmp, e))?.path();
         std::fs::File::open(&p)
             .and_then(|f| f.sync_all())
             .map_err(|e| Error::io(&p, e))?;
     }
-    std::fs::rename(&tmp, dir).map_err(|e| Error::io(dir, e))
+    Ok(())
 }
 
 /// Reads a checkpoint folder. Missing, truncated or inconsistent files give an error naming them.
@@ -288,7 +307,24 @@ pub fn read_latest(latest: &Path) -> Result<String> {
     Ok(name.to_string())
 }
 
-/// Complete checkpoint folders (valid name, `state.json` present) in `checkpoints`, by step.
+/// The files of every checkpoint folder ([`save`] writes them all before the folder gets its
+/// name).
+pub const CHECKPOINT_FILES: [&str; 6] = [
+    "config.toml",
+    "model.safetensors",
+    "ema.safetensors",
+    "optimizer.safetensors",
+    "normalizer.json",
+    "state.json",
+];
+
+/// Whether `dir` is a real folder (not a link) holding every file of [`CHECKPOINT_FILES`].
+fn is_complete(dir: &Path) -> bool {
+    dir.is_dir() && !dir.is_symlink() && CHECKPOINT_FILES.iter().all(|f| dir.join(f).is_file())
+}
+
+/// Complete checkpoint folders (valid name, every file of [`CHECKPOINT_FILES`] present) in
+/// `checkpoints`, by step.
 pub fn complete_checkpoints(checkpoints: &Path) -> Result<Vec<(usize, String)>> {
     let mut found = Vec::new();
     let entries = match std::fs::read_dir(checkpoints) {
@@ -300,8 +336,7 @@ pub fn complete_checkpoints(checkpoints: &Path) -> Result<Vec<(usize, String)>> 
         let entry = entry.map_err(|e| Error::io(checkpoints, e))?;
         let name = entry.file_name().to_string_lossy().to_string();
         if let Some(step) = parse_checkpoint_name(&name) {
-            let dir = entry.path();
-            if dir.is_dir() && !dir.is_symlink() && dir.join("state.json").is_file() {
+            if is_complete(&entry.path()) {
                 found.push((step, name));
             }
         }
@@ -401,10 +436,34 @@ pub(crate) fn prune(
     write_index(ckpt_dir, index)?;
     for e in dropped {
         if parse_checkpoint_name(&e.name).is_some() {
-            let _ = std::fs::remove_dir_all(ckpt_dir.join(&e.name));
+            delete_checkpoint(ckpt_dir, &e.name);
         }
     }
     Ok(())
+}
+
+/// The name a checkpoint folder is renamed to while it is deleted (hidden; a resume removes
+/// what a kill left under it).
+fn deleting_name(name: &str) -> String {
+    format!(".{name}.deleting")
+}
+
+/// Deletes the checkpoint folder `name` of `ckpt_dir`: first renamed out of the `step_N`
+/// names (one atomic step), then removed, so that a kill during the removal never leaves a
+/// half-deleted folder under a checkpoint's name. Errors are ignored (what is left is hidden
+/// and removed by the next resume).
+fn delete_checkpoint(ckpt_dir: &Path, name: &str) {
+    let doomed = ckpt_dir.join(deleting_name(name));
+    let _ = std::fs::remove_dir_all(&doomed);
+    if std::fs::rename(ckpt_dir.join(name), &doomed).is_ok() {
+        let _ = std::fs::remove_dir_all(&doomed);
+    }
+}
+
+/// Whether `name` is a leftover of an interrupted save or deletion in a checkpoints folder.
+fn is_leftover(name: &str) -> bool {
+    name.starts_with('.')
+        && (name.ends_with(".partial") || name.ends_with(".deleting") || name.contains(".tmp-"))
 }
 
 /// The checkpoint a resumed run continues from, after repairing what a kill can leave behind:
@@ -427,8 +486,18 @@ pub(crate) fn recover_resume_point(
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().to_string();
             let p = entry.path();
-            if name.starts_with('.') && (name.ends_with(".partial") || name.contains(".tmp-")) {
-                let _ = if p.is_dir() {
+            let broken = parse_checkpoint_name(&name).is_some() && p.is_dir() && !is_complete(&p);
+            if broken {
+                // A `step_N` folder with files missing: a deletion by an earlier version
+                // killed half-way (a save never publishes an incomplete folder).
+                on_event(TrainEvent::Note(format!(
+                    "--resume: {} lacks some of {}; removed it",
+                    p.display(),
+                    CHECKPOINT_FILES.join(", ")
+                )));
+                delete_checkpoint(ckpt_dir, &name);
+            } else if is_leftover(&name) {
+                let _ = if p.is_dir() && !p.is_symlink() {
                     std::fs::remove_dir_all(&p)
                 } else {
                     std::fs::remove_file(&p)
@@ -538,6 +607,14 @@ mod tests {
             .filter_map(|e| parse_checkpoint_name(&e.unwrap().file_name().to_string_lossy()))
             .collect();
         on_disk.sort();
+        // Nothing else is left: no folder under a temporary name.
+        for e in std::fs::read_dir(dir.path()).unwrap() {
+            let name = e.unwrap().file_name().to_string_lossy().to_string();
+            assert!(
+                name == "index.json" || parse_checkpoint_name(&name).is_some(),
+                "left behind: {name}"
+            );
+        }
         let mut indexed: Vec<usize> = index.iter().map(|e| e.step).collect();
         indexed.sort();
         assert_eq!(on_disk, indexed);
@@ -552,5 +629,21 @@ mod tests {
         // The best by validation loss are kept beside them; a NaN ranks last.
         let vals = [Some(0.1), Some(f64::NAN), Some(0.5), Some(0.05), Some(0.9)];
         assert_eq!(prune_steps(vals, 2, 2), vec![10, 40, 50]);
+    }
+
+    /// A deletion renames the folder out of the checkpoint names before removing anything, and
+    /// a leftover of a killed deletion under the temporary name is replaced, not in the way.
+    #[test]
+    fn a_checkpoint_is_renamed_before_it_is_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let name = checkpoint_name(10);
+        std::fs::create_dir(dir.path().join(&name)).unwrap();
+        std::fs::write(dir.path().join(&name).join("state.json"), "{}").unwrap();
+        let stale = dir.path().join(deleting_name(&name));
+        std::fs::create_dir(&stale).unwrap();
+        std::fs::write(stale.join("model.safetensors"), "x").unwrap();
+        assert!(is_leftover(&deleting_name(&name)));
+        delete_checkpoint(dir.path(), &name);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     }
 }

@@ -90,19 +90,33 @@ impl MetricsWriter {
     }
 }
 
-/// Reads every line of a metrics file.
+/// Largest metrics file read (a paper-scale run writes about 100 MB).
+const MAX_METRICS_BYTES: u64 = 4 << 30;
+
+/// Reads every line of a metrics file. A last line cut short (no newline, not JSON: the process
+/// was killed while writing it) is dropped; any other line that is not a metrics record is an
+/// error naming the file and the line.
 pub fn read(path: &Path) -> Result<Vec<MetricsLine>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .enumerate()
-        .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| Error::TensorFile {
-                path: path.to_path_buf(),
-                reason: format!("line {}: {e}", i + 1),
-            })
-        })
-        .collect()
+    let text = crate::weights::read_text_bounded(path, MAX_METRICS_BYTES)?;
+    let torn_tail = !text.is_empty() && !text.ends_with('\n');
+    let lines: Vec<&str> = text.lines().collect();
+    let mut out = Vec::with_capacity(lines.len());
+    for (i, l) in lines.iter().enumerate() {
+        if l.trim().is_empty() {
+            continue;
+        }
+        match serde_json::from_str(l) {
+            Ok(line) => out.push(line),
+            Err(_) if torn_tail && i + 1 == lines.len() => {}
+            Err(e) => {
+                return Err(Error::Metrics {
+                    path: path.to_path_buf(),
+                    reason: format!("line {}: not a metrics record ({e})", i + 1),
+                })
+            }
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -128,5 +142,40 @@ mod tests {
         assert_eq!(old.parts.get("loss_flow"), Some(&1.5));
         assert_eq!(old.parts.get("loss_ct"), Some(&0.5));
         assert_eq!(old.loss, Some(2.0));
+    }
+
+    /// Issue 32: a kill while a line was written left it cut short, and `--resume` then
+    /// refused the file (calling it a "tensor file"). The torn last line is dropped; a bad line
+    /// elsewhere is still refused, naming the metrics file and the line.
+    #[test]
+    fn a_torn_last_line_is_dropped_and_other_bad_lines_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.jsonl");
+        let line = |step: usize| {
+            serde_json::to_string(&MetricsLine {
+                step,
+                ..Default::default()
+            })
+            .unwrap()
+        };
+        let torn = format!("{}\n{}\n{}", line(1), line(2), &line(3)[..9]);
+        std::fs::write(&path, &torn).unwrap();
+        let steps: Vec<usize> = read(&path).unwrap().iter().map(|l| l.step).collect();
+        assert_eq!(steps, vec![1, 2]);
+        // Resuming at step 2 rewrites the file whole, then appends.
+        let mut w = MetricsWriter::open(&path, Some(2)).unwrap();
+        w.write(&MetricsLine {
+            step: 3,
+            ..Default::default()
+        })
+        .unwrap();
+        let steps: Vec<usize> = read(&path).unwrap().iter().map(|l| l.step).collect();
+        assert_eq!(steps, vec![1, 2, 3]);
+        std::fs::write(&path, format!("{}\nnot json\n{}\n", line(1), line(2))).unwrap();
+        let e = read(&path).unwrap_err().to_string();
+        assert!(
+            e.starts_with("metrics file") && e.contains("metrics.jsonl") && e.contains("line 2"),
+            "{e}"
+        );
     }
 }

@@ -72,14 +72,17 @@ impl std::fmt::Debug for TrainOptions {
 /// Result of a training run.
 #[derive(Debug, Clone)]
 pub struct TrainSummary {
-    /// Steps taken in total.
+    /// The step this call started from (0, or the resumed checkpoint's).
+    pub start_step: usize,
+    /// Steps taken in total (those of earlier runs resumed from included).
     pub final_step: usize,
     /// Newest checkpoint.
     pub last_checkpoint: Option<PathBuf>,
     /// Best validation loss seen.
     pub best_val_loss: Option<f64>,
-    /// Mean training loss of the last epoch (or partial epoch).
-    pub final_train_loss: f64,
+    /// Mean training loss of the last epoch (or partial epoch); `None` when this call took no
+    /// step (a resume of a finished schedule).
+    pub final_train_loss: Option<f64>,
     /// Seconds of training in total.
     pub elapsed_s: f64,
 }
@@ -481,10 +484,11 @@ pub fn train(
     let started = Instant::now();
     let elapsed = || elapsed_before + started.elapsed().as_secs_f64();
     let mut summary = TrainSummary {
+        start_step,
         final_step: start_step,
         last_checkpoint: resume_from.as_ref().map(|c| c.path.clone()),
         best_val_loss: None,
-        final_train_loss: f64::NAN,
+        final_train_loss: None,
         elapsed_s: elapsed_before,
     };
     let mut epoch_losses: Vec<f64> = Vec::new();
@@ -496,7 +500,7 @@ pub fn train(
         let StepOutcome { losses, grad_norm } = state.step(&batch, step, lr);
         let total_loss = losses.iter().map(|(_, v)| v).sum::<f64>();
         if !total_loss.is_finite() {
-            return Err(Error::config("train.lr", format!("the loss became {total_loss} at step {step}; lower the learning rate or enable train.grad_clip_norm")));
+            return Err(non_finite_loss(&batch, total_loss, step));
         }
         epoch_losses.push(total_loss);
         let log = StepLog {
@@ -530,7 +534,7 @@ pub fn train(
         }
         let completed = if epoch_done { epoch + 1 } else { epoch };
         let train_loss = epoch_losses.iter().sum::<f64>() / epoch_losses.len().max(1) as f64;
-        summary.final_train_loss = train_loss;
+        summary.final_train_loss = Some(train_loss);
         epoch_losses.clear();
         if epoch_done && completed % t.val_every == 0 || stopping {
             if let Some(v) = validation_loss(
@@ -623,6 +627,31 @@ pub fn train(
     Ok(summary)
 }
 
+/// Why the loss of `step` is `loss` (not finite): a non-finite value in the batch (a feature, say
+/// a text encoder's embedding, or the actions) is named; otherwise the optimisation diverged.
+fn non_finite_loss(batch: &Batch, loss: f64, step: usize) -> Error {
+    let inputs = batch
+        .features
+        .iter()
+        .map(|(name, t)| (name.as_str(), t))
+        .chain(std::iter::once(("action", &batch.action)));
+    for (name, t) in inputs {
+        if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+            return Error::NonFinite {
+                name: name.to_string(),
+                reason: format!(
+                    "the batch of step {step} holds {} at flat index {i} of `{name}` {:?}, so the loss became {loss}; the data or the encoder that produced it is at fault, not the optimiser",
+                    t.data[i], t.shape
+                ),
+            };
+        }
+    }
+    Error::config(
+        "train.lr",
+        format!("the loss became {loss} at step {step}; lower the learning rate or enable train.grad_clip_norm"),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -689,5 +718,21 @@ mod tests {
         assert_eq!(max_abs_diff(&a.grads, &b.grads), 0.0);
         assert_eq!(a.losses, b.losses);
         assert!(max_abs_diff(&a.grads, &c.grads) > 0.0);
+    }
+
+    /// A NaN loss caused by the batch names the feature that holds the NaN; a finite batch
+    /// keeps pointing at the learning rate.
+    #[test]
+    fn a_non_finite_loss_names_the_batch_feature_that_caused_it() {
+        let (_, mut batch) = setup(&[]);
+        let e = non_finite_loss(&batch, f64::NAN, 3).to_string();
+        assert!(e.contains("train.lr"), "{e}");
+        let name = batch.features.keys().next().unwrap().clone();
+        batch.features.get_mut(&name).unwrap().data[1] = f32::NAN;
+        let e = non_finite_loss(&batch, f64::NAN, 3).to_string();
+        assert!(
+            e.contains(&format!("`{name}`")) && e.contains("step 3") && !e.contains("train.lr"),
+            "{e}"
+        );
     }
 }
