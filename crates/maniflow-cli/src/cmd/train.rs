@@ -397,13 +397,15 @@ pub(crate) fn summary_line(summary: &maniflow::train::TrainSummary) -> String {
     match summary.final_train_loss {
         Some(loss) if taken > 0 => {
             let resumed = if summary.start_step > 0 {
-                format!(" (steps {}..{})", summary.start_step, summary.final_step)
+                format!(
+                    " (steps {}..{}; {:.1} s of training with the resumed run)",
+                    summary.start_step, summary.final_step, summary.elapsed_s
+                )
             } else {
-                String::new()
+                format!(" in {:.1} s", summary.elapsed_s)
             };
             format!(
-                "trained {taken} steps{resumed} in {:.1} s: final train loss {loss:.4}, best val loss {}",
-                summary.elapsed_s,
+                "trained {taken} steps{resumed}: final train loss {loss:.4}, best val loss {}",
                 summary
                     .best_val_loss
                     .map_or("n/a".into(), |v| format!("{v:.4}"))

@@ -303,7 +303,7 @@ pub(super) fn scan_data(path: &Path) -> Result<DataListing> {
             Err(e) => format!("cannot be followed ({e})"),
             Ok(_) if p.join("zarr.json").is_file() => {
                 "is a zarr v3 array (zarr.json); maniflow reads zarr v2 arrays (.zarray): \
-                 convert it with zarr-python's `zarr.convert` or rewrite it in v2 format"
+                 write it in v2 format (zarr-python: `zarr_format=2`)"
                     .to_string()
             }
             Ok(m) if m.is_dir() => "holds no .zarray (not a zarr v2 array)".to_string(),
