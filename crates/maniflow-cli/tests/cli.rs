@@ -487,6 +487,62 @@ fn sim_demos_train_eval_smoke() {
     assert!(r["success_ci95"][0].as_f64().unwrap() <= r["success_rate"].as_f64().unwrap());
     assert!(r["latency_ms"]["median"].as_f64().unwrap() > 0.0);
     assert_eq!(r["per_episode"].as_array().unwrap().len(), 3);
+    assert_eq!(r["execution"]["mode"], "sync");
+    assert!(r["smoothness"]["mean_jump"].as_f64().unwrap() >= 0.0);
+    // Issue 28: async execution with no delay is the synchronous schedule; a delay in sync
+    // execution makes the world wait (time to success grows, the episodes do not change); a
+    // delay the policy's chunks cannot cover, an unknown mode and both delay flags are refused.
+    let eval_with = |extra: &[&str], out: &std::path::Path| {
+        let mut args = vec![
+            "eval",
+            "--checkpoint",
+            s(&run),
+            "--env",
+            "sim:push",
+            "--episodes",
+            "3",
+            "--steps",
+            "1",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        args.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let read = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    let same = dir.path().join("async0.json");
+    let args = eval_with(&["--execution", "async", "--delay", "0"], &same);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(read(&same)["per_episode"], r["per_episode"]);
+    let waiting = dir.path().join("sync2.json");
+    let args = eval_with(&["--delay-ms", "150"], &waiting);
+    ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let w = read(&waiting);
+    // 150 ms at the simulator's 10 Hz: 2 control steps per call.
+    assert_eq!(w["execution"]["delay"], 2);
+    for (a, b) in w["per_episode"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(r["per_episode"].as_array().unwrap())
+    {
+        assert_eq!((&a["length"], &a["success"]), (&b["length"], &b["success"]));
+        assert!(a["waited_steps"].as_u64().unwrap() >= 2);
+    }
+    for (extra, expect) in [
+        (
+            vec!["--execution", "async", "--delay", "1"],
+            "policy.horizon",
+        ),
+        (vec!["--execution", "rtc"], "--execution"),
+        (vec!["--delay", "1", "--delay-ms", "5"], "--delay-ms"),
+    ] {
+        let args = eval_with(&extra, &report);
+        let e = fails(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(e.contains(expect), "{extra:?}: {e}");
+    }
     // Several tasks in one evaluation: one report, each task's success and latency, the mean;
     // an unknown task fails before anything runs, a repeated one is refused.
     let multi = dir.path().join("tasks.json");

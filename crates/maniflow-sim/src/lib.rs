@@ -99,6 +99,7 @@ impl ObsOptions {
             ],
             action_dim: 2,
             max_steps,
+            control_hz: Some(1.0 / scene::CONTROL_DT as f64),
         }
     }
 

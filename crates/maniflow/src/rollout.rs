@@ -1,6 +1,9 @@
 //! Closed-loop execution: the environment interface, the observation history, chunked action
-//! execution and evaluation statistics. Nothing outside this module knows whether an environment
-//! is simulated in-process, remote, or a real robot.
+//! execution (synchronous, or with the world moving while the policy thinks: [`execution`]) and
+//! evaluation statistics. Nothing outside this module knows whether an environment is simulated
+//! in-process, remote, or a real robot.
+
+pub mod execution;
 
 use std::collections::{BTreeMap, VecDeque};
 use std::time::Instant;
@@ -12,6 +15,7 @@ use crate::error::{Error, Result};
 use crate::features::{FeatureKind, Transport};
 use crate::policy::{Observation, Policy};
 use crate::weights::HostTensor;
+use execution::{ChunkPlan, Execution, Smoothness, SmoothnessReport};
 
 /// One observation feature an environment produces (see [`crate::features`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -46,6 +50,10 @@ pub struct EnvSpec {
     pub action_dim: usize,
     /// Episode length limit in control steps.
     pub max_steps: usize,
+    /// Control steps per second, where known (converts a latency in milliseconds into control
+    /// steps of delay).
+    #[serde(default)]
+    pub control_hz: Option<f64>,
 }
 
 impl EnvSpec {
@@ -277,6 +285,8 @@ pub struct EvalSettings {
     pub steps: usize,
     /// Episode length limit (default: the env's).
     pub max_steps: Option<usize>,
+    /// Whether the world waits for the policy, and how many control steps a call takes.
+    pub execution: Execution,
 }
 
 /// Result of one episode.
@@ -288,6 +298,9 @@ pub struct EpisodeResult {
     pub success: bool,
     /// Control steps taken.
     pub length: usize,
+    /// Control steps the world stood still waiting for the policy.
+    #[serde(default)]
+    pub waited_steps: usize,
 }
 
 /// Latency statistics of policy calls, in milliseconds.
@@ -316,6 +329,16 @@ pub struct EvalReport {
     pub success_ci95: [f64; 2],
     /// Mean control steps per episode.
     pub mean_episode_length: f64,
+    /// Mean over the successful episodes of the control steps to success, the steps the world
+    /// waited for the policy included (the time to success); `None` without a success.
+    #[serde(default)]
+    pub mean_time_to_success: Option<f64>,
+    /// Mode and delay of chunk execution.
+    #[serde(default)]
+    pub execution: Execution,
+    /// Handover jumps between chunks and the jerk of the executed actions.
+    #[serde(default)]
+    pub smoothness: SmoothnessReport,
     /// Latency of one policy call (preprocessing, encoding, sampling).
     pub latency_ms: Latency,
     /// Policy calls made.
@@ -361,9 +384,10 @@ pub fn latency_stats(xs: &[f64]) -> Latency {
     }
 }
 
-/// Runs `settings.episodes` closed-loop episodes: keeps the observation history, executes the
-/// `n_action_steps` actions of each predicted chunk, re-plans, stops at success, failure or the
-/// length limit. `on_episode` sees each result as it finishes.
+/// Runs `settings.episodes` closed-loop episodes: keeps the observation history, executes
+/// each predicted chunk as `settings.execution` says (the world waiting for every call, or
+/// moving on while the policy computes: [`execution`]), re-plans, stops at success, failure or
+/// the length limit. `on_episode` sees each result as it finishes.
 pub fn evaluate(
     env: &mut dyn Env,
     policy: &Policy,
@@ -376,9 +400,16 @@ pub fn evaluate(
     if settings.episodes == 0 {
         return Err(Error::config("episodes", "must be at least 1"));
     }
+    let p = &policy.config.policy;
+    let plan = ChunkPlan::new(
+        settings.execution,
+        p.horizon - p.n_obs_steps + 1,
+        p.n_action_steps,
+    )?;
     let max_steps = settings.max_steps.unwrap_or(spec.max_steps);
-    let mut history = ObsHistory::new(policy.config.policy.n_obs_steps);
+    let mut history = ObsHistory::new(p.n_obs_steps);
     let mut latencies = Vec::new();
+    let mut smoothness = Smoothness::default();
     let mut results = Vec::with_capacity(settings.episodes);
     for i in 0..settings.episodes {
         let seed = settings.seed + i as u64;
@@ -398,10 +429,25 @@ pub fn evaluate(
             })?;
             texts.push((f.name.clone(), text));
         }
-        let mut queue: VecDeque<Vec<f32>> = VecDeque::new();
-        let (mut success, mut length) = (false, 0);
+        // The active chunk (actions from the observation it was computed from on) and the
+        // index of its next action; a chunk computed but not arrived yet, with the step it
+        // arrives at.
+        let mut chunk: Vec<Vec<f32>> = Vec::new();
+        let mut next = 0;
+        let mut pending: Option<(Vec<Vec<f32>>, usize)> = None;
+        let mut executed: Vec<Vec<f32>> = Vec::new();
+        let (mut success, mut length, mut waited) = (false, 0, 0);
         while length < max_steps {
-            if queue.is_empty() {
+            if pending.as_ref().is_some_and(|(_, at)| *at == length) {
+                let (new, _) = pending.take().expect("pending chunk");
+                next = plan.first_index(false);
+                if let Some(last) = executed.last() {
+                    smoothness.handover(last, &new[next]);
+                }
+                chunk = new;
+            }
+            let first_call = chunk.is_empty();
+            if first_call || (next == plan.horizon && pending.is_none()) {
                 let mut obs = history.to_observation();
                 for (name, text) in &texts {
                     obs = obs.with_text(name.clone(), text.clone());
@@ -415,11 +461,31 @@ pub fn evaluate(
                     device,
                 )?;
                 latencies.push(t0.elapsed().as_secs_f64() * 1e3);
-                let a = spec.action_dim;
-                queue.extend(pred.action.data.chunks(a).map(|c| c.to_vec()));
+                waited += plan.waits(first_call);
+                // The actions from the observation's time on.
+                let new: Vec<Vec<f32>> = pred
+                    .action_pred
+                    .data
+                    .chunks(spec.action_dim)
+                    .skip(p.n_obs_steps - 1)
+                    .map(|c| c.to_vec())
+                    .collect();
+                let start = plan.first_index(first_call);
+                if start == 0 {
+                    if let Some(last) = executed.last() {
+                        smoothness.handover(last, &new[0]);
+                    }
+                    chunk = new;
+                    next = 0;
+                } else {
+                    // The world executes the old chunk while the policy computes.
+                    pending = Some((new, length + start));
+                }
             }
-            let action = queue.pop_front().expect("non-empty chunk");
+            let action = chunk[next].clone();
+            next += 1;
             let step = env.step(&action);
+            executed.push(action);
             length += 1;
             check_frame(&step.obs, history.latest(), &spec)?;
             history.push(step.obs);
@@ -431,16 +497,23 @@ pub fn evaluate(
                 break;
             }
         }
+        smoothness.episode(&executed);
         let r = EpisodeResult {
             seed,
             success,
             length,
+            waited_steps: waited,
         };
         on_episode(i, &r);
         results.push(r);
     }
     let successes = results.iter().filter(|r| r.success).count();
     let n = results.len();
+    let to_success: Vec<f64> = results
+        .iter()
+        .filter(|r| r.success)
+        .map(|r| (r.length + r.waited_steps) as f64)
+        .collect();
     Ok(EvalReport {
         env: spec.name,
         episodes: n,
@@ -448,6 +521,10 @@ pub fn evaluate(
         success_rate: successes as f64 / n as f64,
         success_ci95: wilson_interval(successes, n),
         mean_episode_length: results.iter().map(|r| r.length as f64).sum::<f64>() / n as f64,
+        mean_time_to_success: (!to_success.is_empty())
+            .then(|| to_success.iter().sum::<f64>() / to_success.len() as f64),
+        execution: settings.execution,
+        smoothness: smoothness.report(),
         latency_ms: latency_stats(&latencies),
         policy_calls: latencies.len(),
         seed: settings.seed,
@@ -511,6 +588,7 @@ mod tests {
             ],
             action_dim: 1,
             max_steps: 5,
+            control_hz: None,
         };
         assert!(check_frame(&frame(2, 0.0), None, &spec).is_ok());
         assert!(check_frame(&frame(2, 0.0), Some(&frame(2, 0.0)), &spec).is_ok());
@@ -534,5 +612,212 @@ mod tests {
         assert_eq!(l.median, 51.0);
         assert_eq!(l.p95, 95.0);
         assert!((l.mean - 50.5).abs() < 1e-12);
+    }
+
+    /// A point that moves by 0.1 x each action, observed as a cloud around it and its
+    /// position with the step count; records every observation and action.
+    struct Walk {
+        pos: [f32; 2],
+        t: usize,
+        observations: Vec<EnvObs>,
+        actions: Vec<Vec<f32>>,
+    }
+
+    impl Walk {
+        fn new() -> Self {
+            Self {
+                pos: [0.0; 2],
+                t: 0,
+                observations: Vec::new(),
+                actions: Vec::new(),
+            }
+        }
+
+        fn observe(&mut self) -> EnvObs {
+            let (x, y, t) = (self.pos[0], self.pos[1], self.t as f32 * 0.05);
+            let cloud: Vec<f32> = (0..48)
+                .flat_map(|k| {
+                    let k = k as f32;
+                    [x + 0.01 * k, y - 0.02 * k, t + 0.003 * k]
+                })
+                .collect();
+            let obs = EnvObs::from_features([
+                ("point_cloud", HostTensor::new(vec![48, 3], cloud)),
+                ("agent_pos", HostTensor::new(vec![3], vec![x, y, t])),
+            ]);
+            self.observations.push(obs.clone());
+            obs
+        }
+    }
+
+    impl Env for Walk {
+        fn spec(&self) -> EnvSpec {
+            EnvSpec {
+                name: "test:walk".into(),
+                features: vec![
+                    EnvFeature::new("point_cloud", FeatureKind::PointCloud, vec![48, 3]),
+                    EnvFeature::new("agent_pos", FeatureKind::LowDim, vec![3]),
+                ],
+                action_dim: 2,
+                max_steps: 20,
+                control_hz: Some(10.0),
+            }
+        }
+
+        fn reset(&mut self, _seed: u64) -> EnvObs {
+            *self = Self::new();
+            self.observe()
+        }
+
+        fn step(&mut self, action: &[f32]) -> EnvStep {
+            self.pos[0] += 0.1 * action[0];
+            self.pos[1] += 0.1 * action[1];
+            self.t += 1;
+            self.actions.push(action.to_vec());
+            EnvStep {
+                obs: self.observe(),
+                success: false,
+                failed: false,
+            }
+        }
+    }
+
+    /// The tiny policy with chunks of 8 actions (7 from the current observation on), identity
+    /// normalisers and non-trivial weights.
+    fn walker_policy() -> Policy {
+        use burn::module::Module;
+        let config = crate::Config::load("tiny", &["policy.horizon=8".into()]).unwrap();
+        let identity = |c: usize| crate::data::ChannelNormalizer {
+            scale: vec![1.0; c],
+            offset: vec![0.0; c],
+            min: vec![-1.0; c],
+            max: vec![1.0; c],
+            mean: vec![0.0; c],
+            std: vec![1.0; c],
+        };
+        let mut normalizer = crate::data::Normalizer::default();
+        for (key, c) in [("point_cloud", 3), ("agent_pos", 3), ("action", 2)] {
+            normalizer.keys.insert(key.into(), identity(c));
+        }
+        let net = crate::PolicyNet::new(&config, &Device::flex())
+            .map(&mut crate::weights::tests_support::Perturb { std: 0.3, seed: 4 });
+        Policy::new(config, normalizer, net)
+    }
+
+    fn run(policy: &Policy, execution: Execution) -> (EvalReport, Walk) {
+        let mut env = Walk::new();
+        let settings = EvalSettings {
+            episodes: 1,
+            seed: 7,
+            steps: 1,
+            max_steps: None,
+            execution,
+        };
+        let report =
+            evaluate(&mut env, policy, &settings, &Device::flex(), &mut |_, _| {}).unwrap();
+        (report, env)
+    }
+
+    /// The chunk a call at step `t` computes: from the observations up to step `t`, with the
+    /// rollout's seed for that step (actions from the observation's time on).
+    fn chunk_at(policy: &Policy, env: &Walk, t: usize) -> Vec<Vec<f32>> {
+        let mut h = ObsHistory::new(2);
+        h.reset(env.observations[0].clone());
+        for obs in &env.observations[1..=t] {
+            h.push(obs.clone());
+        }
+        let seed = 7u64.wrapping_mul(1_000_003).wrapping_add(t as u64);
+        let pred = policy
+            .predict(&h.to_observation(), None, 1, seed, &Device::flex())
+            .unwrap();
+        pred.action_pred
+            .data
+            .chunks(2)
+            .skip(1)
+            .map(|c| c.to_vec())
+            .collect()
+    }
+
+    /// Issue 28: in async execution the world keeps executing the old chunk for `delay` steps
+    /// while the policy computes from the observation taken when it was asked; the new chunk
+    /// then takes over at its action `delay`. Sync execution is the old schedule (3 actions
+    /// per call, each chunk from a fresh observation); with a delay the world waits instead.
+    #[test]
+    fn async_execution_runs_the_old_chunk_while_the_policy_computes() {
+        use execution::ExecutionMode;
+        let policy = walker_policy();
+        let sync = |delay| Execution {
+            mode: ExecutionMode::Sync,
+            delay,
+        };
+        let (report, walk) = run(&policy, sync(0));
+        // Calls at steps 0, 3, .., 18; each chunk executed from its start.
+        assert_eq!((report.policy_calls, report.per_episode[0].length), (7, 20));
+        assert_eq!(report.per_episode[0].waited_steps, 0);
+        assert_eq!(report.smoothness.handovers, 6);
+        for t in [0, 3, 6] {
+            let chunk = chunk_at(&policy, &walk, t);
+            assert_eq!(
+                &walk.actions[t..t + 3],
+                &chunk[..3],
+                "sync chunk of step {t}"
+            );
+        }
+        let (waiting, _) = run(&policy, sync(2));
+        assert_eq!(waiting.per_episode[0].waited_steps, 14);
+        let (report, walk) = run(
+            &policy,
+            Execution {
+                mode: ExecutionMode::Async,
+                delay: 2,
+            },
+        );
+        // Still one call per 3 steps; only the first waits.
+        assert_eq!(
+            (report.policy_calls, report.per_episode[0].waited_steps),
+            (7, 2)
+        );
+        // The call of step 18 would arrive at step 20, after the episode's end.
+        assert_eq!(report.smoothness.handovers, 5);
+        let a = chunk_at(&policy, &walk, 0);
+        let b = chunk_at(&policy, &walk, 3);
+        let c = chunk_at(&policy, &walk, 6);
+        // Steps 0-4 from the first chunk (3 and 4 while the second is computed), step 5-7 from
+        // the second from its action 2 on, steps 8.. from the third from its action 2 on.
+        assert_eq!(&walk.actions[0..5], &a[0..5]);
+        assert_eq!(&walk.actions[5..8], &b[2..5]);
+        assert_eq!(&walk.actions[8..11], &c[2..5]);
+        assert_ne!(walk.actions[3], b[0], "the second chunk's start is skipped");
+        // The handover jump at step 5 is between the first chunk's action 4 and the second's 2.
+        let jump = |x: &[f32], y: &[f32]| {
+            x.iter()
+                .zip(y)
+                .map(|(p, q)| ((p - q) as f64).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        };
+        assert!(report.smoothness.max_jump >= jump(&a[4], &b[2]) - 1e-9);
+        // A delay the chunks cannot cover is refused, naming the flag.
+        let mut env = Walk::new();
+        let settings = EvalSettings {
+            episodes: 1,
+            seed: 7,
+            steps: 1,
+            max_steps: None,
+            execution: Execution {
+                mode: ExecutionMode::Async,
+                delay: 4,
+            },
+        };
+        let e = evaluate(
+            &mut env,
+            &policy,
+            &settings,
+            &Device::flex(),
+            &mut |_, _| {},
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("`delay`") && e.contains("at least 8"), "{e}");
     }
 }

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
+use maniflow::rollout::execution::{delay_steps, Execution, ExecutionMode};
 use maniflow::rollout::{evaluate, EvalReport, EvalSettings};
 use maniflow::weights::write_atomic;
 use maniflow::Policy;
@@ -31,20 +32,67 @@ pub struct Args {
     /// JSON report.
     #[arg(long)]
     pub out: PathBuf,
+    /// `sync`: the world waits while the policy computes; `async`: it keeps executing the
+    /// current chunk for `--delay` steps, then the new chunk (computed from the observation
+    /// taken when it was asked) takes over, its first `--delay` actions skipped. Built-in
+    /// environments only.
+    #[arg(long, default_value = "sync")]
+    pub execution: String,
+    /// Control steps one policy call takes (in sync execution: steps the world waits).
+    #[arg(long, conflicts_with = "delay_ms")]
+    pub delay: Option<usize>,
+    /// The delay as a latency in milliseconds, converted with the environment's control rate
+    /// (rounded up to whole control steps).
+    #[arg(long)]
+    pub delay_ms: Option<f64>,
     /// Where the policy runs (`--inference`, `--device`).
     #[command(flatten)]
     pub runtime: super::Runtime,
 }
 
 impl Args {
-    /// The evaluation settings of these flags, with `steps` per policy call.
-    fn settings(&self, steps: usize) -> EvalSettings {
-        EvalSettings {
+    /// The evaluation settings of these flags in the built-in environment `env`, with `steps`
+    /// per policy call.
+    fn settings(&self, steps: usize, env: &str) -> Result<EvalSettings> {
+        Ok(EvalSettings {
             episodes: self.episodes,
             seed: self.seed,
             steps,
             max_steps: None,
-        }
+            execution: self.execution(env)?,
+        })
+    }
+
+    /// The execution mode and delay of these flags in environment `env`.
+    fn execution(&self, env: &str) -> Result<Execution> {
+        let mode = ExecutionMode::parse(&self.execution).map_err(|_| {
+            anyhow::anyhow!("--execution `{}`: expected sync or async", self.execution)
+        })?;
+        let delay = match (self.delay, self.delay_ms) {
+            (Some(d), _) => d,
+            (None, Some(ms)) => {
+                let hz = crate::envs::make(env, crate::envs::SimView::Cloud { rgb: false })?
+                    .spec()
+                    .control_hz
+                    .ok_or_else(|| {
+                        anyhow::anyhow!("--delay-ms: {env} has no known control rate; pass --delay in control steps")
+                    })?;
+                delay_steps(ms, hz).map_err(|e| anyhow::anyhow!("--delay-ms: {e}"))?
+            }
+            (None, None) => 0,
+        };
+        Ok(Execution { mode, delay })
+    }
+
+    /// Refuses real-time execution for MetaWorld, whose control loop runs in the Python client.
+    fn check_metaworld(&self, env: &str) -> Result<()> {
+        anyhow::ensure!(
+            self.execution == "sync" && self.delay.unwrap_or(0) == 0 && self.delay_ms.is_none(),
+            "--env {env}: --execution, --delay and --delay-ms apply to the built-in environments \
+             (sim:...); MetaWorld's control loop runs in the Python client, which executes chunks \
+             synchronously"
+        );
+        Ok(())
     }
 }
 
@@ -76,6 +124,7 @@ pub fn run_eval(
 /// `eval --env metaworld:<task>`: serves the checkpoint on a free loopback port and runs the
 /// project's MetaWorld client against it.
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
+    args.check_metaworld(&format!("metaworld:{task}"))?;
     let device = args.runtime.device.device.clone();
     let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
     let evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
@@ -95,13 +144,15 @@ fn run_tasks(args: &Args) -> Result<()> {
     let mut seen = std::collections::BTreeSet::new();
     for env in &args.env {
         anyhow::ensure!(seen.insert(env), "--env {env} is given twice");
-        if !env.starts_with("metaworld:") {
+        if env.starts_with("metaworld:") {
+            args.check_metaworld(env)?;
+        } else {
             crate::envs::make(env, crate::envs::SimView::Cloud { rgb: false })?;
+            args.execution(env)?;
         }
     }
     let device = args.runtime.device.device.clone();
     let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
-    let settings = args.settings(steps);
     // Every built-in task must produce what the policy reads before any task runs.
     for env in args.env.iter().filter(|e| !e.starts_with("metaworld:")) {
         let sim = crate::envs::make(env, crate::envs::view_for(&policy))?;
@@ -125,7 +176,7 @@ fn run_tasks(args: &Args) -> Result<()> {
                 evaluator.run(task, args.episodes, args.seed, &task_out, true)?
             }
             None => serde_json::to_value(
-                run_eval(&policy, env, &settings, &device, false)
+                run_eval(&policy, env, &args.settings(steps, env)?, &device, false)
                     .with_context(|| format!("evaluating in {env}"))?,
             )?,
         };
@@ -154,7 +205,8 @@ fn run_tasks(args: &Args) -> Result<()> {
             serde_json::json!({
                 "env": r["env"], "episodes": r["episodes"], "successes": r["successes"],
                 "success_rate": r["success_rate"], "success_ci95": r["success_ci95"],
-                "latency_ms": r["latency_ms"],
+                "latency_ms": r["latency_ms"], "execution": r["execution"],
+                "smoothness": r["smoothness"],
             })
         })
         .collect();
@@ -191,13 +243,17 @@ pub fn run(args: Args) -> Result<()> {
     let device = args.runtime.device.device.clone();
     // Resolve the environment before loading anything, so a typo fails fast.
     crate::envs::make(&env, crate::envs::SimView::Cloud { rgb: false })?;
+    args.execution(&env)?;
     let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
-    let settings = args.settings(steps);
+    let settings = args.settings(steps, &env)?;
     let report = run_eval(&policy, &env, &settings, &device, true)
         .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;
     write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    let smooth = &report.smoothness;
     println!(
-        "{}: success {}/{} = {:.1}% (95% CI {:.1}-{:.1}%), mean length {:.1}, latency median {:.2} ms p95 {:.2} ms ({} steps) -> {}",
+        "{}: success {}/{} = {:.1}% (95% CI {:.1}-{:.1}%), mean length {:.1}, time to success {}, \
+         handover jump mean {:.4} max {:.4}, jerk {:.5} ({} execution, delay {}), latency median \
+         {:.2} ms p95 {:.2} ms ({} steps) -> {}",
         report.env,
         report.successes,
         report.episodes,
@@ -205,6 +261,14 @@ pub fn run(args: Args) -> Result<()> {
         100.0 * report.success_ci95[0],
         100.0 * report.success_ci95[1],
         report.mean_episode_length,
+        report
+            .mean_time_to_success
+            .map_or("n/a".into(), |t| format!("{t:.1} steps")),
+        smooth.mean_jump,
+        smooth.max_jump,
+        smooth.mean_jerk,
+        report.execution.mode.name(),
+        report.execution.delay,
         report.latency_ms.median,
         report.latency_ms.p95,
         steps,

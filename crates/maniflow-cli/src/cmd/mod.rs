@@ -116,6 +116,7 @@ pub fn hint(err: &anyhow::Error) -> Option<String> {
     Some(match lib {
         // `steps` is the command's --steps, not a config key.
         Error::Config { key, .. } if key == "steps" => "pass --steps with a step count the checkpoint's objective accepts (the message says which)".into(),
+        Error::Config { key, .. } if key == "delay" => "pass a smaller --delay (or --delay-ms), or evaluate a policy trained with longer chunks".into(),
         Error::Config { key, .. } => format!("fix `{key}` in the config file or pass --set {key}=VALUE"),
         Error::ConfigParse { .. } => format!(
             "see configs/*.toml for every key and its default; presets: {}",

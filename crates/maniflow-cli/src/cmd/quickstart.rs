@@ -156,6 +156,7 @@ pub fn run(args: Args) -> Result<()> {
             seed: 100_000,
             steps,
             max_steps: None,
+            execution: Default::default(),
         };
         let report = super::eval::run_eval(&policy, env, &settings, &device, false)?;
         let file = args.out.join(format!(

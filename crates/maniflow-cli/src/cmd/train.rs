@@ -223,6 +223,7 @@ pub fn periodic_evaluator(
             seed,
             steps,
             max_steps: None,
+            execution: Default::default(),
         };
         count += 1;
         let mut total = 0.0;
