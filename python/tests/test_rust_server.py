@@ -76,8 +76,10 @@ def test_real_openpi_client_against_rust_server(openpi_python, rust_server):
     assert md["action_dim"] == 4 and md["horizon"] == 4 and md["n_action_steps"] == 3
     assert [r["actions_shape"] for r in res["replies"]] == [[3, 4]] * 3
     assert all(r["actions_dtype"] == "<f4" for r in res["replies"])
-    assert res["replies"][0]["server_timing"] == ["infer_ms"]
-    assert res["replies"][1]["server_timing"] == ["infer_ms", "prev_total_ms"]
+    # openpi's `infer_ms`, the wait for a batch (`queue_ms`), and from the second reply on the
+    # previous request's total.
+    assert res["replies"][0]["server_timing"] == ["infer_ms", "queue_ms"]
+    assert res["replies"][1]["server_timing"] == ["infer_ms", "prev_total_ms", "queue_ms"]
     # The malformed request (no agent_pos) came back as a text frame naming the key.
     assert res["error"] and "agent_pos" in res["error"], res["error"]
     # ...and the server is still up for the next client.

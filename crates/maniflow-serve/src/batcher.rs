@@ -51,11 +51,23 @@ impl Default for BatchConfig {
     }
 }
 
-/// One observation to act on, with the seed of its noise.
+/// One observation to act on, with the seed of its noise and its step count (`None`: the
+/// server's), and when it was submitted.
 struct Job {
     obs: Observation,
     seed: u64,
-    reply: SyncSender<Result<Prediction, String>>,
+    steps: Option<usize>,
+    submitted: Instant,
+    reply: SyncSender<Result<(Prediction, Timing), String>>,
+}
+
+/// Where a request's time went on the server, in milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Timing {
+    /// From submission to the start of its batch (the batching window and the batches ahead).
+    pub queue_ms: f64,
+    /// The batch's inference.
+    pub infer_ms: f64,
 }
 
 /// Why a request got no prediction.
@@ -130,8 +142,14 @@ impl Batcher {
         }
     }
 
-    /// Predicts for `obs` (batch 1) with noise drawn from `seed`, waiting for the reply.
-    pub fn predict(&self, obs: Observation, seed: u64) -> Result<Prediction, SubmitError> {
+    /// Predicts for `obs` (batch 1) with noise drawn from `seed` and `steps` sampling steps
+    /// (`None`: the server's current count), waiting for the reply.
+    pub fn predict(
+        &self,
+        obs: Observation,
+        seed: u64,
+        steps: Option<usize>,
+    ) -> Result<(Prediction, Timing), SubmitError> {
         let (reply, answer) = mpsc::sync_channel(1);
         let queued = self.queued.fetch_add(1, Ordering::SeqCst);
         if queued >= self.limit {
@@ -141,7 +159,14 @@ impl Batcher {
                 limit: self.limit,
             });
         }
-        match self.tx.try_send(Job { obs, seed, reply }) {
+        let job = Job {
+            obs,
+            seed,
+            steps,
+            submitted: Instant::now(),
+            reply,
+        };
+        match self.tx.try_send(job) {
             Ok(()) => {}
             Err(TrySendError::Full(_)) => {
                 self.queued.fetch_sub(1, Ordering::SeqCst);
@@ -195,12 +220,18 @@ fn run(
         load.queued.fetch_sub(n, Ordering::SeqCst);
         {
             let policy = policy.read().unwrap_or_else(|e| e.into_inner());
-            let steps = steps.load(Ordering::Relaxed);
-            for group in group_by_shape(jobs) {
+            let default_steps = steps.load(Ordering::Relaxed);
+            for (steps, group) in group_by_steps_and_shape(jobs, default_steps) {
                 load.metrics.batch(group.len());
+                let started = Instant::now();
                 let results = predict_group(&policy, &group, steps, device);
+                let infer_ms = started.elapsed().as_secs_f64() * 1e3;
                 for (job, result) in group.into_iter().zip(results) {
-                    let _ = job.reply.send(result);
+                    let timing = Timing {
+                        queue_ms: started.duration_since(job.submitted).as_secs_f64() * 1e3,
+                        infer_ms,
+                    };
+                    let _ = job.reply.send(result.map(|p| (p, timing)));
                 }
             }
         }
@@ -237,23 +268,28 @@ fn gather(rx: &Receiver<Job>, cfg: BatchConfig, load: &Load) -> Option<Vec<Job>>
     Some(jobs)
 }
 
-/// What decides whether two observations stack: every feature's name and its tensor's shape
-/// (`None` for a text, which stacks whatever it says).
-type StackKey = Vec<(String, Option<Vec<usize>>)>;
+/// What decides whether two requests run as one batch: the step count, and every feature's
+/// name and its tensor's shape (`None` for a text, which stacks whatever it says).
+type StackKey = (usize, Vec<(String, Option<Vec<usize>>)>);
 
-/// Jobs whose observations can be stacked (same feature shapes), in arrival order.
-fn group_by_shape(jobs: Vec<Job>) -> Vec<Vec<Job>> {
+/// Jobs that run as one batch (same step count, same feature shapes), in arrival order, with
+/// their step count (`default_steps` for jobs that ask for none).
+fn group_by_steps_and_shape(jobs: Vec<Job>, default_steps: usize) -> Vec<(usize, Vec<Job>)> {
     let mut groups: BTreeMap<StackKey, Vec<Job>> = BTreeMap::new();
     for job in jobs {
-        let key = job
+        let shapes = job
             .obs
             .features
             .iter()
             .map(|(k, v)| (k.clone(), v.tensor().map(|t| t.shape.clone())))
             .collect();
-        groups.entry(key).or_default().push(job);
+        let steps = job.steps.unwrap_or(default_steps);
+        groups.entry((steps, shapes)).or_default().push(job);
     }
-    groups.into_values().collect()
+    groups
+        .into_iter()
+        .map(|((steps, _), jobs)| (steps, jobs))
+        .collect()
 }
 
 /// One prediction per job: the group as one batch, or each job alone when the batch fails (so

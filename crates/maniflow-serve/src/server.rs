@@ -26,11 +26,11 @@ use maniflow::weights::HostTensor;
 use maniflow::Policy;
 
 use crate::admission::{PeerSlot, PeerTable, WaitingRoom};
-use crate::batcher::{BatchConfig, Batcher, SubmitError};
+use crate::batcher::{BatchConfig, Batcher, SubmitError, Timing};
 use crate::http::{self, Request, HEAD_BYTES};
 use crate::metrics::Metrics;
 use crate::session::{Execution, Session};
-use crate::wire::{self, NdArray, WireError};
+use crate::wire::{self, NdArray, RequestOptions, WireError};
 
 /// How often an idle connection thread wakes up to check the stop flag and its idle time.
 const POLL: Duration = Duration::from_millis(100);
@@ -72,6 +72,8 @@ pub struct ServerConfig {
     /// 1001). A control loop asks several times a second; an operator resetting a scene
     /// between episodes pauses for minutes at most.
     pub idle_timeout: Duration,
+    /// Most sampling steps a request may ask for (`num_steps`).
+    pub max_request_steps: usize,
 }
 
 impl ServerConfig {
@@ -90,6 +92,7 @@ impl ServerConfig {
             handshake_timeout: Duration::from_secs(10),
             first_request_timeout: Duration::from_secs(30),
             idle_timeout: Duration::from_secs(300),
+            max_request_steps: 100,
         }
     }
 }
@@ -104,12 +107,19 @@ struct Schema {
     action_dim: usize,
     /// The features sent as text (a language policy's instruction): openpi's `prompt`.
     texts: Vec<String>,
+    /// The step counts a request may ask for (`num_steps`): those the objective samples with,
+    /// up to the server's bound.
+    allowed_steps: Vec<usize>,
 }
 
 impl Schema {
-    fn of(policy: &Policy) -> Self {
+    fn of(policy: &Policy, max_request_steps: usize) -> Self {
         let features = policy.features();
+        let objective = policy.config.objective.build();
         Self {
+            allowed_steps: (1..=max_request_steps)
+                .filter(|&n| objective.check_steps(n).is_ok())
+                .collect(),
             texts: features.texts().map(|f| f.name.clone()).collect(),
             features: features
                 .iter()
@@ -145,12 +155,22 @@ enum RequestError {
     Shape(String),
     #[error(transparent)]
     Submit(#[from] SubmitError),
+    /// A per-request setting is wrong; the connection keeps serving.
+    #[error("{0}")]
+    Option(WireError),
+}
+
+/// A served request: the reply's actions, where its time went, the client's timestamp.
+struct Served {
+    actions: Value,
+    timing: Timing,
+    timestamp: Option<f64>,
 }
 
 impl PolicyServer {
     /// Wraps a policy and starts its inference thread.
     pub fn new(policy: Policy, device: Device, cfg: ServerConfig) -> Self {
-        let schema = RwLock::new(Schema::of(&policy));
+        let schema = RwLock::new(Schema::of(&policy, cfg.max_request_steps));
         let policy = Arc::new(RwLock::new(policy));
         let steps = Arc::new(AtomicUsize::new(cfg.steps));
         let stats = Arc::new(Metrics::default());
@@ -177,7 +197,8 @@ impl PolicyServer {
     /// instead of restarting the server.
     pub fn swap(&self, policy: Policy, steps: usize) {
         let mut p = self.policy.write().unwrap_or_else(|e| e.into_inner());
-        *self.schema.write().unwrap_or_else(|e| e.into_inner()) = Schema::of(&policy);
+        *self.schema.write().unwrap_or_else(|e| e.into_inner()) =
+            Schema::of(&policy, self.cfg.max_request_steps);
         *p = policy;
         self.steps.store(steps, Ordering::Relaxed);
     }
@@ -235,6 +256,24 @@ impl PolicyServer {
                 }
                 .into(),
             ),
+            // Per-request settings: `num_steps` (one of `allowed_num_steps`), `seed` (this
+            // request's noise), `timestamp` (echoed in the reply).
+            (
+                "request_options".into(),
+                Value::Array(vec!["num_steps".into(), "seed".into(), "timestamp".into()]),
+            ),
+            (
+                "allowed_num_steps".into(),
+                Value::Array(
+                    self.schema()
+                        .allowed_steps
+                        .iter()
+                        .map(|&n| (n as i64).into())
+                        .collect(),
+                ),
+            ),
+            // Real-time chunking with a committed prefix (`prev_actions`, `delay`): none yet.
+            ("realtime_modes".into(), Value::Array(vec![])),
         ])
     }
 
@@ -416,21 +455,36 @@ impl PolicyServer {
                 _ => continue,
             };
             match self.infer(&bytes, &mut session) {
-                Ok((actions, infer_ms)) => {
-                    let mut timing = vec![("infer_ms".into(), Value::F64(infer_ms))];
+                Ok(served) => {
+                    let mut timing = vec![
+                        ("infer_ms".into(), Value::F64(served.timing.infer_ms)),
+                        ("queue_ms".into(), Value::F64(served.timing.queue_ms)),
+                    ];
                     if let Some(p) = prev_total {
                         timing.push(("prev_total_ms".into(), Value::F64(p)));
                     }
-                    let reply = Value::Map(vec![
-                        ("actions".into(), actions),
+                    let mut fields = vec![
+                        ("actions".into(), served.actions),
                         ("server_timing".into(), Value::Map(timing)),
-                    ]);
+                    ];
+                    if let Some(t) = served.timestamp {
+                        fields.push(("timestamp".into(), Value::F64(t)));
+                    }
+                    let reply = Value::Map(fields);
                     if ws.send(Message::Binary(wire::pack(&reply).into())).is_err() {
                         return;
                     }
                     self.stats.served.fetch_add(1, Ordering::Relaxed);
                     self.stats.latency(started.elapsed());
                     prev_total = Some(started.elapsed().as_secs_f64() * 1e3);
+                }
+                Err(RequestError::Option(e)) => {
+                    // A wrong per-request setting: said, and the connection keeps serving.
+                    self.stats.refused.fetch_add(1, Ordering::Relaxed);
+                    let text = format!("maniflow server error: {e}");
+                    if ws.send(Message::Text(text.into())).is_err() {
+                        return;
+                    }
                 }
                 Err(RequestError::Submit(e @ SubmitError::Busy { .. })) => {
                     // Back-pressure: the client may retry on this connection.
@@ -507,9 +561,12 @@ impl PolicyServer {
 
     /// Decodes one observation step, updates the session, runs the policy (batched with the
     /// other connections' requests).
-    fn infer(&self, bytes: &[u8], session: &mut Session) -> Result<(Value, f64), RequestError> {
+    fn infer(&self, bytes: &[u8], session: &mut Session) -> Result<Served, RequestError> {
         let req = wire::parse_request(bytes)?;
         let schema = self.schema();
+        // Per-request settings are checked before anything of the session changes.
+        let options = wire::options(&req).map_err(RequestError::Option)?;
+        check_steps(&options, &schema)?;
         let n_obs = schema.n_obs_steps;
         // Two request forms: one frame per feature (e.g. `[points, C]`, `[D]`), appended to
         // this connection's history; or the whole history (`[n_obs_steps, ...]` per feature,
@@ -591,16 +648,16 @@ impl PolicyServer {
                 }
             }
         }
-        let t0 = Instant::now();
         let mut input = session.history.to_observation();
         if let Some(prompt) = &session.prompt {
             for name in &schema.texts {
                 input = input.with_text(name.clone(), prompt.clone());
             }
         }
-        let seed = session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17);
-        let pred = self.batcher.predict(input, seed)?;
-        let infer_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let seed = options
+            .seed
+            .unwrap_or_else(|| session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17));
+        let (pred, timing) = self.batcher.predict(input, seed, options.num_steps)?;
         let a = schema.action_dim;
         let value = match self.cfg.execution {
             Execution::Chunk => {
@@ -625,7 +682,36 @@ impl PolicyServer {
                 wire::f32_array(&[1, a], &act)
             }
         };
-        Ok((value, infer_ms))
+        Ok(Served {
+            actions: value,
+            timing,
+            timestamp: options.timestamp,
+        })
+    }
+}
+
+/// `1 to N` for a contiguous range from 1, else the list.
+fn describe_steps(steps: &[usize]) -> String {
+    match steps.last() {
+        Some(&last) if steps.len() == last && steps[0] == 1 => format!("1 to {last}"),
+        _ => format!("{steps:?}"),
+    }
+}
+
+/// Refuses a `num_steps` the policy's objective cannot sample with or beyond the server's bound.
+fn check_steps(options: &RequestOptions, schema: &Schema) -> Result<(), RequestError> {
+    match options.num_steps {
+        Some(n) if !schema.allowed_steps.contains(&n) => {
+            Err(RequestError::Option(WireError::BadArray {
+                key: "num_steps".into(),
+                reason: format!(
+                    "{n} is not a step count this server samples with (metadata \
+                     `allowed_num_steps`: {})",
+                    describe_steps(&schema.allowed_steps)
+                ),
+            }))
+        }
+        _ => Ok(()),
     }
 }
 

@@ -26,6 +26,77 @@ pub enum WireError {
     },
 }
 
+/// What a request may carry beside the observation: openpi-style per-request settings.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RequestOptions {
+    /// `num_steps`: sampling steps for this request (the server's default otherwise).
+    pub num_steps: Option<usize>,
+    /// `seed`: the seed of this request's noise (the connection's own sequence otherwise).
+    pub seed: Option<u64>,
+    /// `timestamp`: any number the client sends (e.g. when it took the observation), echoed in
+    /// the reply so that it can measure observation-to-action latency.
+    pub timestamp: Option<f64>,
+}
+
+/// The keys of a committed-prefix request (real-time chunking), refused until a checkpoint can
+/// read them.
+pub const REALTIME_KEYS: [&str; 2] = ["prev_actions", "delay"];
+
+/// A non-negative integer under `key`: a msgpack integer or a numpy integer scalar.
+fn integer(req: &[(String, Value)], key: &str) -> Result<Option<u64>, WireError> {
+    let bad = |reason: String| WireError::BadArray {
+        key: key.into(),
+        reason,
+    };
+    let v = match get(req, key) {
+        None | Some(Value::Nil) => return Ok(None),
+        Some(Value::Map(m)) if field(m, "__npgeneric__").is_some() => field(m, "data"),
+        Some(v) => Some(v),
+    };
+    match v {
+        Some(Value::Integer(i)) => i
+            .as_u64()
+            .map(Some)
+            .ok_or_else(|| bad(format!("{i} is negative; expected an integer >= 0"))),
+        Some(other) => Err(bad(format!("expected an integer, got {}", kind(other)))),
+        None => Err(bad("numpy scalar without data".into())),
+    }
+}
+
+/// The per-request settings of `req` (see [`RequestOptions`]); a value of the wrong type, a
+/// non-finite timestamp or a committed prefix ([`REALTIME_KEYS`]) is an error naming the key.
+pub fn options(req: &[(String, Value)]) -> Result<RequestOptions, WireError> {
+    if let Some(key) = REALTIME_KEYS.iter().find(|k| get(req, k).is_some()) {
+        return Err(WireError::BadArray {
+            key: key.to_string(),
+            reason: "a committed prefix needs a policy trained for real-time chunking; this \
+                     server's policy is not (its metadata lists no `realtime_modes`)"
+                .into(),
+        });
+    }
+    let timestamp = match get(req, "timestamp") {
+        None | Some(Value::Nil) => None,
+        Some(v) => {
+            let x = match v {
+                Value::Map(m) if field(m, "__npgeneric__").is_some() => field(m, "data"),
+                v => Some(v),
+            }
+            .and_then(|d| d.as_f64().or_else(|| d.as_i64().map(|i| i as f64)))
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| WireError::BadArray {
+                key: "timestamp".into(),
+                reason: format!("expected a finite number, got {}", kind(v)),
+            })?;
+            Some(x)
+        }
+    };
+    Ok(RequestOptions {
+        num_steps: integer(req, "num_steps")?.map(|n| n.min(usize::MAX as u64) as usize),
+        seed: integer(req, "seed")?,
+        timestamp,
+    })
+}
+
 /// Longest instruction accepted in a request, in bytes (the text encoder cuts long ones to its
 /// token limit anyway; this bounds the work before it).
 pub const MAX_PROMPT_BYTES: usize = 4096;
@@ -506,5 +577,46 @@ mod tests {
         let bytes = pack(&v);
         assert!(bytes.windows(11).any(|w| w == b"__ndarray__"));
         assert_eq!(bytes[1], 0xc4, "first key must be bin8");
+    }
+
+    #[test]
+    fn request_options_are_read_and_bad_ones_name_their_key() {
+        let req = |pairs: Vec<(&str, Value)>| -> Vec<(String, Value)> {
+            pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect()
+        };
+        assert_eq!(options(&req(vec![])).unwrap(), RequestOptions::default());
+        let np_int = Value::Map(vec![
+            (
+                Value::Binary(b"__npgeneric__".to_vec()),
+                Value::Boolean(true),
+            ),
+            (Value::Binary(b"data".to_vec()), Value::from(7)),
+            (Value::Binary(b"dtype".to_vec()), Value::from("<i8")),
+        ]);
+        let o = options(&req(vec![
+            ("num_steps", Value::from(2)),
+            ("seed", np_int),
+            ("timestamp", Value::F64(12.5)),
+        ]))
+        .unwrap();
+        assert_eq!(
+            o,
+            RequestOptions {
+                num_steps: Some(2),
+                seed: Some(7),
+                timestamp: Some(12.5)
+            }
+        );
+        for (key, v, expect) in [
+            ("num_steps", Value::from(-1), "negative"),
+            ("num_steps", Value::F64(2.5), "expected an integer"),
+            ("seed", Value::from("x"), "expected an integer"),
+            ("timestamp", Value::F64(f64::NAN), "finite number"),
+            ("prev_actions", Value::Array(vec![]), "real-time chunking"),
+            ("delay", Value::from(2), "real-time chunking"),
+        ] {
+            let e = options(&req(vec![(key, v)])).unwrap_err().to_string();
+            assert!(e.contains(&format!("`{key}`")) && e.contains(expect), "{e}");
+        }
     }
 }

@@ -67,8 +67,8 @@ fn connection_cap_idle_timeout_and_graceful_stop() {
     let cfg = ServerConfig {
         n_points: 20,
         max_connections: 2,
-        first_request_timeout: std::time::Duration::from_millis(400),
-        idle_timeout: std::time::Duration::from_millis(400),
+        first_request_timeout: std::time::Duration::from_millis(1500),
+        idle_timeout: std::time::Duration::from_millis(1500),
         ..ServerConfig::new(1, Execution::Chunk)
     };
     let (port, stop, server, thread) = serve_with(tiny_policy(true), cfg);
@@ -85,10 +85,10 @@ fn connection_cap_idle_timeout_and_graceful_stop() {
         metrics.contains("maniflow_connections_open 2\n"),
         "{metrics}"
     );
-    // `a` keeps working; `b` stays silent and is closed (code 1001) after 400 ms.
+    // `a` keeps working; `b` stays silent and is closed (code 1001) after 1.5 s (long enough for the checks above on a loaded machine).
     a.send(Message::Binary(client_obs(0, 0).into())).unwrap();
     assert!(reply(&mut a).is_ok());
-    std::thread::sleep(std::time::Duration::from_millis(900));
+    std::thread::sleep(std::time::Duration::from_millis(2500));
     assert!(server.stats.idle_closed.load(Ordering::Relaxed) >= 1);
     // Stop: serve returns once the connections are gone.
     let (mut c, _) = connect(port);
@@ -480,4 +480,76 @@ fn actions_or_error(ws: &mut Ws, request: Vec<u8>) -> Result<Vec<f32>, String> {
     let r = reply(ws)?;
     let a = NdArray::from_value(map_get(&r, "actions"), "actions").unwrap();
     Ok(a.to_f32("actions").unwrap())
+}
+
+/// `client_obs(c, i)` with extra top-level fields.
+fn obs_with(c: usize, i: usize, extra: Vec<(&str, Value)>) -> Vec<u8> {
+    let mut v = rmpv::decode::read_value(&mut &client_obs(c, i)[..]).unwrap();
+    if let Value::Map(m) = &mut v {
+        m.extend(extra.into_iter().map(|(k, v)| (Value::from(k), v)));
+    }
+    wire::pack(&v)
+}
+
+/// Issue 28: a request may choose its step count and seed and send a timestamp, which the
+/// reply echoes beside the queue wait and inference time; the metadata says what is allowed.
+/// A wrong setting (a step count outside the allowed ones, a committed prefix this policy
+/// cannot read) is answered with an error naming the field, and the connection keeps serving.
+#[test]
+fn requests_choose_steps_and_seed_and_get_their_timestamp_back() {
+    let (port, stop, _server) = start_with(Execution::Chunk, true);
+    let (mut ws, meta) = connect(port);
+    let allowed = map_get(&meta, "allowed_num_steps").as_array().unwrap();
+    assert_eq!(
+        allowed.len(),
+        100,
+        "the maniflow objective samples with 1 to 100 steps here"
+    );
+    assert_eq!(
+        map_get(&meta, "realtime_modes").as_array().unwrap().len(),
+        0
+    );
+    let actions = |ws: &mut Ws, extra: Vec<(&str, Value)>| -> (Vec<f32>, Value) {
+        ws.send(Message::Binary(obs_with(0, 0, extra).into()))
+            .unwrap();
+        let r = reply(ws).unwrap();
+        let a = NdArray::from_value(map_get(&r, "actions"), "actions").unwrap();
+        (a.to_f32("actions").unwrap(), r)
+    };
+    let (a, r) = actions(
+        &mut ws,
+        vec![("seed", Value::from(5)), ("timestamp", Value::F64(123.5))],
+    );
+    assert_eq!(map_get(&r, "timestamp").as_f64(), Some(123.5));
+    let timing = map_get(&r, "server_timing");
+    for key in ["infer_ms", "queue_ms"] {
+        assert!(map_get(timing, key).as_f64().unwrap() >= 0.0, "{key}");
+    }
+    // The same seed on another connection gives the same actions; another seed or step count
+    // other ones.
+    let (mut other, _) = connect(port);
+    assert_eq!(actions(&mut other, vec![("seed", Value::from(5))]).0, a);
+    assert_ne!(actions(&mut other, vec![("seed", Value::from(6))]).0, a);
+    let (ten, _) = actions(
+        &mut other,
+        vec![("seed", Value::from(5)), ("num_steps", Value::from(10))],
+    );
+    assert_ne!(ten, a);
+    for (key, v, expect) in [
+        ("num_steps", Value::from(0), "1 to 100"),
+        ("num_steps", Value::from(101), "1 to 100"),
+        ("seed", Value::from(-3), "negative"),
+        ("prev_actions", Value::Array(vec![]), "real-time chunking"),
+    ] {
+        ws.send(Message::Binary(obs_with(0, 1, vec![(key, v)]).into()))
+            .unwrap();
+        let e = reply(&mut ws).unwrap_err();
+        assert!(e.contains(&format!("`{key}`")) && e.contains(expect), "{e}");
+    }
+    // The connection still serves.
+    assert_eq!(
+        actions(&mut ws, vec![("seed", Value::from(5))]).0.len(),
+        a.len()
+    );
+    stop.store(true, Ordering::Relaxed);
 }
