@@ -14,6 +14,12 @@ episode seed, then loop
     receive {"actions": [n, 4], ...}                                      (any float dtype)
     execute all n actions open-loop, stopping early on success or after --max-steps steps
 
+With ``--execution async --delay D`` the world does not wait for the policy: each request asks
+for the whole chunk (``full_chunk``), the old chunk keeps running for D control steps, and the
+new one takes over at its action D (``execution.py``; the schedule of ``maniflow eval
+--execution async`` on the built-in tasks). ``--execution sync --delay D`` counts the D steps
+the world waits per call into the time to success.
+
 Success = ``info["success"]`` at any step. Latency is measured on the client around each
 ``infer`` call (send + server work + receive), in ms.
 
@@ -22,7 +28,9 @@ The JSON report (same field names as the Rust ``maniflow eval``)::
     {"env": "metaworld:<task>", "episodes": N, "successes": k, "success_rate": k/N,
      "success_ci95": [lo, hi], "mean_episode_length": float,
      "latency_ms": {"median": .., "p95": .., "mean": ..}, "policy_calls": int, "seed": S,
-     "per_episode": [{"seed": int, "success": bool, "length": int}],
+     "per_episode": [{"seed": int, "success": bool, "length": int, "waited_steps": int}],
+     "mean_time_to_success": float | null, "execution": {"mode": .., "delay": ..},
+     "smoothness": {"handovers": .., "mean_jump": .., "max_jump": .., "mean_jerk": ..},
      "server_metadata": {...}}
 
 ``success_ci95`` is the Wilson score interval (z = 1.96); ``p95`` is numpy's linear-interpolated
@@ -172,6 +180,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "authors' MetaWorld instruction; sent when the server requires one or "
                         "when given)")
     p.add_argument("--quiet", action="store_true", help="no per-episode log lines")
+    p.add_argument("--execution", choices=("sync", "async"), default="sync",
+                   help="sync: the world waits for each policy call; async: it keeps executing "
+                        "the current chunk for --delay steps while the policy computes")
+    p.add_argument("--delay", type=int, default=0,
+                   help="control steps one policy call takes (sync: steps the world waits)")
     p.add_argument("--one-frame", action="store_true",
                    help="send only the newest frame and let the server pair it with the frame of "
                         "the previous request (n_action_steps steps older when chunks are played "
@@ -181,6 +194,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def evaluate(args: argparse.Namespace) -> dict:
     from .client import PolicyClient, ServerError
+    from .execution import ChunkPlan, Smoothness
     from .metaworld_pc import MetaWorldPointCloudEnv, normalize_task
 
     task = normalize_task(args.task)
@@ -200,6 +214,9 @@ def evaluate(args: argparse.Namespace) -> dict:
     latencies: list[float] = []
     per_episode = []
     server_metadata: dict = {}
+    mode, delay = getattr(args, "execution", "sync"), getattr(args, "delay", 0)
+    smooth = Smoothness()
+    plan = None
     t_start = time.perf_counter()
     try:
         for i in range(args.episodes):
@@ -210,40 +227,64 @@ def evaluate(args: argparse.Namespace) -> dict:
                     server_metadata = client.metadata
                     check_metadata(server_metadata, args.num_points, env.channels,
                                    image_size=image)
+                    plan = ChunkPlan(mode, delay, server_metadata.get("chunk_length"),
+                                     int(server_metadata.get("n_action_steps", 1)))
                 obs = env.reset(seed)
                 history = ObservationHistory(
                     1 if args.one_frame else history_length(server_metadata), keys)
                 history.reset(obs)
-                length, success, calls = 0, False, 0
+                length, success, calls, waited = 0, False, 0, 0
                 prompt = args.prompt
                 if prompt is None and server_metadata.get("requires_prompt"):
                     prompt = task
+                # The active chunk and the index of its next action; a chunk computed but not
+                # arrived yet, with the step it arrives at.
+                chunk, nxt, pending, executed = None, 0, None, []
                 while length < args.max_steps and not success:
-                    request = history.request()
-                    if prompt is not None:
-                        request["prompt"] = prompt
-                    t0 = time.perf_counter()
-                    result = client.infer(request)
-                    latencies.append((time.perf_counter() - t0) * 1000.0)
-                    calls += 1
-                    if "actions" not in result:
-                        raise ServerError(f"server reply lacks 'actions' (keys: {sorted(map(str, result))})")
-                    actions = np.asarray(result["actions"], dtype=np.float64)
-                    if actions.ndim != 2 or actions.shape[1] != 4 or actions.shape[0] < 1:
-                        raise ServerError(f"server 'actions' has shape {list(actions.shape)}, expected [n>=1, 4]")
-                    if not np.all(np.isfinite(actions)):
-                        raise ServerError("server 'actions' contains NaN/inf")
-                    for a in actions:
-                        last = length + 1 >= args.max_steps
-                        obs, _r, _term, _trunc, info = env.step(a, render=not last)
-                        length += 1
-                        if not last:
-                            history.push(obs)
-                        if info["success"]:
-                            success = True
-                        if success or last:
-                            break
-            per_episode.append({"seed": seed, "success": success, "length": length})
+                    if pending is not None and pending[1] == length:
+                        chunk, nxt, pending = pending[0], plan.first_index(False), None
+                        smooth.handover(executed[-1], chunk[nxt])
+                    first = chunk is None
+                    horizon = plan.horizon if mode == "async" else (0 if first else len(chunk))
+                    if first or (nxt >= horizon and pending is None):
+                        request = history.request()
+                        if prompt is not None:
+                            request["prompt"] = prompt
+                        if mode == "async":
+                            request["full_chunk"] = True
+                        t0 = time.perf_counter()
+                        result = client.infer(request)
+                        latencies.append((time.perf_counter() - t0) * 1000.0)
+                        calls += 1
+                        waited += plan.waits(first)
+                        if "actions" not in result:
+                            raise ServerError(f"server reply lacks 'actions' (keys: {sorted(map(str, result))})")
+                        actions = np.asarray(result["actions"], dtype=np.float64)
+                        if actions.ndim != 2 or actions.shape[1] != 4 or actions.shape[0] < 1:
+                            raise ServerError(f"server 'actions' has shape {list(actions.shape)}, expected [n>=1, 4]")
+                        if not np.all(np.isfinite(actions)):
+                            raise ServerError("server 'actions' contains NaN/inf")
+                        start = plan.first_index(first)
+                        if start == 0:
+                            if executed:
+                                smooth.handover(executed[-1], actions[0])
+                            chunk, nxt = actions, 0
+                        else:
+                            # The world executes the old chunk while the policy computes.
+                            pending = (actions, length + start)
+                    a = chunk[nxt]
+                    nxt += 1
+                    last = length + 1 >= args.max_steps
+                    obs, _r, _term, _trunc, info = env.step(a, render=not last)
+                    executed.append(a)
+                    length += 1
+                    if not last:
+                        history.push(obs)
+                    if info["success"]:
+                        success = True
+                smooth.episode(executed)
+            per_episode.append({"seed": seed, "success": success, "length": length,
+                                "waited_steps": waited})
             k = sum(e["success"] for e in per_episode)
             if not args.quiet:
                 _log(f"episode {i + 1}/{args.episodes} seed={seed}: "
@@ -255,6 +296,7 @@ def evaluate(args: argparse.Namespace) -> dict:
     n = len(per_episode)
     k = sum(e["success"] for e in per_episode)
     lat = np.asarray(latencies, dtype=np.float64)
+    to_success = [e["length"] + e["waited_steps"] for e in per_episode if e["success"]]
     report = {
         "env": f"metaworld:{task}",
         "episodes": n,
@@ -262,6 +304,9 @@ def evaluate(args: argparse.Namespace) -> dict:
         "success_rate": k / n,
         "success_ci95": wilson_interval(k, n),
         "mean_episode_length": float(np.mean([e["length"] for e in per_episode])),
+        "mean_time_to_success": float(np.mean(to_success)) if to_success else None,
+        "execution": {"mode": mode, "delay": delay},
+        "smoothness": smooth.report(),
         "latency_ms": {
             "median": float(np.median(lat)) if lat.size else 0.0,
             "p95": float(np.percentile(lat, 95)) if lat.size else 0.0,

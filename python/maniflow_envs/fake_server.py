@@ -11,6 +11,9 @@ It speaks the protocol of the openpi reference server: on connect it sends the m
 ``point_cloud`` / ``agent_pos`` missing or of the wrong shape/dtype) is answered with a TEXT frame
 carrying the error, then the connection is closed with code 1011. ``GET /healthz`` -> 200 ``OK\\n``.
 
+A request with ``full_chunk: true`` gets the whole chunk from the observation on
+(``chunk_length = horizon`` actions, metadata ``chunk_length``; ``zeros`` mode only).
+
 Modes:
   * ``zeros``: all-zero actions.
   * ``expert``: the MetaWorld scripted expert, driven by a *shadow* copy of the environment (no
@@ -57,6 +60,7 @@ class FakePolicy:
             "horizon": args.horizon,
             "n_action_steps": args.n_action_steps,
             "n_obs_steps": 1,
+            "chunk_length": args.horizon,
         }
         if args.require_prompt is not None:
             self.metadata["requires_prompt"] = True
@@ -99,6 +103,10 @@ class Session:
     def infer(self, obs: dict) -> dict:
         self.validate(obs)
         n = self.args.n_action_steps
+        if obs.get("full_chunk"):
+            if self.env is not None:
+                raise ValueError("full_chunk: the expert mode replies executed actions only")
+            n = self.args.horizon
         actions = np.zeros((n, 4), dtype=np.float32)
         if self.env is not None:
             got = obs["agent_pos"]

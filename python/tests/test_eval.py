@@ -10,8 +10,8 @@ import pytest
 from maniflow_envs.eval import wilson_interval
 
 REPORT_KEYS = ["env", "episodes", "successes", "success_rate", "success_ci95",
-               "mean_episode_length", "latency_ms", "policy_calls", "seed", "per_episode",
-               "server_metadata"]
+               "mean_episode_length", "mean_time_to_success", "execution", "smoothness",
+               "latency_ms", "policy_calls", "seed", "per_episode", "server_metadata"]
 
 
 def run_eval(port, out, *extra):
@@ -53,6 +53,30 @@ def test_eval_zeros_fails_full_length(tmp_path, fake_server_factory):
     assert p.returncode == 0, p.stderr
     r = json.loads(out.read_text())
     assert r["successes"] == 0 and r["per_episode"][0]["length"] == 40 and r["policy_calls"] == 3
+
+
+def test_async_execution_keeps_the_world_moving_while_the_policy_computes(tmp_path, fake_server_factory):
+    """Issue 28: with --execution async --delay 3 (chunks of 16 from the observation on, 8
+    executed), the client asks for whole chunks, runs the old chunk for 3 steps per call and
+    waits only for the first; in sync execution it waits 3 steps for every call. A delay the
+    chunks cannot cover is refused naming --delay."""
+    out = tmp_path / "report.json"
+    with fake_server_factory("--mode", "zeros", "--n-action-steps", "8", "--horizon", "16") as port:
+        p = run_eval(port, out, "--episodes", 1, "--max-steps", 40, "--execution", "async",
+                     "--delay", 3)
+        assert p.returncode == 0, p.stderr
+        r = json.loads(out.read_text())
+        # Calls at steps 0, 8, 16, 24, 32: one per 8 steps, as in sync execution.
+        assert r["policy_calls"] == 5 and r["per_episode"][0]["waited_steps"] == 3
+        assert r["execution"] == {"mode": "async", "delay": 3}
+        # The call of step 32 arrives at 35: 4 handovers, all between zero actions.
+        assert r["smoothness"]["handovers"] == 4 and r["smoothness"]["max_jump"] == 0.0
+        p = run_eval(port, out, "--episodes", 1, "--max-steps", 40, "--delay", 3)
+        assert p.returncode == 0, p.stderr
+        r = json.loads(out.read_text())
+        assert r["policy_calls"] == 5 and r["per_episode"][0]["waited_steps"] == 15
+        p = run_eval(port, out, "--episodes", 1, "--execution", "async", "--delay", 9)
+        assert p.returncode == 2 and "--delay 9" in p.stderr and "at least 18" in p.stderr, p.stderr
 
 
 def test_eval_sends_the_task_as_prompt_to_a_language_server(tmp_path, fake_server_factory):

@@ -12,6 +12,7 @@ use std::thread::JoinHandle;
 use anyhow::{Context, Result};
 use burn::tensor::Device;
 use maniflow::features::{keys, FeatureKind};
+use maniflow::rollout::execution::Execution as Realtime;
 use maniflow::Policy;
 use maniflow_serve::{Execution, PolicyServer, ServerConfig};
 
@@ -26,6 +27,8 @@ pub struct MetaWorldEvaluator {
     port: u16,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
+    /// How the client executes chunks (sync by default).
+    execution: Realtime,
 }
 
 impl MetaWorldEvaluator {
@@ -54,7 +57,13 @@ impl MetaWorldEvaluator {
             port,
             stop,
             thread,
+            execution: Realtime::default(),
         })
+    }
+
+    /// Executes chunks as `execution` says from now on (the client's `--execution`, `--delay`).
+    pub fn set_execution(&mut self, execution: Realtime) {
+        self.execution = execution;
     }
 
     /// Serves `policy` with `steps` Euler steps from now on.
@@ -89,6 +98,14 @@ impl MetaWorldEvaluator {
         }
         if let Some(n) = self.image_size {
             args.extend(["--image-size".into(), n.to_string()]);
+        }
+        if self.execution != Realtime::default() {
+            args.extend([
+                "--execution".into(),
+                self.execution.mode.name().into(),
+                "--delay".into(),
+                self.execution.delay.to_string(),
+            ]);
         }
         crate::python::run_module("maniflow_envs.eval", &args)?;
         let text = std::fs::read_to_string(out)

@@ -260,7 +260,17 @@ impl PolicyServer {
             // request's noise), `timestamp` (echoed in the reply).
             (
                 "request_options".into(),
-                Value::Array(vec!["num_steps".into(), "seed".into(), "timestamp".into()]),
+                Value::Array(vec![
+                    "num_steps".into(),
+                    "seed".into(),
+                    "timestamp".into(),
+                    "full_chunk".into(),
+                ]),
+            ),
+            // Actions of a `full_chunk` reply: the chunk from the observation's time on.
+            (
+                "chunk_length".into(),
+                ((c.horizon - c.n_obs_steps + 1) as i64).into(),
             ),
             (
                 "allowed_num_steps".into(),
@@ -567,6 +577,14 @@ impl PolicyServer {
         // Per-request settings are checked before anything of the session changes.
         let options = wire::options(&req).map_err(RequestError::Option)?;
         check_steps(&options, &schema)?;
+        if options.full_chunk && matches!(self.cfg.execution, Execution::Ensemble { .. }) {
+            return Err(RequestError::Option(WireError::BadArray {
+                key: "full_chunk".into(),
+                reason: "this server ensembles chunks into one action per request \
+                         (`--execution ensemble`); serve with `--execution chunk`"
+                    .into(),
+            }));
+        }
         let n_obs = schema.n_obs_steps;
         // Two request forms: one frame per feature (e.g. `[points, C]`, `[D]`), appended to
         // this connection's history; or the whole history (`[n_obs_steps, ...]` per feature,
@@ -660,6 +678,13 @@ impl PolicyServer {
         let (pred, timing) = self.batcher.predict(input, seed, options.num_steps)?;
         let a = schema.action_dim;
         let value = match self.cfg.execution {
+            Execution::Chunk if options.full_chunk => {
+                // Every action from the observation's time on; the client says how many it ran
+                // by the history it sends next, so the noise sequence advances by the chunk.
+                session.step += pred.action.shape[1] as u64;
+                let rows = chunk_rows(&pred.action_pred, n_obs - 1);
+                wire::f32_array(&[rows.len() / a, a], &rows)
+            }
             Execution::Chunk => {
                 session.step += pred.action.shape[1] as u64;
                 wire::f32_array(&pred.action.shape[1..], &pred.action.data)
@@ -688,6 +713,12 @@ impl PolicyServer {
             timestamp: options.timestamp,
         })
     }
+}
+
+/// The actions of a batch-1 chunk `[1, horizon, action_dim]` from row `from` on, flat.
+fn chunk_rows(chunk: &HostTensor, from: usize) -> Vec<f32> {
+    let a = chunk.shape[2];
+    chunk.data[from * a..].to_vec()
 }
 
 /// `1 to N` for a contiguous range from 1, else the list.

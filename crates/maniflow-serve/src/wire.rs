@@ -36,6 +36,10 @@ pub struct RequestOptions {
     /// `timestamp`: any number the client sends (e.g. when it took the observation), echoed in
     /// the reply so that it can measure observation-to-action latency.
     pub timestamp: Option<f64>,
+    /// `full_chunk`: reply with the whole chunk from the observation's time on (metadata
+    /// `chunk_length` actions), not only the executed ones: what a client that keeps moving
+    /// while the policy computes needs.
+    pub full_chunk: bool,
 }
 
 /// The keys of a committed-prefix request (real-time chunking), refused until a checkpoint can
@@ -90,7 +94,18 @@ pub fn options(req: &[(String, Value)]) -> Result<RequestOptions, WireError> {
             Some(x)
         }
     };
+    let full_chunk = match get(req, "full_chunk") {
+        None | Some(Value::Nil) => false,
+        Some(Value::Boolean(b)) => *b,
+        Some(other) => {
+            return Err(WireError::BadArray {
+                key: "full_chunk".into(),
+                reason: format!("expected a boolean, got {}", kind(other)),
+            })
+        }
+    };
     Ok(RequestOptions {
+        full_chunk,
         num_steps: integer(req, "num_steps")?.map(|n| n.min(usize::MAX as u64) as usize),
         seed: integer(req, "seed")?,
         timestamp,
@@ -604,7 +619,8 @@ mod tests {
             RequestOptions {
                 num_steps: Some(2),
                 seed: Some(7),
-                timestamp: Some(12.5)
+                timestamp: Some(12.5),
+                full_chunk: false,
             }
         );
         for (key, v, expect) in [
@@ -612,6 +628,7 @@ mod tests {
             ("num_steps", Value::F64(2.5), "expected an integer"),
             ("seed", Value::from("x"), "expected an integer"),
             ("timestamp", Value::F64(f64::NAN), "finite number"),
+            ("full_chunk", Value::from(1), "expected a boolean"),
             ("prev_actions", Value::Array(vec![]), "real-time chunking"),
             ("delay", Value::from(2), "real-time chunking"),
         ] {

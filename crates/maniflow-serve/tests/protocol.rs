@@ -551,5 +551,17 @@ fn requests_choose_steps_and_seed_and_get_their_timestamp_back() {
         actions(&mut ws, vec![("seed", Value::from(5))]).0.len(),
         a.len()
     );
+    // The whole chunk from the observation on (horizon 4, 2 observations: 3 actions), whose
+    // executed part is the ordinary reply.
+    assert_eq!(map_get(&meta, "chunk_length").as_i64(), Some(3));
+    let (full, _) = actions(
+        &mut other,
+        vec![
+            ("seed", Value::from(5)),
+            ("full_chunk", Value::Boolean(true)),
+        ],
+    );
+    assert_eq!(full.len(), 3 * 2);
+    assert_eq!(&full[..a.len()], &a[..]);
     stop.store(true, Ordering::Relaxed);
 }

@@ -34,8 +34,8 @@ pub struct Args {
     pub out: PathBuf,
     /// `sync`: the world waits while the policy computes; `async`: it keeps executing the
     /// current chunk for `--delay` steps, then the new chunk (computed from the observation
-    /// taken when it was asked) takes over, its first `--delay` actions skipped. Built-in
-    /// environments only.
+    /// taken when it was asked) takes over, its first `--delay` actions skipped. MetaWorld's
+    /// client runs the same schedule.
     #[arg(long, default_value = "sync")]
     pub execution: String,
     /// Control steps one policy call takes (in sync execution: steps the world waits).
@@ -84,15 +84,21 @@ impl Args {
         Ok(Execution { mode, delay })
     }
 
-    /// Refuses real-time execution for MetaWorld, whose control loop runs in the Python client.
-    fn check_metaworld(&self, env: &str) -> Result<()> {
+    /// The execution of these flags for MetaWorld, whose control loop runs in the Python client
+    /// (in control steps only: the client's control rate is not known here).
+    fn metaworld_execution(&self, env: &str) -> Result<Execution> {
         anyhow::ensure!(
-            self.execution == "sync" && self.delay.unwrap_or(0) == 0 && self.delay_ms.is_none(),
-            "--env {env}: --execution, --delay and --delay-ms apply to the built-in environments \
-             (sim:...); MetaWorld's control loop runs in the Python client, which executes chunks \
-             synchronously"
+            self.delay_ms.is_none(),
+            "--env {env}: --delay-ms needs the environment's control rate, which the MetaWorld \
+             client does not report; pass --delay in control steps"
         );
-        Ok(())
+        let mode = ExecutionMode::parse(&self.execution).map_err(|_| {
+            anyhow::anyhow!("--execution `{}`: expected sync or async", self.execution)
+        })?;
+        Ok(Execution {
+            mode,
+            delay: self.delay.unwrap_or(0),
+        })
     }
 }
 
@@ -124,10 +130,11 @@ pub fn run_eval(
 /// `eval --env metaworld:<task>`: serves the checkpoint on a free loopback port and runs the
 /// project's MetaWorld client against it.
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
-    args.check_metaworld(&format!("metaworld:{task}"))?;
+    let execution = args.metaworld_execution(&format!("metaworld:{task}"))?;
     let device = args.runtime.device.device.clone();
     let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
-    let evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
+    let mut evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
+    evaluator.set_execution(execution);
     let report = evaluator.run(task, args.episodes, args.seed, &args.out, false)?;
     println!(
         "metaworld:{task}: success rate {} over {} episodes ({steps} steps) -> {}",
@@ -145,7 +152,7 @@ fn run_tasks(args: &Args) -> Result<()> {
     for env in &args.env {
         anyhow::ensure!(seen.insert(env), "--env {env} is given twice");
         if env.starts_with("metaworld:") {
-            args.check_metaworld(env)?;
+            args.metaworld_execution(env)?;
         } else {
             crate::envs::make(env, crate::envs::SimView::Cloud { rgb: false })?;
             args.execution(env)?;
@@ -172,6 +179,7 @@ fn run_tasks(args: &Args) -> Result<()> {
                         device.clone(),
                     )?),
                 };
+                evaluator.set_execution(args.metaworld_execution(env)?);
                 let task_out = args.out.with_extension(format!("{task}.json"));
                 evaluator.run(task, args.episodes, args.seed, &task_out, true)?
             }
