@@ -8,7 +8,11 @@ The clients are threads of P processes (default 1): with many clients in one Pyt
 the interpreter lock delays each thread's handling of its reply, which then counts as server
 latency; several processes, as several robots would be, measure the server more closely.
 
-Prints and writes median / p99 / max latency (ms), requests per second and errors.
+Prints and writes median / p99 / max latency (ms), requests per second and errors. When the
+server reports where a request's time went (``server_timing`` with ``queue_ms`` and ``infer_ms``,
+as ``maniflow serve`` does), also their median / p99 and those of the rest of the round trip
+(``outside_ms``: the client's encoding and decoding, the socket, and the wait for the client's
+own thread), which tells the server's share of the latency from the clients'.
 """
 
 from __future__ import annotations
@@ -40,22 +44,29 @@ def main(argv=None) -> int:
     procs = max(1, min(a.processes, a.clients))
     start = time.perf_counter()
     if procs == 1:
-        latencies, errors = run_clients(a, list(range(a.clients)))
+        samples, errors = run_clients(a, list(range(a.clients)))
     else:
         groups = [list(range(i, a.clients, procs)) for i in range(procs)]
         with multiprocessing.get_context("spawn").Pool(procs) as pool:
             results = pool.starmap(run_clients, [(a, g) for g in groups])
-        latencies = [x for lat, _ in results for x in lat]
+        samples = [x for lat, _ in results for x in lat]
         errors = [e for _, err in results for e in err]
     wall = time.perf_counter() - start
-    lat = np.array(latencies) if latencies else np.zeros(1)
+    lat = np.array([x[0] for x in samples]) if samples else np.zeros(1)
     report = {
-        "clients": a.clients, "processes": procs, "requests": len(latencies), "errors": errors,
+        "clients": a.clients, "processes": procs, "requests": len(samples), "errors": errors,
         "wall_s": wall,
-        "requests_per_s": len(latencies) / wall if wall > 0 else 0.0,
+        "requests_per_s": len(samples) / wall if wall > 0 else 0.0,
         "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)),
                        "max": float(lat.max()), "mean": float(lat.mean())},
     }
+    timed = np.array([x for x in samples if x[1] is not None]) if samples else np.zeros((0, 3))
+    if len(timed):
+        stats = lambda v: {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}  # noqa: E731
+        server = timed[:, 1] + timed[:, 2]
+        report["server_ms"] = {"queue": stats(timed[:, 1]), "infer": stats(timed[:, 2]),
+                               "total": stats(server)}
+        report["outside_ms"] = stats(timed[:, 0] - server)
     print(json.dumps(report, indent=1))
     if a.out:
         with open(a.out, "w") as f:
@@ -63,9 +74,10 @@ def main(argv=None) -> int:
     return 0 if not errors else 1
 
 
-def run_clients(a, ids: list[int]) -> tuple[list[float], list[str]]:
-    """Clients `ids` as threads of this process; their latencies (ms) and errors."""
-    latencies: list[float] = []
+def run_clients(a, ids: list[int]) -> tuple[list[tuple], list[str]]:
+    """Clients `ids` as threads of this process; per request (round trip, the server's queue
+    and inference time or None) in ms, and the errors."""
+    latencies: list[tuple] = []
     errors: list[str] = []
     lock = threading.Lock()
 
@@ -80,8 +92,13 @@ def run_clients(a, ids: list[int]) -> tuple[list[float], list[str]]:
                     r = c.infer(obs)
                     dt = (time.perf_counter() - t0) * 1e3
                     assert "actions" in r
+                    timing = r.get("server_timing") or {}
+                    if "queue_ms" in timing and "infer_ms" in timing:
+                        sample = (dt, float(timing["queue_ms"]), float(timing["infer_ms"]))
+                    else:
+                        sample = (dt, None, None)
                     with lock:
-                        latencies.append(dt)
+                        latencies.append(sample)
         except Exception as e:  # noqa: BLE001 - reported below
             with lock:
                 errors.append(f"client {k}: {e}")
