@@ -36,8 +36,9 @@ pub struct Args {
     /// Largest accepted request, in MiB (a 100k-point xyz+rgb float64 history is 9.6 MiB).
     #[arg(long, default_value_t = 16)]
     pub max_message_mib: usize,
-    /// Most requests of different clients run as one batched forward pass.
-    #[arg(long, default_value_t = 64)]
+    /// Most requests of different clients run as one batched forward pass (8: on the CPU a
+    /// bigger batch only makes its requests wait for each other; a GPU may want more).
+    #[arg(long, default_value_t = 8)]
     pub max_batch: usize,
     /// How long a request waits for others to batch with, in milliseconds.
     #[arg(long, default_value_t = 2.0)]
