@@ -687,17 +687,11 @@ mod tests {
     fn walker_policy() -> Policy {
         use burn::module::Module;
         let config = crate::Config::load("tiny", &["policy.horizon=8".into()]).unwrap();
-        let identity = |c: usize| crate::data::ChannelNormalizer {
-            scale: vec![1.0; c],
-            offset: vec![0.0; c],
-            min: vec![-1.0; c],
-            max: vec![1.0; c],
-            mean: vec![0.0; c],
-            std: vec![1.0; c],
-        };
         let mut normalizer = crate::data::Normalizer::default();
         for (key, c) in [("point_cloud", 3), ("agent_pos", 3), ("action", 2)] {
-            normalizer.keys.insert(key.into(), identity(c));
+            normalizer
+                .keys
+                .insert(key.into(), crate::data::ChannelNormalizer::identity(c));
         }
         let net = crate::PolicyNet::new(&config, &Device::flex())
             .map(&mut crate::weights::tests_support::Perturb { std: 0.3, seed: 4 });

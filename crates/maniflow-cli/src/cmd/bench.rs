@@ -109,17 +109,6 @@ fn stats(mut xs: Vec<f64>) -> (f64, f64) {
     (median, p90)
 }
 
-fn identity_normalizer(channels: usize) -> ChannelNormalizer {
-    ChannelNormalizer {
-        scale: vec![1.0; channels],
-        offset: vec![0.0; channels],
-        min: vec![-1.0; channels],
-        max: vec![1.0; channels],
-        mean: vec![0.0; channels],
-        std: vec![1.0; channels],
-    }
-}
-
 /// Runs `maniflow bench`.
 pub fn run(args: Args) -> Result<()> {
     anyhow::ensure!(args.train_iters >= 1, "--train-iters must be at least 1");
@@ -200,11 +189,12 @@ pub fn run(args: Args) -> Result<()> {
         for f in features.iter() {
             normalizer
                 .keys
-                .insert(f.name.clone(), identity_normalizer(f.channels()));
+                .insert(f.name.clone(), ChannelNormalizer::identity(f.channels()));
         }
-        normalizer
-            .keys
-            .insert(keys::ACTION.into(), identity_normalizer(p.action_dim));
+        normalizer.keys.insert(
+            keys::ACTION.into(),
+            ChannelNormalizer::identity(p.action_dim),
+        );
         let policy =
             Policy::new(cfg.clone(), normalizer, net).with_inference(args.runtime.inference)?;
         // One observation of every feature (point clouds of exactly `fps_points` points).

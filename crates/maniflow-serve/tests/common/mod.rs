@@ -15,17 +15,6 @@ use maniflow_serve::{Execution, PolicyServer, ServerConfig};
 use rmpv::Value;
 use tungstenite::Message;
 
-pub fn identity(c: usize) -> ChannelNormalizer {
-    ChannelNormalizer {
-        scale: vec![1.0; c],
-        offset: vec![0.0; c],
-        min: vec![-1.0; c],
-        max: vec![1.0; c],
-        mean: vec![0.0; c],
-        std: vec![1.0; c],
-    }
-}
-
 pub fn start(execution: Execution) -> (u16, Arc<AtomicBool>, Arc<PolicyServer>) {
     start_with(execution, false)
 }
@@ -80,9 +69,15 @@ pub fn tiny_policy(perturbed: bool) -> Policy {
     let device = Device::flex();
     let config = Config::load("tiny", &[]).unwrap();
     let mut normalizer = Normalizer::default();
-    normalizer.keys.insert("point_cloud".into(), identity(3));
-    normalizer.keys.insert("agent_pos".into(), identity(3));
-    normalizer.keys.insert("action".into(), identity(2));
+    normalizer
+        .keys
+        .insert("point_cloud".into(), ChannelNormalizer::identity(3));
+    normalizer
+        .keys
+        .insert("agent_pos".into(), ChannelNormalizer::identity(3));
+    normalizer
+        .keys
+        .insert("action".into(), ChannelNormalizer::identity(2));
     let mut net = PolicyNet::new(&config, &device);
     if perturbed {
         net = perturb(net);

@@ -40,6 +40,19 @@ pub struct ChannelNormalizer {
 }
 
 impl ChannelNormalizer {
+    /// The normaliser that leaves `channels` channels as they are (statistics of a unit range
+    /// around 0): for benchmarks and tests that act without data.
+    pub fn identity(channels: usize) -> Self {
+        Self {
+            scale: vec![1.0; channels],
+            offset: vec![0.0; channels],
+            min: vec![-1.0; channels],
+            max: vec![1.0; channels],
+            mean: vec![0.0; channels],
+            std: vec![1.0; channels],
+        }
+    }
+
     /// Fits on `data` whose last dimension has `channels` entries.
     pub fn fit(data: &[f32], channels: usize, mode: NormalizerMode) -> Self {
         let n = (data.len() / channels.max(1)).max(1) as f64;

@@ -127,73 +127,67 @@ pub fn save(
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     // A failed write (a full disk, say) leaves nothing behind: the partial folder goes.
-    write_files(&tmp, config, normalizer, online, ema, optimizer, state)
-        .and_then(|()| std::fs::rename(&tmp, dir).map_err(|e| Error::io(dir, e)))
-        .inspect_err(|_| {
-            let _ = std::fs::remove_dir_all(&tmp);
-        })
+    write_files(&tmp, |tmp| {
+        let write = |name: &str, bytes: &[u8]| -> Result<()> {
+            let p = tmp.join(name);
+            std::fs::write(&p, bytes).map_err(|e| Error::io(&p, e))
+        };
+        let meta = |kind: &str| {
+            Some(
+                [
+                    ("maniflow".to_string(), kind.to_string()),
+                    ("format_version".to_string(), FORMAT_VERSION.to_string()),
+                ]
+                .into_iter()
+                .collect(),
+            )
+        };
+        // The networks go through burn-store, which streams each parameter to the file: about 3x
+        // faster and 0.7 GB lighter at peak than collecting host copies first (paper config,
+        // docs/BENCHMARKS.md "Checkpoint weight files"). The tensor names are the same, and
+        // loading keeps `read_safetensors` (bounded reads, errors naming file and tensor).
+        let save_net = |name: &str, net: &PolicyNet, kind: &str| -> Result<()> {
+            let p = tmp.join(name);
+            let mut store = meta(kind)
+                .into_iter()
+                .flatten()
+                .fold(SafetensorsStore::from_file(&p), |s, (k, v)| {
+                    s.metadata(k, v)
+                });
+            net.save_into(&mut store)
+                .map_err(|e| Error::io(&p, std::io::Error::other(e.to_string())))
+        };
+        write("config.toml", config.to_toml_string().as_bytes())?;
+        save_net("model.safetensors", online, "online")?;
+        save_net("ema.safetensors", ema, "ema")?;
+        write(
+            "optimizer.safetensors",
+            &to_safetensors_bytes(optimizer, meta("adamw")),
+        )?;
+        write(
+            "normalizer.json",
+            serde_json::to_string_pretty(normalizer)
+                .expect("normaliser json")
+                .as_bytes(),
+        )?;
+        write(
+            "state.json",
+            serde_json::to_string_pretty(state)
+                .expect("state json")
+                .as_bytes(),
+        )?;
+        Ok(())
+    })
+    .and_then(|()| std::fs::rename(&tmp, dir).map_err(|e| Error::io(dir, e)))
+    .inspect_err(|_| {
+        let _ = std::fs::remove_dir_all(&tmp);
+    })
 }
 
-/// Writes every file of a checkpoint into the (temporary) folder `tmp` and makes them durable.
-#[allow(clippy::too_many_arguments)]
-fn write_files(
-    tmp: &Path,
-    config: &Config,
-    normalizer: &Normalizer,
-    online: &PolicyNet,
-    ema: &PolicyNet,
-    optimizer: &std::collections::BTreeMap<String, HostTensor>,
-    state: &CheckpointState,
-) -> Result<()> {
-    let write = |name: &str, bytes: &[u8]| -> Result<()> {
-        let p = tmp.join(name);
-        std::fs::write(&p, bytes).map_err(|e| Error::io(&p, e))
-    };
-    let meta = |kind: &str| {
-        Some(
-            [
-                ("maniflow".to_string(), kind.to_string()),
-                ("format_version".to_string(), FORMAT_VERSION.to_string()),
-            ]
-            .into_iter()
-            .collect(),
-        )
-    };
-    // The networks go through burn-store, which streams each parameter to the file: about 3x
-    // faster and 0.7 GB lighter at peak than collecting host copies first (paper config,
-    // docs/BENCHMARKS.md "Checkpoint weight files"). The tensor names are the same, and
-    // loading keeps `read_safetensors` (bounded reads, errors naming file and tensor).
-    let save_net = |name: &str, net: &PolicyNet, kind: &str| -> Result<()> {
-        let p = tmp.join(name);
-        let mut store = meta(kind)
-            .into_iter()
-            .flatten()
-            .fold(SafetensorsStore::from_file(&p), |s, (k, v)| {
-                s.metadata(k, v)
-            });
-        net.save_into(&mut store)
-            .map_err(|e| Error::io(&p, std::io::Error::other(e.to_string())))
-    };
-    write("config.toml", config.to_toml_string().as_bytes())?;
-    save_net("model.safetensors", online, "online")?;
-    save_net("ema.safetensors", ema, "ema")?;
-    write(
-        "optimizer.safetensors",
-        &to_safetensors_bytes(optimizer, meta("adamw")),
-    )?;
-    write(
-        "normalizer.json",
-        serde_json::to_string_pretty(normalizer)
-            .expect("normaliser json")
-            .as_bytes(),
-    )?;
-    write(
-        "state.json",
-        serde_json::to_string_pretty(state)
-            .expect("state json")
-            .as_bytes(),
-    )?;
-    // Make the files durable before the rename publishes them.
+/// Runs `write` to fill the temporary folder `tmp`, then makes every file in it durable (before
+/// a rename publishes them).
+fn write_files(tmp: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    write(tmp)?;
     for entry in std::fs::read_dir(tmp).map_err(|e| Error::io(tmp, e))? {
         let p = entry.map_err(|e| Error::io(tmp, e))?.path();
         std::fs::File::open(&p)
