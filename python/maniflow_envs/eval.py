@@ -227,8 +227,11 @@ def evaluate(args: argparse.Namespace) -> dict:
                     server_metadata = client.metadata
                     check_metadata(server_metadata, args.num_points, env.channels,
                                    image_size=image)
-                    plan = ChunkPlan(mode, delay, server_metadata.get("chunk_length"),
-                                     int(server_metadata.get("n_action_steps", 1)))
+                    # The actions of a chunk executed per cycle: `actions_per_reply` (the
+                    # policy's n_action_steps cut at the end of its chunk) where the server says.
+                    per_cycle = server_metadata.get("actions_per_reply",
+                                                    server_metadata.get("n_action_steps", 1))
+                    plan = ChunkPlan(mode, delay, server_metadata.get("chunk_length"), int(per_cycle))
                 obs = env.reset(seed)
                 history = ObservationHistory(
                     1 if args.one_frame else history_length(server_metadata), keys)

@@ -424,10 +424,7 @@ impl PolicyServer {
                         std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
                     ) =>
                 {
-                    if stop.load(Ordering::Relaxed) {
-                        close(&mut ws, CloseCode::Away, "server shutting down");
-                        return;
-                    }
+                    // (The stop is checked at the top of the loop.)
                     let limit = if asked {
                         self.cfg.idle_timeout
                     } else {
@@ -488,17 +485,16 @@ impl PolicyServer {
                     self.stats.latency(started.elapsed());
                     prev_total = Some(started.elapsed().as_secs_f64() * 1e3);
                 }
-                Err(RequestError::Option(e)) => {
-                    // A wrong per-request setting: said, and the connection keeps serving.
-                    self.stats.refused.fetch_add(1, Ordering::Relaxed);
-                    let text = format!("maniflow server error: {e}");
-                    if ws.send(Message::Text(text.into())).is_err() {
-                        return;
-                    }
-                }
-                Err(RequestError::Submit(e @ SubmitError::Busy { .. })) => {
-                    // Back-pressure: the client may retry on this connection.
-                    self.stats.busy.fetch_add(1, Ordering::Relaxed);
+                // A wrong per-request setting, or back-pressure: said in a text frame, and the
+                // client may go on (or retry) on this connection.
+                Err(
+                    e @ (RequestError::Option(_) | RequestError::Submit(SubmitError::Busy { .. })),
+                ) => {
+                    let counter = match e {
+                        RequestError::Option(_) => &self.stats.refused,
+                        _ => &self.stats.busy,
+                    };
+                    counter.fetch_add(1, Ordering::Relaxed);
                     let text = format!("maniflow server error: {e}");
                     if ws.send(Message::Text(text.into())).is_err() {
                         return;

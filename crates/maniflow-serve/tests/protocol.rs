@@ -9,7 +9,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use burn::tensor::Device;
-use maniflow::data::{ChannelNormalizer, Normalizer};
+use maniflow::data::Normalizer;
 use maniflow::{Config, Policy, PolicyNet};
 use maniflow_serve::wire::{self, NdArray};
 use maniflow_serve::{Execution, ServerConfig};
@@ -347,13 +347,7 @@ fn image_policies_are_served_and_validated() {
                 [features.agent_pos]\nkind = \"low_dim\"\nshape = [3]\n\
                 [model]\nn_layer = 1\nn_head = 2\nn_emb = 32\ntime_embed_dim = 16\n";
     let config = Config::from_toml_str(text, "image.toml", &[]).unwrap();
-    let mut normalizer = Normalizer::default();
-    normalizer
-        .keys
-        .insert("agent_pos".into(), ChannelNormalizer::identity(3));
-    normalizer
-        .keys
-        .insert("action".into(), ChannelNormalizer::identity(2));
+    let normalizer = Normalizer::identity([("agent_pos", 3), ("action", 2)]);
     let net = PolicyNet::new(&config, &device);
     let policy = Policy::new(config, normalizer, net);
     let (port, stop, _server) = serve(policy, Execution::Chunk, 1);
@@ -417,16 +411,7 @@ fn language_policies_read_the_prompt() {
                 [encoder]\ncontext_points = 8\noutput_dim = 16\nstate_mlp = [8]\n\
                 [model]\nn_layer = 1\nn_head = 2\nn_emb = 32\ntime_embed_dim = 16\n";
     let config = Config::from_toml_str(text, "lang.toml", &[]).unwrap();
-    let mut normalizer = Normalizer::default();
-    normalizer
-        .keys
-        .insert("point_cloud".into(), ChannelNormalizer::identity(3));
-    normalizer
-        .keys
-        .insert("agent_pos".into(), ChannelNormalizer::identity(3));
-    normalizer
-        .keys
-        .insert("action".into(), ChannelNormalizer::identity(2));
+    let normalizer = Normalizer::identity([("point_cloud", 3), ("agent_pos", 3), ("action", 2)]);
     let net = perturb(PolicyNet::new(&config, &device));
     let encoder = maniflow::features::text::testing::WordHashEncoder {
         width: 8,

@@ -404,7 +404,7 @@ pub fn evaluate(
     let plan = ChunkPlan::new(
         settings.execution,
         p.horizon - p.n_obs_steps + 1,
-        p.n_action_steps,
+        p.executed_actions(),
     )?;
     let max_steps = settings.max_steps.unwrap_or(spec.max_steps);
     let mut history = ObsHistory::new(p.n_obs_steps);
@@ -685,14 +685,20 @@ mod tests {
     /// The tiny policy with chunks of 8 actions (7 from the current observation on), identity
     /// normalisers and non-trivial weights.
     fn walker_policy() -> Policy {
+        walker_policy_with(&[])
+    }
+
+    /// [`walker_policy`] with more config overrides.
+    fn walker_policy_with(sets: &[&str]) -> Policy {
         use burn::module::Module;
-        let config = crate::Config::load("tiny", &["policy.horizon=8".into()]).unwrap();
-        let mut normalizer = crate::data::Normalizer::default();
-        for (key, c) in [("point_cloud", 3), ("agent_pos", 3), ("action", 2)] {
-            normalizer
-                .keys
-                .insert(key.into(), crate::data::ChannelNormalizer::identity(c));
-        }
+        let mut sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        sets.insert(0, "policy.horizon=8".into());
+        let config = crate::Config::load("tiny", &sets).unwrap();
+        let normalizer = crate::data::Normalizer::identity([
+            ("point_cloud", 3),
+            ("agent_pos", 3),
+            ("action", 2),
+        ]);
         let net = crate::PolicyNet::new(&config, &Device::flex())
             .map(&mut crate::weights::tests_support::Perturb { std: 0.3, seed: 4 });
         Policy::new(config, normalizer, net)
@@ -813,5 +819,17 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("`delay`") && e.contains("at least 8"), "{e}");
+    }
+
+    /// `n_action_steps` may reach past the chunk from the observation on (8 of a horizon of 8
+    /// with 2 observations: 7 executed): the rollout executes what the chunk holds.
+    #[test]
+    fn a_chunk_shorter_than_n_action_steps_is_executed_whole() {
+        let policy = walker_policy_with(&["policy.n_action_steps=8"]);
+        let (report, walk) = run(&policy, Execution::default());
+        // Calls at steps 0, 7 and 14 of the 20.
+        assert_eq!(report.policy_calls, 3);
+        let chunk = chunk_at(&policy, &walk, 7);
+        assert_eq!(&walk.actions[7..14], &chunk[..7]);
     }
 }

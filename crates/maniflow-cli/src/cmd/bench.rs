@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Result;
-use maniflow::data::{Batch, ChannelNormalizer, Normalizer};
+use maniflow::data::{Batch, Normalizer};
 use maniflow::features::keys;
 use maniflow::train::TrainState;
 use maniflow::weights::HostTensor;
@@ -185,15 +185,11 @@ pub fn run(args: Args) -> Result<()> {
         let net = maniflow::policy::PolicyNet::new(&cfg, &device);
         let n_params = burn::module::Module::num_params(&net);
 
-        let mut normalizer = Normalizer::default();
-        for f in features.iter() {
-            normalizer
-                .keys
-                .insert(f.name.clone(), ChannelNormalizer::identity(f.channels()));
-        }
-        normalizer.keys.insert(
-            keys::ACTION.into(),
-            ChannelNormalizer::identity(p.action_dim),
+        let normalizer = Normalizer::identity(
+            features
+                .iter()
+                .map(|f| (f.name.as_str(), f.channels()))
+                .chain([(keys::ACTION, p.action_dim)]),
         );
         let policy =
             Policy::new(cfg.clone(), normalizer, net).with_inference(args.runtime.inference)?;

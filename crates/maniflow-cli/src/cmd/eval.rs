@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use maniflow::rollout::execution::{delay_steps, Execution, ExecutionMode};
+use maniflow::rollout::execution::{delay_steps, Execution, ExecutionMode, MAX_DELAY};
 use maniflow::rollout::{evaluate, EvalReport, EvalSettings};
 use maniflow::weights::write_atomic;
 use maniflow::Policy;
@@ -51,25 +51,31 @@ pub struct Args {
 }
 
 impl Args {
-    /// The evaluation settings of these flags in the built-in environment `env`, with `steps`
-    /// per policy call.
-    fn settings(&self, steps: usize, env: &str) -> Result<EvalSettings> {
-        Ok(EvalSettings {
+    /// The evaluation settings of these flags, with `steps` per policy call and `execution`
+    /// (see [`Args::execution`]).
+    fn settings(&self, steps: usize, execution: Execution) -> EvalSettings {
+        EvalSettings {
             episodes: self.episodes,
             seed: self.seed,
             steps,
             max_steps: None,
-            execution: self.execution(env)?,
-        })
+            execution,
+        }
     }
 
-    /// The execution mode and delay of these flags in environment `env`.
+    /// The execution mode and delay of these flags in environment `env`. A delay in
+    /// milliseconds needs the environment's control rate: a built-in one says it, the MetaWorld
+    /// client (whose control loop runs in Python) does not.
     fn execution(&self, env: &str) -> Result<Execution> {
         let mode = ExecutionMode::parse(&self.execution).map_err(|_| {
             anyhow::anyhow!("--execution `{}`: expected sync or async", self.execution)
         })?;
         let delay = match (self.delay, self.delay_ms) {
             (Some(d), _) => d,
+            (None, Some(_)) if env.starts_with("metaworld:") => anyhow::bail!(
+                "--env {env}: --delay-ms needs the environment's control rate, which the \
+                 MetaWorld client does not report; pass --delay in control steps"
+            ),
             (None, Some(ms)) => {
                 let hz = crate::envs::make(env, crate::envs::SimView::Cloud { rgb: false })?
                     .spec()
@@ -81,24 +87,11 @@ impl Args {
             }
             (None, None) => 0,
         };
-        Ok(Execution { mode, delay })
-    }
-
-    /// The execution of these flags for MetaWorld, whose control loop runs in the Python client
-    /// (in control steps only: the client's control rate is not known here).
-    fn metaworld_execution(&self, env: &str) -> Result<Execution> {
         anyhow::ensure!(
-            self.delay_ms.is_none(),
-            "--env {env}: --delay-ms needs the environment's control rate, which the MetaWorld \
-             client does not report; pass --delay in control steps"
+            delay <= MAX_DELAY,
+            "--delay {delay}: at most {MAX_DELAY} control steps"
         );
-        let mode = ExecutionMode::parse(&self.execution).map_err(|_| {
-            anyhow::anyhow!("--execution `{}`: expected sync or async", self.execution)
-        })?;
-        Ok(Execution {
-            mode,
-            delay: self.delay.unwrap_or(0),
-        })
+        Ok(Execution { mode, delay })
     }
 }
 
@@ -130,7 +123,7 @@ pub fn run_eval(
 /// `eval --env metaworld:<task>`: serves the checkpoint on a free loopback port and runs the
 /// project's MetaWorld client against it.
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
-    let execution = args.metaworld_execution(&format!("metaworld:{task}"))?;
+    let execution = args.execution(&format!("metaworld:{task}"))?;
     let device = args.runtime.device.device.clone();
     let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
     let mut evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
@@ -149,14 +142,15 @@ fn run_metaworld(args: &Args, task: &str) -> Result<()> {
 /// one policy server), one report.
 fn run_tasks(args: &Args) -> Result<()> {
     let mut seen = std::collections::BTreeSet::new();
+    // Each task's execution (its delay in milliseconds converted at its control rate), checked
+    // before anything runs.
+    let mut executions = Vec::with_capacity(args.env.len());
     for env in &args.env {
         anyhow::ensure!(seen.insert(env), "--env {env} is given twice");
-        if env.starts_with("metaworld:") {
-            args.metaworld_execution(env)?;
-        } else {
+        if !env.starts_with("metaworld:") {
             crate::envs::make(env, crate::envs::SimView::Cloud { rgb: false })?;
-            args.execution(env)?;
         }
+        executions.push(args.execution(env)?);
     }
     let device = args.runtime.device.device.clone();
     let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
@@ -168,7 +162,7 @@ fn run_tasks(args: &Args) -> Result<()> {
     }
     let mut metaworld = None;
     let mut tasks = Vec::new();
-    for env in &args.env {
+    for (env, &execution) in args.env.iter().zip(&executions) {
         let report = match env.strip_prefix("metaworld:") {
             Some(task) => {
                 let evaluator = match &mut metaworld {
@@ -179,13 +173,19 @@ fn run_tasks(args: &Args) -> Result<()> {
                         device.clone(),
                     )?),
                 };
-                evaluator.set_execution(args.metaworld_execution(env)?);
+                evaluator.set_execution(execution);
                 let task_out = args.out.with_extension(format!("{task}.json"));
                 evaluator.run(task, args.episodes, args.seed, &task_out, true)?
             }
             None => serde_json::to_value(
-                run_eval(&policy, env, &args.settings(steps, env)?, &device, false)
-                    .with_context(|| format!("evaluating in {env}"))?,
+                run_eval(
+                    &policy,
+                    env,
+                    &args.settings(steps, execution),
+                    &device,
+                    false,
+                )
+                .with_context(|| format!("evaluating in {env}"))?,
             )?,
         };
         let field = |k: &str| report.get(k).cloned().unwrap_or(serde_json::Value::Null);
@@ -251,9 +251,9 @@ pub fn run(args: Args) -> Result<()> {
     let device = args.runtime.device.device.clone();
     // Resolve the environment before loading anything, so a typo fails fast.
     crate::envs::make(&env, crate::envs::SimView::Cloud { rgb: false })?;
-    args.execution(&env)?;
+    let execution = args.execution(&env)?;
     let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
-    let settings = args.settings(steps, &env)?;
+    let settings = args.settings(steps, execution);
     let report = run_eval(&policy, &env, &settings, &device, true)
         .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;
     write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;

@@ -8,7 +8,7 @@ use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use burn::tensor::Device;
-use maniflow::data::{ChannelNormalizer, Normalizer};
+use maniflow::data::Normalizer;
 use maniflow::{Config, Policy, PolicyNet};
 use maniflow_serve::wire::{self, NdArray};
 use maniflow_serve::{Execution, PolicyServer, ServerConfig};
@@ -68,16 +68,7 @@ pub fn serve_with(
 pub fn tiny_policy(perturbed: bool) -> Policy {
     let device = Device::flex();
     let config = Config::load("tiny", &[]).unwrap();
-    let mut normalizer = Normalizer::default();
-    normalizer
-        .keys
-        .insert("point_cloud".into(), ChannelNormalizer::identity(3));
-    normalizer
-        .keys
-        .insert("agent_pos".into(), ChannelNormalizer::identity(3));
-    normalizer
-        .keys
-        .insert("action".into(), ChannelNormalizer::identity(2));
+    let normalizer = Normalizer::identity([("point_cloud", 3), ("agent_pos", 3), ("action", 2)]);
     let mut net = PolicyNet::new(&config, &device);
     if perturbed {
         net = perturb(net);

@@ -163,6 +163,16 @@ pub struct Normalizer {
 }
 
 impl Normalizer {
+    /// Identity normalisers ([`ChannelNormalizer::identity`]) for `(key, channels)` pairs.
+    pub fn identity<'a>(keys: impl IntoIterator<Item = (&'a str, usize)>) -> Self {
+        Self {
+            keys: keys
+                .into_iter()
+                .map(|(k, c)| (k.to_string(), ChannelNormalizer::identity(c)))
+                .collect(),
+        }
+    }
+
     /// The normaliser of `key`, or an error naming it.
     pub fn get(&self, key: &str) -> Result<&ChannelNormalizer> {
         self.keys.get(key).ok_or_else(|| Error::Checkpoint {

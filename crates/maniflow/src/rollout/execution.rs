@@ -69,6 +69,10 @@ impl Default for Execution {
     }
 }
 
+/// Longest delay accepted, in control steps (far beyond any chunk: a larger one is a typo, and
+/// the step counts it adds must not overflow).
+pub const MAX_DELAY: usize = 100_000;
+
 /// Control steps a policy call of `latency_ms` takes in an environment running at `control_hz`
 /// (rounded up: an action that is late by a fraction of a step is late).
 pub fn delay_steps(latency_ms: f64, control_hz: f64) -> Result<usize> {
@@ -104,6 +108,12 @@ impl ChunkPlan {
     /// (one call at a time); the chunk must outlast the call (`horizon + delay <= chunk_len`),
     /// else the error names `--delay` and the policy's sizes.
     pub fn new(execution: Execution, chunk_len: usize, n_action_steps: usize) -> Result<Self> {
+        if execution.delay > MAX_DELAY {
+            return Err(Error::config(
+                "delay",
+                format!("{} control steps; at most {MAX_DELAY}", execution.delay),
+            ));
+        }
         let horizon = match execution.mode {
             ExecutionMode::Sync => n_action_steps,
             ExecutionMode::Async => n_action_steps.max(execution.delay),
@@ -240,6 +250,13 @@ mod tests {
         );
         assert_eq!((p.waits(true), p.waits(false)), (4, 0));
         // A delay beyond the executed actions stretches the cycle: 9 + 9 > 15 is refused.
+        // A delay past the bound is refused before any arithmetic on it.
+        for mode in [ExecutionMode::Sync, ExecutionMode::Async] {
+            let e = ChunkPlan::new(exec(mode, usize::MAX), 15, 8)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("`delay`") && e.contains("at most"), "{e}");
+        }
         let e = ChunkPlan::new(exec(ExecutionMode::Async, 9), 15, 8)
             .unwrap_err()
             .to_string();
