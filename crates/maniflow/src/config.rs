@@ -276,6 +276,7 @@ impl Config {
         self.data.validate()?;
         self.train.validate()?;
         let objective = self.objective.build();
+        self.check_realtime(objective.as_ref())?;
         for &n in &self.train.eval_steps {
             objective
                 .check_steps(n)
@@ -284,6 +285,52 @@ impl Config {
         objective
             .check_steps(self.policy.num_inference_steps)
             .map_err(|r| Error::config("policy.num_inference_steps", r))?;
+        Ok(())
+    }
+
+    /// `train.realtime` against the trunk, the objective and the chunk: a committed prefix
+    /// needs DiT-X's per-token time, an objective whose loss masks it, the row condition of
+    /// the context (no pre-norm modality), and room left in the chunk.
+    fn check_realtime(&self, objective: &dyn crate::flow::Objective) -> Result<()> {
+        let Some(rt) = &self.train.realtime else {
+            return Ok(());
+        };
+        let key = "train.realtime";
+        if self.policy.network != Network::Ditx {
+            return Err(Error::config(
+                key,
+                "real-time chunking needs DiT-X's per-token time (policy.network = \"ditx\")",
+            ));
+        }
+        if !objective.trains_with_prefix() {
+            return Err(Error::config(
+                key,
+                format!(
+                    "objective.kind = \"{}\" cannot train with a committed prefix; use \
+                     maniflow, flow or meanflow",
+                    objective.kind()
+                ),
+            ));
+        }
+        if self.model.pre_norm_modality {
+            return Err(Error::config(
+                key,
+                "model.pre_norm_modality conditions the context on one time per row; a \
+                 committed prefix gives each action token its own",
+            ));
+        }
+        let p = &self.policy;
+        let free = p.horizon - (p.n_obs_steps - 1);
+        if rt.max_delay >= free {
+            return Err(Error::config(
+                "train.realtime.max_delay",
+                format!(
+                    "{} committed actions leave nothing to predict: the chunk holds {free} \
+                     from the observation on (policy.horizon - policy.n_obs_steps + 1)",
+                    rt.max_delay
+                ),
+            ));
+        }
         Ok(())
     }
 

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::features::{FeatureKind, Transport};
-use crate::policy::{Observation, Policy};
+use crate::policy::{Committed, Observation, Policy};
 use crate::weights::HostTensor;
 use execution::{ChunkPlan, Execution, Smoothness, SmoothnessReport};
 
@@ -452,10 +452,23 @@ pub fn evaluate(
                 for (name, text) in &texts {
                     obs = obs.with_text(name.clone(), text.clone());
                 }
+                // In real-time chunking the new chunk continues the rest of the current one.
+                let committed = match plan.execution.mode.realtime() {
+                    Some(mode) if !first_call => Some(Committed {
+                        actions: HostTensor::new(
+                            vec![1, chunk.len() - next, spec.action_dim],
+                            chunk[next..].concat(),
+                        ),
+                        delay: plan.execution.delay,
+                        mode,
+                    }),
+                    _ => None,
+                };
                 let t0 = Instant::now();
-                let pred = policy.predict(
+                let pred = policy.predict_continuing(
                     &obs,
                     None,
+                    committed.as_ref(),
                     settings.steps,
                     seed.wrapping_mul(1_000_003).wrapping_add(length as u64),
                     device,

@@ -34,8 +34,12 @@ pub struct Args {
     pub out: PathBuf,
     /// `sync`: the world waits while the policy computes; `async`: it keeps executing the
     /// current chunk for `--delay` steps, then the new chunk (computed from the observation
-    /// taken when it was asked) takes over, its first `--delay` actions skipped. MetaWorld's
-    /// client runs the same schedule.
+    /// taken when it was asked) takes over, its first `--delay` actions skipped;
+    /// `rtc-guided`: as async, the new chunk guided towards the rest of the current one while
+    /// it is sampled (Black et al.'s inference-time real-time chunking; runs DiT-X on Burn's
+    /// ops); `rtc-trained`: as async, the new chunk sampled by a policy trained with
+    /// `train.realtime` from the `--delay` committed actions. MetaWorld's client runs the same
+    /// schedule.
     #[arg(long, default_value = "sync")]
     pub execution: String,
     /// Control steps one policy call takes (in sync execution: steps the world waits).
@@ -68,7 +72,11 @@ impl Args {
     /// client (whose control loop runs in Python) does not.
     fn execution(&self, env: &str) -> Result<Execution> {
         let mode = ExecutionMode::parse(&self.execution).map_err(|_| {
-            anyhow::anyhow!("--execution `{}`: expected sync or async", self.execution)
+            anyhow::anyhow!(
+                "--execution `{}`: expected {}",
+                self.execution,
+                ExecutionMode::NAMES
+            )
         })?;
         let delay = match (self.delay, self.delay_ms) {
             (Some(d), _) => d,
@@ -92,6 +100,28 @@ impl Args {
             "--delay {delay}: at most {MAX_DELAY} control steps"
         );
         Ok(Execution { mode, delay })
+    }
+
+    /// The acting policy for `execution` and its step count: guidance (`rtc-guided`) runs
+    /// DiT-X on Burn's ops whatever `--inference` says; a real-time mode the checkpoint cannot
+    /// run (or a delay beyond its trained maximum) is refused before any episode.
+    fn acting_policy(&self, execution: Execution) -> Result<(Policy, usize)> {
+        let inference = match execution.mode {
+            ExecutionMode::RtcGuided => maniflow::policy::InferencePath::Burn,
+            _ => self.runtime.inference,
+        };
+        let (policy, steps) = super::load_acting_policy(
+            &self.checkpoint,
+            self.steps,
+            inference,
+            &self.runtime.device.device,
+        )?;
+        if let Some(mode) = execution.mode.realtime() {
+            policy
+                .check_realtime(mode, execution.delay)
+                .with_context(|| format!("--execution {}", execution.mode.name()))?;
+        }
+        Ok((policy, steps))
     }
 }
 
@@ -125,7 +155,7 @@ pub fn run_eval(
 fn run_metaworld(args: &Args, task: &str) -> Result<()> {
     let execution = args.execution(&format!("metaworld:{task}"))?;
     let device = args.runtime.device.device.clone();
-    let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
+    let (policy, steps) = args.acting_policy(execution)?;
     let mut evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
     evaluator.set_execution(execution);
     let report = evaluator.run(task, args.episodes, args.seed, &args.out, false)?;
@@ -153,7 +183,14 @@ fn run_tasks(args: &Args) -> Result<()> {
         executions.push(args.execution(env)?);
     }
     let device = args.runtime.device.device.clone();
-    let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
+    let (policy, steps) = args.acting_policy(executions[0])?;
+    for e in &executions[1..] {
+        if let Some(mode) = e.mode.realtime() {
+            policy
+                .check_realtime(mode, e.delay)
+                .with_context(|| format!("--execution {}", e.mode.name()))?;
+        }
+    }
     // Every built-in task must produce what the policy reads before any task runs.
     for env in args.env.iter().filter(|e| !e.starts_with("metaworld:")) {
         let sim = crate::envs::make(env, crate::envs::view_for(&policy))?;
@@ -252,7 +289,7 @@ pub fn run(args: Args) -> Result<()> {
     // Resolve the environment before loading anything, so a typo fails fast.
     crate::envs::make(&env, crate::envs::SimView::Cloud { rgb: false })?;
     let execution = args.execution(&env)?;
-    let (policy, steps) = args.runtime.acting_policy(&args.checkpoint, args.steps)?;
+    let (policy, steps) = args.acting_policy(execution)?;
     let settings = args.settings(steps, execution);
     let report = run_eval(&policy, &env, &settings, &device, true)
         .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;

@@ -387,6 +387,14 @@ impl Objective for ConsistencyFlowObjective {
         self.loss_parts(pred, target, n_flow)
     }
 
+    fn trains_with_prefix(&self) -> bool {
+        true
+    }
+
+    fn samples_velocity(&self) -> bool {
+        self.cfg.prediction == FlowPrediction::Velocity
+    }
+
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         match self.cfg.prediction {
             FlowPrediction::Velocity => euler_sample(net, x0, steps, self.cfg.dt_mode),

@@ -132,6 +132,14 @@ impl Objective for FlowMatchingObjective {
         false
     }
 
+    fn trains_with_prefix(&self) -> bool {
+        true
+    }
+
+    fn samples_velocity(&self) -> bool {
+        self.prediction == FlowPrediction::Velocity
+    }
+
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         match self.prediction {
             FlowPrediction::Velocity => euler_sample_with(net, x0, steps, |_, _| 0.0),

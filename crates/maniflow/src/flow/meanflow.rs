@@ -293,6 +293,14 @@ impl Objective for MeanFlowObjective {
         self.loss_parts(pred, target, n_flow)
     }
 
+    fn trains_with_prefix(&self) -> bool {
+        true
+    }
+
+    fn samples_velocity(&self) -> bool {
+        true
+    }
+
     fn sample(&self, net: &mut CachedNetwork<'_>, x0: Tensor<3>, steps: usize) -> Tensor<3> {
         euler_sample(net, x0, steps, DtMode::Relative)
     }

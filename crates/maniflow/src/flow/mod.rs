@@ -12,6 +12,7 @@ pub mod consistency_flow;
 pub mod consistency_fm;
 pub mod ddim;
 pub mod flow_matching;
+pub mod guided;
 pub mod meanflow;
 pub mod registry;
 pub mod regression;
@@ -30,7 +31,7 @@ pub use sampling::{euler_sample, CachedNetwork, DtMode};
 pub use time_sampler::{TimeSampler, TimeSamplerKind};
 
 use crate::error::Result;
-use crate::nn::trunk::{Context, Trunk};
+use crate::nn::trunk::{CommittedPrefix, Context, Trunk};
 
 /// One named part of a training loss: the mean over `count` elements.
 #[derive(Debug, Clone)]
@@ -194,6 +195,19 @@ pub trait Objective: std::fmt::Debug + Send + Sync {
         true
     }
 
+    /// Whether this objective trains with a committed prefix (`train.realtime`): its loss
+    /// goes through [`regress`], whose masking keeps the committed positions out of every
+    /// part.
+    fn trains_with_prefix(&self) -> bool {
+        false
+    }
+
+    /// Whether [`Objective::sample`] integrates the network's output as a velocity from
+    /// t = 0 to 1 with Euler steps (what inference-time real-time chunking guides).
+    fn samples_velocity(&self) -> bool {
+        false
+    }
+
     /// Refuses a step count the sampler cannot use, saying why (the caller names the key or
     /// flag: `Policy::predict`, the CLI before evaluating or serving, and config validation for
     /// `policy.num_inference_steps` and `train.eval_steps`).
@@ -287,7 +301,32 @@ pub(crate) fn regress<E>(
         lift(r.step, &device),
         &context,
     );
-    (pred, lift(r.target, &device), extra)
+    let target = lift(r.target, &device);
+    let pred = match &context.prefix {
+        Some(prefix) => outside_prefix(pred, target.clone(), prefix),
+        None => pred,
+    };
+    (pred, target, extra)
+}
+
+/// The prediction as the loss should see it when the chunk is conditioned on a committed
+/// prefix: equal to the target at the committed positions (no error, no gradient), and off by
+/// `sqrt(horizon / free)` times its error elsewhere, so that every squared-error mean over a row
+/// becomes the mean over its `free` uncommitted positions (each row counts as much as without
+/// a prefix).
+///
+/// # Shapes
+/// - pred, target: `[batch, horizon, action_dim]`
+pub(crate) fn outside_prefix(
+    pred: Tensor<3>,
+    target: Tensor<3>,
+    prefix: &CommittedPrefix,
+) -> Tensor<3> {
+    let h = prefix.mask.dims()[1] as f64;
+    let keep = prefix.mask.clone().detach().neg() + 1.0;
+    let free = keep.clone().sum_dim(1).clamp_min(1.0);
+    let scale = (free.recip() * h).sqrt() * keep;
+    target.clone() + (pred - target) * scale.unsqueeze_dim(2)
 }
 
 /// The settings table of one objective kind: parsed from `[objective]` (unknown keys rejected)
@@ -439,5 +478,36 @@ pub(crate) mod test_nets {
             .into_data()
             .try_to_vec::<f32>()
             .unwrap()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::TensorData;
+
+    /// Row 0 commits its first position, row 1 nothing: the squared error of the masked
+    /// prediction is 0 at the committed position and the row means are the means over the
+    /// free positions.
+    #[test]
+    fn outside_prefix_averages_each_row_over_its_free_positions() {
+        let device = Device::flex();
+        let t3 = |v: Vec<f32>| Tensor::<3>::from_data(TensorData::new(v, [2, 2, 1]), &device);
+        let pred = t3(vec![1.0, 2.0, 3.0, 4.0]);
+        let target = t3(vec![0.0; 4]);
+        let prefix = CommittedPrefix {
+            actions: target.clone(),
+            mask: Tensor::from_data(
+                TensorData::new(vec![1.0f32, 0.0, 0.0, 0.0], [2, 2]),
+                &device,
+            ),
+        };
+        let sq = (outside_prefix(pred, target.clone(), &prefix) - target).square();
+        let rows = sq.mean_dim(1).into_data().try_to_vec::<f32>().unwrap();
+        // Row 0: only position 1 (error 2, squared 4) counts; row 1: (9 + 16) / 2.
+        assert!(
+            (rows[0] - 4.0).abs() < 1e-5 && (rows[1] - 12.5).abs() < 1e-5,
+            "{rows:?}"
+        );
     }
 }

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::nn::attention::CrossKv;
 use crate::nn::ditx::{Ditx, EmbeddedContext};
 use crate::nn::inference::{DitxEngine, HostContext};
-use crate::nn::trunk::{Context, Trunk};
+use crate::nn::trunk::{CommittedPrefix, Context, Trunk};
 use crate::nn::unet::{flatten_context, ConditionalUnet1d};
 
 /// How the step size dt is shown to the network.
@@ -92,8 +92,14 @@ fn integrate(
 /// prepared once: on Burn, DiT-X's cross-attention keys/values are computed at the first call
 /// (unless the context depends on t, with `pre_norm_modality`) and the U-Net's global feature
 /// before it; on the CPU inference engine, the whole context was computed before sampling.
+///
+/// With a committed prefix ([`CachedNetwork::with_prefix`], real-time chunking trained into the
+/// network), every call reads the committed actions at time 1 at their positions; with
+/// guidance ([`CachedNetwork::guided`]), every call adds the pull towards the committed actions
+/// of Black et al.'s inference-time real-time chunking.
 pub struct CachedNetwork<'a> {
     inner: Inner<'a>,
+    prefix: Option<CommittedPrefix>,
 }
 
 enum Inner<'a> {
@@ -110,6 +116,7 @@ enum Inner<'a> {
         engine: &'a DitxEngine,
         ctx: HostContext,
     },
+    Guided(Box<super::guided::GuidedNetwork>),
 }
 
 impl<'a> CachedNetwork<'a> {
@@ -121,6 +128,7 @@ impl<'a> CachedNetwork<'a> {
                 ctx: Box::new(ctx.clone()),
                 kv: None,
             },
+            prefix: None,
         }
     }
 
@@ -133,6 +141,7 @@ impl<'a> CachedNetwork<'a> {
                     net,
                     global: flatten_context(ctx.tokens),
                 },
+                prefix: None,
             },
         }
     }
@@ -142,7 +151,23 @@ impl<'a> CachedNetwork<'a> {
     pub fn on_engine(engine: &'a DitxEngine, ctx: HostContext) -> Self {
         Self {
             inner: Inner::Engine { engine, ctx },
+            prefix: None,
         }
+    }
+
+    /// DiT-X on Burn's ops pulled towards committed actions at every call (inference-time
+    /// real-time chunking, [`super::guided`]).
+    pub fn guided(net: super::guided::GuidedNetwork) -> Self {
+        Self {
+            inner: Inner::Guided(Box::new(net)),
+            prefix: None,
+        }
+    }
+
+    /// The same network reading `prefix`'s committed actions at time 1 at their positions at
+    /// every call (a DiT-X trained with `train.realtime`; callers keep it from the U-Net).
+    pub fn with_prefix(self, prefix: Option<CommittedPrefix>) -> Self {
+        Self { prefix, ..self }
     }
 
     /// The network at `x` with time `t` and step input `step` for every row.
@@ -152,28 +177,43 @@ impl<'a> CachedNetwork<'a> {
     pub fn forward(&mut self, x: Tensor<3>, t: f64, step: f64) -> Tensor<3> {
         let dims = x.dims();
         let device = x.device();
+        let prefix = self.prefix.as_ref();
+        let x = match prefix {
+            Some(p) => p.apply(x),
+            None => x,
+        };
         match &mut self.inner {
             Inner::Engine { engine, ctx } => {
                 let x = crate::weights::HostTensor::from_tensor(&x).data;
-                let v = engine.velocity(&x, t, step, ctx);
+                let committed = prefix.map(|p| {
+                    let mask = crate::weights::HostTensor::from_tensor(&p.mask).data;
+                    mask.iter().map(|m| *m > 0.5).collect::<Vec<bool>>()
+                });
+                let v = engine.velocity_committed(&x, t, step, ctx, committed.as_deref());
                 Tensor::from_data(TensorData::new(v, dims), &device)
             }
             Inner::Unet { net, global } => {
                 let cond = net.condition(Tensor::full([dims[0]], t, &device), global.clone());
                 net.forward_cond(x, &cond)
             }
+            Inner::Guided(net) => net.forward(x, t, step),
             Inner::Burn { net, ctx, kv } => {
-                let c = net.condition(
-                    Tensor::full([dims[0]], t, &device),
-                    Tensor::full([dims[0]], step, &device),
-                    ctx,
-                );
-                if net.context_depends_on_time() {
-                    let kv = net.context_kv(ctx, &c);
-                    net.forward_cached(x, c, &kv)
+                let t_rows = Tensor::full([dims[0]], t, &device);
+                let steps = Tensor::full([dims[0]], step, &device);
+                let c = net.condition(t_rows.clone(), steps.clone(), ctx);
+                let fresh;
+                let kv = if net.context_depends_on_time() {
+                    fresh = net.context_kv(ctx, &c);
+                    &fresh
                 } else {
-                    let kv = kv.get_or_insert_with(|| net.context_kv(ctx, &c));
-                    net.forward_cached(x, c, kv)
+                    kv.get_or_insert_with(|| net.context_kv(ctx, &c))
+                };
+                match prefix {
+                    None => net.forward_cached(x, c, kv),
+                    Some(p) => {
+                        let c = net.token_condition(p.token_times(t_rows), steps, ctx);
+                        net.forward_cached_tokens(x, c, kv)
+                    }
                 }
             }
         }

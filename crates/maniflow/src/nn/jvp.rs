@@ -198,8 +198,10 @@ fn timestep(enc: &TimestepEncoder, t: Dual<1>) -> Dual<2> {
     linear(&enc.fc2, mish(linear(&enc.fc1, emb)))
 }
 
-fn adaptive_norm(norm: &AdaptiveLayerNorm, x: Tensor<3>, c: &Dual<2>) -> Dual<3> {
-    let gb = linear(&norm.cond_linear, silu(c.clone())).map(|t| t.unsqueeze_dim::<3>(1));
+/// `c`: one condition per row, `[batch, 1, width]` (config validation keeps a committed prefix,
+/// whose tokens have their own times, from the pre-norm modality).
+fn adaptive_norm(norm: &AdaptiveLayerNorm, x: Tensor<3>, c: &Dual<3>) -> Dual<3> {
+    let gb = linear(&norm.cond_linear, silu(c.clone()));
     let w = gb.value.dims()[2] / 2;
     let part = |d: &Dual<3>, i: usize| {
         Dual::new(
@@ -214,8 +216,9 @@ fn adaptive_norm(norm: &AdaptiveLayerNorm, x: Tensor<3>, c: &Dual<2>) -> Dual<3>
 }
 
 /// One block (`kv`: the cross-attention keys and values, `None` for `dit`, which has none).
-fn block(b: &DitxBlock, x: Dual<3>, c: &Dual<2>, kv: Option<&(Dual<4>, Dual<4>)>) -> Dual<3> {
-    let m = linear(&b.adaln_modulation, silu(c.clone())).map(|t| t.unsqueeze_dim::<3>(1));
+/// `c`: the condition of every action token, `[batch, horizon or 1, width]`.
+fn block(b: &DitxBlock, x: Dual<3>, c: &Dual<3>, kv: Option<&(Dual<4>, Dual<4>)>) -> Dual<3> {
+    let m = linear(&b.adaln_modulation, silu(c.clone()));
     let w = m.value.dims()[2] / 9;
     let chunk = |i: usize| {
         Dual::new(
@@ -244,7 +247,8 @@ fn block(b: &DitxBlock, x: Dual<3>, c: &Dual<2>, kv: Option<&(Dual<4>, Dual<4>)>
 impl Ditx {
     /// The velocity and its directional derivative along `(x_dot, t_dot, step_dot)`, the
     /// observation held fixed: `(v(x, t, s), dv/de)` for `(x, t, s) = (x, t, s) + e (x_dot,
-    /// t_dot, step_dot)`. Evaluation mode (no dropout); the same value as [`Ditx::forward`].
+    /// t_dot, step_dot)`. Evaluation mode (no dropout); the same value as [`Ditx::forward`]
+    /// (through the context's committed prefix, if any: its tokens stay fixed).
     ///
     /// # Shapes
     /// - x, x_dot: `[batch, horizon, action_dim]`; t, step, t_dot, step_dot: `[batch]`;
@@ -260,22 +264,60 @@ impl Ditx {
         t_dot: Tensor<1>,
         step_dot: Tensor<1>,
     ) -> Dual<3> {
+        let b = t.dims()[0];
+        // Each action token's time: with a committed prefix, its tokens are clean actions at
+        // time 1 that do not move along the direction.
+        let (x, x_dot, t, t_dot, n) = match &context.prefix {
+            Some(prefix) => {
+                let keep = prefix.mask.clone().neg() + 1.0;
+                let n = keep.dims()[1];
+                (
+                    prefix.apply(x),
+                    x_dot * prefix.mask3().neg().add_scalar(1.0),
+                    prefix.token_times(t),
+                    t_dot.reshape([b, 1]) * keep,
+                    n,
+                )
+            }
+            None => (x, x_dot, t.reshape([b, 1]), t_dot.reshape([b, 1]), 1),
+        };
+        let per_token = |s: Tensor<1>| s.reshape([b, 1]).expand([b, n]).reshape([b * n]);
         let ctx = self.embed_context(context.tokens, context.lang);
-        let te = timestep(&self.flow_timestep_encoder, Dual::new(t, t_dot));
-        let de = timestep(&self.flow_target_t_encoder, Dual::new(step, step_dot));
+        let te = timestep(
+            &self.flow_timestep_encoder,
+            Dual::new(t.reshape([b * n]), t_dot.reshape([b * n])),
+        );
+        let de = timestep(
+            &self.flow_target_t_encoder,
+            Dual::new(per_token(step), per_token(step_dot)),
+        );
         let both = Dual::new(
             Tensor::cat(vec![te.value, de.value], 1),
             Tensor::cat(vec![te.tangent, de.tangent], 1),
         );
-        let mut c = linear(&self.timestep_target_t_adaptor, both);
+        let mut c = linear(&self.timestep_target_t_adaptor, both).map(|c| {
+            let w = c.dims()[1];
+            c.reshape([b, n, w])
+        });
         if let Some(g) = &ctx.global {
-            c = c.add(Dual::constant(g.clone()));
+            c = c.add(Dual::constant(g.clone().unsqueeze_dim(1)));
         }
         let vis = self.embed_vis(ctx.tokens.clone());
-        let context = match &self.vis_norm {
+        let mut context = match &self.vis_norm {
             Some(norm) => adaptive_norm(norm, vis, &c),
             None => Dual::constant(vis),
         };
+        // The instruction tokens follow the observation tokens, as in `Ditx::context_kv`.
+        if let Some(lang) = ctx.lang {
+            let lang = match &self.lang_norm {
+                Some(norm) => adaptive_norm(norm, lang, &c),
+                None => Dual::constant(lang),
+            };
+            context = Dual::new(
+                Tensor::cat(vec![context.value, lang.value], 1),
+                Tensor::cat(vec![context.tangent, lang.tangent], 1),
+            );
+        }
         let mut h =
             linear(&self.input_emb, Dual::new(x, x_dot)).add(Dual::constant(self.pos_emb.val()));
         for b in &self.blocks {
@@ -398,5 +440,72 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// With instruction tokens and a committed prefix in the context, the JVP is still the
+    /// derivative of the trunk's forward pass: the prefix tokens stay clean at time 1, so
+    /// moving x or t there changes nothing, and the instruction is read.
+    #[test]
+    fn jvp_through_a_committed_prefix_and_instruction_tokens_matches_finite_differences() {
+        use crate::nn::trunk::{CommittedPrefix, Trunk};
+        let device = Device::flex();
+        let cfg = DitxConfig {
+            n_layer: 2,
+            n_head: 2,
+            n_emb: 16,
+            time_embed_dim: 8,
+            p_drop_attn: 0.0,
+            lang_feature_dim: Some(6),
+            ..DitxConfig::default()
+        };
+        let net = net(cfg, &device);
+        let normal =
+            |shape: [usize; 3]| Tensor::<3>::random(shape, Distribution::Normal(0.0, 1.0), &device);
+        let (x, x_dot) = (normal([2, 4, 3]), normal([2, 4, 3]));
+        let mask = Tensor::<2>::from_floats([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], &device);
+        let ctx = Context {
+            tokens: normal([2, 12, 10]),
+            lang: Some(normal([2, 5, 6])),
+            prefix: Some(CommittedPrefix {
+                actions: normal([2, 4, 3]),
+                mask,
+            }),
+        };
+        let t = Tensor::<1>::from_floats([0.2, 0.7], &device);
+        let s = Tensor::<1>::from_floats([0.5, 0.1], &device);
+        let (t_dot, s_dot) = (
+            Tensor::<1>::ones([2], &device),
+            -Tensor::<1>::ones([2], &device),
+        );
+        let out = net.jvp(
+            x.clone(),
+            t.clone(),
+            s.clone(),
+            ctx.clone(),
+            x_dot.clone(),
+            t_dot.clone(),
+            s_dot.clone(),
+        );
+        let at = |e: f64| {
+            Trunk::Ditx(&net).forward(
+                x.clone() + x_dot.clone() * e,
+                t.clone() + t_dot.clone() * e,
+                s.clone() + s_dot.clone() * e,
+                &ctx,
+            )
+        };
+        assert!(max_abs(out.value.clone() - at(0.0)) < 1e-5);
+        let central = |eps: f64| (at(eps) - at(-eps)) / (2.0 * eps);
+        let fd = (central(1e-3) * 4.0 - central(2e-3)) / 3.0;
+        let scale = max_abs(fd.clone());
+        let err = max_abs(out.tangent - fd);
+        assert!(scale > 1e-2 && err < 0.02 * scale, "{err} of {scale}");
+        // The instruction is read: other instruction tokens give another velocity.
+        let other = Context {
+            lang: Some(normal([2, 5, 6])),
+            ..ctx.clone()
+        };
+        let moved = Trunk::Ditx(&net).forward(x.clone(), t.clone(), s.clone(), &other);
+        assert!(max_abs(moved - at(0.0)) > 1e-4);
     }
 }

@@ -4,6 +4,7 @@
 
 pub mod engine;
 pub mod net;
+pub mod realtime;
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
@@ -15,6 +16,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 pub use self::engine::{InferencePath, PolicyEngine};
 pub use self::net::PolicyNet;
+pub use self::realtime::{Committed, RealtimeMode};
 use crate::config::Config;
 use crate::data::Normalizer;
 pub use crate::encoders::FeatureTensors;
@@ -327,6 +329,20 @@ impl Policy {
         seed: u64,
         device: &Device,
     ) -> Result<Prediction> {
+        self.predict_continuing(obs, noise, None, steps, seed, device)
+    }
+
+    /// [`Policy::predict`] for a chunk that continues `committed` actions (real-time chunking,
+    /// [`realtime`]); `None` (or a delay of 0 in `rtc-trained`) is [`Policy::predict`].
+    pub fn predict_continuing(
+        &self,
+        obs: &Observation,
+        noise: Option<&HostTensor>,
+        committed: Option<&Committed>,
+        steps: usize,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Prediction> {
         let p = &self.config.policy;
         let inputs = self.preprocess(obs, device)?;
         // `preprocess` checked the observation: every input is `[batch, n_obs_steps, ...]`.
@@ -362,13 +378,30 @@ impl Policy {
             .check_steps(steps)
             .map_err(|r| Error::config("steps", r))?;
         let x0 = x0.to_tensor(device);
-        let x = match self.engine(device) {
-            Some(engine) => {
+        if let Some(c) = committed {
+            self.check_committed(c, b)?;
+        }
+        let conditioning = match committed {
+            Some(c) if c.delay > 0 || c.mode == RealtimeMode::Guided => {
+                Some(self.conditioning(c, || self.net.encode(&inputs), device)?)
+            }
+            _ => None,
+        };
+        let (prefix, guided) = match conditioning {
+            Some(realtime::Conditioning::Prefix(p)) => (Some(p), None),
+            Some(realtime::Conditioning::Guided(g)) => (None, Some(g)),
+            None => (None, None),
+        };
+        let x = match (self.engine(device), guided) {
+            (_, Some(guided)) => objective.sample(&mut CachedNetwork::guided(*guided), x0, steps),
+            (Some(engine), None) => {
                 let calls = if objective.is_generative() { steps } else { 1 };
                 let ctx = engine.context(&self.net, &inputs, calls);
-                objective.sample(&mut CachedNetwork::on_engine(&engine.ditx, ctx), x0, steps)
+                let mut net =
+                    CachedNetwork::on_engine(&engine.ditx, ctx).with_prefix(prefix.clone());
+                objective.sample(&mut net, x0, steps)
             }
-            None if !self.net.has_trunk() => {
+            (None, None) if !self.net.has_trunk() => {
                 return Err(Error::config(
                     "device",
                     format!(
@@ -377,11 +410,17 @@ impl Policy {
                     ),
                 ))
             }
-            None => {
+            (None, None) => {
                 let context = self.net.encode(&inputs);
-                let mut net = CachedNetwork::from_context(self.net.trunk(), context);
+                let mut net = CachedNetwork::from_context(self.net.trunk(), context)
+                    .with_prefix(prefix.clone());
                 objective.sample(&mut net, x0, steps)
             }
+        };
+        // The committed actions stand as they were sent.
+        let x = match &prefix {
+            Some(p) => p.apply(x),
+            None => x,
         };
         let mut pred = HostTensor::from_tensor(&x);
         self.normalizer

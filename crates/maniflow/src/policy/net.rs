@@ -150,6 +150,7 @@ impl PolicyNet {
                 .tokens_input
                 .as_ref()
                 .and_then(|name| inputs.get(name).cloned()),
+            prefix: None,
         }
     }
 }

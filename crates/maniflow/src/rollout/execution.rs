@@ -16,6 +16,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::policy::RealtimeMode;
 
 /// Whether the world waits for the policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -26,6 +27,12 @@ pub enum ExecutionMode {
     /// The world keeps executing the current chunk; the new chunk, computed from the observation
     /// taken when it was asked, takes over `delay` steps later.
     Async,
+    /// As `async`, the new chunk pulled towards the rest of the current one while it is
+    /// sampled (inference-time real-time chunking, [`crate::flow::guided`]).
+    RtcGuided,
+    /// As `async`, the new chunk sampled from a network trained to continue the `delay`
+    /// committed actions (`train.realtime`).
+    RtcTrained,
 }
 
 impl ExecutionMode {
@@ -34,18 +41,42 @@ impl ExecutionMode {
         match name {
             "sync" => Ok(Self::Sync),
             "async" => Ok(Self::Async),
+            "rtc-guided" => Ok(Self::RtcGuided),
+            "rtc-trained" => Ok(Self::RtcTrained),
             other => Err(Error::config(
                 "execution",
-                format!("`{other}` is not an execution mode; expected sync or async"),
+                format!(
+                    "`{other}` is not an execution mode; expected {}",
+                    Self::NAMES
+                ),
             )),
         }
     }
+
+    /// The names [`ExecutionMode::parse`] reads.
+    pub const NAMES: &'static str = "sync, async, rtc-guided or rtc-trained";
 
     /// The name, as [`ExecutionMode::parse`] reads it.
     pub fn name(self) -> &'static str {
         match self {
             Self::Sync => "sync",
             Self::Async => "async",
+            Self::RtcGuided => "rtc-guided",
+            Self::RtcTrained => "rtc-trained",
+        }
+    }
+
+    /// Whether the world keeps moving while the policy computes (every mode but `sync`).
+    pub fn is_async(self) -> bool {
+        self != Self::Sync
+    }
+
+    /// How the new chunk continues the committed actions, for the real-time chunking modes.
+    pub fn realtime(self) -> Option<RealtimeMode> {
+        match self {
+            Self::RtcGuided => Some(RealtimeMode::Guided),
+            Self::RtcTrained => Some(RealtimeMode::Trained),
+            Self::Sync | Self::Async => None,
         }
     }
 }
@@ -116,9 +147,9 @@ impl ChunkPlan {
         }
         let horizon = match execution.mode {
             ExecutionMode::Sync => n_action_steps,
-            ExecutionMode::Async => n_action_steps.max(execution.delay),
+            _ => n_action_steps.max(execution.delay),
         };
-        if execution.mode == ExecutionMode::Async && horizon + execution.delay > chunk_len {
+        if execution.mode.is_async() && horizon + execution.delay > chunk_len {
             return Err(Error::config(
                 "delay",
                 format!(
@@ -142,19 +173,20 @@ impl ChunkPlan {
     /// an episode and in sync execution, `delay` otherwise (the earlier ones ran from the old
     /// chunk while the policy computed).
     pub fn first_index(&self, first_of_episode: bool) -> usize {
-        match self.execution.mode {
-            ExecutionMode::Async if !first_of_episode => self.execution.delay,
-            _ => 0,
+        if self.execution.mode.is_async() && !first_of_episode {
+            self.execution.delay
+        } else {
+            0
         }
     }
 
     /// Control steps the world waits for a call: every call in sync execution, only the first
     /// of an episode in async execution (nothing to execute yet).
     pub fn waits(&self, first_of_episode: bool) -> usize {
-        match self.execution.mode {
-            ExecutionMode::Sync => self.execution.delay,
-            ExecutionMode::Async if first_of_episode => self.execution.delay,
-            ExecutionMode::Async => 0,
+        if !self.execution.mode.is_async() || first_of_episode {
+            self.execution.delay
+        } else {
+            0
         }
     }
 }

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::checks::{all_finite, bounded, positive, positive_f64};
 use crate::error::{Error, Result};
+pub use crate::train::realtime::RealtimeConfig;
 
 /// Optimiser, schedule, EMA, validation and checkpointing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -71,6 +72,10 @@ pub struct TrainConfig {
     pub eval_seed: u64,
     /// Seed of the weights, data order and every training random draw.
     pub seed: u64,
+    /// Real-time chunking trained into the policy (`realtime = { max_delay = 4 }`): the chunk
+    /// learns to continue up to `max_delay` committed actions (see [`RealtimeConfig`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub realtime: Option<RealtimeConfig>,
 }
 
 impl Default for TrainConfig {
@@ -101,6 +106,7 @@ impl Default for TrainConfig {
             eval_steps: vec![1],
             eval_seed: 1_000_000,
             seed: 42,
+            realtime: None,
         }
     }
 }
@@ -188,6 +194,9 @@ impl TrainConfig {
         }
         for &n in &self.eval_steps {
             positive("train.eval_steps", n)?;
+        }
+        if let Some(rt) = &self.realtime {
+            rt.validate()?;
         }
         if self.eval_every > 0 && self.eval_env.is_none() {
             return Err(Error::config(

@@ -10,6 +10,7 @@ pub mod events;
 pub mod metrics;
 pub mod plot;
 pub mod protocol;
+pub mod realtime;
 pub mod schedule;
 pub mod trainer;
 

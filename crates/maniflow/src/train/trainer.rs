@@ -32,6 +32,7 @@ use crate::flow::{LossInputs, LossParts, Objective};
 use crate::nn::trunk::Trunk;
 use crate::policy::{FeatureTensors, Policy, PolicyNet};
 use crate::rng::{stream_seed, Stream};
+use crate::train::realtime::PrefixDraw;
 use crate::weights::{load_into, HostTensor};
 
 /// Closed-loop evaluation of a policy during training with the given number of Euler steps:
@@ -106,6 +107,7 @@ fn batch_tensors(b: &Batch, device: &Device) -> (FeatureTensors, Tensor<3>) {
 }
 
 /// Loss of one batch. `online` may be on the autodiff device (training) or plain (validation).
+/// With `train.realtime`, each row's committed prefix is drawn from the same seed.
 fn batch_loss(
     online: &PolicyNet,
     teacher: Trunk<'_>,
@@ -113,14 +115,25 @@ fn batch_loss(
     batch: &Batch,
     seed: u64,
     device: &Device,
+    realtime: Option<PrefixDraw>,
 ) -> LossParts {
     let (inputs, actions) = batch_tensors(batch, device);
+    let prefix = realtime.map(|draw| draw.draw(&actions, seed));
     objective.loss(LossInputs {
         online: online.trunk(),
         teacher,
-        context: online.encode(&inputs),
+        context: online.encode(&inputs).with_prefix(prefix),
         actions,
         seed,
+    })
+}
+
+/// How `cfg`'s training windows draw their committed prefixes, if it trains real-time
+/// chunking.
+fn prefix_draw(cfg: &Config) -> Option<PrefixDraw> {
+    cfg.train.realtime.map(|rt| PrefixDraw {
+        offset: cfg.policy.n_obs_steps - 1,
+        max_delay: rt.max_delay,
     })
 }
 
@@ -219,6 +232,7 @@ impl TrainState {
             batch,
             stream_seed(t.seed, Stream::Objective, step as u64, 0),
             &self.ad,
+            prefix_draw(&self.cfg),
         );
         let backward = loss.total().backward();
         StepGradients {
@@ -253,6 +267,7 @@ impl TrainState {
                     part,
                     stream_seed(t.seed, Stream::Objective, step as u64, i as u64),
                     ad,
+                    prefix_draw(&self.cfg),
                 )
             })
         };
@@ -372,6 +387,7 @@ fn validation_loss(
             b,
             stream_seed(cfg.train.seed, Stream::Validation, i as u64, 0),
             device,
+            prefix_draw(cfg),
         );
         total += parts.values().iter().map(|(_, v)| v).sum::<f64>() * b.size as f64;
         n += b.size;

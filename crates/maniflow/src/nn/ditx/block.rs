@@ -14,7 +14,8 @@ use crate::nn::{layer_norm_plain, linear, modulate, Init, Mlp};
 /// AdaLN-Zero modulation vectors of one block, in the reference's chunk order.
 #[derive(Debug, Clone)]
 pub struct Modulation {
-    /// Shift, scale, gate of self-attention, each `[batch, 1, width]`.
+    /// Shift, scale, gate of self-attention, each `[batch, 1, width]` (one condition per row)
+    /// or `[batch, horizon, width]` (one per action token, with a committed prefix).
     pub msa: [Tensor<3>; 3],
     /// Shift, scale, gate of cross-attention.
     pub cross: [Tensor<3>; 3],
@@ -63,13 +64,15 @@ impl DitxBlock {
     /// # Shapes
     /// - c: `[batch, width]`
     pub fn modulation(&self, c: Tensor<2>) -> Modulation {
-        let chunks: Vec<Tensor<3>> = self
-            .adaln_modulation
-            .forward(silu(c))
-            .chunk(9, 1)
-            .into_iter()
-            .map(|t| t.unsqueeze_dim(1))
-            .collect();
+        self.token_modulation(c.unsqueeze_dim(1))
+    }
+
+    /// [`DitxBlock::modulation`] from a condition per action token (or one broadcast row).
+    ///
+    /// # Shapes
+    /// - c: `[batch, horizon or 1, width]` -> chunks of `[batch, horizon or 1, width]`
+    pub fn token_modulation(&self, c: Tensor<3>) -> Modulation {
+        let chunks: Vec<Tensor<3>> = self.adaln_modulation.forward(silu(c)).chunk(9, 2);
         let mut it = chunks.into_iter();
         let mut next3 = || [it.next().unwrap(), it.next().unwrap(), it.next().unwrap()];
         Modulation {
@@ -82,7 +85,16 @@ impl DitxBlock {
     /// # Shapes
     /// - x: `[batch, horizon, width]`, c: `[batch, width]` -> `[batch, horizon, width]`
     pub fn forward(&self, x: Tensor<3>, c: Tensor<2>, kv: &CrossKv) -> Tensor<3> {
-        let m = self.modulation(c);
+        self.forward_tokens(x, c.unsqueeze_dim(1), kv)
+    }
+
+    /// [`DitxBlock::forward`] with a condition per action token (or one broadcast row).
+    ///
+    /// # Shapes
+    /// - x: `[batch, horizon, width]`, c: `[batch, horizon or 1, width]` ->
+    ///   `[batch, horizon, width]`
+    pub fn forward_tokens(&self, x: Tensor<3>, c: Tensor<3>, kv: &CrossKv) -> Tensor<3> {
+        let m = self.token_modulation(c);
         let [shift, scale, gate] = m.msa;
         let h = self.self_attn.forward(modulate(x.clone(), shift, scale));
         let x = x + gate * h;

@@ -197,6 +197,24 @@ impl Ditx {
         }
     }
 
+    /// The condition of every action token when each token has its own time (a committed
+    /// prefix is at t = 1, the rest at the row's t; real-time chunking), plus the observation
+    /// part when `global_cond` is on.
+    ///
+    /// # Shapes
+    /// - t: `[batch, horizon]`, dt: `[batch]` -> `[batch, horizon, width]`
+    pub fn token_condition(&self, t: Tensor<2>, dt: Tensor<1>, ctx: &EmbeddedContext) -> Tensor<3> {
+        let [b, h] = t.dims();
+        let dt = dt.reshape([b, 1]).expand([b, h]).reshape([b * h]);
+        let c = self.time_condition(t.reshape([b * h]), dt);
+        let w = c.dims()[1];
+        let c = c.reshape([b, h, w]);
+        match &ctx.global {
+            Some(g) => c + g.clone().unsqueeze_dim(1),
+            None => c,
+        }
+    }
+
     /// The time condition c from t and the step-size input (dt, or t + dt in absolute mode).
     ///
     /// # Shapes
@@ -349,9 +367,19 @@ impl Ditx {
     /// # Shapes
     /// - x: `[batch, horizon, action_dim]`, c: `[batch, width]` -> `[batch, horizon, action_dim]`
     pub fn forward_cached(&self, x: Tensor<3>, c: Tensor<2>, kv: &[CrossKv]) -> Tensor<3> {
+        self.forward_cached_tokens(x, c.unsqueeze_dim(1), kv)
+    }
+
+    /// [`Ditx::forward_cached`] with a condition per action token ([`Ditx::token_condition`])
+    /// or one broadcast row.
+    ///
+    /// # Shapes
+    /// - x: `[batch, horizon, action_dim]`, c: `[batch, horizon or 1, width]` ->
+    ///   `[batch, horizon, action_dim]`
+    pub fn forward_cached_tokens(&self, x: Tensor<3>, c: Tensor<3>, kv: &[CrossKv]) -> Tensor<3> {
         let mut h = self.input_emb.forward(x) + self.pos_emb.val();
         for (block, kv) in self.blocks.iter().zip(kv) {
-            h = block.forward(h, c.clone(), kv);
+            h = block.forward_tokens(h, c.clone(), kv);
         }
         self.final_layer
             .ffn_final
@@ -375,6 +403,28 @@ impl Ditx {
         let c = self.condition(t, dt, &ctx);
         let kv = self.context_kv(&ctx, &c);
         self.forward_cached(x, c, &kv)
+    }
+
+    /// Full forward pass with a time per action token: the context is read as at the row's
+    /// time `t`, each token is modulated at its own time `t_tokens`.
+    ///
+    /// # Shapes
+    /// - x: `[batch, horizon, action_dim]`, t / dt: `[batch]`, t_tokens: `[batch, horizon]`,
+    ///   vis_cond: `[batch, context_len, token_dim]` -> `[batch, horizon, action_dim]`
+    pub fn forward_tokens(
+        &self,
+        x: Tensor<3>,
+        t: Tensor<1>,
+        t_tokens: Tensor<2>,
+        dt: Tensor<1>,
+        vis_cond: Tensor<3>,
+        lang: Option<Tensor<3>>,
+    ) -> Tensor<3> {
+        let ctx = self.embed_context(vis_cond, lang);
+        let c = self.condition(t, dt.clone(), &ctx);
+        let kv = self.context_kv(&ctx, &c);
+        let c_tokens = self.token_condition(t_tokens, dt, &ctx);
+        self.forward_cached_tokens(x, c_tokens, &kv)
     }
 }
 

@@ -428,6 +428,23 @@ impl DitxEngine {
     /// # Shapes
     /// - x: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
     pub fn velocity(&self, x: &[f32], t: f64, step: f64, ctx: &HostContext) -> Vec<f32> {
+        self.velocity_committed(x, t, step, ctx, None)
+    }
+
+    /// [`DitxEngine::velocity`] where some action tokens are committed (real-time chunking):
+    /// `committed[r]` (one per token row, `[batch * horizon]`) marks the tokens modulated at
+    /// time 1 instead of `t` (the caller puts the committed actions into `x` there).
+    ///
+    /// # Shapes
+    /// - x: `[batch, horizon, action_dim]` -> `[batch, horizon, action_dim]`
+    pub fn velocity_committed(
+        &self,
+        x: &[f32],
+        t: f64,
+        step: f64,
+        ctx: &HostContext,
+        committed: Option<&[bool]>,
+    ) -> Vec<f32> {
         let hz = self.horizon;
         let batch = ctx.batch;
         assert!(
@@ -439,44 +456,76 @@ impl DitxEngine {
             batch * hz * self.action_dim,
             "x is not [batch, horizon, action_dim]"
         );
+        if let Some(c) = committed {
+            assert_eq!(c.len(), batch * hz, "committed is not [batch * horizon]");
+        }
         // Without the observation path, the modulation vectors depend on (t, step) only.
-        let key = (t.to_bits(), step.to_bits());
-        let cached = match ctx.global {
-            None => self.lock_cache().get(&key).cloned(),
-            Some(_) => None,
+        let lookup = |t: f64| {
+            let key = (t.to_bits(), step.to_bits());
+            let cached = match ctx.global {
+                None => self.lock_cache().get(&key).cloned(),
+                Some(_) => None,
+            };
+            (key, cached)
         };
-        let (v, mods) = TeamPool::global().run(self.solo, |team| {
+        let (key, cached) = lookup(t);
+        let done = committed.map(|c| (lookup(1.0), c));
+        let (v, mods, done_mods) = TeamPool::global().run(self.solo, |team| {
             let mods = match &cached {
                 Some(m) => m.clone(),
                 None => self.compute_modulations(t, step, ctx, team),
             };
-            let v = self.forward_on(x, &mods, ctx, team);
-            team.is_leader().then_some((v, mods))
+            let done_mods = done.as_ref().map(|((_, cached), c)| {
+                let m = match cached {
+                    Some(m) => m.clone(),
+                    None => self.compute_modulations(1.0, step, ctx, team),
+                };
+                (m, *c)
+            });
+            let v = self.forward_on(x, &mods, done_mods.as_ref(), ctx, team);
+            team.is_leader()
+                .then_some((v, mods, done_mods.map(|(m, _)| m)))
         });
-        if cached.is_none() && ctx.global.is_none() {
-            let mut cache = self.lock_cache();
-            if cache.len() >= MODULATION_CACHE {
-                cache.clear();
+        if ctx.global.is_none() {
+            let mut fresh = Vec::new();
+            if cached.is_none() {
+                fresh.push((key, mods));
             }
-            cache.insert(key, mods);
+            if let (Some(((key, None), _)), Some(m)) = (done, done_mods) {
+                fresh.push((key, m));
+            }
+            if !fresh.is_empty() {
+                let mut cache = self.lock_cache();
+                if cache.len() + fresh.len() > MODULATION_CACHE {
+                    cache.clear();
+                }
+                cache.extend(fresh);
+            }
         }
         v
     }
 
     /// One thread's part of the forward pass with the modulation vectors `mods`.
+    /// `done`: the modulation vectors at time 1 and which token rows read them (committed
+    /// actions), if any.
     fn forward_on(
         &self,
         x: &[f32],
         mods: &Modulations,
+        done: Option<&(Modulations, &[bool])>,
         ctx: &HostContext,
         team: &Team,
     ) -> Vec<f32> {
         let (w, hz, batch) = (self.width, self.horizon, ctx.batch);
         let rows = batch * hz;
-        let (mod_rows, mods) = (mods.0, &mods.1);
         // Modulation chunk `k` (shift, scale, gate x self-attention, cross-attention, MLP) of
         // block `l` for token row `r`.
         let chunk = |l: usize, r: usize, k: usize| -> &[f32] {
+            let m = match done {
+                Some((done, committed)) if committed[r] => done,
+                _ => mods,
+            };
+            let (mod_rows, mods) = (m.0, &m.1);
             let b = if mod_rows == 1 { 0 } else { r / hz };
             &mods[((l * mod_rows + b) * 9 + k) * w..][..w]
         };
@@ -761,5 +810,52 @@ mod tests {
         // bf16 keeps 8 mantissa bits: measured below 0.5% of the output over 30 networks.
         assert!(err > 0.0, "bf16 gave the f32 result exactly");
         assert!(err < 2e-2 * size, "{err} (output size {size})");
+    }
+
+    /// With committed tokens (real-time chunking), the engine modulates them at time 1 as
+    /// Burn's per-token condition does, with and without the observation path in c.
+    #[test]
+    fn committed_tokens_are_modulated_at_time_one_as_on_burn() {
+        use crate::nn::trunk::{CommittedPrefix, Context, Trunk};
+        let device = Device::flex();
+        for global in [false, true] {
+            let net = net(&cfg(), global, 5);
+            let mut engine = DitxEngine::new(&net, WeightPrecision::F32);
+            engine.solo = false;
+            let x = Tensor::<3>::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &device);
+            let vis = Tensor::<3>::random([2, LEN, 10], Distribution::Normal(0.0, 1.0), &device);
+            let mask = [1.0f32, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0];
+            let prefix = CommittedPrefix {
+                actions: Tensor::random([2, 4, 3], Distribution::Normal(0.0, 1.0), &device),
+                mask: Tensor::from_data(
+                    burn::tensor::TensorData::new(mask.to_vec(), [2, 4]),
+                    &device,
+                ),
+            };
+            let (t, step) = (0.3, 0.5);
+            let ctx = Context::from_tokens(vis.clone()).with_prefix(Some(prefix.clone()));
+            let want = host(&Trunk::Ditx(&net).forward(
+                x.clone(),
+                Tensor::full([2], t, &device),
+                Tensor::full([2], step, &device),
+                &ctx,
+            ));
+            let host_ctx = engine.context(&host(&vis), None, 2, LEN, 10);
+            let committed: Vec<bool> = mask.iter().map(|m| *m > 0.5).collect();
+            let x = host(&prefix.apply(x));
+            for _ in 0..2 {
+                // The second call reads both sets of modulation vectors from the cache.
+                let got = engine.velocity_committed(&x, t, step, &host_ctx, Some(&committed));
+                let err = want
+                    .iter()
+                    .zip(&got)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f32::max);
+                assert!(err < 1e-4, "global {global}: {err}");
+            }
+            // Not the plain velocity: the committed tokens' time matters.
+            let plain = engine.velocity(&x, t, step, &host_ctx);
+            assert!(want.iter().zip(&plain).any(|(a, b)| (a - b).abs() > 1e-3));
+        }
     }
 }
