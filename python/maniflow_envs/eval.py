@@ -180,9 +180,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "authors' MetaWorld instruction; sent when the server requires one or "
                         "when given)")
     p.add_argument("--quiet", action="store_true", help="no per-episode log lines")
-    p.add_argument("--execution", choices=("sync", "async"), default="sync",
+    p.add_argument("--execution", choices=("sync", "async", "rtc-guided", "rtc-trained"),
+                   default="sync",
                    help="sync: the world waits for each policy call; async: it keeps executing "
-                        "the current chunk for --delay steps while the policy computes")
+                        "the current chunk for --delay steps while the policy computes; "
+                        "rtc-guided / rtc-trained: as async, sending the rest of the current "
+                        "chunk for the new one to continue (the server's realtime_modes)")
     p.add_argument("--delay", type=int, default=0,
                    help="control steps one policy call takes (sync: steps the world waits)")
     p.add_argument("--one-frame", action="store_true",
@@ -194,7 +197,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def evaluate(args: argparse.Namespace) -> dict:
     from .client import PolicyClient, ServerError
-    from .execution import ChunkPlan, Smoothness
+    from .execution import REALTIME_MODES, ChunkPlan, Smoothness, committed_request
     from .metaworld_pc import MetaWorldPointCloudEnv, normalize_task
 
     task = normalize_task(args.task)
@@ -232,6 +235,10 @@ def evaluate(args: argparse.Namespace) -> dict:
                     per_cycle = server_metadata.get("actions_per_reply",
                                                     server_metadata.get("n_action_steps", 1))
                     plan = ChunkPlan(mode, delay, server_metadata.get("chunk_length"), int(per_cycle))
+                    if mode in REALTIME_MODES and mode not in server_metadata.get("realtime_modes", []):
+                        raise ServerError(
+                            f"--execution {mode}: the server's policy supports "
+                            f"{server_metadata.get('realtime_modes', [])} (metadata realtime_modes)")
                 obs = env.reset(seed)
                 history = ObservationHistory(
                     1 if args.one_frame else history_length(server_metadata), keys)
@@ -248,13 +255,15 @@ def evaluate(args: argparse.Namespace) -> dict:
                         chunk, nxt, pending = pending[0], plan.first_index(False), None
                         smooth.handover(executed[-1], chunk[nxt])
                     first = chunk is None
-                    horizon = plan.horizon if mode == "async" else (0 if first else len(chunk))
+                    horizon = plan.horizon if plan.is_async else (0 if first else len(chunk))
                     if first or (nxt >= horizon and pending is None):
                         request = history.request()
                         if prompt is not None:
                             request["prompt"] = prompt
-                        if mode == "async":
+                        if plan.is_async:
                             request["full_chunk"] = True
+                        if mode in REALTIME_MODES and not first:
+                            request.update(committed_request(chunk, nxt, delay, mode))
                         t0 = time.perf_counter()
                         result = client.infer(request)
                         latencies.append((time.perf_counter() - t0) * 1000.0)

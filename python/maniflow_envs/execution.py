@@ -6,26 +6,40 @@ current chunk for ``delay`` control steps while the policy computes from the obs
 when it was asked; the new chunk (the whole chunk from that observation on, ``full_chunk``
 replies) then takes over at its action ``delay``. Each cycle executes ``horizon =
 max(n_action_steps, delay)`` actions and needs ``horizon + delay <= chunk_length``.
+``rtc-guided`` and ``rtc-trained`` run the async schedule and send the rest of the current chunk
+as the committed prefix (``prev_actions``, ``delay``, ``realtime``), so that the new chunk
+continues it (see ``committed_request``).
 """
 
 from __future__ import annotations
 
 import math
 
-MODES = ("sync", "async")
+MODES = ("sync", "async", "rtc-guided", "rtc-trained")
+REALTIME_MODES = ("rtc-guided", "rtc-trained")
+
+
+def committed_request(chunk, nxt: int, delay: int, mode: str) -> dict:
+    """The request fields of a chunk that continues ``chunk[nxt:]`` (the rest of the current
+    chunk from the new observation's time on; its first ``delay`` run while the policy
+    computes), in real-time mode ``mode``."""
+    import numpy as np
+
+    rest = np.ascontiguousarray(np.asarray(chunk, dtype=np.float32)[nxt:])
+    return {"prev_actions": rest, "delay": int(delay), "realtime": mode}
 
 
 class ChunkPlan:
     def __init__(self, mode: str, delay: int, chunk_length: int | None, n_action_steps: int) -> None:
         if mode not in MODES:
-            raise ValueError(f"--execution {mode!r}: expected sync or async")
+            raise ValueError(f"--execution {mode!r}: expected one of {', '.join(MODES)}")
         if delay < 0:
             raise ValueError(f"--delay must be >= 0 (got {delay})")
         self.mode, self.delay = mode, delay
         self.horizon = n_action_steps if mode == "sync" else max(n_action_steps, delay)
-        if mode == "async":
+        if self.is_async:
             if chunk_length is None:
-                raise ValueError("--execution async needs a server that replies whole chunks "
+                raise ValueError(f"--execution {mode} needs a server that replies whole chunks "
                                  "(metadata `chunk_length`, request option `full_chunk`)")
             if self.horizon + delay > chunk_length:
                 raise ValueError(
@@ -34,11 +48,15 @@ class ChunkPlan:
                     f"server's hold {chunk_length} (train with a longer policy.horizon or a "
                     f"shorter policy.n_action_steps)")
 
+    @property
+    def is_async(self) -> bool:
+        return self.mode != "sync"
+
     def first_index(self, first_of_episode: bool) -> int:
-        return self.delay if self.mode == "async" and not first_of_episode else 0
+        return self.delay if self.is_async and not first_of_episode else 0
 
     def waits(self, first_of_episode: bool) -> int:
-        if self.mode == "sync" or first_of_episode:
+        if not self.is_async or first_of_episode:
             return self.delay
         return 0
 

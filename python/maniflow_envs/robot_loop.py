@@ -12,6 +12,12 @@ sends nothing (the robot holds its last target) and is counted as starved.
     loop = RobotLoop(client, hz=10.0, refill_at=2)
     report = loop.run(env, first_obs, ticks=200)
 
+With ``realtime="rtc-trained"`` (or ``"rtc-guided"``, whichever the server's ``realtime_modes``
+lists) every request after the first also sends the queue it will keep executing as the
+committed prefix (``prev_actions``) and the number of them that will run before the reply
+(``delay``): the given one, or the skip measured on the previous chunk (capped by the queue and
+the metadata's ``max_delay``), so the new chunk continues the old one instead of jumping.
+
 ``env`` needs ``step(action) -> obs`` (a dict of the server's observation keys) and is called
 from the control thread only.
 """
@@ -29,7 +35,8 @@ from .eval import ObservationHistory, history_length
 
 class RobotLoop:
     def __init__(self, client, hz: float, refill_at: int = 0, prompt: str | None = None,
-                 keys: tuple = ("point_cloud", "agent_pos")) -> None:
+                 keys: tuple = ("point_cloud", "agent_pos"), realtime: str | None = None,
+                 delay: int | None = None) -> None:
         if not (hz > 0 and math.isfinite(hz)):
             raise ValueError(f"hz must be a positive rate (got {hz})")
         if refill_at < 0:
@@ -38,6 +45,13 @@ class RobotLoop:
         if "chunk_length" not in md:
             raise ValueError("the server does not reply whole chunks (no `chunk_length` in its "
                              "metadata); a background-inference loop needs them")
+        if realtime is not None and realtime not in md.get("realtime_modes", []):
+            raise ValueError(f"realtime={realtime!r}: the server's policy supports "
+                             f"{md.get('realtime_modes', [])} (metadata realtime_modes)")
+        if delay is not None and delay < 0:
+            raise ValueError(f"delay must be >= 0 (got {delay})")
+        self.realtime, self.delay = realtime, delay
+        self.max_delay = md.get("max_delay") if realtime == "rtc-trained" else None
         self.client, self.hz, self.refill_at, self.prompt = client, hz, refill_at, prompt
         self.keys = keys
         self.history = ObservationHistory(history_length(md), keys)
@@ -82,6 +96,8 @@ class RobotLoop:
             if in_flight is None and len(queue) <= self.refill_at:
                 request = self.history.request()
                 request["full_chunk"] = True
+                if self.realtime is not None and queue:
+                    request.update(self._committed(queue, chunks))
                 if self.prompt is not None:
                     request["prompt"] = self.prompt
                 thread = threading.Thread(target=ask, args=(request,), daemon=True)
@@ -100,9 +116,21 @@ class RobotLoop:
                 time.sleep(wait)
         if in_flight is not None:
             in_flight[0].join(timeout=10)
+        if "error" in slot:
+            raise slot["error"]
         wall = time.perf_counter() - start
         return {
             "ticks": ticks, "hz": self.hz, "achieved_hz": ticks / wall if wall > 0 else 0.0,
             "executed": len(executed), "starved_ticks": starved, "chunks": chunks,
             "handover_jumps": jumps, "actions": [(t, a.tolist()) for t, a in executed],
         }
+
+    def _committed(self, queue: list, chunks: list) -> dict:
+        """The committed prefix of a request: the queue (what runs from the observation's tick
+        on) and the delay (given, else the skip of the last chunk), capped by both limits."""
+        delay = self.delay if self.delay is not None else (chunks[-1]["skipped"] if chunks else 0)
+        delay = min(delay, len(queue))
+        if self.max_delay is not None:
+            delay = min(delay, int(self.max_delay))
+        return {"prev_actions": np.asarray(queue, dtype=np.float32), "delay": int(delay),
+                "realtime": self.realtime}

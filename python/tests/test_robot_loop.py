@@ -8,7 +8,7 @@ import pytest
 
 from maniflow_envs.client import PolicyClient
 from maniflow_envs.robot_loop import RobotLoop
-from test_rust_server import maniflow_bin, rust_server  # noqa: F401 - fixtures
+from test_rust_server import guided_server, maniflow_bin, rust_server  # noqa: F401 - fixtures
 
 
 class Drift:
@@ -56,3 +56,28 @@ def test_a_server_without_whole_chunks_is_refused(fake_server_factory):
             with pytest.raises(ValueError, match="hz"):
                 client.metadata["chunk_length"] = 16
                 RobotLoop(client, hz=0.0)
+
+
+def test_the_loop_sends_what_it_keeps_executing_as_the_committed_prefix(guided_server):  # noqa: F811
+    env = Drift()
+    with PolicyClient("127.0.0.1", guided_server) as client:
+        with pytest.raises(ValueError, match="realtime_modes"):
+            RobotLoop(client, hz=20.0, realtime="rtc-trained")
+        sent = []
+        infer = client.infer
+
+        def spy(request):
+            sent.append(request)
+            return infer(request)
+
+        client.infer = spy
+        loop = RobotLoop(client, hz=20.0, refill_at=1, realtime="rtc-guided")
+        r = loop.run(env, env.observe(), ticks=40)
+    assert len(r["chunks"]) >= 5
+    # Every request with a queue left carries it, and a delay no longer than it.
+    with_prefix = [q for q in sent if "prev_actions" in q]
+    assert len(with_prefix) >= len(sent) - 3
+    for q in with_prefix:
+        assert q["realtime"] == "rtc-guided" and q["prev_actions"].shape[1] == 4
+        assert 0 <= q["delay"] <= q["prev_actions"].shape[0] <= 3
+

@@ -31,10 +31,10 @@ def maniflow_bin() -> str:
     pytest.fail("no maniflow binary: build it (cargo build -p maniflow-cli) or set MANIFLOW_BIN")
 
 
-def serve(ckpt):
-    """`maniflow serve` on a free port for `ckpt`: yields the port."""
+def serve(ckpt, *extra):
+    """`maniflow serve` on a free port for `ckpt` (with `extra` flags): yields the port."""
     proc = subprocess.Popen([maniflow_bin(), "serve", "--checkpoint", str(ckpt), "--port", "0", "--points", "512",
-                             "--steps", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--steps", "2", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
         m = re.search(r"ws://127\.0\.0\.1:(\d+)/", line)
@@ -52,6 +52,16 @@ def rust_server(tmp_path):
     subprocess.run([maniflow_bin(), "convert-reference", "--state-dict", str(fx / "state_dict.safetensors"),
                     "--config", str(fx / "config.toml"), "--out", str(ckpt)], check=True, capture_output=True)
     yield from serve(ckpt)
+
+
+@pytest.fixture
+def guided_server(tmp_path):
+    """The parity fixture's policy served on Burn's ops, which also serves `rtc-guided`."""
+    fx = ROOT / "crates/maniflow/tests/fixtures/parity/xyz"
+    ckpt = tmp_path / "ckpt"
+    subprocess.run([maniflow_bin(), "convert-reference", "--state-dict", str(fx / "state_dict.safetensors"),
+                    "--config", str(fx / "config.toml"), "--out", str(ckpt)], check=True, capture_output=True)
+    yield from serve(ckpt, "--inference", "burn", "--fps", "20")
 
 
 @pytest.fixture
@@ -95,3 +105,35 @@ def test_real_openpi_client_prompt_reaches_a_language_policy(openpi_python, lang
     left, hammer = res["actions"].values()
     assert len(left) == 3 and left != hammer, "the prompt must change the actions"
     assert res["error"] and "prompt" in res["error"], res["error"]
+
+
+def test_committed_prefixes_are_served_and_bad_ones_named(guided_server):
+    import numpy as np
+
+    from maniflow_envs.client import PolicyClient, ServerError
+
+    obs = {"point_cloud": np.random.default_rng(0).normal(size=(512, 3)).astype(np.float32),
+           "agent_pos": np.zeros(9, np.float32), "full_chunk": True}
+    with PolicyClient("127.0.0.1", guided_server) as client:
+        md = client.metadata
+        assert md["realtime_modes"] == ["rtc-guided"] and md["max_delay"] is None
+        assert md["fps"] == 20.0 and md["chunk_length"] == 3
+        assert {"prev_actions", "delay", "realtime"} <= set(md["request_options"])
+        plain = np.asarray(client.infer({**obs, "seed": 3})["actions"])
+        assert plain.shape == (3, 4)
+        committed = np.full((2, 4), 0.5, np.float32)
+        guided = np.asarray(client.infer({**obs, "seed": 3, "prev_actions": committed, "delay": 1,
+                                          "realtime": "rtc-guided"})["actions"])
+        # Pulled towards the committed actions where they overlap.
+        assert np.linalg.norm(guided[:2] - committed) < np.linalg.norm(plain[:2] - committed)
+        for extra, field in [
+            ({"prev_actions": np.zeros((2, 3), np.float32), "delay": 1}, "prev_actions"),
+            ({"prev_actions": np.full((2, 4), np.nan, np.float32), "delay": 1}, "prev_actions"),
+            ({"prev_actions": committed, "delay": 3}, "delay"),
+            ({"prev_actions": committed, "delay": 1, "realtime": "rtc-trained"}, "realtime"),
+        ]:
+            with pytest.raises(ServerError, match=field):
+                client.infer({**obs, **extra})
+        # The connection keeps serving.
+        assert np.asarray(client.infer({**obs, "seed": 3})["actions"]).shape == (3, 4)
+

@@ -19,6 +19,7 @@ use burn::tensor::Device;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
+use maniflow::policy::{Committed, RealtimeMode};
 use maniflow::features::FeatureValue;
 use maniflow::weights::HostTensor;
 use maniflow::{Observation, Policy, Prediction};
@@ -60,6 +61,8 @@ struct Job {
     obs: Observation,
     seed: u64,
     steps: Option<usize>,
+    /// The committed actions the chunk continues (real-time chunking), batch 1.
+    committed: Option<Committed>,
     submitted: Instant,
     reply: SyncSender<Result<(Prediction, Timing), String>>,
 }
@@ -152,6 +155,7 @@ impl Batcher {
         obs: Observation,
         seed: u64,
         steps: Option<usize>,
+        committed: Option<Committed>,
     ) -> Result<(Prediction, Timing), SubmitError> {
         let (reply, answer) = mpsc::sync_channel(1);
         let queued = self.queued.fetch_add(1, Ordering::SeqCst);
@@ -166,6 +170,7 @@ impl Batcher {
             obs,
             seed,
             steps,
+            committed,
             submitted: Instant::now(),
             reply,
         };
@@ -271,9 +276,14 @@ fn gather(rx: &Receiver<Job>, cfg: BatchConfig, load: &Load) -> Option<Vec<Job>>
     Some(jobs)
 }
 
-/// What decides whether two requests run as one batch: the step count, and every feature's
-/// name and its tensor's shape (`None` for a text, which stacks whatever it says).
-type StackKey = (usize, Vec<(String, Option<Vec<usize>>)>);
+/// What decides whether two requests run as one batch: the step count, every feature's
+/// name and its tensor's shape (`None` for a text, which stacks whatever it says), and the
+/// committed prefix's mode, delay and length.
+type StackKey = (
+    usize,
+    Vec<(String, Option<Vec<usize>>)>,
+    Option<(RealtimeMode, usize, usize)>,
+);
 
 /// Jobs that run as one batch (same step count, same feature shapes), in arrival order, with
 /// their step count (`default_steps` for jobs that ask for none).
@@ -287,11 +297,18 @@ fn group_by_steps_and_shape(jobs: Vec<Job>, default_steps: usize) -> Vec<(usize,
             .map(|(k, v)| (k.clone(), v.tensor().map(|t| t.shape.clone())))
             .collect();
         let steps = job.steps.unwrap_or(default_steps);
-        groups.entry((steps, shapes)).or_default().push(job);
+        let committed = job
+            .committed
+            .as_ref()
+            .map(|c| (c.mode, c.delay, c.actions.shape[1]));
+        groups
+            .entry((steps, shapes, committed))
+            .or_default()
+            .push(job);
     }
     groups
         .into_iter()
-        .map(|((steps, _), jobs)| (steps, jobs))
+        .map(|((steps, _, _), jobs)| (steps, jobs))
         .collect()
 }
 
@@ -306,7 +323,14 @@ fn predict_group(
     let one = |job: &Job| {
         let noise = noise_of(policy, job.seed);
         policy
-            .predict(&job.obs, Some(&noise), steps, job.seed, device)
+            .predict_continuing(
+                &job.obs,
+                Some(&noise),
+                job.committed.as_ref(),
+                steps,
+                job.seed,
+                device,
+            )
             .map_err(|e| e.to_string())
     };
     if group.len() == 1 {
@@ -314,7 +338,16 @@ fn predict_group(
     }
     let obs = stack(group.iter().map(|j| &j.obs));
     let noise = stack_tensors(group.iter().map(|j| noise_of(policy, j.seed)));
-    match policy.predict(&obs, Some(&noise), steps, 0, device) {
+    // The group shares the committed prefix's mode, delay and length (its stack key).
+    let committed = group[0].committed.as_ref().map(|first| Committed {
+        actions: stack_tensors(
+            group
+                .iter()
+                .filter_map(|j| j.committed.as_ref().map(|c| c.actions.clone())),
+        ),
+        ..first.clone()
+    });
+    match policy.predict_continuing(&obs, Some(&noise), committed.as_ref(), steps, 0, device) {
         Ok(pred) => split(&pred, group.len()).into_iter().map(Ok).collect(),
         Err(_) => group.iter().map(one).collect(),
     }

@@ -11,6 +11,7 @@ mod admission;
 pub mod batcher;
 mod http;
 pub mod metrics;
+pub mod realtime;
 pub mod server;
 pub mod session;
 pub mod wire;

@@ -30,6 +30,7 @@ use crate::batcher::{BatchConfig, Batcher, SubmitError, Timing};
 use crate::http::{self, Request, HEAD_BYTES};
 use crate::metrics::Metrics;
 use crate::session::{Execution, Session};
+use crate::realtime::RealtimeSchema;
 use crate::wire::{self, NdArray, RequestOptions, WireError};
 
 /// How often an idle connection thread wakes up to check the stop flag and its idle time.
@@ -74,6 +75,9 @@ pub struct ServerConfig {
     pub idle_timeout: Duration,
     /// Most sampling steps a request may ask for (`num_steps`).
     pub max_request_steps: usize,
+    /// The robot's control rate in Hz, said in the metadata (`fps`) so a client can convert
+    /// its latency to a delay in control steps; `None` when unknown.
+    pub fps: Option<f64>,
 }
 
 impl ServerConfig {
@@ -93,6 +97,7 @@ impl ServerConfig {
             first_request_timeout: Duration::from_secs(30),
             idle_timeout: Duration::from_secs(300),
             max_request_steps: 100,
+            fps: None,
         }
     }
 }
@@ -110,6 +115,8 @@ struct Schema {
     /// The step counts a request may ask for (`num_steps`): those the objective samples with,
     /// up to the server's bound.
     allowed_steps: Vec<usize>,
+    /// What a committed prefix may be (`prev_actions`, `delay`, `realtime`).
+    realtime: RealtimeSchema,
 }
 
 impl Schema {
@@ -128,6 +135,7 @@ impl Schema {
                 .collect(),
             n_obs_steps: policy.config.policy.n_obs_steps,
             action_dim: policy.config.policy.action_dim,
+            realtime: RealtimeSchema::of(policy),
         }
     }
 }
@@ -231,7 +239,8 @@ impl PolicyServer {
                 (Value::from(f.name.as_str()), Value::Array(shape))
             })
             .collect();
-        Value::Map(vec![
+        Value::Map(
+            [
             ("policy".into(), "maniflow".into()),
             ("name".into(), p.config.name.clone().into()),
             ("observation".into(), Value::Map(observation)),
@@ -260,13 +269,22 @@ impl PolicyServer {
             // request's noise), `timestamp` (echoed in the reply).
             (
                 "request_options".into(),
-                Value::Array(vec![
-                    "num_steps".into(),
-                    "seed".into(),
-                    "timestamp".into(),
-                    "full_chunk".into(),
-                ]),
+                Value::Array(
+                    [
+                        "num_steps",
+                        "seed",
+                        "timestamp",
+                        "full_chunk",
+                        "prev_actions",
+                        "delay",
+                        "realtime",
+                    ]
+                    .map(Value::from)
+                    .to_vec(),
+                ),
             ),
+            // The robot's control rate, when the server was told it (`serve --fps`).
+            ("fps".into(), self.cfg.fps.map_or(Value::Nil, Value::F64)),
             // Actions of a `full_chunk` reply: the chunk from the observation's time on.
             (
                 "chunk_length".into(),
@@ -282,9 +300,11 @@ impl PolicyServer {
                         .collect(),
                 ),
             ),
-            // Real-time chunking with a committed prefix (`prev_actions`, `delay`): none yet.
-            ("realtime_modes".into(), Value::Array(vec![])),
-        ])
+        ]
+        .into_iter()
+        // Real-time chunking with a committed prefix: `realtime_modes`, `max_delay`.
+        .chain(self.schema().realtime.metadata())
+        .collect())
     }
 
     /// Serves connections from `listener` until `stop` is set; then stops accepting at once,
@@ -573,6 +593,19 @@ impl PolicyServer {
         // Per-request settings are checked before anything of the session changes.
         let options = wire::options(&req).map_err(RequestError::Option)?;
         check_steps(&options, &schema)?;
+        let committed = schema
+            .realtime
+            .committed(&req)
+            .map_err(RequestError::Option)?;
+        if committed.is_some() && matches!(self.cfg.execution, Execution::Ensemble { .. }) {
+            return Err(RequestError::Option(WireError::BadArray {
+                key: "prev_actions".into(),
+                reason: "this server ensembles chunks into one action per request \
+                         (`--execution ensemble`); serve with `--execution chunk` to continue \
+                         committed actions"
+                    .into(),
+            }));
+        }
         if options.full_chunk && matches!(self.cfg.execution, Execution::Ensemble { .. }) {
             return Err(RequestError::Option(WireError::BadArray {
                 key: "full_chunk".into(),
@@ -671,7 +704,9 @@ impl PolicyServer {
         let seed = options
             .seed
             .unwrap_or_else(|| session.step.wrapping_mul(0x9E37_79B9).wrapping_add(17));
-        let (pred, timing) = self.batcher.predict(input, seed, options.num_steps)?;
+        let (pred, timing) = self
+            .batcher
+            .predict(input, seed, options.num_steps, committed)?;
         let a = schema.action_dim;
         let value = match self.cfg.execution {
             Execution::Chunk if options.full_chunk => {

@@ -42,12 +42,8 @@ pub struct RequestOptions {
     pub full_chunk: bool,
 }
 
-/// The keys of a committed-prefix request (real-time chunking), refused until a checkpoint can
-/// read them.
-pub const REALTIME_KEYS: [&str; 2] = ["prev_actions", "delay"];
-
 /// A non-negative integer under `key`: a msgpack integer or a numpy integer scalar.
-fn integer(req: &[(String, Value)], key: &str) -> Result<Option<u64>, WireError> {
+pub(crate) fn integer(req: &[(String, Value)], key: &str) -> Result<Option<u64>, WireError> {
     let bad = |reason: String| WireError::BadArray {
         key: key.into(),
         reason,
@@ -67,17 +63,10 @@ fn integer(req: &[(String, Value)], key: &str) -> Result<Option<u64>, WireError>
     }
 }
 
-/// The per-request settings of `req` (see [`RequestOptions`]); a value of the wrong type, a
-/// non-finite timestamp or a committed prefix ([`REALTIME_KEYS`]) is an error naming the key.
+/// The per-request settings of `req` (see [`RequestOptions`]); a value of the wrong type or a
+/// non-finite timestamp is an error naming the key. (A committed prefix is read by
+/// [`crate::realtime::RealtimeSchema::committed`].)
 pub fn options(req: &[(String, Value)]) -> Result<RequestOptions, WireError> {
-    if let Some(key) = REALTIME_KEYS.iter().find(|k| get(req, k).is_some()) {
-        return Err(WireError::BadArray {
-            key: key.to_string(),
-            reason: "a committed prefix needs a policy trained for real-time chunking; this \
-                     server's policy is not (its metadata lists no `realtime_modes`)"
-                .into(),
-        });
-    }
     let timestamp = match get(req, "timestamp") {
         None | Some(Value::Nil) => None,
         Some(v) => {
@@ -629,8 +618,6 @@ mod tests {
             ("seed", Value::from("x"), "expected an integer"),
             ("timestamp", Value::F64(f64::NAN), "finite number"),
             ("full_chunk", Value::from(1), "expected a boolean"),
-            ("prev_actions", Value::Array(vec![]), "real-time chunking"),
-            ("delay", Value::from(2), "real-time chunking"),
         ] {
             let e = options(&req(vec![(key, v)])).unwrap_err().to_string();
             assert!(e.contains(&format!("`{key}`")) && e.contains(expect), "{e}");

@@ -488,8 +488,8 @@ fn obs_with(c: usize, i: usize, extra: Vec<(&str, Value)>) -> Vec<u8> {
 
 /// Issue 28: a request may choose its step count and seed and send a timestamp, which the
 /// reply echoes beside the queue wait and inference time; the metadata says what is allowed.
-/// A wrong setting (a step count outside the allowed ones, a committed prefix this policy
-/// cannot read) is answered with an error naming the field, and the connection keeps serving.
+/// A wrong setting (a step count outside the allowed ones, a committed prefix without its
+/// delay) is answered with an error naming the field, and the connection keeps serving.
 #[test]
 fn requests_choose_steps_and_seed_and_get_their_timestamp_back() {
     let (port, stop, _server) = start_with(Execution::Chunk, true);
@@ -500,10 +500,13 @@ fn requests_choose_steps_and_seed_and_get_their_timestamp_back() {
         100,
         "the maniflow objective samples with 1 to 100 steps here"
     );
+    // Not trained with train.realtime; DiT-X on Burn's ops (this test's policy keeps it) can
+    // be guided.
     assert_eq!(
-        map_get(&meta, "realtime_modes").as_array().unwrap().len(),
-        0
+        map_get(&meta, "realtime_modes").as_array().unwrap(),
+        &vec![Value::from("rtc-guided")]
     );
+    assert!(map_get(&meta, "max_delay").is_nil());
     let actions = |ws: &mut Ws, extra: Vec<(&str, Value)>| -> (Vec<f32>, Value) {
         ws.send(Message::Binary(obs_with(0, 0, extra).into()))
             .unwrap();
@@ -534,7 +537,7 @@ fn requests_choose_steps_and_seed_and_get_their_timestamp_back() {
         ("num_steps", Value::from(0), "1 to 100"),
         ("num_steps", Value::from(101), "1 to 100"),
         ("seed", Value::from(-3), "negative"),
-        ("prev_actions", Value::Array(vec![]), "real-time chunking"),
+        ("delay", Value::from(2), "send them as prev_actions"),
     ] {
         ws.send(Message::Binary(obs_with(0, 1, vec![(key, v)]).into()))
             .unwrap();

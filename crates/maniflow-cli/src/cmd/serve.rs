@@ -63,9 +63,35 @@ pub struct Args {
     /// closes it (a control loop asks several times a second; a scene reset pauses minutes).
     #[arg(long, default_value_t = 300.0)]
     pub idle_timeout_s: f64,
-    /// Where the policy runs (`--inference`, `--device`).
+    /// The robot's control rate in Hz, said in the metadata (`fps`) so that a client can turn
+    /// its measured latency into a delay in control steps (default: the rate of the built-in
+    /// environment the checkpoint was evaluated in during training, if any).
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Where the policy runs (`--inference`, `--device`; `--inference burn` also serves
+    /// `rtc-guided` requests).
     #[command(flatten)]
     pub runtime: super::Runtime,
+}
+
+/// The control rate for the metadata: `--fps`, or that of the built-in environment of
+/// `train.eval_env` (one task).
+fn control_rate(args: &Args, policy: &maniflow::Policy) -> Result<Option<f64>> {
+    if let Some(f) = args.fps {
+        anyhow::ensure!(
+            f.is_finite() && f > 0.0 && f <= 10_000.0,
+            "--fps must be in (0, 10000] Hz, got {f}"
+        );
+        return Ok(Some(f));
+    }
+    Ok(policy
+        .config
+        .train
+        .eval_env
+        .as_deref()
+        .filter(|e| e.starts_with("sim:") && !e.contains(','))
+        .and_then(|e| crate::envs::make(e, crate::envs::SimView::Cloud { rgb: false }).ok())
+        .and_then(|env| env.spec().control_hz))
 }
 
 /// Builds the server for `args` (shared with `eval --env metaworld:...`).
@@ -116,6 +142,7 @@ pub fn build(args: &Args) -> Result<PolicyServer> {
             86_400.0,
         )?,
         idle_timeout: seconds("--idle-timeout-s", args.idle_timeout_s, 86_400.0)?,
+        fps: control_rate(args, &policy)?,
         ..ServerConfig::new(steps, execution)
     };
     Ok(PolicyServer::new(policy, device, cfg))

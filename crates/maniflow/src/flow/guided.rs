@@ -9,7 +9,10 @@
 //! computes, decaying over the rest of the old chunk, 0 beyond it), is pulled back through the
 //! network by a vector-Jacobian product, `g = e^T d x1_hat / d x`, and added to the velocity with
 //! the weight `min(beta, (1 - t) / (t r^2))`, `r^2 = (1 - t)^2 / (t^2 + (1 - t)^2)` (the
-//! paper's, with its clip `beta = 5`). The product is Burn's reverse mode through DiT-X, so each
+//! paper's, with its clip `beta = 5`), and at most `1 / dt`: one Euler step of size dt then
+//! moves `x1_hat` at most onto the committed actions, never past them (the paper samples with
+//! 5 or more steps, where `beta dt <= 1` already; with 1-2 steps the unclipped pull
+//! overshoots). The product is Burn's reverse mode through DiT-X, so each
 //! call costs about one forward and one backward pass: this is for multi-step sampling; a
 //! 1-2 step policy gets the trained form (`train.realtime`) instead.
 
@@ -62,16 +65,23 @@ pub struct GuidedNetwork {
     target: Tensor<3>,
     /// Soft mask `W`, `[batch, horizon, 1]`, plain device.
     weights: Tensor<3>,
+    /// The clip of the guidance weight: `min(beta, 1 / dt)`.
     max_weight: f64,
 }
 
 impl GuidedNetwork {
     /// Guidance of `net` (on the plain device) for the observation's `ctx` (plain) towards
-    /// `target` with the soft mask `weights`.
+    /// `target` with the soft mask `weights`, for sampling in `steps` Euler steps.
     ///
     /// # Shapes
     /// - target: `[batch, horizon, action_dim]`, weights: `[batch, horizon, 1]`
-    pub fn new(net: &Ditx, ctx: &Context, target: Tensor<3>, weights: Tensor<3>) -> Self {
+    pub fn new(
+        net: &Ditx,
+        ctx: &Context,
+        target: Tensor<3>,
+        weights: Tensor<3>,
+        steps: usize,
+    ) -> Self {
         struct Lift;
         impl ModuleMapper for Lift {
             fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
@@ -88,7 +98,7 @@ impl GuidedNetwork {
             },
             target,
             weights,
-            max_weight: MAX_GUIDANCE_WEIGHT,
+            max_weight: MAX_GUIDANCE_WEIGHT.min(steps.max(1) as f64),
         }
     }
 
@@ -135,12 +145,14 @@ mod tests {
     }
 
     #[test]
-    fn guidance_weight_is_clipped_at_the_start_and_vanishes_at_the_end() {
+    fn guidance_weight_is_clipped_at_both_ends_and_smallest_midway() {
+        // (1 - t) / (t r^2) = (t^2 + (1 - t)^2) / (t (1 - t)): infinite at 0 and 1, 2 at 0.5.
         assert_eq!(guidance_weight(0.0, 5.0), 5.0);
         assert_eq!(guidance_weight(0.1, 5.0), 5.0);
-        // t = 0.5: r^2 = 0.5, (1 - t) / (t r^2) = 2.
         assert!((guidance_weight(0.5, 5.0) - 2.0).abs() < 1e-12);
-        assert!(guidance_weight(0.99, 5.0) < 0.02);
+        // t = 0.25: (1/16 + 9/16) / (3/16) = 10/3.
+        assert!((guidance_weight(0.25, 5.0) - 10.0 / 3.0).abs() < 1e-12);
+        assert_eq!(guidance_weight(0.99, 5.0), 5.0);
     }
 
     /// With a network that outputs a constant velocity, `x1_hat = x + (1 - t) v` has the
@@ -152,7 +164,7 @@ mod tests {
         let ctx = Context::from_tokens(Tensor::zeros([1, 1, 3], &device));
         let target = Tensor::<3>::from_data(TensorData::new(vec![2.0f32, 2.0], [1, 1, 2]), &device);
         let weights = Tensor::<3>::ones([1, 1, 1], &device) * 0.5;
-        let guided = GuidedNetwork::new(&net, &ctx, target, weights);
+        let guided = GuidedNetwork::new(&net, &ctx, target.clone(), weights.clone(), 10);
         let x = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 1.0], [1, 1, 2]), &device);
         let t = 0.5;
         let v = guided
@@ -162,6 +174,15 @@ mod tests {
             .unwrap();
         // x1_hat = (0.25, 0.5); W (Y - x1_hat) = (0.875, 0.75); weight 2.
         let want = [0.5 + 2.0 * 0.875, -1.0 + 2.0 * 0.75];
+        for (a, b) in v.iter().zip(want) {
+            assert!((a - b).abs() < 1e-5, "{v:?} vs {want:?}");
+        }
+        // Sampling in 1 step clips the weight at 1 / dt = 1: x1_hat lands no further than Y.
+        let one = GuidedNetwork::new(&net, &ctx, target, weights, 1);
+        let x = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 1.0], [1, 1, 2]), &device);
+        let v = one.forward(x, 0.0, 1.0).into_data().try_to_vec::<f32>().unwrap();
+        // t = 0: x1_hat = (0.5, 0); W (Y - x1_hat) = (0.75, 1); weight min(5, 1).
+        let want = [0.5 + 0.75, -1.0 + 1.0];
         for (a, b) in v.iter().zip(want) {
             assert!((a - b).abs() < 1e-5, "{v:?} vs {want:?}");
         }

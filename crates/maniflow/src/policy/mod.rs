@@ -383,7 +383,7 @@ impl Policy {
         }
         let conditioning = match committed {
             Some(c) if c.delay > 0 || c.mode == RealtimeMode::Guided => {
-                Some(self.conditioning(c, || self.net.encode(&inputs), device)?)
+                Some(self.conditioning(c, || self.net.encode(&inputs), steps, device)?)
             }
             _ => None,
         };

@@ -20,7 +20,7 @@ use crate::weights::HostTensor;
 use super::Policy;
 
 /// How a chunk is made to continue the committed actions.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum RealtimeMode {
     /// The committed prefix goes into a network trained for it (`train.realtime`).
@@ -186,6 +186,7 @@ impl Policy {
         &self,
         committed: &Committed,
         context: impl FnOnce() -> crate::nn::trunk::Context,
+        steps: usize,
         device: &Device,
     ) -> Result<Conditioning> {
         let p = &self.config.policy;
@@ -230,6 +231,7 @@ impl Policy {
                     &context(),
                     target,
                     weights,
+                    steps,
                 )))
             }
         })

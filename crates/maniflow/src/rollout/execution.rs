@@ -320,9 +320,15 @@ mod tests {
     fn modes_parse_by_name() {
         assert_eq!(ExecutionMode::parse("async").unwrap(), ExecutionMode::Async);
         assert_eq!(ExecutionMode::parse("sync").unwrap().name(), "sync");
+        for m in ["rtc-guided", "rtc-trained"] {
+            let mode = ExecutionMode::parse(m).unwrap();
+            assert_eq!(mode.name(), m);
+            assert!(mode.is_async() && mode.realtime().is_some());
+        }
+        assert!(!ExecutionMode::Sync.is_async() && ExecutionMode::Async.realtime().is_none());
         let e = ExecutionMode::parse("rtc").unwrap_err().to_string();
         assert!(
-            e.contains("`execution`") && e.contains("sync or async"),
+            e.contains("`execution`") && e.contains("rtc-guided or rtc-trained"),
             "{e}"
         );
     }
