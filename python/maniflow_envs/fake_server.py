@@ -64,6 +64,9 @@ class FakePolicy:
         }
         if args.require_prompt is not None:
             self.metadata["requires_prompt"] = True
+        if args.realtime:
+            self.metadata["realtime_modes"] = ["rtc-trained", "rtc-guided"]
+            self.metadata["max_delay"] = args.horizon // 2
         self._counter = itertools.count()
 
     def new_session(self) -> "Session":
@@ -76,6 +79,7 @@ class Session:
     def __init__(self, policy: FakePolicy, index: int) -> None:
         self.args = policy.args
         self.index = index
+        self.calls = 0
         self.env = None
         if self.args.mode == "expert":
             from .metaworld_pc import MetaWorldPointCloudEnv
@@ -100,8 +104,36 @@ class Session:
         if a.require_prompt is not None and obs.get("prompt") != a.require_prompt:
             raise ValueError(f"prompt must be {a.require_prompt!r}, got {obs.get('prompt')!r}")
 
+    def check_prefix(self, obs: dict) -> None:
+        """With --realtime: every request of a connection after its first must carry the rest
+        of the previous chunk (``horizon - n_action_steps`` actions at a cycle's end) and a
+        delay no longer than it; the first must carry none."""
+        a, first = self.args, self.calls == 0
+        self.calls += 1
+        if not a.realtime or not obs.get("full_chunk"):
+            return
+        prefix = obs.get("prev_actions")
+        if first:
+            if prefix is not None:
+                raise ValueError("prev_actions on the first request of an episode")
+            return
+        if prefix is None:
+            raise ValueError(f"request {self.calls} of this connection lacks prev_actions")
+        want = (a.horizon - a.n_action_steps, 4)
+        if not isinstance(prefix, np.ndarray) or prefix.shape != want:
+            raise ValueError(f"prev_actions: expected shape {list(want)}, got "
+                             f"{getattr(prefix, 'shape', type(prefix).__name__)}")
+        if not 0 <= int(obs.get("delay", -1)) <= want[0]:
+            raise ValueError(f"delay {obs.get('delay')!r} outside 0..={want[0]}")
+        if obs.get("realtime") not in self.policy_modes():
+            raise ValueError(f"realtime {obs.get('realtime')!r}")
+
+    def policy_modes(self) -> list:
+        return ["rtc-trained", "rtc-guided"] if self.args.realtime else []
+
     def infer(self, obs: dict) -> dict:
         self.validate(obs)
+        self.check_prefix(obs)
         n = self.args.n_action_steps
         if obs.get("full_chunk"):
             if self.env is not None:
@@ -195,6 +227,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=1000, help="shadow-env seed of the first connection")
     p.add_argument("--n-action-steps", type=int, default=8)
     p.add_argument("--horizon", type=int, default=16)
+    p.add_argument("--realtime", action="store_true",
+                   help="serve real-time chunking: check every request's committed prefix")
     p.add_argument("--num-points", type=int, default=512)
     p.add_argument("--channels", type=int, default=3)
     p.add_argument("--require-prompt", default=None,

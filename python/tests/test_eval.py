@@ -79,6 +79,26 @@ def test_async_execution_keeps_the_world_moving_while_the_policy_computes(tmp_pa
         assert p.returncode == 2 and "--delay 9" in p.stderr and "at least 18" in p.stderr, p.stderr
 
 
+def test_realtime_modes_send_the_rest_of_the_chunk_as_the_committed_prefix(tmp_path, fake_server_factory):
+    """Issue 28: in rtc-trained / rtc-guided execution every call after an episode's first sends
+    the rest of the current chunk (16 - 8 actions), the delay and the mode (the fake server
+    refuses anything else); a server that lists no such mode is refused naming
+    realtime_modes."""
+    out = tmp_path / "report.json"
+    with fake_server_factory("--mode", "zeros", "--n-action-steps", "8", "--horizon", "16",
+                             "--realtime") as port:
+        for mode in ("rtc-trained", "rtc-guided"):
+            p = run_eval(port, out, "--episodes", 2, "--max-steps", 40, "--execution", mode,
+                         "--delay", 3)
+            assert p.returncode == 0, p.stderr
+            r = json.loads(out.read_text())
+            assert r["policy_calls"] == 10 and r["execution"] == {"mode": mode, "delay": 3}
+    with fake_server_factory("--mode", "zeros", "--n-action-steps", "8", "--horizon", "16") as port:
+        p = run_eval(port, out, "--episodes", 1, "--max-steps", 40, "--execution", "rtc-trained",
+                     "--delay", 3)
+        assert p.returncode != 0 and "realtime_modes" in p.stderr, p.stderr
+
+
 def test_eval_sends_the_task_as_prompt_to_a_language_server(tmp_path, fake_server_factory):
     """A server that requires a prompt gets the task name (the authors' MetaWorld instruction)
     or the --prompt given; a wrong one fails the evaluation."""

@@ -19,8 +19,8 @@ use burn::tensor::Device;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
-use maniflow::policy::{Committed, RealtimeMode};
 use maniflow::features::FeatureValue;
+use maniflow::policy::{Committed, RealtimeMode};
 use maniflow::weights::HostTensor;
 use maniflow::{Observation, Policy, Prediction};
 

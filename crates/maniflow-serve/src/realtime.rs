@@ -107,12 +107,7 @@ impl RealtimeSchema {
                     }
                 }
             }
-            Some(other) => {
-                return Err(bad(
-                    "realtime",
-                    format!("expected a string, got {other}"),
-                ))
-            }
+            Some(other) => return Err(bad("realtime", format!("expected a string, got {other}"))),
         };
         let arr = NdArray::from_value(actions, "prev_actions")?;
         let (c, a) = (self.chunk_length, self.action_dim);
@@ -214,18 +209,33 @@ mod tests {
         assert_eq!(guided.mode, RealtimeMode::Guided);
         assert!(s.committed(&request(vec![])).unwrap().is_none());
 
-        let e = err(&s, vec![("prev_actions", acts(&[7, 2], 0.0)), ("delay", 1.into())]);
+        let e = err(
+            &s,
+            vec![("prev_actions", acts(&[7, 2], 0.0)), ("delay", 1.into())],
+        );
         assert!(e.contains("prev_actions") && e.contains("1..=6"), "{e}");
-        let e = err(&s, vec![("prev_actions", acts(&[4, 3], 0.0)), ("delay", 1.into())]);
+        let e = err(
+            &s,
+            vec![("prev_actions", acts(&[4, 3], 0.0)), ("delay", 1.into())],
+        );
         assert!(e.contains("prev_actions") && e.contains("[len, 2]"), "{e}");
         let e = err(
             &s,
-            vec![("prev_actions", acts(&[4, 2], f32::NAN)), ("delay", 1.into())],
+            vec![
+                ("prev_actions", acts(&[4, 2], f32::NAN)),
+                ("delay", 1.into()),
+            ],
         );
         assert!(e.contains("prev_actions") && e.contains("NaN"), "{e}");
-        let e = err(&s, vec![("prev_actions", acts(&[4, 2], 0.0)), ("delay", 4.into())]);
+        let e = err(
+            &s,
+            vec![("prev_actions", acts(&[4, 2], 0.0)), ("delay", 4.into())],
+        );
         assert!(e.contains("delay") && e.contains("max_delay"), "{e}");
-        let e = err(&s, vec![("prev_actions", acts(&[2, 2], 0.0)), ("delay", 3.into())]);
+        let e = err(
+            &s,
+            vec![("prev_actions", acts(&[2, 2], 0.0)), ("delay", 3.into())],
+        );
         assert!(e.contains("delay") && e.contains("2 actions"), "{e}");
         let e = err(&s, vec![("delay", 1.into())]);
         assert!(e.contains("prev_actions") && e.contains("missing"), "{e}");

@@ -29,8 +29,8 @@ use crate::admission::{PeerSlot, PeerTable, WaitingRoom};
 use crate::batcher::{BatchConfig, Batcher, SubmitError, Timing};
 use crate::http::{self, Request, HEAD_BYTES};
 use crate::metrics::Metrics;
-use crate::session::{Execution, Session};
 use crate::realtime::RealtimeSchema;
+use crate::session::{Execution, Session};
 use crate::wire::{self, NdArray, RequestOptions, WireError};
 
 /// How often an idle connection thread wakes up to check the stop flag and its idle time.
@@ -241,70 +241,71 @@ impl PolicyServer {
             .collect();
         Value::Map(
             [
-            ("policy".into(), "maniflow".into()),
-            ("name".into(), p.config.name.clone().into()),
-            ("observation".into(), Value::Map(observation)),
-            ("action_dim".into(), (c.action_dim as i64).into()),
-            ("horizon".into(), (c.horizon as i64).into()),
-            ("n_action_steps".into(), (c.n_action_steps as i64).into()),
-            ("n_obs_steps".into(), (c.n_obs_steps as i64).into()),
-            // Requests may carry the whole history, `[n_obs_steps, ...]` per key, oldest first.
-            ("accepts_history".into(), true.into()),
-            // A language-conditioned policy reads the openpi `prompt` string as its instruction.
-            ("requires_prompt".into(), requires_prompt.into()),
-            ("actions_per_reply".into(), (n_out as i64).into()),
-            (
-                "inference_steps".into(),
-                (self.steps.load(Ordering::Relaxed) as i64).into(),
-            ),
-            (
-                "execution".into(),
-                match self.cfg.execution {
-                    Execution::Chunk => "chunk",
-                    Execution::Ensemble { .. } => "ensemble",
-                }
-                .into(),
-            ),
-            // Per-request settings: `num_steps` (one of `allowed_num_steps`), `seed` (this
-            // request's noise), `timestamp` (echoed in the reply).
-            (
-                "request_options".into(),
-                Value::Array(
-                    [
-                        "num_steps",
-                        "seed",
-                        "timestamp",
-                        "full_chunk",
-                        "prev_actions",
-                        "delay",
-                        "realtime",
-                    ]
-                    .map(Value::from)
-                    .to_vec(),
+                ("policy".into(), "maniflow".into()),
+                ("name".into(), p.config.name.clone().into()),
+                ("observation".into(), Value::Map(observation)),
+                ("action_dim".into(), (c.action_dim as i64).into()),
+                ("horizon".into(), (c.horizon as i64).into()),
+                ("n_action_steps".into(), (c.n_action_steps as i64).into()),
+                ("n_obs_steps".into(), (c.n_obs_steps as i64).into()),
+                // Requests may carry the whole history, `[n_obs_steps, ...]` per key, oldest first.
+                ("accepts_history".into(), true.into()),
+                // A language-conditioned policy reads the openpi `prompt` string as its instruction.
+                ("requires_prompt".into(), requires_prompt.into()),
+                ("actions_per_reply".into(), (n_out as i64).into()),
+                (
+                    "inference_steps".into(),
+                    (self.steps.load(Ordering::Relaxed) as i64).into(),
                 ),
-            ),
-            // The robot's control rate, when the server was told it (`serve --fps`).
-            ("fps".into(), self.cfg.fps.map_or(Value::Nil, Value::F64)),
-            // Actions of a `full_chunk` reply: the chunk from the observation's time on.
-            (
-                "chunk_length".into(),
-                ((c.horizon - c.n_obs_steps + 1) as i64).into(),
-            ),
-            (
-                "allowed_num_steps".into(),
-                Value::Array(
-                    self.schema()
-                        .allowed_steps
-                        .iter()
-                        .map(|&n| (n as i64).into())
-                        .collect(),
+                (
+                    "execution".into(),
+                    match self.cfg.execution {
+                        Execution::Chunk => "chunk",
+                        Execution::Ensemble { .. } => "ensemble",
+                    }
+                    .into(),
                 ),
-            ),
-        ]
-        .into_iter()
-        // Real-time chunking with a committed prefix: `realtime_modes`, `max_delay`.
-        .chain(self.schema().realtime.metadata())
-        .collect())
+                // Per-request settings: `num_steps` (one of `allowed_num_steps`), `seed` (this
+                // request's noise), `timestamp` (echoed in the reply).
+                (
+                    "request_options".into(),
+                    Value::Array(
+                        [
+                            "num_steps",
+                            "seed",
+                            "timestamp",
+                            "full_chunk",
+                            "prev_actions",
+                            "delay",
+                            "realtime",
+                        ]
+                        .map(Value::from)
+                        .to_vec(),
+                    ),
+                ),
+                // The robot's control rate, when the server was told it (`serve --fps`).
+                ("fps".into(), self.cfg.fps.map_or(Value::Nil, Value::F64)),
+                // Actions of a `full_chunk` reply: the chunk from the observation's time on.
+                (
+                    "chunk_length".into(),
+                    ((c.horizon - c.n_obs_steps + 1) as i64).into(),
+                ),
+                (
+                    "allowed_num_steps".into(),
+                    Value::Array(
+                        self.schema()
+                            .allowed_steps
+                            .iter()
+                            .map(|&n| (n as i64).into())
+                            .collect(),
+                    ),
+                ),
+            ]
+            .into_iter()
+            // Real-time chunking with a committed prefix: `realtime_modes`, `max_delay`.
+            .chain(self.schema().realtime.metadata())
+            .collect(),
+        )
     }
 
     /// Serves connections from `listener` until `stop` is set; then stops accepting at once,

@@ -180,7 +180,11 @@ mod tests {
         // Sampling in 1 step clips the weight at 1 / dt = 1: x1_hat lands no further than Y.
         let one = GuidedNetwork::new(&net, &ctx, target, weights, 1);
         let x = Tensor::<3>::from_data(TensorData::new(vec![0.0f32, 1.0], [1, 1, 2]), &device);
-        let v = one.forward(x, 0.0, 1.0).into_data().try_to_vec::<f32>().unwrap();
+        let v = one
+            .forward(x, 0.0, 1.0)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         // t = 0: x1_hat = (0.5, 0); W (Y - x1_hat) = (0.75, 1); weight min(5, 1).
         let want = [0.5 + 0.75, -1.0 + 1.0];
         for (a, b) in v.iter().zip(want) {

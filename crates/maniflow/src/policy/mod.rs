@@ -388,7 +388,7 @@ impl Policy {
             _ => None,
         };
         let (prefix, guided) = match conditioning {
-            Some(realtime::Conditioning::Prefix(p)) => (Some(p), None),
+            Some(realtime::Conditioning::Prefix(p)) => (Some(*p), None),
             Some(realtime::Conditioning::Guided(g)) => (None, Some(g)),
             None => (None, None),
         };

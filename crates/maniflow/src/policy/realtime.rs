@@ -63,7 +63,7 @@ pub struct Committed {
 /// Where the committed actions go in the network's chunk, in normalised units.
 pub(super) enum Conditioning {
     /// A committed prefix for a network trained with one.
-    Prefix(CommittedPrefix),
+    Prefix(Box<CommittedPrefix>),
     /// Guidance towards the committed actions.
     Guided(Box<GuidedNetwork>),
 }
@@ -240,6 +240,6 @@ impl Policy {
 
 impl From<CommittedPrefix> for Conditioning {
     fn from(p: CommittedPrefix) -> Self {
-        Conditioning::Prefix(p)
+        Conditioning::Prefix(Box::new(p))
     }
 }

@@ -134,6 +134,7 @@ fn prefix_draw(cfg: &Config) -> Option<PrefixDraw> {
     cfg.train.realtime.map(|rt| PrefixDraw {
         offset: cfg.policy.n_obs_steps - 1,
         max_delay: rt.max_delay,
+        plain_fraction: rt.plain_fraction,
     })
 }
 
