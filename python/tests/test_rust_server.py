@@ -45,23 +45,24 @@ def serve(ckpt, *extra):
         proc.wait(timeout=10)
 
 
-@pytest.fixture
-def rust_server(tmp_path):
+def parity_checkpoint(tmp_path):
+    """The authors' point-cloud policy (parity fixture `xyz`) as a checkpoint."""
     fx = ROOT / "crates/maniflow/tests/fixtures/parity/xyz"
     ckpt = tmp_path / "ckpt"
     subprocess.run([maniflow_bin(), "convert-reference", "--state-dict", str(fx / "state_dict.safetensors"),
                     "--config", str(fx / "config.toml"), "--out", str(ckpt)], check=True, capture_output=True)
-    yield from serve(ckpt)
+    return ckpt
+
+
+@pytest.fixture
+def rust_server(tmp_path):
+    yield from serve(parity_checkpoint(tmp_path))
 
 
 @pytest.fixture
 def guided_server(tmp_path):
     """The parity fixture's policy served on Burn's ops, which also serves `rtc-guided`."""
-    fx = ROOT / "crates/maniflow/tests/fixtures/parity/xyz"
-    ckpt = tmp_path / "ckpt"
-    subprocess.run([maniflow_bin(), "convert-reference", "--state-dict", str(fx / "state_dict.safetensors"),
-                    "--config", str(fx / "config.toml"), "--out", str(ckpt)], check=True, capture_output=True)
-    yield from serve(ckpt, "--inference", "burn", "--fps", "20")
+    yield from serve(parity_checkpoint(tmp_path), "--inference", "burn", "--fps", "20")
 
 
 @pytest.fixture

@@ -93,6 +93,9 @@ fn connection_cap_idle_timeout_and_graceful_stop() {
     // Stop: serve returns once the connections are gone.
     let (mut c, _) = connect(port);
     c.send(Message::Binary(client_obs(1, 0).into())).unwrap();
+    // Give the connection's thread time to read the request (a request still in the socket
+    // when the stop is seen is not in flight; on a loaded machine the thread may not have run).
+    std::thread::sleep(std::time::Duration::from_millis(300));
     stop.store(true, Ordering::Relaxed);
     assert!(reply(&mut c).is_ok(), "the request in flight is answered");
     let started = std::time::Instant::now();

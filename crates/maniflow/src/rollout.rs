@@ -454,7 +454,7 @@ pub fn evaluate(
                 }
                 // In real-time chunking the new chunk continues the rest of the current one.
                 let committed = match plan.execution.mode.realtime() {
-                    Some(mode) if !first_call => Some(Committed {
+                    Some(mode) if !first_call && next < chunk.len() => Some(Committed {
                         actions: HostTensor::new(
                             vec![1, chunk.len() - next, spec.action_dim],
                             chunk[next..].concat(),
