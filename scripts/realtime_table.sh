@@ -1,32 +1,44 @@
 #!/usr/bin/env bash
-# Real-time chunking table (issue 28, docs/BENCHMARKS.md "Real-time chunking"): sim:push and sim:avoid,
-# 3 training seeds, a plain policy and one trained with train.realtime.max_delay = 8, chunks of 20 (8 executed
-# per cycle); each evaluated with 50 episodes per mode and delay. Usage: scripts/realtime_table.sh [OUT]
-# (MANIFLOW_BIN: the binary, default target/release/maniflow), then scripts/realtime_table.py OUT/ev.
+# Real-time chunking table (issue 28, docs/BENCHMARKS.md "Real-time chunking"): per task, a
+# plain policy (`base`) and one trained with train.realtime (`rtc`), each evaluated with 50
+# episodes per execution mode and delay.
+#   sim:push : policy.horizon 20, 8 actions per cycle, 120 epochs, max_delay 8, delays 2 4 8,
+#              seeds 0 1 2
+#   sim:avoid: policy.horizon 16, 8 actions per cycle, 40 epochs (the preset's; its windows are
+#              4 times push's), max_delay 7, delays 4 7, seed 0 (its
+#              demonstrations last exactly 20 steps: chunks of 20 cover a whole episode and the
+#              policy cannot tell where in it it is)
+# Usage: scripts/realtime_table.sh [OUT] (MANIFLOW_BIN: the binary, default
+# target/release/maniflow); the tables: scripts/realtime_table.py OUT/ev_push, OUT/ev_avoid.
 set -uo pipefail
 B=$(realpath "${MANIFLOW_BIN:-target/release/maniflow}")
+TABLE=$(dirname "$(realpath "$0")")/realtime_table.py
 OUT=${1:-runs/realtime}
-mkdir -p "$OUT/ev"
-[[ -d "$OUT/push.zarr" ]] || $B demos --env sim:push --episodes 150 --out "$OUT/push.zarr"
-[[ -d "$OUT/avoid.zarr" ]] || $B demos --env sim:avoid --episodes 150 --out "$OUT/avoid.zarr"
+mkdir -p "$OUT"
 cd "$OUT"
 for task in push avoid; do
-  for seed in 0 1 2; do
+  [[ -d $task.zarr ]] || $B demos --env sim:$task --episodes 150 --out $task.zarr
+done
+
+# run TASK HORIZON EPOCHS MAX_DELAY "DELAYS" "SEEDS"
+run() {
+  local task=$1 horizon=$2 epochs=$3 max_delay=$4 delays=$5 seeds=$6
+  mkdir -p ev_$task
+  for seed in $seeds; do
     for kind in base rtc; do
-      out=h20_${task}_${kind}_s${seed}
-      extra=()
-      [[ $kind == rtc ]] && extra=(--set train.realtime.max_delay=8)
-      [[ -d $out ]] || $B train --config sim --set policy.horizon=20 --set policy.n_action_steps=8 --set train.epochs=120 \
-        --set train.seed=$seed "${extra[@]}" --data $task.zarr --out $out > $out.log 2>&1
+      local out=h${horizon}_${task}_${kind}_s${seed} extra=()
+      [[ $kind == rtc ]] && extra=(--set train.realtime.max_delay=$max_delay)
+      [[ -d $out ]] || $B train --config sim --set policy.horizon=$horizon --set policy.n_action_steps=8 \
+        --set train.epochs=$epochs --set train.seed=$seed "${extra[@]}" --data $task.zarr --out $out > $out.log 2>&1
     done
-    base=h20_${task}_base_s${seed}; rtc=h20_${task}_rtc_s${seed}
+    local base=h${horizon}_${task}_base_s${seed} rtc=h${horizon}_${task}_rtc_s${seed}
     ev() {
       local ck=$1 mode=$2 d=$3 st=$4 tag=$5
-      local f=ev/${task}_s${seed}_${tag}_${mode}_${d}_${st}.json
+      local f=ev_$task/${task}_s${seed}_${tag}_${mode}_${d}_${st}.json
       [[ -f $f ]] || $B eval --checkpoint $ck --env sim:$task --episodes 50 --steps $st --execution $mode --delay $d --out $f 2>/dev/null | tail -1
     }
     ev $base sync 0 1 base; ev $base sync 0 10 base; ev $rtc sync 0 1 rtc
-    for d in 2 4 8; do
+    for d in $delays; do
       ev $base sync $d 1 base
       ev $base async $d 1 base
       ev $base async $d 10 base
@@ -35,5 +47,7 @@ for task in push avoid; do
       ev $rtc rtc-trained $d 1 rtc
     done
   done
-done
-python3 "$(dirname "$(realpath "$0")")/realtime_table.py" ev
+  python3 "$TABLE" ev_$task
+}
+run push 20 120 8 "2 4 8" "0 1 2"
+run avoid 16 40 7 "4 7" "0"
