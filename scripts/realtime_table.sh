@@ -5,7 +5,7 @@
 #   sim:push : policy.horizon 20, 8 actions per cycle, 120 epochs, max_delay 8, delays 2 4 8,
 #              seeds 0 1 2
 #   sim:avoid: policy.horizon 16, 8 actions per cycle, 40 epochs (the preset's; its windows are
-#              4 times push's), max_delay 7, delays 4 7, seed 0 (its
+#              4 times push's), max_delay 7, delays 4 7, seeds 0 1 2 (its
 #              demonstrations last exactly 20 steps: chunks of 20 cover a whole episode and the
 #              policy cannot tell where in it it is)
 # Usage: scripts/realtime_table.sh [OUT] (MANIFLOW_BIN: the binary, default
@@ -50,4 +50,4 @@ run() {
   python3 "$TABLE" ev_$task
 }
 run push 20 120 8 "2 4 8" "0 1 2"
-run avoid 16 40 7 "4 7" "0"
+run avoid 16 40 7 "4 7" "0 1 2"
