@@ -381,16 +381,11 @@ impl Policy {
         if let Some(c) = committed {
             self.check_committed(c, b)?;
         }
-        let conditioning = match committed {
+        let (prefix, guided) = match committed {
             Some(c) if c.delay > 0 || c.mode == RealtimeMode::Guided => {
-                Some(self.conditioning(c, || self.net.encode(&inputs), steps, device)?)
+                self.conditioning(c, || self.net.encode(&inputs), steps, device)?
             }
-            _ => None,
-        };
-        let (prefix, guided) = match conditioning {
-            Some(realtime::Conditioning::Prefix(p)) => (Some(*p), None),
-            Some(realtime::Conditioning::Guided(g)) => (None, Some(g)),
-            None => (None, None),
+            _ => (None, None),
         };
         let x = match (self.engine(device), guided) {
             (_, Some(guided)) => objective.sample(&mut CachedNetwork::guided(*guided), x0, steps),

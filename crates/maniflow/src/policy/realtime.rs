@@ -60,13 +60,10 @@ pub struct Committed {
     pub mode: RealtimeMode,
 }
 
-/// Where the committed actions go in the network's chunk, in normalised units.
-pub(super) enum Conditioning {
-    /// A committed prefix for a network trained with one.
-    Prefix(Box<CommittedPrefix>),
-    /// Guidance towards the committed actions.
-    Guided(Box<GuidedNetwork>),
-}
+/// Where the committed actions go in the network's chunk, in normalised units: a committed
+/// prefix for a network trained with one (`rtc-trained`), or guidance towards them
+/// (`rtc-guided`); exactly one is set.
+pub(super) type Conditioning = (Option<CommittedPrefix>, Option<Box<GuidedNetwork>>);
 
 impl Policy {
     /// The real-time modes this policy can serve: `rtc-trained` when trained with
@@ -214,11 +211,11 @@ impl Policy {
         Ok(match committed.mode {
             RealtimeMode::Trained => {
                 let mask = per_position(&soft_mask(len, committed.delay, committed.delay));
-                CommittedPrefix {
+                let prefix = CommittedPrefix {
                     actions: target,
                     mask: Tensor::from_data(TensorData::new(mask, [b, h]), device),
-                }
-                .into()
+                };
+                (Some(prefix), None)
             }
             RealtimeMode::Guided => {
                 let w = per_position(&soft_mask(len, committed.delay, len));
@@ -226,20 +223,9 @@ impl Policy {
                 let crate::nn::trunk::Trunk::Ditx(net) = self.net.trunk() else {
                     unreachable!("check_committed refuses guidance without DiT-X on Burn")
                 };
-                Conditioning::Guided(Box::new(GuidedNetwork::new(
-                    net,
-                    &context(),
-                    target,
-                    weights,
-                    steps,
-                )))
+                let guided = GuidedNetwork::new(net, &context(), target, weights, steps);
+                (None, Some(Box::new(guided)))
             }
         })
-    }
-}
-
-impl From<CommittedPrefix> for Conditioning {
-    fn from(p: CommittedPrefix) -> Self {
-        Conditioning::Prefix(Box::new(p))
     }
 }

@@ -399,10 +399,23 @@ impl Ditx {
         vis_cond: Tensor<3>,
         lang: Option<Tensor<3>>,
     ) -> Tensor<3> {
+        let (_, c, kv) = self.prepare(t, dt, vis_cond, lang);
+        self.forward_cached(x, c, &kv)
+    }
+
+    /// What both full forward passes compute before the action tokens: the embedded context,
+    /// the row condition c at `(t, dt)` and the cross-attention keys/values read at it.
+    fn prepare(
+        &self,
+        t: Tensor<1>,
+        dt: Tensor<1>,
+        vis_cond: Tensor<3>,
+        lang: Option<Tensor<3>>,
+    ) -> (EmbeddedContext, Tensor<2>, Vec<CrossKv>) {
         let ctx = self.embed_context(vis_cond, lang);
         let c = self.condition(t, dt, &ctx);
         let kv = self.context_kv(&ctx, &c);
-        self.forward_cached(x, c, &kv)
+        (ctx, c, kv)
     }
 
     /// Full forward pass with a time per action token: the context is read as at the row's
@@ -420,9 +433,7 @@ impl Ditx {
         vis_cond: Tensor<3>,
         lang: Option<Tensor<3>>,
     ) -> Tensor<3> {
-        let ctx = self.embed_context(vis_cond, lang);
-        let c = self.condition(t, dt.clone(), &ctx);
-        let kv = self.context_kv(&ctx, &c);
+        let (ctx, _, kv) = self.prepare(t, dt.clone(), vis_cond, lang);
         let c_tokens = self.token_condition(t_tokens, dt, &ctx);
         self.forward_cached_tokens(x, c_tokens, &kv)
     }
