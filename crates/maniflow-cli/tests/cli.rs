@@ -37,6 +37,47 @@ fn help_describes_the_commands_and_lists_every_preset() {
     assert!(demos.contains("sim:<task>"), "{demos}");
 }
 
+/// `--action-noise` is checked by flag, and refused where it cannot apply.
+#[test]
+fn demo_action_noise_is_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("d.zarr");
+    let base = [
+        "demos",
+        "--env",
+        "sim:push",
+        "--episodes",
+        "2",
+        "--out",
+        s(&out),
+    ];
+    let err = fails(&[&base[..], &["--action-noise=-0.1"]].concat());
+    assert!(err.contains("--action-noise"), "{err}");
+    let err = fails(
+        &[
+            &base[..],
+            &["--action-noise", "0.01", "--noise-correlation", "1"],
+        ]
+        .concat(),
+    );
+    assert!(err.contains("--noise-correlation"), "{err}");
+    assert!(!out.exists());
+    let err = fails(&[
+        "demos",
+        "--env",
+        "metaworld:reach",
+        "--episodes",
+        "1",
+        "--out",
+        s(&out),
+        "--action-noise",
+        "0.01",
+    ]);
+    assert!(err.contains("built-in sim"), "{err}");
+    ok(&[&base[..], &["--action-noise", "0.01"]].concat());
+    assert!(out.join("data/action").exists());
+}
+
 #[test]
 fn synth_train_predict_and_bad_inputs() {
     let dir = tempfile::tempdir().unwrap();

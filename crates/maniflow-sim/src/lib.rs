@@ -22,6 +22,7 @@
 
 mod avoid;
 mod camera;
+mod expert_noise;
 mod push;
 mod scene;
 mod target;
@@ -31,6 +32,7 @@ use maniflow::rollout::{Env, EnvFeature, EnvObs, EnvSpec, EnvStep};
 
 pub use avoid::AvoidTask;
 pub use camera::{Camera, CameraConfig};
+pub use expert_noise::ActionNoise;
 pub use push::PushTask;
 pub use target::TargetTask;
 
@@ -150,7 +152,14 @@ pub struct Demo {
 /// Runs the scripted expert for one episode, recording observations and actions until success,
 /// failure or the length limit.
 pub fn record_expert(env: &mut dyn SimEnv, seed: u64) -> Demo {
+    record_noisy_expert(env, seed, ActionNoise::NONE)
+}
+
+/// [`record_expert`] with the expert's actions perturbed by `noise` (the perturbed action is
+/// executed and recorded).
+pub fn record_noisy_expert(env: &mut dyn SimEnv, seed: u64, noise: ActionNoise) -> Demo {
     let spec: EnvSpec = env.spec();
+    let mut perturbation = noise.process(seed, spec.action_dim);
     let mut obs = env.reset(seed);
     let mut demo = Demo {
         obs: Vec::new(),
@@ -158,7 +167,8 @@ pub fn record_expert(env: &mut dyn SimEnv, seed: u64) -> Demo {
         success: false,
     };
     for _ in 0..spec.max_steps {
-        let action = env.expert_action();
+        let mut action = env.expert_action();
+        perturbation.perturb(&mut action);
         let EnvStep {
             obs: next,
             success,

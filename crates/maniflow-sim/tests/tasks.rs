@@ -1,6 +1,6 @@
 //! Determinism and scripted-expert success of every task.
 
-use maniflow_sim::{make_env, record_expert, ObsOptions, TASKS};
+use maniflow_sim::{make_env, record_expert, record_noisy_expert, ActionNoise, ObsOptions, TASKS};
 
 #[test]
 fn same_seed_same_trajectory() {
@@ -47,6 +47,39 @@ fn experts_succeed_at_least_95_percent() {
             ok as f64 >= 0.95 * n as f64,
             "{name}: expert solved {ok}/{n}"
         );
+    }
+}
+
+/// A perturbed expert records the actions it executed: they differ from the scripted ones by a
+/// drift of about the asked size, the episode is still seeded, and the tasks are still mostly
+/// solved.
+#[test]
+fn noisy_experts_vary_by_the_asked_drift_and_still_succeed() {
+    let noise = ActionNoise {
+        std: 0.01,
+        correlation: 0.9,
+    };
+    for (name, _) in TASKS {
+        let mut env = make_env(name, ObsOptions::default()).unwrap();
+        let clean = record_expert(env.as_mut(), 5);
+        assert_eq!(
+            record_noisy_expert(env.as_mut(), 5, ActionNoise::NONE),
+            clean
+        );
+        let noisy = record_noisy_expert(env.as_mut(), 5, noise);
+        assert_eq!(record_noisy_expert(env.as_mut(), 5, noise), noisy, "{name}");
+        assert_eq!(noisy.obs[0], clean.obs[0], "{name}: the same scene");
+        let first = (noisy.actions[0][0] - clean.actions[0][0]).abs();
+        assert!(
+            first > 1e-5 && first < 0.05,
+            "{name}: first action moved by {first}"
+        );
+        let mut ok = 0;
+        for seed in 0..20 {
+            ok += record_noisy_expert(env.as_mut(), 2000 + seed, noise).success as usize;
+        }
+        // avoid brushes its obstacle now and then (16 of 20 at this drift).
+        assert!(ok >= 14, "{name}: noisy expert solved {ok}/20");
     }
 }
 

@@ -27,6 +27,14 @@ pub struct Args {
     /// What the demonstrations observe: `point_cloud` or `image` (84 x 84 RGB camera).
     #[arg(long, value_enum, default_value_t = super::sim::Modality::PointCloud)]
     pub modality: super::sim::Modality,
+    /// Built-in sim only: standard deviation (action units, metres) of a temporally
+    /// correlated perturbation of the expert's actions, executed and recorded, so that the
+    /// demonstrations vary as human ones do (0: the expert as scripted).
+    #[arg(long, default_value_t = 0.0)]
+    pub action_noise: f32,
+    /// Built-in sim only: step-to-step correlation of that perturbation, in [0, 1).
+    #[arg(long, default_value_t = 0.9)]
+    pub noise_correlation: f32,
 }
 
 /// Runs `maniflow demos`.
@@ -36,7 +44,12 @@ pub fn run(a: Args) -> Result<()> {
     }
     if let Some(task) = a.env.strip_prefix("sim:") {
         let view = a.modality.view(a.rgb);
-        let stats = super::sim::write_demos(task, a.episodes, a.seed, &a.out, view, true)?;
+        let noise = maniflow_sim::ActionNoise {
+            std: a.action_noise,
+            correlation: a.noise_correlation,
+        };
+        noise.validate().map_err(anyhow::Error::msg)?;
+        let stats = super::sim::write_demos(task, a.episodes, a.seed, &a.out, view, noise, true)?;
         println!(
             "wrote {} ({} episodes, {} frames; expert solved {}/{} attempts)",
             a.out.display(),
@@ -47,6 +60,12 @@ pub fn run(a: Args) -> Result<()> {
         );
         Ok(())
     } else if let Some(task) = a.env.strip_prefix("metaworld:") {
+        if a.action_noise != 0.0 {
+            bail!(
+                "--action-noise perturbs the built-in sim's experts only, not `{}`",
+                a.env
+            );
+        }
         let mut args = vec![
             "--task".into(),
             task.into(),

@@ -107,7 +107,15 @@ pub fn run(args: Args) -> Result<()> {
                 args.demos
             );
             let view = args.modality.view(false);
-            super::sim::write_demos(task, args.demos, 0, &path, view, true)?;
+            super::sim::write_demos(
+                task,
+                args.demos,
+                0,
+                &path,
+                view,
+                maniflow_sim::ActionNoise::NONE,
+                true,
+            )?;
         }
         datasets.push(path);
     }

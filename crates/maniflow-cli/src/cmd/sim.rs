@@ -9,7 +9,7 @@ use maniflow::data::{ArrayF32, ReplayBuffer};
 use maniflow::features::{keys, StoredArray};
 
 use crate::envs::SimView;
-use maniflow_sim::record_expert;
+use maniflow_sim::{record_noisy_expert, ActionNoise};
 
 /// The visual observation of recorded demonstrations.
 #[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,13 +39,15 @@ pub struct DemoStats {
     pub attempts: usize,
 }
 
-/// Records `episodes` successful expert episodes of `task` into a new replay buffer at `out`.
+/// Records `episodes` successful expert episodes of `task` (its actions perturbed by `noise`)
+/// into a new replay buffer at `out`.
 pub fn write_demos(
     task: &str,
     episodes: usize,
     seed: u64,
     out: &Path,
     view: SimView,
+    noise: ActionNoise,
     progress: bool,
 ) -> Result<DemoStats> {
     if episodes == 0 {
@@ -65,7 +67,7 @@ pub fn write_demos(
         if attempts >= 3 * episodes + 10 {
             bail!("the scripted expert of `{task}` solved only {kept} of {attempts} episodes");
         }
-        let demo = record_expert(env.as_mut(), seed + attempts as u64);
+        let demo = record_noisy_expert(env.as_mut(), seed + attempts as u64, noise);
         attempts += 1;
         if !demo.success {
             continue;
