@@ -15,7 +15,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-NAME = re.compile(r"^(?P<task>[a-z]+)_s(?P<seed>\d+)_(?P<policy>[a-z]+)_(?P<mode>[a-z-]+)_(?P<delay>\d+)_(?P<steps>\d+)\.json$")
+NAME = re.compile(r"^(?P<task>[a-z][a-z-]*)_s(?P<seed>\d+)_(?P<policy>[a-z]+)_(?P<mode>[a-z-]+)_(?P<delay>\d+)_(?P<steps>\d+)\.json$")
 MODES = ["sync", "async", "rtc-guided", "rtc-trained"]
 
 
@@ -63,7 +63,9 @@ def main(argv: list) -> int:
         lo, hi = wilson(k, n)
         rates = [100.0 * r["success_rate"] for r in rs]
         sm = [r.get("smoothness", {}) for r in rs]
-        print(f"| sim:{task} | {policy} | {mode} | {delay} | {steps} | {len(rs)} "
+        env = rs[0].get("env") or f"sim:{task}"
+        label = env if env.endswith(":" + task) else f"{env} ({task} demos)"
+        print(f"| {label} | {policy} | {mode} | {delay} | {steps} | {len(rs)} "
               f"| {statistics.mean(rates):.1f} ± {statistics.stdev(rates) if len(rates) > 1 else 0.0:.1f} "
               f"| {100 * lo:.0f}-{100 * hi:.0f} "
               f"| {mean_std([s.get('mean_jump') for s in sm])} "

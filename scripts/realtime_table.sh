@@ -8,6 +8,11 @@
 #              4 times push's), max_delay 7, delays 4 7, seeds 0 1 2 (its
 #              demonstrations last exactly 20 steps: chunks of 20 cover a whole episode and the
 #              policy cannot tell where in it it is)
+#   push-varied: sim:push from 150 demonstrations whose expert actions drift (`demos
+#              --action-noise 0.02`, an Ornstein-Uhlenbeck drift with lag-one correlation 0.9,
+#              executed and recorded), so that the committed prefix carries what the observation
+#              does not; otherwise as push, EPOCHS_VARIED epochs (default 30)
+# TASKS selects which (default: push avoid push-varied).
 # Usage: scripts/realtime_table.sh [OUT] (MANIFLOW_BIN: the binary, default
 # target/release/maniflow); the tables: scripts/realtime_table.py OUT/ev_push, OUT/ev_avoid.
 set -uo pipefail
@@ -16,13 +21,18 @@ TABLE=$(dirname "$(realpath "$0")")/realtime_table.py
 OUT=${1:-runs/realtime}
 mkdir -p "$OUT"
 cd "$OUT"
+TASKS=${TASKS:-push avoid push-varied}
 for task in push avoid; do
+  [[ " $TASKS " == *" $task "* ]] || continue
   [[ -d $task.zarr ]] || $B demos --env sim:$task --episodes 150 --out $task.zarr
 done
+[[ -d push-varied.zarr || " $TASKS " != *" push-varied "* ]] \
+  || $B demos --env sim:push --episodes 150 --action-noise 0.02 --out push-varied.zarr
 
-# run TASK HORIZON EPOCHS MAX_DELAY "DELAYS" "SEEDS"
+# run TASK ENV HORIZON EPOCHS MAX_DELAY "DELAYS" "SEEDS" (demonstrations: TASK.zarr)
 run() {
-  local task=$1 horizon=$2 epochs=$3 max_delay=$4 delays=$5 seeds=$6
+  local task=$1 env=$2 horizon=$3 epochs=$4 max_delay=$5 delays=$6 seeds=$7
+  [[ " $TASKS " == *" $task "* ]] || return 0
   mkdir -p ev_$task
   for seed in $seeds; do
     for kind in base rtc; do
@@ -35,7 +45,7 @@ run() {
     ev() {
       local ck=$1 mode=$2 d=$3 st=$4 tag=$5
       local f=ev_$task/${task}_s${seed}_${tag}_${mode}_${d}_${st}.json
-      [[ -f $f ]] || $B eval --checkpoint $ck --env sim:$task --episodes 50 --steps $st --execution $mode --delay $d --out $f 2>/dev/null | tail -1
+      [[ -f $f ]] || $B eval --checkpoint $ck --env $env --episodes 50 --steps $st --execution $mode --delay $d --out $f 2>/dev/null | tail -1
     }
     ev $base sync 0 1 base; ev $base sync 0 10 base; ev $rtc sync 0 1 rtc
     for d in $delays; do
@@ -49,5 +59,6 @@ run() {
   done
   python3 "$TABLE" ev_$task
 }
-run push 20 120 8 "2 4 8" "0 1 2"
-run avoid 16 40 7 "4 7" "0 1 2"
+run push sim:push 20 120 8 "2 4 8" "0 1 2"
+run avoid sim:avoid 16 40 7 "4 7" "0 1 2"
+run push-varied sim:push 20 "${EPOCHS_VARIED:-30}" 8 "2 4 8" "${SEEDS_VARIED:-0 1 2}"
