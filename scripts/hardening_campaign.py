@@ -1,6 +1,7 @@
 """Issue 32's defects, reproduced against a `maniflow` binary, one line per check: what happened
 (exit code, first line of the message, timings). Run it against an older build to see each
-defect, against the current one to see it fixed (docs/BENCHMARKS.md, "Hardening, second pass").
+defect, against the current one to see it fixed (docs/notes/reliability.md, "Hardening, second
+pass").
 
     .venv-metaworld/bin/python scripts/hardening_campaign.py BIN WORKDIR [CHECKS]
 

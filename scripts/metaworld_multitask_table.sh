@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduces the MetaWorld multi-task table of docs/BENCHMARKS.md (issue 8): 10 expert demos per
+# Reproduces the MetaWorld multi-task table of docs/notes/language.md (issue 8): 10 expert demos per
 # task (seeds 0-9, each dataset carrying its instruction, the task name), one language-conditioned
 # policy on all tasks (configs/metaworld_cpu_multitask.toml, 20 epochs over all the data) against
 # one `metaworld_cpu` policy per task with the same total number of steps (20 epochs each), every

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduces the MetaWorld single-task table of docs/BENCHMARKS.md under the papers' protocol:
+# Reproduces the MetaWorld single-task table of docs/notes/metaworld.md under the papers' protocol:
 # for each task, 10 scripted-expert demonstrations (seeds 0..), a policy trained with
 # configs/metaworld_cpu.toml (DiT-X, clean-chunk flow target) once per training seed, evaluated
 # closed-loop every EVAL_EVERY epochs through the in-process policy server and the Python

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Real-time chunking on MetaWorld (issue 28, docs/BENCHMARKS.md "Real-time chunking"): per task,
+# Real-time chunking on MetaWorld (issue 28, docs/notes/realtime.md "Real-time chunking"): per task,
 # 10 scripted demonstrations (seeds 0..9), a plain policy (`base`) and one trained with
 # train.realtime (`rtc`, max_delay 8), both `metaworld_cpu` with ManiFlow's objective
 # (velocity, so that rtc-guided applies), chunks of 20 (19 from the observation on, 8 per

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Real-time chunking table (issue 28, docs/BENCHMARKS.md "Real-time chunking"): per task, a
+# Real-time chunking table (issue 28, docs/notes/realtime.md "Real-time chunking"): per task, a
 # plain policy (`base`) and one trained with train.realtime (`rtc`), each evaluated with 50
 # episodes per execution mode and delay.
 #   sim:push : policy.horizon 20, 8 actions per cycle, 120 epochs, max_delay 8, delays 2 4 8,

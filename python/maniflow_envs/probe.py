@@ -20,7 +20,7 @@ action on the expert's (1: follows the expert fully; 0: the same action whatever
 position). A policy that reads the object in one axis but not another shows it here before any
 rollout: on MetaWorld hammer, for instance, a policy can follow x (correlation 0.9) and not the
 depth y (0.3, slope 0.5), and then succeeds only where the hammer lies near the demonstrations'
-mean depth (docs/BENCHMARKS.md).
+mean depth (docs/notes/metaworld.md, "Hammer: the policy follows the hammer in x, not in depth").
 """
 
 from __future__ import annotations

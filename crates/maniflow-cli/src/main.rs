@@ -55,8 +55,8 @@ enum Command {
 /// Keeps glibc's allocator from returning the training step's large buffers to the system after
 /// every step (and faulting them back in at the next): buffers up to 256 MiB come from the heap,
 /// which grows in 256 MiB steps and is trimmed only past 1 GiB free. Measured on the `small`
-/// training step: 15% faster, peak RSS +5% (docs/BENCHMARKS.md); mimalloc, when built in, does
-/// its own.
+/// training step: 15% faster, peak RSS +5% (docs/notes/speed.md); mimalloc, when built in,
+/// does its own.
 #[cfg(all(target_os = "linux", target_env = "gnu", not(feature = "mimalloc")))]
 fn tune_allocator() {
     for (param, value) in [

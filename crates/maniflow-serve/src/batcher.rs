@@ -31,8 +31,8 @@ use crate::metrics::Metrics;
 pub struct BatchConfig {
     /// Most requests in one forward pass. On the CPU a batch costs about as much per request as
     /// one request alone, so a big batch only makes its requests wait for each other: 8 keeps
-    /// the 64-client p99 under 100 ms at the same throughput as 64 (docs/BENCHMARKS.md, "Batch
-    /// size and tail latency").
+    /// the 64-client p99 under 100 ms at the same throughput as 64 (docs/notes/server.md,
+    /// "Batch size and tail latency").
     pub max_batch: usize,
     /// How long the first request of a batch waits for others. It waits only while fewer
     /// requests are gathered than connections are open: a lone client never waits.

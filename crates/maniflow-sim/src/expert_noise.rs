@@ -6,8 +6,8 @@
 //! predict every action from the observation alone. Human demonstrations are not: the same
 //! scene is solved along slightly different paths, and where the hand is heading is seen in the
 //! last actions better than in the observation. This is what real-time chunking's committed
-//! prefix carries (docs/BENCHMARKS.md, "Real-time chunking"), and `maniflow demos --action-noise`
-//! records it.
+//! prefix carries (docs/notes/realtime.md, "Real-time chunking"), and `maniflow demos
+//! --action-noise` records it.
 
 use rand::rngs::StdRng;
 use rand::SeedableRng;

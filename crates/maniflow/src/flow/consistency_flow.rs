@@ -10,7 +10,7 @@
 //! average velocity (`u = (out - x_t) / (1 - t)`): flow rows regress x1 itself, consistency rows
 //! the teacher's `x1_hat` (its output, or `x_t1 = x1` where `t1 = 1`), and sampling follows the
 //! implied velocity. The same targets, weighted by `(1 - t)^2`: at high noise a regression
-//! target, which makes DiT-X read the object's position (docs/BENCHMARKS.md, issue 12).
+//! target, which makes DiT-X read the object's position (docs/notes/metaworld.md, issue 12).
 
 use burn::module::Module;
 use burn::tensor::Tensor;

@@ -51,7 +51,7 @@ pub struct EncoderConfig {
     /// FPS-`context_points` selection), and the max over all their PointNet features, with the
     /// proprioception feature, is appended as one token (DP3's global feature). Point tokens
     /// chosen by FPS change order and position from frame to frame; the pooled token does not
-    /// (see docs/BENCHMARKS.md, MetaWorld diagnosis).
+    /// (see docs/notes/metaworld.md, MetaWorld diagnosis).
     pub global_points: usize,
     /// Every point is a token (ManiFlow, the default); `false` is DP3's encoder: the PointNet
     /// features of the step's `context_points` points are max-pooled, then projected, into one

@@ -144,7 +144,7 @@ pub fn save(
         };
         // The networks go through burn-store, which streams each parameter to the file: about 3x
         // faster and 0.7 GB lighter at peak than collecting host copies first (paper config,
-        // docs/BENCHMARKS.md "Checkpoint weight files"). The tensor names are the same, and
+        // docs/notes/speed.md "Checkpoint weight files"). The tensor names are the same, and
         // loading keeps `read_safetensors` (bounded reads, errors naming file and tensor).
         let save_net = |name: &str, net: &PolicyNet, kind: &str| -> Result<()> {
             let p = tmp.join(name);

@@ -6,9 +6,9 @@
 //! Why not uniform in `0..=max_delay`: position i of the chunk is trained only in windows with
 //! d <= i, so a uniform draw trains the first actions (those a robot runs at the start of an
 //! episode and in synchronous execution) on a 1 / (max_delay + 1) share of the windows. On
-//! `sim:push` with `max_delay = 8` that cost 26 points of success at delay 0 (docs/BENCHMARKS.md,
-//! "Real-time chunking"); half the windows without a prefix keeps every position trained on at
-//! least half of them.
+//! `sim:push` with `max_delay = 8` that cost 26 points of success at delay 0
+//! (docs/notes/realtime.md, "Real-time chunking"); half the windows without a prefix keeps every
+//! position trained on at least half of them.
 //! At inference the actions that will run while the policy computes go in there, and 1 or 2
 //! steps produce a chunk that continues them (see [`crate::policy::realtime`]).
 

@@ -32,12 +32,13 @@ pub struct DitxConfig {
     /// Initialisation of the observation-token embedding `vis_cond_obs_emb`: `normal` is the
     /// reference's N(0, 0.02); `xavier` starts with unit-scale context tokens, so that the
     /// cross-attention can tell tokens apart from the first step (an option, see
-    /// docs/BENCHMARKS.md, MetaWorld diagnosis).
+    /// docs/notes/metaworld.md, MetaWorld diagnosis).
     pub context_init: ContextInit,
     /// Also feed the pooled observation token of each step (`encoder.global_points`, or the
     /// one token of DP3's pooled encoder, `encoder.pointwise = false`) into the
     /// condition c of every block, FiLM-style as DP3 conditions its U-Net, instead of only as
-    /// one context token among many (an option, see docs/BENCHMARKS.md, MetaWorld diagnosis).
+    /// one context token among many (an option, see docs/notes/metaworld.md, MetaWorld
+    /// diagnosis).
     pub global_cond: bool,
     /// Which transformer block (the paper's ablation "DiT-X vs DiT vs MDT"): `ditx` (the
     /// paper's: AdaLN-Zero modulates self-attention, cross-attention and MLP), `mdt` (plain
