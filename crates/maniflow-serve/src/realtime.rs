@@ -4,7 +4,7 @@
 //! takes over (`delay`), and how the chunk continues them (`realtime`: `rtc-trained` or
 //! `rtc-guided`; by default the first the metadata's `realtime_modes` lists).
 
-use maniflow::policy::{Committed, RealtimeMode};
+use maniflow::policy::{Committed, RealtimeLimits, RealtimeMode};
 use maniflow::weights::HostTensor;
 use maniflow::Policy;
 use rmpv::Value;
@@ -12,46 +12,39 @@ use rmpv::Value;
 use crate::wire::{self, NdArray, WireError};
 
 /// What the served policy accepts of a committed prefix (kept beside the policy so that a
-/// request is checked without its lock).
+/// request is checked without its lock): the library's [`RealtimeLimits`], which also checks
+/// the policy's own callers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RealtimeSchema {
-    /// The modes the policy supports, `rtc-trained` first.
-    pub modes: Vec<RealtimeMode>,
-    /// The longest delay of `rtc-trained` (`train.realtime.max_delay`).
-    pub max_delay: Option<usize>,
-    /// Actions a chunk holds from the observation's time on: the longest `prev_actions`.
-    pub chunk_length: usize,
-    /// Action dimension.
-    pub action_dim: usize,
+    /// The modes, the trained delay and the sizes.
+    pub limits: RealtimeLimits,
 }
 
 impl RealtimeSchema {
     /// What `policy` accepts.
     pub fn of(policy: &Policy) -> Self {
-        let p = &policy.config.policy;
         Self {
-            modes: policy.realtime_modes(),
-            max_delay: policy.trained_delay(),
-            chunk_length: p.horizon - p.n_obs_steps + 1,
-            action_dim: p.action_dim,
+            limits: policy.realtime_limits(),
         }
     }
 
     /// The metadata entries: `realtime_modes` and `max_delay` (nil when not trained for it).
     pub fn metadata(&self) -> Vec<(Value, Value)> {
+        let l = &self.limits;
         vec![
             (
                 "realtime_modes".into(),
-                Value::Array(self.modes.iter().map(|m| m.name().into()).collect()),
+                Value::Array(l.modes.iter().map(|m| m.name().into()).collect()),
             ),
             (
                 "max_delay".into(),
-                self.max_delay.map_or(Value::Nil, |d| (d as i64).into()),
+                l.max_delay.map_or(Value::Nil, |d| (d as i64).into()),
             ),
         ]
     }
 
-    /// The committed prefix of `req`, if it carries one, checked against this schema: every
+    /// The committed prefix of `req`, if it carries one (`prev_actions` as `[len, action_dim]`
+    /// or `[1, len, action_dim]`, with `delay`), checked by [`RealtimeLimits::check`]: every
     /// problem is an error naming `prev_actions`, `delay` or `realtime`.
     pub fn committed(&self, req: &[(String, Value)]) -> Result<Option<Committed>, WireError> {
         let bad = |key: &str, reason: String| WireError::BadArray {
@@ -79,7 +72,8 @@ impl RealtimeSchema {
             }
             (Some(a), Some(d)) => (a, d),
         };
-        if self.modes.is_empty() {
+        let modes = &self.limits.modes;
+        if modes.is_empty() {
             return Err(bad(
                 "prev_actions",
                 "this server's policy supports no real-time mode (metadata `realtime_modes` is \
@@ -89,72 +83,39 @@ impl RealtimeSchema {
             ));
         }
         let mode = match wire::get(req, "realtime") {
-            None | Some(Value::Nil) => self.modes[0],
+            None | Some(Value::Nil) => modes[0],
             Some(Value::String(s)) => {
                 let name = s.as_str().unwrap_or("");
-                match RealtimeMode::parse(name).filter(|m| self.modes.contains(m)) {
-                    Some(m) => m,
-                    None => {
-                        let names: Vec<&str> = self.modes.iter().map(|m| m.name()).collect();
-                        return Err(bad(
-                            "realtime",
-                            format!(
-                                "`{name}` is not a real-time mode of this policy; it supports \
-                                 [{}] (metadata `realtime_modes`)",
-                                names.join(", ")
-                            ),
-                        ));
-                    }
-                }
+                RealtimeMode::parse(name).ok_or_else(|| {
+                    bad(
+                        "realtime",
+                        format!("`{name}` is not a real-time mode (rtc-trained or rtc-guided)"),
+                    )
+                })?
             }
             Some(other) => return Err(bad("realtime", format!("expected a string, got {other}"))),
         };
         let arr = NdArray::from_value(actions, "prev_actions")?;
-        let (c, a) = (self.chunk_length, self.action_dim);
-        let len = match arr.shape[..] {
-            [len, d] | [1, len, d] if d == a && (1..=c).contains(&len) => len,
-            _ => {
-                return Err(bad(
-                    "prev_actions",
-                    format!(
-                        "has shape {:?}; expected [len, {a}] or [1, len, {a}] with len in 1..={c} \
-                         (the rest of the previous chunk from the observation's time on; a chunk \
-                         holds {c} actions from there, metadata `chunk_length`)",
-                        arr.shape
-                    ),
-                ))
-            }
+        let sent = arr.shape.clone();
+        let shape = match arr.shape[..] {
+            [len, d] => vec![1, len, d],
+            _ => arr.shape.clone(),
         };
-        let data = arr.to_f32("prev_actions")?;
-        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-            return Err(bad(
-                "prev_actions",
-                format!("value {i} is {}; committed actions must be finite", data[i]),
-            ));
-        }
-        let delay = delay.min(usize::MAX as u64) as usize;
-        if delay > len {
-            return Err(bad(
-                "delay",
-                format!("{delay} exceeds the {len} actions sent in prev_actions"),
-            ));
-        }
-        if let (RealtimeMode::Trained, Some(max)) = (mode, self.max_delay) {
-            if delay > max {
-                return Err(bad(
-                    "delay",
-                    format!(
-                        "{delay} control steps exceed the trained maximum (metadata `max_delay`: \
-                         {max})"
-                    ),
-                ));
-            }
-        }
-        Ok(Some(Committed {
-            actions: HostTensor::new(vec![1, len, a], data),
-            delay,
+        let committed = Committed {
+            actions: HostTensor::new(shape, arr.to_f32("prev_actions")?),
+            delay: delay.min(usize::MAX as u64) as usize,
             mode,
-        }))
+        };
+        self.limits.check(&committed, 1).map_err(|e| match e {
+            maniflow::Error::Config { key, reason } => bad(&key, reason),
+            maniflow::Error::Shape { name, expected, .. } => bad(
+                &name,
+                format!("has shape {sent:?}; expected [len, action_dim] or {expected}"),
+            ),
+            maniflow::Error::NonFinite { name, reason } => bad(&name, reason),
+            other => bad("prev_actions", other.to_string()),
+        })?;
+        Ok(Some(committed))
     }
 }
 
@@ -164,10 +125,12 @@ mod tests {
 
     fn schema(modes: Vec<RealtimeMode>) -> RealtimeSchema {
         RealtimeSchema {
-            modes,
-            max_delay: Some(3),
-            chunk_length: 6,
-            action_dim: 2,
+            limits: RealtimeLimits {
+                modes,
+                max_delay: Some(3),
+                chunk_length: 6,
+                action_dim: 2,
+            },
         }
     }
 
@@ -218,7 +181,10 @@ mod tests {
             &s,
             vec![("prev_actions", acts(&[4, 3], 0.0)), ("delay", 1.into())],
         );
-        assert!(e.contains("prev_actions") && e.contains("[len, 2]"), "{e}");
+        assert!(
+            e.contains("prev_actions") && e.contains("[1, 1..=6, 2]"),
+            "{e}"
+        );
         let e = err(
             &s,
             vec![
@@ -236,7 +202,7 @@ mod tests {
             &s,
             vec![("prev_actions", acts(&[2, 2], 0.0)), ("delay", 3.into())],
         );
-        assert!(e.contains("delay") && e.contains("2 actions"), "{e}");
+        assert!(e.contains("delay") && e.contains("2 committed actions"), "{e}");
         let e = err(&s, vec![("delay", 1.into())]);
         assert!(e.contains("prev_actions") && e.contains("missing"), "{e}");
         let e = err(&s, vec![("prev_actions", acts(&[4, 2], 0.0))]);
@@ -250,6 +216,17 @@ mod tests {
             ],
         );
         assert!(e.contains("realtime") && e.contains("telepathy"), "{e}");
+        // A mode the policy does not list.
+        let trained_only = schema(vec![RealtimeMode::Trained]);
+        let e = err(
+            &trained_only,
+            vec![
+                ("prev_actions", acts(&[4, 2], 0.0)),
+                ("delay", 1.into()),
+                ("realtime", "rtc-guided".into()),
+            ],
+        );
+        assert!(e.contains("realtime") && e.contains("[rtc-trained]"), "{e}");
         let untrained = schema(vec![]);
         let e = err(
             &untrained,

@@ -16,7 +16,7 @@ use rand_distr::{Distribution, StandardNormal};
 
 pub use self::engine::{InferencePath, PolicyEngine};
 pub use self::net::PolicyNet;
-pub use self::realtime::{Committed, RealtimeMode};
+pub use self::realtime::{Committed, RealtimeLimits, RealtimeMode};
 use crate::config::Config;
 use crate::data::Normalizer;
 pub use crate::encoders::FeatureTensors;

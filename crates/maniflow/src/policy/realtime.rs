@@ -60,6 +60,92 @@ pub struct Committed {
     pub mode: RealtimeMode,
 }
 
+/// The committed prefixes a policy accepts ([`Policy::realtime_limits`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RealtimeLimits {
+    /// The modes the policy supports, `rtc-trained` first.
+    pub modes: Vec<RealtimeMode>,
+    /// The longest delay of `rtc-trained` (`train.realtime.max_delay`).
+    pub max_delay: Option<usize>,
+    /// Actions a chunk holds from the observation's time on: the longest committed prefix.
+    pub chunk_length: usize,
+    /// Action dimension.
+    pub action_dim: usize,
+}
+
+impl RealtimeLimits {
+    /// Checks the committed actions of a batch of `batch` rows: shape `[batch, 1..=chunk_length,
+    /// action_dim]`, finite values, a delay within them, a supported mode and, for
+    /// `rtc-trained`, a delay within the trained maximum. Errors name `prev_actions`, `delay`
+    /// or `realtime`.
+    pub fn check(&self, committed: &Committed, batch: usize) -> Result<()> {
+        let (chunk, dim) = (self.chunk_length, self.action_dim);
+        let a = &committed.actions;
+        let shape_ok = a.shape.len() == 3
+            && a.shape[0] == batch
+            && a.shape[2] == dim
+            && (1..=chunk).contains(&a.shape[1]);
+        if !shape_ok {
+            return Err(Error::Shape {
+                name: "prev_actions".into(),
+                expected: format!(
+                    "[{batch}, 1..={chunk}, {dim}] (the rest of the previous chunk from the \
+                     observation's time on: at most the {chunk} actions a chunk holds from \
+                     there, metadata `chunk_length`, of action dimension {dim})"
+                ),
+                got: a.shape.clone(),
+            });
+        }
+        if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                name: "prev_actions".into(),
+                reason: format!(
+                    "value {i} is {}; committed actions must be finite",
+                    a.data[i]
+                ),
+            });
+        }
+        if committed.delay > a.shape[1] {
+            return Err(Error::config(
+                "delay",
+                format!(
+                    "{} exceeds the {} committed actions sent in prev_actions",
+                    committed.delay, a.shape[1]
+                ),
+            ));
+        }
+        if !self.modes.contains(&committed.mode) {
+            return Err(Error::config(
+                "realtime",
+                format!("`{}`: {}", committed.mode.name(), self.supported()),
+            ));
+        }
+        self.check_delay(committed.mode, committed.delay)
+    }
+
+    /// A delay beyond the trained maximum of `rtc-trained`, naming `delay`.
+    pub fn check_delay(&self, mode: RealtimeMode, delay: usize) -> Result<()> {
+        match (mode, self.max_delay) {
+            (RealtimeMode::Trained, Some(max)) if delay > max => Err(Error::config(
+                "delay",
+                format!(
+                    "{delay} control steps exceed the trained maximum \
+                     train.realtime.max_delay = {max} (metadata `max_delay`)"
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    fn supported(&self) -> String {
+        let names: Vec<&str> = self.modes.iter().map(|m| m.name()).collect();
+        format!(
+            "this policy supports [{}] (metadata `realtime_modes`)",
+            names.join(", ")
+        )
+    }
+}
+
 /// Where the committed actions go in the network's chunk, in normalised units: a committed
 /// prefix for a network trained with one (`rtc-trained`), or guidance towards them
 /// (`rtc-guided`); exactly one is set.
@@ -93,52 +179,31 @@ impl Policy {
         )
     }
 
+    /// What this policy accepts of a committed prefix, as plain values (a server checks
+    /// requests against them without holding the policy).
+    pub fn realtime_limits(&self) -> RealtimeLimits {
+        let p = &self.config.policy;
+        RealtimeLimits {
+            modes: self.realtime_modes(),
+            max_delay: self.trained_delay(),
+            chunk_length: p.horizon - (p.n_obs_steps - 1),
+            action_dim: p.action_dim,
+        }
+    }
+
     /// Checks `committed` against this policy and a batch of `batch` rows, naming the field at
     /// fault (`prev_actions`, `delay`, `realtime`).
     pub fn check_committed(&self, committed: &Committed, batch: usize) -> Result<()> {
-        let p = &self.config.policy;
-        let chunk = p.horizon - (p.n_obs_steps - 1);
-        let a = &committed.actions;
-        let shape_ok = a.shape.len() == 3
-            && a.shape[0] == batch
-            && a.shape[2] == p.action_dim
-            && (1..=chunk).contains(&a.shape[1]);
-        if !shape_ok {
-            return Err(Error::Shape {
-                name: "prev_actions".into(),
-                expected: format!(
-                    "[{batch}, 1..={chunk}, {}] (the rest of the previous chunk from the \
-                     observation's time on: at most the {chunk} actions a chunk holds from \
-                     there, of action dimension {})",
-                    p.action_dim, p.action_dim
-                ),
-                got: a.shape.clone(),
-            });
-        }
-        if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
-            return Err(Error::NonFinite {
-                name: "prev_actions".into(),
-                reason: format!("value {i} is {}", a.data[i]),
-            });
-        }
-        if committed.delay > a.shape[1] {
-            return Err(Error::config(
-                "delay",
-                format!(
-                    "{} exceeds the {} committed actions sent in prev_actions",
-                    committed.delay, a.shape[1]
-                ),
-            ));
-        }
-        self.check_realtime(committed.mode, committed.delay)
+        self.check_realtime(committed.mode, committed.delay)?;
+        self.realtime_limits().check(committed, batch)
     }
 
     /// Whether this policy can continue `delay` committed actions in `mode`, naming
     /// `realtime` (a mode it does not support, and why) or `delay` (beyond the trained
     /// maximum).
     pub fn check_realtime(&self, mode: RealtimeMode, delay: usize) -> Result<()> {
-        let supported = self.realtime_modes();
-        if !supported.contains(&mode) {
+        let limits = self.realtime_limits();
+        if !limits.modes.contains(&mode) {
             let why = match mode {
                 RealtimeMode::Trained => {
                     "this checkpoint was not trained with train.realtime".to_string()
@@ -153,28 +218,12 @@ impl Policy {
                     self.inference
                 ),
             };
-            let names: Vec<&str> = supported.iter().map(|m| m.name()).collect();
             return Err(Error::config(
                 "realtime",
-                format!(
-                    "`{}`: {why}; this policy supports [{}]",
-                    mode.name(),
-                    names.join(", ")
-                ),
+                format!("`{}`: {why}; {}", mode.name(), limits.supported()),
             ));
         }
-        if let (RealtimeMode::Trained, Some(max)) = (mode, self.trained_delay()) {
-            if delay > max {
-                return Err(Error::config(
-                    "delay",
-                    format!(
-                        "{delay} control steps exceed the trained maximum \
-                         train.realtime.max_delay = {max}"
-                    ),
-                ));
-            }
-        }
-        Ok(())
+        limits.check_delay(mode, delay)
     }
 
     /// The committed actions as the network reads them: normalised, placed in the chunk from
