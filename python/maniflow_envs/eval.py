@@ -180,6 +180,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "authors' MetaWorld instruction; sent when the server requires one or "
                         "when given)")
     p.add_argument("--quiet", action="store_true", help="no per-episode log lines")
+    p.add_argument("--record", default=None,
+                   help="write a Rerun recording (.rrd) of each of the first --record-episodes "
+                        "episodes into this folder (maniflow_envs.recording)")
+    p.add_argument("--record-episodes", type=int, default=3)
     p.add_argument("--execution", choices=("sync", "async", "rtc-guided", "rtc-trained"),
                    default="sync",
                    help="sync: the world waits for each policy call; async: it keeps executing "
@@ -220,6 +224,12 @@ def evaluate(args: argparse.Namespace) -> dict:
     mode, delay = getattr(args, "execution", "sync"), getattr(args, "delay", 0)
     smooth = Smoothness()
     plan = None
+    recorder = None
+    if getattr(args, "record", None):
+        from .recording import EpisodeRecorder
+        recorder = EpisodeRecorder(args.record, args.record_episodes, f"metaworld:{task}")
+        if recorder.error:
+            _log(f"warning: {recorder.error}; the evaluation runs and its report is written")
     t_start = time.perf_counter()
     try:
         for i in range(args.episodes):
@@ -247,6 +257,9 @@ def evaluate(args: argparse.Namespace) -> dict:
                 prompt = args.prompt
                 if prompt is None and server_metadata.get("requires_prompt"):
                     prompt = task
+                if recorder:
+                    recorder.episode_start(i, seed, prompt)
+                    recorder.observation(0, obs)
                 # The active chunk and the index of its next action; a chunk computed but not
                 # arrived yet, with the step it arrives at.
                 chunk, nxt, pending, executed = None, 0, None, []
@@ -276,6 +289,8 @@ def evaluate(args: argparse.Namespace) -> dict:
                             raise ServerError(f"server 'actions' has shape {list(actions.shape)}, expected [n>=1, 4]")
                         if not np.all(np.isfinite(actions)):
                             raise ServerError("server 'actions' contains NaN/inf")
+                        if recorder:
+                            recorder.policy_call(length, actions, latencies[-1])
                         start = plan.first_index(first)
                         if start == 0:
                             if executed:
@@ -289,12 +304,18 @@ def evaluate(args: argparse.Namespace) -> dict:
                     last = length + 1 >= args.max_steps
                     obs, _r, _term, _trunc, info = env.step(a, render=not last)
                     executed.append(a)
+                    if recorder:
+                        recorder.action(length, a, bool(info["success"]))
                     length += 1
                     if not last:
                         history.push(obs)
+                        if recorder:
+                            recorder.observation(length, obs)
                     if info["success"]:
                         success = True
                 smooth.episode(executed)
+                if recorder:
+                    recorder.episode_end(i, success, length, waited)
             per_episode.append({"seed": seed, "success": success, "length": length,
                                 "waited_steps": waited})
             k = sum(e["success"] for e in per_episode)
@@ -329,6 +350,10 @@ def evaluate(args: argparse.Namespace) -> dict:
         "per_episode": per_episode,
         "server_metadata": json_safe(server_metadata),
     }
+    if recorder:
+        report["recordings"] = [str(p) for p in recorder.recorded]
+        if recorder.error:
+            report["recording_error"] = recorder.error
     _log(f"total {time.perf_counter() - t_start:.1f} s")
     return report
 
@@ -363,6 +388,11 @@ def main(argv=None) -> int:
         return 2
     write_json(args.out, report)
     print(summary_line(report))
+    if report.get("recording_error"):
+        # The report is written; the recording is what failed.
+        print(f"error: {report['recording_error']} (the evaluation report was written to {args.out})",
+              file=sys.stderr)
+        return 3
     return 0
 
 

@@ -12,6 +12,7 @@ mod device;
 mod envs;
 mod metaworld;
 mod python;
+mod record;
 
 use clap::{Parser, Subcommand};
 

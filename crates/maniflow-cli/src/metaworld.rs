@@ -29,6 +29,8 @@ pub struct MetaWorldEvaluator {
     thread: Option<JoinHandle<()>>,
     /// How the client executes chunks (sync by default).
     execution: Realtime,
+    /// Where the client writes Rerun recordings, and of how many episodes.
+    recording: Option<(std::path::PathBuf, usize)>,
 }
 
 impl MetaWorldEvaluator {
@@ -58,12 +60,19 @@ impl MetaWorldEvaluator {
             stop,
             thread,
             execution: Realtime::default(),
+            recording: None,
         })
     }
 
     /// Executes chunks as `execution` says from now on (the client's `--execution`, `--delay`).
     pub fn set_execution(&mut self, execution: Realtime) {
         self.execution = execution;
+    }
+
+    /// Records the first `episodes` episodes of each run into `dir` (the client's `--record`,
+    /// `maniflow_envs.recording`), or nothing.
+    pub fn set_recording(&mut self, recording: Option<(std::path::PathBuf, usize)>) {
+        self.recording = recording;
     }
 
     /// Serves `policy` with `steps` Euler steps from now on.
@@ -107,10 +116,23 @@ impl MetaWorldEvaluator {
                 self.execution.delay.to_string(),
             ]);
         }
-        crate::python::run_module("maniflow_envs.eval", &args)?;
+        if let Some((dir, episodes)) = &self.recording {
+            args.extend([
+                "--record".into(),
+                dir.display().to_string(),
+                "--record-episodes".into(),
+                episodes.to_string(),
+            ]);
+        }
+        let ran = crate::python::run_module("maniflow_envs.eval", &args);
         let text = std::fs::read_to_string(out)
-            .with_context(|| format!("reading the evaluation report {}", out.display()))?;
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", out.display()))
+            .with_context(|| format!("reading the evaluation report {}", out.display()));
+        let report: serde_json::Value = match (ran, text) {
+            (Ok(()), Ok(text)) => serde_json::from_str(&text)
+                .with_context(|| format!("parsing {}", out.display()))?,
+            (Err(e), _) | (Ok(()), Err(e)) => return Err(e),
+        };
+        Ok(report)
     }
 }
 

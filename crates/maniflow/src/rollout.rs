@@ -384,16 +384,119 @@ pub fn latency_stats(xs: &[f64]) -> Latency {
     }
 }
 
+/// What a rollout shows as it runs: each episode's observations, policy calls and executed
+/// actions, in order (for recordings and progress lines). Every method defaults to ignoring
+/// what it is given; `()` ignores everything. An observer cannot stop the rollout: one that
+/// can fail (a recording) keeps its error for later, so that the evaluation is not lost.
+pub trait RolloutObserver {
+    /// Episode `index` starts from `seed`; `instruction` is the environment's, if it has one.
+    fn episode_start(&mut self, index: usize, seed: u64, instruction: Option<&str>) {
+        let _ = (index, seed, instruction);
+    }
+    /// The observation at control step `step` (0: after the reset; `step`: after `step`
+    /// actions).
+    fn observation(&mut self, step: usize, obs: &EnvObs) {
+        let _ = (step, obs);
+    }
+    /// A policy call asked at control step `step` returned `chunk` (the actions from the
+    /// observation's time on, `[len][action_dim]`) after `latency_ms`.
+    fn policy_call(&mut self, step: usize, chunk: &[Vec<f32>], latency_ms: f64) {
+        let _ = (step, chunk, latency_ms);
+    }
+    /// `action` was executed at control step `step`; `success`: the task is solved after it.
+    fn action(&mut self, step: usize, action: &[f32], success: bool) {
+        let _ = (step, action, success);
+    }
+    /// Episode `index` ended with `result`.
+    fn episode_end(&mut self, index: usize, result: &EpisodeResult) {
+        let _ = (index, result);
+    }
+}
+
+impl RolloutObserver for () {}
+
+/// The observer behind the reference.
+impl<T: RolloutObserver + ?Sized> RolloutObserver for &mut T {
+    fn episode_start(&mut self, index: usize, seed: u64, instruction: Option<&str>) {
+        (**self).episode_start(index, seed, instruction);
+    }
+    fn observation(&mut self, step: usize, obs: &EnvObs) {
+        (**self).observation(step, obs);
+    }
+    fn policy_call(&mut self, step: usize, chunk: &[Vec<f32>], latency_ms: f64) {
+        (**self).policy_call(step, chunk, latency_ms);
+    }
+    fn action(&mut self, step: usize, action: &[f32], success: bool) {
+        (**self).action(step, action, success);
+    }
+    fn episode_end(&mut self, index: usize, result: &EpisodeResult) {
+        (**self).episode_end(index, result);
+    }
+}
+
+/// The observer, if there is one.
+impl<T: RolloutObserver> RolloutObserver for Option<T> {
+    fn episode_start(&mut self, index: usize, seed: u64, instruction: Option<&str>) {
+        if let Some(o) = self {
+            o.episode_start(index, seed, instruction);
+        }
+    }
+    fn observation(&mut self, step: usize, obs: &EnvObs) {
+        if let Some(o) = self {
+            o.observation(step, obs);
+        }
+    }
+    fn policy_call(&mut self, step: usize, chunk: &[Vec<f32>], latency_ms: f64) {
+        if let Some(o) = self {
+            o.policy_call(step, chunk, latency_ms);
+        }
+    }
+    fn action(&mut self, step: usize, action: &[f32], success: bool) {
+        if let Some(o) = self {
+            o.action(step, action, success);
+        }
+    }
+    fn episode_end(&mut self, index: usize, result: &EpisodeResult) {
+        if let Some(o) = self {
+            o.episode_end(index, result);
+        }
+    }
+}
+
+/// Both observers, the first first.
+impl<A: RolloutObserver, B: RolloutObserver> RolloutObserver for (A, B) {
+    fn episode_start(&mut self, index: usize, seed: u64, instruction: Option<&str>) {
+        self.0.episode_start(index, seed, instruction);
+        self.1.episode_start(index, seed, instruction);
+    }
+    fn observation(&mut self, step: usize, obs: &EnvObs) {
+        self.0.observation(step, obs);
+        self.1.observation(step, obs);
+    }
+    fn policy_call(&mut self, step: usize, chunk: &[Vec<f32>], latency_ms: f64) {
+        self.0.policy_call(step, chunk, latency_ms);
+        self.1.policy_call(step, chunk, latency_ms);
+    }
+    fn action(&mut self, step: usize, action: &[f32], success: bool) {
+        self.0.action(step, action, success);
+        self.1.action(step, action, success);
+    }
+    fn episode_end(&mut self, index: usize, result: &EpisodeResult) {
+        self.0.episode_end(index, result);
+        self.1.episode_end(index, result);
+    }
+}
+
 /// Runs `settings.episodes` closed-loop episodes: keeps the observation history, executes
 /// each predicted chunk as `settings.execution` says (the world waiting for every call, or
 /// moving on while the policy computes: [`execution`]), re-plans, stops at success, failure or
-/// the length limit. `on_episode` sees each result as it finishes.
+/// the length limit. `observer` sees every observation, call and action as they happen.
 pub fn evaluate(
     env: &mut dyn Env,
     policy: &Policy,
     settings: &EvalSettings,
     device: &Device,
-    on_episode: &mut dyn FnMut(usize, &EpisodeResult),
+    observer: &mut dyn RolloutObserver,
 ) -> Result<EvalReport> {
     let spec = env.spec();
     check_compatible(&spec, policy)?;
@@ -415,6 +518,8 @@ pub fn evaluate(
         let seed = settings.seed + i as u64;
         let first = env.reset(seed);
         check_frame(&first, None, &spec)?;
+        observer.episode_start(i, seed, env.instruction().as_deref());
+        observer.observation(0, &first);
         history.reset(first);
         // Features sent as text get the episode's instruction.
         let mut texts = Vec::new();
@@ -473,7 +578,8 @@ pub fn evaluate(
                     seed.wrapping_mul(1_000_003).wrapping_add(length as u64),
                     device,
                 )?;
-                latencies.push(t0.elapsed().as_secs_f64() * 1e3);
+                let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
+                latencies.push(latency_ms);
                 waited += plan.waits(first_call);
                 // The actions from the observation's time on.
                 let new: Vec<Vec<f32>> = pred
@@ -483,6 +589,7 @@ pub fn evaluate(
                     .skip(p.n_obs_steps - 1)
                     .map(|c| c.to_vec())
                     .collect();
+                observer.policy_call(length, &new, latency_ms);
                 let start = plan.first_index(first_call);
                 if start == 0 {
                     if let Some(last) = executed.last() {
@@ -498,9 +605,11 @@ pub fn evaluate(
             let action = chunk[next].clone();
             next += 1;
             let step = env.step(&action);
+            observer.action(length, &action, step.success);
             executed.push(action);
             length += 1;
             check_frame(&step.obs, history.latest(), &spec)?;
+            observer.observation(length, &step.obs);
             history.push(step.obs);
             if step.success {
                 success = true;
@@ -517,7 +626,7 @@ pub fn evaluate(
             length,
             waited_steps: waited,
         };
-        on_episode(i, &r);
+        observer.episode_end(i, &r);
         results.push(r);
     }
     let successes = results.iter().filter(|r| r.success).count();
@@ -727,7 +836,7 @@ mod tests {
             execution,
         };
         let report =
-            evaluate(&mut env, policy, &settings, &Device::flex(), &mut |_, _| {}).unwrap();
+            evaluate(&mut env, policy, &settings, &Device::flex(), &mut ()).unwrap();
         (report, env)
     }
 
@@ -827,11 +936,64 @@ mod tests {
             &policy,
             &settings,
             &Device::flex(),
-            &mut |_, _| {},
+            &mut (),
         )
         .unwrap_err()
         .to_string();
         assert!(e.contains("`delay`") && e.contains("at least 8"), "{e}");
+    }
+
+    /// Issue 29: an observer sees every observation, call and executed action of the episode,
+    /// in order: what a recording logs.
+    #[test]
+    fn an_observer_sees_every_step_of_the_episode() {
+        #[derive(Default)]
+        struct Seen {
+            starts: Vec<(usize, u64)>,
+            observations: Vec<usize>,
+            calls: Vec<(usize, usize)>,
+            actions: Vec<(usize, Vec<f32>)>,
+            ends: Vec<EpisodeResult>,
+        }
+        impl RolloutObserver for Seen {
+            fn episode_start(&mut self, index: usize, seed: u64, _: Option<&str>) {
+                self.starts.push((index, seed));
+            }
+            fn observation(&mut self, step: usize, _: &EnvObs) {
+                self.observations.push(step);
+            }
+            fn policy_call(&mut self, step: usize, chunk: &[Vec<f32>], latency_ms: f64) {
+                assert!(latency_ms >= 0.0);
+                self.calls.push((step, chunk.len()));
+            }
+            fn action(&mut self, step: usize, action: &[f32], _: bool) {
+                self.actions.push((step, action.to_vec()));
+            }
+            fn episode_end(&mut self, _: usize, result: &EpisodeResult) {
+                self.ends.push(result.clone());
+            }
+        }
+        let policy = walker_policy();
+        let mut env = Walk::new();
+        let settings = EvalSettings {
+            episodes: 1,
+            seed: 7,
+            steps: 1,
+            max_steps: None,
+            execution: Execution::default(),
+        };
+        let mut seen = Seen::default();
+        let report = evaluate(&mut env, &policy, &settings, &Device::flex(), &mut seen).unwrap();
+        assert_eq!(seen.starts, vec![(0, 7)]);
+        assert_eq!(seen.ends, report.per_episode);
+        let len = report.per_episode[0].length;
+        assert_eq!(seen.observations, (0..=len).collect::<Vec<_>>());
+        // Calls every 3 steps, each with the 7 actions from the observation on.
+        assert_eq!(seen.calls.len(), report.policy_calls);
+        assert_eq!(seen.calls[..3], [(0, 7), (3, 7), (6, 7)]);
+        let executed: Vec<Vec<f32>> = seen.actions.iter().map(|(_, a)| a.clone()).collect();
+        assert_eq!(executed, env.actions);
+        assert!(seen.actions.iter().enumerate().all(|(i, (t, _))| *t == i));
     }
 
     /// `n_action_steps` may reach past the chunk from the observation on (8 of a horizon of 8

@@ -1,5 +1,5 @@
-//! `maniflow data`: inspect a dataset (in any format of `maniflow::data::source::SOURCES`), or
-//! write the synthetic demo dataset.
+//! `maniflow data`: inspect a dataset (in any format of `maniflow::data::source::SOURCES`),
+//! view its episodes as a Rerun recording, or write the synthetic demo dataset.
 
 use std::path::PathBuf;
 
@@ -14,6 +14,24 @@ pub enum Command {
     Inspect {
         /// The `.zarr` folder.
         path: PathBuf,
+    },
+    /// Write episodes of a dataset as one Rerun recording (`.rrd`): every array per frame
+    /// (point clouds in 3-D with their colours, images, state and actions as plots), the
+    /// actions also in 3-D where the environment's action space allows, the instructions.
+    View {
+        /// The dataset folder.
+        path: PathBuf,
+        /// The recording to write (`.rrd`).
+        #[arg(long)]
+        out: PathBuf,
+        /// Episodes to write, e.g. `0,3,7` (default: all).
+        #[arg(long, value_delimiter = ',')]
+        episodes: Vec<usize>,
+        /// The environment the dataset was recorded in, which says how actions move the end
+        /// effector (`sim:<task>`, `metaworld:<task>`; default: the dataset's `env` attribute,
+        /// else `sim:`).
+        #[arg(long)]
+        env: Option<String>,
     },
     /// Write the synthetic point-reaching dataset (a point cloud, the state and the velocity
     /// actions of a point moving to a goal; the tests and the `tiny` config use it).
@@ -40,6 +58,12 @@ pub enum Command {
 pub fn run(cmd: Command) -> Result<()> {
     match cmd {
         Command::Inspect { path } => inspect(&path),
+        Command::View {
+            path,
+            out,
+            episodes,
+            env,
+        } => crate::record::view_dataset(&path, &out, &episodes, env.as_deref()),
         Command::Synth {
             out,
             episodes,

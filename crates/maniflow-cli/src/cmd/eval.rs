@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use maniflow::rollout::execution::{delay_steps, Execution, ExecutionMode, MAX_DELAY};
-use maniflow::rollout::{evaluate, EvalReport, EvalSettings};
+use maniflow::rollout::{evaluate, EpisodeResult, EvalReport, EvalSettings, RolloutObserver};
 use maniflow::weights::write_atomic;
 use maniflow::Policy;
 
@@ -52,6 +52,9 @@ pub struct Args {
     /// Where the policy runs (`--inference`, `--device`).
     #[command(flatten)]
     pub runtime: super::Runtime,
+    /// Rerun recordings and GIFs of the first episodes (`--record`, `--record-episodes`).
+    #[command(flatten)]
+    pub recording: crate::record::RecordArgs,
 }
 
 impl Args {
@@ -125,29 +128,52 @@ impl Args {
     }
 }
 
-/// Evaluates `policy` in `env_name` and prints one line per episode when `verbose`.
+/// Prints one line per finished episode of `episodes`.
+pub struct EpisodeLines {
+    /// Episodes in the evaluation.
+    pub episodes: usize,
+}
+
+impl RolloutObserver for EpisodeLines {
+    fn episode_end(&mut self, i: usize, r: &EpisodeResult) {
+        eprintln!(
+            "  episode {:>3}/{}: seed {} {} after {} steps",
+            i + 1,
+            self.episodes,
+            r.seed,
+            if r.success { "success" } else { "failure" },
+            r.length
+        );
+    }
+}
+
+/// Evaluates `policy` in the built-in `env_name`; `observer` sees every step.
 pub fn run_eval(
     policy: &Policy,
     env_name: &str,
     settings: &EvalSettings,
     device: &burn::tensor::Device,
-    verbose: bool,
+    observer: &mut dyn RolloutObserver,
 ) -> Result<EvalReport> {
     // The simulator shows what the policy was trained on (images, or clouds with RGB or not).
     let mut env = crate::envs::make(env_name, crate::envs::view_for(policy))?;
-    let report = evaluate(env.as_mut(), policy, settings, device, &mut |i, r| {
-        if verbose {
-            eprintln!(
-                "  episode {:>3}/{}: seed {} {} after {} steps",
-                i + 1,
-                settings.episodes,
-                r.seed,
-                if r.success { "success" } else { "failure" },
-                r.length
-            );
-        }
-    })?;
-    Ok(report)
+    Ok(evaluate(env.as_mut(), policy, settings, device, observer)?)
+}
+
+/// The recording of an evaluation of `policy` in the built-in `env` into `dir` (see
+/// [`crate::record::Recording`]).
+fn recording(
+    args: &crate::record::RecordArgs,
+    dir: Option<std::path::PathBuf>,
+    env: &str,
+    policy: &Policy,
+) -> Result<Option<crate::record::Recording>> {
+    let args = crate::record::RecordArgs {
+        record: dir,
+        record_episodes: args.record_episodes,
+    };
+    let spec = crate::envs::make(env, crate::envs::view_for(policy))?.spec();
+    crate::record::Recording::start(&args, env, &spec)
 }
 
 /// `eval --env metaworld:<task>`: serves the checkpoint on a free loopback port and runs the
@@ -158,6 +184,12 @@ fn run_metaworld(args: &Args, task: &str) -> Result<()> {
     let (policy, steps) = args.acting_policy(execution)?;
     let mut evaluator = crate::metaworld::MetaWorldEvaluator::start(policy, steps, device)?;
     evaluator.set_execution(execution);
+    evaluator.set_recording(
+        args.recording
+            .record
+            .clone()
+            .map(|d| (d, args.recording.record_episodes)),
+    );
     let report = evaluator.run(task, args.episodes, args.seed, &args.out, false)?;
     println!(
         "metaworld:{task}: success rate {} over {} episodes ({steps} steps) -> {}",
@@ -199,6 +231,7 @@ fn run_tasks(args: &Args) -> Result<()> {
     }
     let mut metaworld = None;
     let mut tasks = Vec::new();
+    let mut recordings = Vec::new();
     for (env, &execution) in args.env.iter().zip(&executions) {
         let report = match env.strip_prefix("metaworld:") {
             Some(task) => {
@@ -211,19 +244,27 @@ fn run_tasks(args: &Args) -> Result<()> {
                     )?),
                 };
                 evaluator.set_execution(execution);
+                evaluator.set_recording(args.recording.record.as_ref().map(|d| {
+                    (d.join(env.replace(':', "_")), args.recording.record_episodes)
+                }));
                 let task_out = args.out.with_extension(format!("{task}.json"));
                 evaluator.run(task, args.episodes, args.seed, &task_out, true)?
             }
-            None => serde_json::to_value(
-                run_eval(
+            None => {
+                // Each task's recordings in a folder of its own, e.g. `DIR/sim_push`.
+                let dir = args.recording.record.as_ref().map(|d| d.join(env.replace(':', "_")));
+                let mut rec = recording(&args.recording, dir, env, &policy)?;
+                let report = run_eval(
                     &policy,
                     env,
                     &args.settings(steps, execution),
                     &device,
-                    false,
+                    &mut rec,
                 )
-                .with_context(|| format!("evaluating in {env}"))?,
-            )?,
+                .with_context(|| format!("evaluating in {env}"))?;
+                recordings.extend(rec);
+                serde_json::to_value(report)?
+            }
         };
         let field = |k: &str| report.get(k).cloned().unwrap_or(serde_json::Value::Null);
         let rate = field("success_rate").as_f64().unwrap_or(0.0);
@@ -271,6 +312,9 @@ fn run_tasks(args: &Args) -> Result<()> {
         100.0 * mean,
         args.out.display()
     );
+    for rec in recordings {
+        rec.finish()?;
+    }
     Ok(())
 }
 
@@ -291,7 +335,11 @@ pub fn run(args: Args) -> Result<()> {
     let execution = args.execution(&env)?;
     let (policy, steps) = args.acting_policy(execution)?;
     let settings = args.settings(steps, execution);
-    let report = run_eval(&policy, &env, &settings, &device, true)
+    let mut rec = recording(&args.recording, args.recording.record.clone(), &env, &policy)?;
+    let mut lines = EpisodeLines {
+        episodes: settings.episodes,
+    };
+    let report = run_eval(&policy, &env, &settings, &device, &mut (&mut lines, &mut rec))
         .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;
     write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
     let smooth = &report.smoothness;
@@ -319,5 +367,8 @@ pub fn run(args: Args) -> Result<()> {
         steps,
         args.out.display()
     );
+    if let Some(rec) = rec {
+        rec.finish()?;
+    }
     Ok(())
 }

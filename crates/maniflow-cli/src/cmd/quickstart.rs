@@ -166,7 +166,7 @@ pub fn run(args: Args) -> Result<()> {
             max_steps: None,
             execution: Default::default(),
         };
-        let report = super::eval::run_eval(&policy, env, &settings, &device, false)?;
+        let report = super::eval::run_eval(&policy, env, &settings, &device, &mut ())?;
         let file = args.out.join(format!(
             "eval_{task}_{}_{steps}.json",
             method.to_lowercase()

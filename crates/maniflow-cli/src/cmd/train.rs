@@ -228,7 +228,7 @@ pub fn periodic_evaluator(
         count += 1;
         let mut total = 0.0;
         for e in &envs {
-            let report = crate::cmd::eval::run_eval(policy, e, &settings, &device, false)
+            let report = crate::cmd::eval::run_eval(policy, e, &settings, &device, &mut ())
                 .map_err(&to_error)?;
             let name = format!(
                 "eval_{count:03}_steps{steps}_{}.json",
