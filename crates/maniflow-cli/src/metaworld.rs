@@ -128,8 +128,9 @@ impl MetaWorldEvaluator {
         let text = std::fs::read_to_string(out)
             .with_context(|| format!("reading the evaluation report {}", out.display()));
         let report: serde_json::Value = match (ran, text) {
-            (Ok(()), Ok(text)) => serde_json::from_str(&text)
-                .with_context(|| format!("parsing {}", out.display()))?,
+            (Ok(()), Ok(text)) => {
+                serde_json::from_str(&text).with_context(|| format!("parsing {}", out.display()))?
+            }
             (Err(e), _) | (Ok(()), Err(e)) => return Err(e),
         };
         Ok(report)

@@ -160,7 +160,10 @@ fn sim_gif(
 ) -> Result<()> {
     let mut sim = crate::envs::sim_task(env, crate::envs::SimView::Image(GIF_SIZE))?;
     let first = sim.reset(ep.seed);
-    let pos = |obs: &EnvObs| obs.get(maniflow::features::keys::AGENT_POS).map(|p| p.data.clone());
+    let pos = |obs: &EnvObs| {
+        obs.get(maniflow::features::keys::AGENT_POS)
+            .map(|p| p.data.clone())
+    };
     let mut frames = vec![image_bytes(&first)?];
     let mut path_seen = vec![pos(&first)];
     for a in &ep.actions {
@@ -203,7 +206,10 @@ pub fn view_dataset(data: &Path, out: &Path, episodes: &[usize], env: Option<&st
             .ok()
             .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
             .and_then(|v| v.get("env").and_then(|e| e.as_str()).map(str::to_string));
-        let env = env.map(str::to_string).or(recorded_in).unwrap_or("sim:".into());
+        let env = env
+            .map(str::to_string)
+            .or(recorded_in)
+            .unwrap_or("sim:".into());
         let space = maniflow_record::ActionSpace::for_env(&env);
         let frames = maniflow_record::record_dataset(&buffer, episodes, out, space)?;
         let n = if episodes.is_empty() {

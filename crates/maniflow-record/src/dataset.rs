@@ -57,10 +57,10 @@ pub fn record_dataset(
         std::fs::create_dir_all(parent).map_err(|e| io_err(parent, e))?;
     }
     let partial = out.with_extension("rrd.partial");
-    let rec = rerun::RecordingStreamBuilder::new("maniflow")
+    let rec = re_sdk::RecordingStreamBuilder::new("maniflow")
         .save(&partial)
         .map_err(|e| io_err(&partial, e))?;
-    let err = |e: rerun::RecordingStreamError| io_err(out, e);
+    let err = |e: re_sdk::RecordingStreamError| io_err(out, e);
     let mut frames = 0;
     for &k in &episodes {
         let range = buffer.episode_range(k);
@@ -68,7 +68,7 @@ pub fn record_dataset(
         if let Some(text) = buffer.instructions.get(k) {
             rec.log_static(
                 format!("{prefix}/instruction"),
-                &rerun::TextDocument::new(text.clone()),
+                &re_sdk_types::archetypes::TextDocument::new(text.clone()),
             )
             .map_err(err)?;
         }
@@ -88,7 +88,7 @@ pub fn record_dataset(
                 for (j, v) in a.iter().enumerate() {
                     rec.log(
                         format!("{prefix}/action/{j}"),
-                        &rerun::Scalars::single(*v as f64),
+                        &re_sdk_types::archetypes::Scalars::single(*v as f64),
                     )
                     .map_err(err)?;
                 }

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use maniflow::features::keys;
 use maniflow::rollout::{EnvObs, EnvSpec, EpisodeResult, RolloutObserver};
-use rerun::RecordingStream;
+use re_sdk::RecordingStream;
 
 use crate::frame::{log_path, log_tensor, ActionSpace, Shown};
 use crate::{io_err, RecordError, Result};
@@ -106,7 +106,10 @@ impl EpisodeRecorder {
     }
 
     /// Runs `f` on the current recording; the first error stops recording.
-    fn with(&mut self, f: impl FnOnce(&mut Current, &Path, &BTreeMap<String, Shown>, ActionSpace) -> Result<()>) {
+    fn with(
+        &mut self,
+        f: impl FnOnce(&mut Current, &Path, &BTreeMap<String, Shown>, ActionSpace) -> Result<()>,
+    ) {
         if self.error.is_some() {
             return;
         }
@@ -134,7 +137,7 @@ fn probe_writable(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-fn log_err(file: &Path) -> impl Fn(rerun::RecordingStreamError) -> RecordError + '_ {
+fn log_err(file: &Path) -> impl Fn(re_sdk::RecordingStreamError) -> RecordError + '_ {
     move |e| io_err(file, e)
 }
 
@@ -145,7 +148,7 @@ impl RolloutObserver for EpisodeRecorder {
         }
         let path = self.dir.join(format!("episode_{index:03}_seed_{seed}.rrd"));
         let partial = path.with_extension("rrd.partial");
-        let opened = rerun::RecordingStreamBuilder::new("maniflow")
+        let opened = re_sdk::RecordingStreamBuilder::new("maniflow")
             .recording_id(format!("{}-episode-{index}-seed-{seed}", self.env))
             .save(&partial)
             .map_err(|e| io_err(&partial, e));
@@ -171,11 +174,17 @@ impl RolloutObserver for EpisodeRecorder {
         self.with(|c, file, _, _| {
             let about = format!("{env}, episode {index}, seed {seed}");
             c.rec
-                .log_static("episode", &rerun::TextDocument::new(about))
+                .log_static(
+                    "episode",
+                    &re_sdk_types::archetypes::TextDocument::new(about),
+                )
                 .map_err(log_err(file))?;
             if let Some(text) = instruction {
                 c.rec
-                    .log_static("instruction", &rerun::TextDocument::new(text))
+                    .log_static(
+                        "instruction",
+                        &re_sdk_types::archetypes::TextDocument::new(text),
+                    )
                     .map_err(log_err(file))?;
             }
             Ok(())
@@ -201,7 +210,10 @@ impl RolloutObserver for EpisodeRecorder {
         self.with(|c, file, _, space| {
             c.rec.set_time_sequence("step", step as i64);
             c.rec
-                .log("policy/latency_ms", &rerun::Scalars::single(latency_ms))
+                .log(
+                    "policy/latency_ms",
+                    &re_sdk_types::archetypes::Scalars::single(latency_ms),
+                )
                 .map_err(log_err(file))?;
             let at = c.agent_pos.last().map(|p| p.as_slice());
             log_path(&c.rec, file, "policy/chunk", space, chunk, at)
@@ -213,7 +225,10 @@ impl RolloutObserver for EpisodeRecorder {
             c.rec.set_time_sequence("step", step as i64);
             for (i, v) in action.iter().enumerate() {
                 c.rec
-                    .log(format!("action/{i}"), &rerun::Scalars::single(*v as f64))
+                    .log(
+                        format!("action/{i}"),
+                        &re_sdk_types::archetypes::Scalars::single(*v as f64),
+                    )
                     .map_err(log_err(file))?;
             }
             let at = c.agent_pos.last().map(|p| p.as_slice());
@@ -221,7 +236,10 @@ impl RolloutObserver for EpisodeRecorder {
             // Success is a property of the state after the action.
             c.rec.set_time_sequence("step", step as i64 + 1);
             c.rec
-                .log("success", &rerun::Scalars::single(success as u8 as f64))
+                .log(
+                    "success",
+                    &re_sdk_types::archetypes::Scalars::single(success as u8 as f64),
+                )
                 .map_err(log_err(file))?;
             c.actions.push(action.to_vec());
             Ok(())
@@ -238,7 +256,10 @@ impl RolloutObserver for EpisodeRecorder {
         );
         self.with(|c, file, _, _| {
             c.rec
-                .log_static("result", &rerun::TextDocument::new(summary))
+                .log_static(
+                    "result",
+                    &re_sdk_types::archetypes::TextDocument::new(summary),
+                )
                 .map_err(log_err(file))?;
             c.rec.flush_blocking().map_err(|e| io_err(file, e))
         });
@@ -320,14 +341,20 @@ mod tests {
         let eps = rec.finish().unwrap();
         assert_eq!(eps.len(), 2);
         assert_eq!(eps[1].seed, 41);
-        assert_eq!(eps[0].actions, vec![vec![0.0, 0.0], vec![0.1, 0.0], vec![0.2, 0.0]]);
+        assert_eq!(
+            eps[0].actions,
+            vec![vec![0.0, 0.0], vec![0.1, 0.0], vec![0.2, 0.0]]
+        );
         assert_eq!(eps[0].agent_pos.len(), 4);
         let mut names: Vec<String> = std::fs::read_dir(dir.path().join("rec"))
             .unwrap()
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         names.sort();
-        assert_eq!(names, ["episode_000_seed_40.rrd", "episode_001_seed_41.rrd"]);
+        assert_eq!(
+            names,
+            ["episode_000_seed_40.rrd", "episode_001_seed_41.rrd"]
+        );
         // An .rrd file starts with Rerun's magic bytes.
         let bytes = std::fs::read(&eps[0].path).unwrap();
         assert_eq!(&bytes[..4], b"RRF2", "{:?}", &bytes[..8.min(bytes.len())]);
@@ -340,7 +367,10 @@ mod tests {
         std::fs::write(&file, b"x").unwrap();
         let mut rec = EpisodeRecorder::new(&file.join("rec"), 2, &spec());
         let e = rec.error().expect("an error").to_string();
-        assert!(e.contains("a-file") && e.contains("recording folder"), "{e}");
+        assert!(
+            e.contains("a-file") && e.contains("recording folder"),
+            "{e}"
+        );
         drive(&mut rec, 2);
         let e = rec.finish().unwrap_err().to_string();
         assert!(e.contains("a-file"), "{e}");

@@ -1,7 +1,7 @@
 //! One frame of one feature as Rerun shows it, and where actions take the end effector.
 
 use maniflow::weights::HostTensor;
-use rerun::RecordingStream;
+use re_sdk::RecordingStream;
 
 use crate::{RecordError, Result};
 
@@ -109,15 +109,18 @@ pub(crate) fn log_frame(
     let r = match shown {
         Shown::Vector => {
             for (i, v) in values.iter().enumerate() {
-                rec.log(format!("{path}/{i}"), &rerun::Scalars::single(*v as f64))
-                    .map_err(|e| crate::io_err(file, e))?;
+                rec.log(
+                    format!("{path}/{i}"),
+                    &re_sdk_types::archetypes::Scalars::single(*v as f64),
+                )
+                .map_err(|e| crate::io_err(file, e))?;
             }
             Ok(())
         }
         Shown::Cloud => {
             let c = shape[1];
             let xyz = values.chunks(c).map(|p| [p[0], p[1], p[2]]);
-            let mut points = rerun::Points3D::new(xyz).with_radii([0.004]);
+            let mut points = re_sdk_types::archetypes::Points3D::new(xyz).with_radii([0.004]);
             if c >= 6 {
                 let scale = if values.chunks(c).any(|p| p[3..6].iter().any(|v| *v > 1.0)) {
                     1.0
@@ -125,11 +128,9 @@ pub(crate) fn log_frame(
                     255.0
                 };
                 let byte = |v: f32| (v * scale).round().clamp(0.0, 255.0) as u8;
-                points = points.with_colors(
-                    values
-                        .chunks(c)
-                        .map(|p| rerun::Color::from_rgb(byte(p[3]), byte(p[4]), byte(p[5]))),
-                );
+                points = points.with_colors(values.chunks(c).map(|p| {
+                    re_sdk_types::components::Color::from_rgb(byte(p[3]), byte(p[4]), byte(p[5]))
+                }));
             }
             rec.log(path, &points)
         }
@@ -140,7 +141,10 @@ pub(crate) fn log_frame(
                 .collect();
             rec.log(
                 path,
-                &rerun::Image::from_rgb24(bytes, [shape[1] as u32, shape[0] as u32]),
+                &re_sdk_types::archetypes::Image::from_rgb24(
+                    bytes,
+                    [shape[1] as u32, shape[0] as u32],
+                ),
             )
         }
     };
@@ -172,9 +176,15 @@ pub(crate) fn log_path(
         return Ok(());
     };
     let r = if points.len() == 1 {
-        rec.log(path, &rerun::Points3D::new(points).with_radii([0.008]))
+        rec.log(
+            path,
+            &re_sdk_types::archetypes::Points3D::new(points).with_radii([0.008]),
+        )
     } else {
-        rec.log(path, &rerun::LineStrips3D::new([points]).with_radii([0.003]))
+        rec.log(
+            path,
+            &re_sdk_types::archetypes::LineStrips3D::new([points]).with_radii([0.003]),
+        )
     };
     r.map_err(|e| crate::io_err(file, e))
 }
@@ -205,7 +215,10 @@ mod tests {
             plane.path(&[vec![0.3, -0.1]], None),
             Some(vec![[0.3, -0.1, 0.02]])
         );
-        assert_eq!(ActionSpace::for_env("aloha:insertion").path(&[], None), None);
+        assert_eq!(
+            ActionSpace::for_env("aloha:insertion").path(&[], None),
+            None
+        );
     }
 
     #[test]

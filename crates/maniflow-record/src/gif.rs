@@ -34,7 +34,9 @@ pub fn write_gif(
     for px in frames {
         let mut frame = gif::Frame::from_rgb_speed(width, height, px, 10);
         frame.delay = (delay_ms / 10).min(u16::MAX as u32) as u16;
-        encoder.write_frame(&frame).map_err(|e| io_err(&partial, e))?;
+        encoder
+            .write_frame(&frame)
+            .map_err(|e| io_err(&partial, e))?;
     }
     drop(encoder);
     std::fs::rename(&partial, path).map_err(|e| io_err(path, e))
@@ -62,7 +64,9 @@ mod tests {
         assert_eq!(firsts, vec![vec![255, 0, 0], vec![0, 0, 255]]);
         // A frame of the wrong size is refused, naming the file, and nothing is written.
         let bad = dir.path().join("b.gif");
-        let e = write_gif(&bad, &[vec![0; 5]], 4, 3, 100).unwrap_err().to_string();
+        let e = write_gif(&bad, &[vec![0; 5]], 4, 3, 100)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("b.gif") && e.contains("36"), "{e}");
         assert!(!bad.exists());
     }

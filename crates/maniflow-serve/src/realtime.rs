@@ -202,7 +202,10 @@ mod tests {
             &s,
             vec![("prev_actions", acts(&[2, 2], 0.0)), ("delay", 3.into())],
         );
-        assert!(e.contains("delay") && e.contains("2 committed actions"), "{e}");
+        assert!(
+            e.contains("delay") && e.contains("2 committed actions"),
+            "{e}"
+        );
         let e = err(&s, vec![("delay", 1.into())]);
         assert!(e.contains("prev_actions") && e.contains("missing"), "{e}");
         let e = err(&s, vec![("prev_actions", acts(&[4, 2], 0.0))]);

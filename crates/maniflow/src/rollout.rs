@@ -835,8 +835,7 @@ mod tests {
             max_steps: None,
             execution,
         };
-        let report =
-            evaluate(&mut env, policy, &settings, &Device::flex(), &mut ()).unwrap();
+        let report = evaluate(&mut env, policy, &settings, &Device::flex(), &mut ()).unwrap();
         (report, env)
     }
 
@@ -931,15 +930,9 @@ mod tests {
                 delay: 4,
             },
         };
-        let e = evaluate(
-            &mut env,
-            &policy,
-            &settings,
-            &Device::flex(),
-            &mut (),
-        )
-        .unwrap_err()
-        .to_string();
+        let e = evaluate(&mut env, &policy, &settings, &Device::flex(), &mut ())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("`delay`") && e.contains("at least 8"), "{e}");
     }
 

@@ -245,14 +245,21 @@ fn run_tasks(args: &Args) -> Result<()> {
                 };
                 evaluator.set_execution(execution);
                 evaluator.set_recording(args.recording.record.as_ref().map(|d| {
-                    (d.join(env.replace(':', "_")), args.recording.record_episodes)
+                    (
+                        d.join(env.replace(':', "_")),
+                        args.recording.record_episodes,
+                    )
                 }));
                 let task_out = args.out.with_extension(format!("{task}.json"));
                 evaluator.run(task, args.episodes, args.seed, &task_out, true)?
             }
             None => {
                 // Each task's recordings in a folder of its own, e.g. `DIR/sim_push`.
-                let dir = args.recording.record.as_ref().map(|d| d.join(env.replace(':', "_")));
+                let dir = args
+                    .recording
+                    .record
+                    .as_ref()
+                    .map(|d| d.join(env.replace(':', "_")));
                 let mut rec = recording(&args.recording, dir, env, &policy)?;
                 let report = run_eval(
                     &policy,
@@ -335,12 +342,23 @@ pub fn run(args: Args) -> Result<()> {
     let execution = args.execution(&env)?;
     let (policy, steps) = args.acting_policy(execution)?;
     let settings = args.settings(steps, execution);
-    let mut rec = recording(&args.recording, args.recording.record.clone(), &env, &policy)?;
+    let mut rec = recording(
+        &args.recording,
+        args.recording.record.clone(),
+        &env,
+        &policy,
+    )?;
     let mut lines = EpisodeLines {
         episodes: settings.episodes,
     };
-    let report = run_eval(&policy, &env, &settings, &device, &mut (&mut lines, &mut rec))
-        .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;
+    let report = run_eval(
+        &policy,
+        &env,
+        &settings,
+        &device,
+        &mut (&mut lines, &mut rec),
+    )
+    .with_context(|| format!("evaluating {} in {env}", args.checkpoint.display()))?;
     write_atomic(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
     let smooth = &report.smoothness;
     println!(
