@@ -826,15 +826,20 @@ mod tests {
         Policy::new(config, normalizer, net)
     }
 
-    fn run(policy: &Policy, execution: Execution) -> (EvalReport, Walk) {
-        let mut env = Walk::new();
-        let settings = EvalSettings {
+    /// One 1-step episode from seed 7, executed as `execution` says.
+    fn one_episode(execution: Execution) -> EvalSettings {
+        EvalSettings {
             episodes: 1,
             seed: 7,
             steps: 1,
             max_steps: None,
             execution,
-        };
+        }
+    }
+
+    fn run(policy: &Policy, execution: Execution) -> (EvalReport, Walk) {
+        let mut env = Walk::new();
+        let settings = one_episode(execution);
         let report = evaluate(&mut env, policy, &settings, &Device::flex(), &mut ()).unwrap();
         (report, env)
     }
@@ -920,16 +925,10 @@ mod tests {
         assert!(report.smoothness.max_jump >= jump(&a[4], &b[2]) - 1e-9);
         // A delay the chunks cannot cover is refused, naming the flag.
         let mut env = Walk::new();
-        let settings = EvalSettings {
-            episodes: 1,
-            seed: 7,
-            steps: 1,
-            max_steps: None,
-            execution: Execution {
-                mode: ExecutionMode::Async,
-                delay: 4,
-            },
-        };
+        let settings = one_episode(Execution {
+            mode: ExecutionMode::Async,
+            delay: 4,
+        });
         let e = evaluate(&mut env, &policy, &settings, &Device::flex(), &mut ())
             .unwrap_err()
             .to_string();
@@ -968,13 +967,7 @@ mod tests {
         }
         let policy = walker_policy();
         let mut env = Walk::new();
-        let settings = EvalSettings {
-            episodes: 1,
-            seed: 7,
-            steps: 1,
-            max_steps: None,
-            execution: Execution::default(),
-        };
+        let settings = one_episode(Execution::default());
         let mut seen = Seen::default();
         let report = evaluate(&mut env, &policy, &settings, &Device::flex(), &mut seen).unwrap();
         assert_eq!(seen.starts, vec![(0, 7)]);
