@@ -7,7 +7,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
-use maniflow::rollout::{EnvObs, EnvSpec, EpisodeResult, RolloutObserver};
+#[cfg(feature = "record")]
+use maniflow::rollout::{EnvObs, EpisodeResult};
+use maniflow::rollout::{EnvSpec, RolloutObserver};
 
 /// The `--record` flags of `maniflow eval`.
 #[derive(clap::Args, Debug, Clone)]
@@ -25,6 +27,7 @@ pub struct RecordArgs {
 }
 
 /// Side of the GIFs' frames.
+#[cfg(feature = "record")]
 const GIF_SIZE: usize = 160;
 
 /// An evaluation's recorder (nothing when `--record` is not given).
@@ -136,6 +139,7 @@ impl RolloutObserver for Recording {
 }
 
 /// The RGB bytes of an observation's `image` (values 0-255).
+#[cfg(feature = "record")]
 fn image_bytes(obs: &EnvObs) -> Result<Vec<u8>> {
     let img = obs
         .get(maniflow::features::keys::IMAGE)
