@@ -6,7 +6,7 @@ use crate::{io_err, Result};
 
 /// Writes `frames` (each `[height, width, 3]` RGB bytes, row-major, top row first) as an
 /// animated GIF looping forever, `delay_ms` per frame (rounded to 10 ms). The file appears
-/// whole (written beside it, then renamed).
+/// whole ([`maniflow::weights::write_atomic`]).
 pub fn write_gif(
     path: &Path,
     frames: &[Vec<u8>],
@@ -24,22 +24,20 @@ pub fn write_gif(
             ),
         ));
     }
-    let partial = path.with_extension("gif.partial");
-    let file = std::fs::File::create(&partial).map_err(|e| io_err(&partial, e))?;
-    let mut encoder = gif::Encoder::new(std::io::BufWriter::new(file), width, height, &[])
-        .map_err(|e| io_err(&partial, e))?;
-    encoder
-        .set_repeat(gif::Repeat::Infinite)
-        .map_err(|e| io_err(&partial, e))?;
-    for px in frames {
-        let mut frame = gif::Frame::from_rgb_speed(width, height, px, 10);
-        frame.delay = (delay_ms / 10).min(u16::MAX as u32) as u16;
+    let mut bytes = Vec::new();
+    {
+        let mut encoder =
+            gif::Encoder::new(&mut bytes, width, height, &[]).map_err(|e| io_err(path, e))?;
         encoder
-            .write_frame(&frame)
-            .map_err(|e| io_err(&partial, e))?;
+            .set_repeat(gif::Repeat::Infinite)
+            .map_err(|e| io_err(path, e))?;
+        for px in frames {
+            let mut frame = gif::Frame::from_rgb_speed(width, height, px, 10);
+            frame.delay = (delay_ms / 10).min(u16::MAX as u32) as u16;
+            encoder.write_frame(&frame).map_err(|e| io_err(path, e))?;
+        }
     }
-    drop(encoder);
-    std::fs::rename(&partial, path).map_err(|e| io_err(path, e))
+    maniflow::weights::write_atomic(path, &bytes).map_err(|e| io_err(path, e))
 }
 
 #[cfg(test)]
