@@ -61,12 +61,14 @@ for task in $TASKS; do
     done
   done
 done
+# The table (OUT/table.md, also printed) and its bar chart with the 95% intervals (OUT/table.png).
 python3 - "$OUT" $TASKS <<'PY'
 import json, sys
 from pathlib import Path
 out, tasks = Path(sys.argv[1]), sys.argv[2:]
-print("| task | observation | steps | success | 95% CI | latency p50 | training |")
-print("|---|---|---|---|---|---|---|")
+md = ["| task | observation | steps | success | 95% CI | latency p50 | training |",
+      "|---|---|---|---|---|---|---|"]
+bars = []
 for t in tasks:
     for m in ["point_cloud", "image"]:
         # Seconds of training, from the run's own metrics (the last line's elapsed time).
@@ -75,6 +77,13 @@ for t in tasks:
         for s in [1, 10]:
             r = json.loads((out / f"eval_{t}_{m}_{s}.json").read_text())
             lo, hi = r["success_ci95"]
-            print(f"| {t} | {m} | {s} | {100 * r['success_rate']:.0f}% | {100 * lo:.0f}-{100 * hi:.0f}% | "
-                  f"{r['latency_ms']['median']:.1f} ms | {train_s:.0f} s |")
+            md.append(f"| {t} | {m} | {s} | {100 * r['success_rate']:.0f}% | {100 * lo:.0f}-{100 * hi:.0f}% | "
+                      f"{r['latency_ms']['median']:.1f} ms | {train_s:.0f} s |")
+            bars.append(dict(group=t, series=f"{m.replace('_', ' ')}, {s} step{'s' if s > 1 else ''}",
+                             value=r["success_rate"], lo=lo, hi=hi))
+(out / "table.md").write_text("\n".join(md) + "\n")
+print("\n".join(md))
+chart = dict(title="point cloud against image policies, 95% interval", y_label="success", percent=True, bars=bars)
+(out / "table_chart.json").write_text(json.dumps(chart, indent=1) + "\n")
 PY
+"$BIN" plot bars --input "$OUT/table_chart.json" --out "$OUT/table.png" >&2

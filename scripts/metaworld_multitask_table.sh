@@ -69,8 +69,9 @@ else
   single
 fi
 
-# One Markdown table: per task, single-task and multi-task success at 10 and 1 steps, and the
-# paper's multi-task 3D ManiFlow number (48-task table, 10 demos per task).
+# One Markdown table (OUT/table.md, also printed): per task, single-task and multi-task success at
+# 10 and 1 steps, and the paper's multi-task 3D ManiFlow number (48-task table, 10 demos per
+# task); its bar chart with the 95% intervals in OUT/table.png.
 python3 - "$OUT" "${TASKS[@]}" <<'EOF'
 import json, sys
 from pathlib import Path
@@ -81,14 +82,27 @@ paper = {"button-press": "100 ± 0", "button-press-topdown": "100 ± 0", "door-o
 multi = {s: {t["env"].split(":", 1)[1]: t for t in json.loads((out / f"multi_eval_steps{s}.json").read_text())["tasks"]}
          for s in (10, 1)}
 def pct(r): return f"{100 * r['success_rate']:.0f}"
-print("| task | single-task, 10 steps | multi-task, 10 steps | single-task, 1 step | multi-task, 1 step | paper, multi-task |")
-print("|---|---|---|---|---|---|")
+md = ["| task | single-task, 10 steps | multi-task, 10 steps | single-task, 1 step | multi-task, 1 step | paper, multi-task |",
+      "|---|---|---|---|---|---|"]
 rows = {"single": {10: [], 1: []}, "multi": {10: [], 1: []}}
+bars = []
 for t in tasks:
     single = {s: json.loads((out / "single" / f"{t}_steps{s}.json").read_text()) for s in (10, 1)}
     for s in (10, 1):
         rows["single"][s].append(single[s]["success_rate"]); rows["multi"][s].append(multi[s][t]["success_rate"])
-    print(f"| {t} | {pct(single[10])} | {pct(multi[10][t])} | {pct(single[1])} | {pct(multi[1][t])} | {paper.get(t, 'n/a')} |")
+    md.append(f"| {t} | {pct(single[10])} | {pct(multi[10][t])} | {pct(single[1])} | {pct(multi[1][t])} | {paper.get(t, 'n/a')} |")
+    for kind in ("single", "multi"):
+        for s in (10, 1):
+            rep = single[s] if kind == "single" else multi[s][t]
+            lo, hi = rep["success_ci95"]
+            bars.append(dict(group=t, series=f"{kind}, {s} step{'s' if s > 1 else ''}",
+                             value=rep["success_rate"], lo=lo, hi=hi))
 mean = lambda xs: f"{100 * sum(xs) / len(xs):.1f}"
-print(f"| **mean** | {mean(rows['single'][10])} | {mean(rows['multi'][10])} | {mean(rows['single'][1])} | {mean(rows['multi'][1])} | |")
+md.append(f"| **mean** | {mean(rows['single'][10])} | {mean(rows['multi'][10])} | {mean(rows['single'][1])} | {mean(rows['multi'][1])} | |")
+(out / "table.md").write_text("\n".join(md) + "\n")
+print("\n".join(md))
+chart = dict(title="MetaWorld: single-task against multi-task policies, 95% interval", y_label="success",
+             percent=True, bars=bars)
+(out / "table_chart.json").write_text(json.dumps(chart, indent=1) + "\n")
 EOF
+"$BIN" plot bars --input "$OUT/table_chart.json" --out "$OUT/table.png" >&2

@@ -49,22 +49,39 @@ for task in "${TASKS[@]}"; do
   echo "== $task: demos ${t_demo}s, training + periodic evaluation $(( t_all - t_demo ))s"
 done
 fi
-# One Markdown table from the runs' summary.json files.
+# One Markdown table from the runs' summary.json files (OUT/table.md, also printed), and its bar
+# chart (OUT/table.png: top-5 mean +- std over training seeds, DP3's published mean +- std).
 python3 - "$OUT" "${TASKS[@]}" <<'EOF'
 import json, sys
 from pathlib import Path
 out, tasks = Path(sys.argv[1]), sys.argv[2:]
 dp3 = {"reach": (24, 1), "button-press": (100, 0), "drawer-open": (100, 0), "door-open": (99, 1),
        "push": (51, 3), "hammer": (76, 4), "basketball": (98, 2), "assembly": (99, 1)}
-print("| task | seeds | 1 step: top-5 mean | final | 10 steps: top-5 mean | final | DP3 | time per seed |")
-print("|---|---|---|---|---|---|---|---|")
+md = ["| task | seeds | 1 step: top-5 mean | final | 10 steps: top-5 mean | final | DP3 | time per seed |",
+      "|---|---|---|---|---|---|---|---|"]
+bars = []
+clamp = lambda v: min(1.0, max(0.0, v))
 for t in tasks:
     s = json.loads((out / t / "run" / "summary.json").read_text())
     timing = json.loads((out / t / "timing.json").read_text())
     by = {r["inference_steps"]: r for r in s["summary"]}
     cell = lambda n, k: (f"{100 * by[n][k]['mean']:.0f} ± {100 * by[n][k]['std']:.0f}" if n in by else "n/a")
     ref = dp3.get(t)
-    print(f"| {t} | {len(s['seeds'])} | {cell(1, 'top5_mean')} | {cell(1, 'final_rate')} | "
-          f"{cell(10, 'top5_mean')} | {cell(10, 'final_rate')} | "
-          f"{f'{ref[0]} ± {ref[1]}' if ref else 'n/a'} | {timing['train_and_eval_s'] / len(s['seeds']):.0f} s |")
+    md.append(f"| {t} | {len(s['seeds'])} | {cell(1, 'top5_mean')} | {cell(1, 'final_rate')} | "
+              f"{cell(10, 'top5_mean')} | {cell(10, 'final_rate')} | "
+              f"{f'{ref[0]} ± {ref[1]}' if ref else 'n/a'} | {timing['train_and_eval_s'] / len(s['seeds']):.0f} s |")
+    for n, label in [(1, "1 step"), (10, "10 steps")]:
+        if n in by:
+            m, sd = by[n]["top5_mean"]["mean"], by[n]["top5_mean"]["std"]
+            bars.append(dict(group=t, series=label, value=m, lo=clamp(m - sd), hi=clamp(m + sd)))
+    if ref:
+        m, sd = ref[0] / 100, ref[1] / 100
+        bars.append(dict(group=t, series="DP3 (paper)", value=m, lo=clamp(m - sd), hi=clamp(m + sd)))
+(out / "table.md").write_text("\n".join(md) + "\n")
+print("\n".join(md))
+chart = dict(title="MetaWorld: top-5 mean success, mean +- std over training seeds", y_label="success",
+             percent=True, bars=bars)
+(out / "table_chart.json").write_text(json.dumps(chart, indent=1) + "\n")
 EOF
+[[ -x "$BIN" ]] || cargo build --release -p maniflow-cli
+"$BIN" plot bars --input "$OUT/table_chart.json" --out "$OUT/table.png" >&2

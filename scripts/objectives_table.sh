@@ -103,37 +103,28 @@ for (k, s), v in groups.items():
 (out / "compare.md").write_text("\n".join(md) + "\n")
 print("\n".join(md))
 PY
-# The bar chart, with the project's openpi venv (pillow); made by scripts/setup_python.sh.
-PY_IMG="$ROOT/.venv-openpi/bin/python"
-[[ -x "$PY_IMG" ]] || "$ROOT/scripts/setup_python.sh" >&2
-"$PY_IMG" - "$OUT" <<'PY'
-import json, sys
+# The bar chart: mean success over training seeds per objective and step count, whiskers at
+# mean +- std over seeds (the 95% Wilson interval when there is one seed).
+python3 - "$OUT" <<'PY'
+import json, math, sys
 from pathlib import Path
-from PIL import Image, ImageDraw
 out = Path(sys.argv[1])
 rows = json.loads((out / "compare.json").read_text())
 groups = {}
 for r in rows:
-    groups.setdefault((r["objective"], r["steps"]), []).append(r["success_rate"])
-bars = [(f"{k} {s}", sum(v) / len(v)) for (k, s), v in groups.items()]
-w, h, left, bottom, bw = 80 + 70 * len(bars), 360, 50, 90, 40
-img = Image.new("RGB", (w, h), "white")
-d = ImageDraw.Draw(img)
-top = 20
-d.line([(left, top), (left, h - bottom), (w - 10, h - bottom)], fill="black")
-for p in (0, 25, 50, 75, 100):
-    y = h - bottom - (h - bottom - top) * p / 100
-    d.line([(left - 4, y), (w - 10, y)], fill=(220, 220, 220))
-    d.text((8, y - 6), f"{p}%", fill="black")
-for i, (label, v) in enumerate(bars):
-    x = left + 20 + 70 * i
-    y = h - bottom - (h - bottom - top) * v
-    d.rectangle([x, y, x + bw, h - bottom], fill=(31, 119, 180) if label.endswith(" 1") else (255, 127, 14))
-    d.text((x, y - 14), f"{100 * v:.0f}%", fill="black")
-    name, steps = label.rsplit(" ", 1)
-    d.text((x - 6, h - bottom + 6), name[:11], fill="black")
-    d.text((x + 4, h - bottom + 20), f"{steps} step{'s' if steps != '1' else ''}", fill="black")
-d.text((left, h - 30), f"success rate (mean over seeds), {rows[0]['task']}: blue 1 step, orange many", fill="black")
-img.save(out / "compare.png")
-print(f"wrote {out / 'compare.json'}, {out / 'compare.md'}, {out / 'compare.png'}", file=sys.stderr)
+    groups.setdefault((r["objective"], r["steps"]), []).append(r)
+bars = []
+for (k, s), rs in groups.items():
+    v = [r["success_rate"] for r in rs]
+    mean = sum(v) / len(v)
+    if len(v) > 1:
+        sd = math.sqrt(sum((x - mean) ** 2 for x in v) / (len(v) - 1))
+        lo, hi = max(0.0, mean - sd), min(1.0, mean + sd)
+    else:
+        lo, hi = rs[0]["success_ci95"]
+    bars.append(dict(group=k, series="1 step" if s == 1 else "many steps (8 or 10)", value=mean, lo=lo, hi=hi))
+chart = dict(title=f"{rows[0]['task']}: success per objective", y_label="success", percent=True, bars=bars)
+(out / "compare_chart.json").write_text(json.dumps(chart, indent=1) + "\n")
 PY
+"$BIN" plot bars --input "$OUT/compare_chart.json" --out "$OUT/compare.png" >&2
+echo "wrote $OUT/compare.json, $OUT/compare.md, $OUT/compare.png" >&2

@@ -48,4 +48,5 @@ for task in "${TASKS[@]}"; do
     ev $base rtc-guided $d 10 base
   done
   python3 "$ROOT/scripts/realtime_table.py" ev_$task
+  $B plot bars --input ev_$task/table_chart.json --out ev_$task/table.png >&2
 done

@@ -5,6 +5,10 @@ the jerk and the time to success, and the seeds' pooled 95% Wilson interval.
 
     python3 scripts/realtime_table.py EVDIR > table.md
 
+It also writes EVDIR/table.md and EVDIR/table_chart.json, the success rates as a bar chart
+for `maniflow plot bars --input EVDIR/table_chart.json --out EVDIR/table.png` (one group per
+task and delay, one bar per policy, mode and step count, whiskers at the pooled 95% interval).
+
 Report names: TASK_sSEED_POLICY_MODE_DELAY_STEPS.json (POLICY: base = trained without
 committed prefixes, rtc = with train.realtime)."""
 import json
@@ -52,9 +56,10 @@ def main(argv: list) -> int:
         key = (m["task"], m["policy"], m["mode"], int(m["delay"]), int(m["steps"]))
         rows[key].append(r)
     order = sorted(rows, key=lambda k: (k[0], k[3], MODES.index(k[2]) if k[2] in MODES else 9, k[1], k[4]))
-    print("| task | policy | execution | delay | steps | seeds | success (mean ± std) | pooled 95% CI "
-          "| mean jump | max jump | jerk | time to success |")
-    print("|---|---|---|---:|---:|---:|---|---|---|---|---|---|")
+    md = ["| task | policy | execution | delay | steps | seeds | success (mean ± std) | pooled 95% CI "
+          "| mean jump | max jump | jerk | time to success |",
+          "|---|---|---|---:|---:|---:|---|---|---|---|---|---|"]
+    bars = []
     for key in order:
         task, policy, mode, delay, steps = key
         rs = rows[key]
@@ -65,13 +70,22 @@ def main(argv: list) -> int:
         sm = [r.get("smoothness", {}) for r in rs]
         env = rs[0].get("env") or f"sim:{task}"
         label = env if env.endswith(":" + task) else f"{env} ({task} demos)"
-        print(f"| {label} | {policy} | {mode} | {delay} | {steps} | {len(rs)} "
+        mean_rate = statistics.mean(rates) / 100.0
+        bars.append(dict(group=f"{task} delay {delay}", series=f"{policy} {mode} {steps}",
+                         value=mean_rate, lo=min(lo, mean_rate), hi=max(hi, mean_rate)))
+        md.append(f"| {label} | {policy} | {mode} | {delay} | {steps} | {len(rs)} "
               f"| {statistics.mean(rates):.1f} ± {statistics.stdev(rates) if len(rates) > 1 else 0.0:.1f} "
               f"| {100 * lo:.0f}-{100 * hi:.0f} "
               f"| {mean_std([s.get('mean_jump') for s in sm])} "
               f"| {mean_std([s.get('max_jump') for s in sm])} "
               f"| {mean_std([s.get('mean_jerk') for s in sm])} "
               f"| {mean_std([r.get('mean_time_to_success') for r in rs])} |")
+    out = Path(argv[1])
+    (out / "table.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    chart = dict(title="real-time execution: success (mean over seeds), pooled 95% interval",
+                 y_label="success", percent=True, bars=bars)
+    (out / "table_chart.json").write_text(json.dumps(chart, indent=1) + "\n")
     return 0
 
 

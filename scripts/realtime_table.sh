@@ -58,6 +58,7 @@ run() {
     done
   done
   python3 "$TABLE" ev_$task
+  $B plot bars --input ev_$task/table_chart.json --out ev_$task/table.png >&2
 }
 run push sim:push 20 120 8 "2 4 8" "0 1 2"
 run avoid sim:avoid 16 40 7 "4 7" "0 1 2"

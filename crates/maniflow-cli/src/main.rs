@@ -51,6 +51,9 @@ enum Command {
     /// Text encoder tools.
     #[command(subcommand)]
     TextEncoder(cmd::text::Command),
+    /// PNG charts: bar charts with intervals from JSON, the training plot from metrics.
+    #[command(subcommand)]
+    Plot(cmd::plot::Command),
 }
 
 /// Keeps glibc's allocator from returning the training step's large buffers to the system after
@@ -91,6 +94,7 @@ fn main() {
         Command::TextEncode(a) => cmd::text::encode(a),
         Command::TextEncoder(c) => cmd::text::run(c),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Plot(c) => cmd::plot::run(c),
     };
     if let Err(err) = result {
         eprintln!("error: {err}");

@@ -613,6 +613,27 @@ fn sim_demos_train_eval_smoke() {
     assert!(m["summary"][1]["latency_ms"]["median"].as_f64().unwrap() > 0.0);
     assert!((m["mean_success_rate"].as_f64().unwrap() - (rates[0] + rates[1]) / 2.0).abs() < 1e-12);
     assert!(out.contains("2 tasks: mean success"), "{out}");
+    // The bar chart beside the report: a PNG of the chart's fixed height (350 pixels).
+    let png = std::fs::read(multi.with_extension("png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    assert_eq!(u32::from_be_bytes(png[20..24].try_into().unwrap()), 350);
+    // `maniflow plot bars` draws a chart from JSON and names a bad field.
+    let chart = dir.path().join("chart.json");
+    std::fs::write(
+        &chart,
+        r#"{"percent": true, "bars": [{"group": "push", "value": 0.5, "lo": 0.3, "hi": 0.7}]}"#,
+    )
+    .unwrap();
+    let chart_png = dir.path().join("chart.png");
+    ok(&["plot", "bars", "--input", s(&chart), "--out", s(&chart_png)]);
+    assert_eq!(&std::fs::read(&chart_png).unwrap()[..4], b"\x89PNG");
+    std::fs::write(
+        &chart,
+        r#"{"percent": true, "bars": [{"group": "push", "value": 0.5, "lo": 0.6}]}"#,
+    )
+    .unwrap();
+    let e = fails(&["plot", "bars", "--input", s(&chart), "--out", s(&chart_png)]);
+    assert!(e.contains("bars[0].lo") && e.contains("chart.json"), "{e}");
     for envs in [["sim:push", "sim:stack"], ["sim:push", "sim:push"]] {
         let e = fails(&[
             "eval",

@@ -95,6 +95,15 @@ pub enum Error {
         /// What is missing or wrong.
         reason: String,
     },
+    /// A chart to draw holds a value it cannot show (a non-finite bar, an interval that does
+    /// not contain its value, no bars at all).
+    #[error("chart field `{field}`: {reason}")]
+    Chart {
+        /// The field, e.g. `bars[2].hi`.
+        field: String,
+        /// What is wrong and what was expected.
+        reason: String,
+    },
     /// An I/O error on a named path.
     #[error("{path}: {source}")]
     Io {

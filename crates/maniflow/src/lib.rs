@@ -29,6 +29,7 @@ pub mod error;
 pub mod features;
 pub mod flow;
 pub mod nn;
+pub mod plot;
 pub mod policy;
 pub mod reference;
 pub mod rng;

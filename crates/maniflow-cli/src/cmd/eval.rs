@@ -17,7 +17,8 @@ pub struct Args {
     /// Environment: `sim:<task>`, or `metaworld:<task>` (served over the openpi protocol to the
     /// project's Python client; needs scripts/setup_python.sh). Repeat it to evaluate one
     /// policy on several tasks: one report with every task's success (95% interval) and
-    /// latency, and the mean success over tasks.
+    /// latency, and the mean success over tasks, with a bar chart of them beside it (the
+    /// report's name with `.png`).
     #[arg(long, required = true)]
     pub env: Vec<String>,
     /// Episodes.
@@ -319,10 +320,58 @@ fn run_tasks(args: &Args) -> Result<()> {
         100.0 * mean,
         args.out.display()
     );
+    let chart_path = args.out.with_extension("png");
+    success_chart(&summary, mean, steps, args.episodes)
+        .write_png(&chart_path)
+        .with_context(|| {
+            format!(
+                "drawing the success chart (the report {} is written)",
+                args.out.display()
+            )
+        })?;
+    println!("bar chart -> {}", chart_path.display());
     for rec in recordings {
         rec.finish()?;
     }
     Ok(())
+}
+
+/// The bar chart of a multi-task evaluation: each task's success rate with its 95% Wilson
+/// interval, and the mean over tasks.
+fn success_chart(
+    summary: &[serde_json::Value],
+    mean: f64,
+    steps: usize,
+    episodes: usize,
+) -> maniflow::plot::BarChart {
+    use maniflow::plot::{Bar, BarChart};
+    let series = format!("{steps} step{}", if steps == 1 { "" } else { "s" });
+    let mut bars: Vec<Bar> = summary
+        .iter()
+        .map(|r| {
+            let env = r["env"].as_str().unwrap_or("?");
+            Bar {
+                group: env.split_once(':').map_or(env, |(_, t)| t).to_string(),
+                series: series.clone(),
+                value: r["success_rate"].as_f64().unwrap_or(0.0),
+                lo: r["success_ci95"][0].as_f64(),
+                hi: r["success_ci95"][1].as_f64(),
+            }
+        })
+        .collect();
+    bars.push(Bar {
+        group: "mean".into(),
+        series: series.clone(),
+        value: mean,
+        lo: None,
+        hi: None,
+    });
+    BarChart {
+        title: format!("success, {episodes} episodes per task, 95% interval"),
+        y_label: "success".into(),
+        percent: true,
+        bars,
+    }
 }
 
 /// Runs `maniflow eval`.

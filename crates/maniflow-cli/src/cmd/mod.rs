@@ -5,6 +5,7 @@ pub mod convert;
 pub mod data;
 pub mod demos;
 pub mod eval;
+pub mod plot;
 pub mod predict;
 pub mod quickstart;
 pub mod serve;
@@ -131,6 +132,7 @@ pub fn hint(err: &anyhow::Error) -> Option<String> {
         Error::Metrics { .. } => "metrics.jsonl is written by `maniflow train`: remove or repair the named line, or train into a new --out".into(),
         Error::Loader { .. } => "the data thread stopped; the message above says why".into(),
         Error::Language { .. } => "a language policy needs its instruction (`prompt` in a request, `episode_instructions` in a dataset) and its text encoder (`maniflow text-encoder install`)".into(),
+        Error::Chart { .. } => "a chart's bars need finite values, intervals that contain them and, with \"percent\": true, fractions in [0, 1] (`maniflow plot bars --help`)".into(),
         Error::Io { .. } => return None,
     })
 }

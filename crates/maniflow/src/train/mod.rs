@@ -8,7 +8,6 @@ pub mod config;
 pub mod ema;
 pub mod events;
 pub mod metrics;
-pub mod plot;
 pub mod protocol;
 pub mod realtime;
 pub mod schedule;

@@ -22,7 +22,6 @@ use super::checkpoint::{
 use super::ema::{self, EmaSchedule};
 use super::events::{StepLog, TrainEvent};
 use super::metrics::{self, MetricsLine, MetricsWriter};
-use super::plot::plot_losses;
 use super::schedule::cosine_with_warmup;
 use crate::config::Config;
 use crate::data::{Batch, BatchLoader, TrainingData};
@@ -30,6 +29,7 @@ use crate::error::{Error, Result};
 use crate::features::text::{InstructionEmbedder, TextEncoder};
 use crate::flow::{LossInputs, LossParts, Objective};
 use crate::nn::trunk::Trunk;
+use crate::plot::plot_losses;
 use crate::policy::{FeatureTensors, Policy, PolicyNet};
 use crate::rng::{stream_seed, Stream};
 use crate::train::realtime::PrefixDraw;

@@ -1,10 +1,11 @@
-//! A dependency-light PNG plot of the loss curves (log scale) written next to `metrics.jsonl`,
-//! with axis ticks and a legend drawn in a built-in 3x5 pixel font.
+//! The training plot written next to `metrics.jsonl` (`loss.png`): loss curves on a log scale
+//! and the periodic closed-loop success rates on a linear one.
 
 use std::path::Path;
 
-use super::metrics::MetricsLine;
-use crate::error::{Error, Result};
+use super::canvas::Canvas;
+use crate::error::Result;
+use crate::train::metrics::MetricsLine;
 
 const W: usize = 900;
 const H: usize = 520;
@@ -12,98 +13,6 @@ const LEFT: usize = 90;
 const RIGHT: usize = 50;
 const TOP: usize = 20;
 const BOTTOM: usize = 50;
-
-struct Canvas {
-    px: Vec<[u8; 3]>,
-}
-
-impl Canvas {
-    fn new() -> Self {
-        Self {
-            px: vec![[255, 255, 255]; W * H],
-        }
-    }
-
-    fn set(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < W && (y as usize) < H {
-            self.px[y as usize * W + x as usize] = c;
-        }
-    }
-
-    fn line(&mut self, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: [u8; 3]) {
-        let (dx, dy) = ((x1 - x0).abs(), -(y1 - y0).abs());
-        let (sx, sy) = (if x0 < x1 { 1 } else { -1 }, if y0 < y1 { 1 } else { -1 });
-        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
-        loop {
-            self.set(x, y, c);
-            if x == x1 && y == y1 {
-                break;
-            }
-            let e2 = 2 * err;
-            if e2 >= dy {
-                err += dy;
-                x += sx;
-            }
-            if e2 <= dx {
-                err += dx;
-                y += sy;
-            }
-        }
-    }
-
-    fn text(&mut self, x: i64, y: i64, s: &str, c: [u8; 3]) {
-        const SCALE: i64 = 2;
-        for (i, ch) in s.chars().enumerate() {
-            let rows = glyph(ch);
-            for (r, bits) in rows.iter().enumerate() {
-                for col in 0..3 {
-                    if bits >> (2 - col) & 1 == 1 {
-                        for a in 0..SCALE {
-                            for b in 0..SCALE {
-                                self.set(
-                                    x + (i as i64 * 4 + col) * SCALE + a,
-                                    y + r as i64 * SCALE + b,
-                                    c,
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-fn glyph(c: char) -> [u8; 5] {
-    match c.to_ascii_lowercase() {
-        '0' | 'o' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' | 's' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '.' => [0, 0, 0, 0, 2],
-        '-' => [0, 0, 7, 0, 0],
-        '_' => [0, 0, 0, 0, 7],
-        'e' => [7, 4, 7, 4, 7],
-        'a' => [2, 5, 7, 5, 5],
-        'c' => [7, 4, 4, 4, 7],
-        'f' => [7, 4, 6, 4, 4],
-        'l' => [4, 4, 4, 4, 7],
-        't' => [7, 2, 2, 2, 2],
-        'v' => [5, 5, 5, 5, 2],
-        'p' => [7, 5, 7, 4, 4],
-        'w' => [5, 5, 7, 7, 5],
-        'u' => [5, 5, 5, 5, 7],
-        'r' => [6, 5, 6, 5, 5],
-        '%' => [5, 1, 2, 4, 5],
-        _ => [0; 5],
-    }
-}
 
 /// Success-rate markers and their right-hand axis.
 fn draw_success(
@@ -204,7 +113,7 @@ pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
         })
         .collect();
     let all: Vec<&(f64, f64)> = points.iter().flatten().collect();
-    let mut canvas = Canvas::new();
+    let mut canvas = Canvas::new(W, H);
     let (x0, x1) = (LEFT as i64, (W - RIGHT) as i64);
     let (y0, y1) = (TOP as i64, (H - BOTTOM) as i64);
     if !all.is_empty() {
@@ -257,16 +166,5 @@ pub fn plot_losses(lines: &[MetricsLine], path: &Path) -> Result<()> {
     }
     canvas.line((x0, y0), (x0, y1), [0, 0, 0]);
     canvas.line((x0, y1), (x1, y1), [0, 0, 0]);
-    let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), W as u32, H as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let mut writer = enc
-        .write_header()
-        .map_err(|e| Error::io(path, std::io::Error::other(e)))?;
-    let data: Vec<u8> = canvas.px.iter().flatten().copied().collect();
-    writer
-        .write_image_data(&data)
-        .map_err(|e| Error::io(path, std::io::Error::other(e)))?;
-    Ok(())
+    canvas.write_png(path)
 }
