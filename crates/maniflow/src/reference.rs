@@ -268,13 +268,15 @@ fn normalizer_from_state_dict(
     Ok(norm)
 }
 
-/// Converts a reference state_dict (already read from `source`) into a policy for `config`.
-pub fn policy_from_state_dict(
+/// Renames, transposes and trims the tensors of a reference state_dict (already read from
+/// `source`) into maniflow's parameter paths for `config` (the table above); the normaliser,
+/// aliases and the frozen text encoder are left out. Also maps tensors laid out as parameters,
+/// such as the reference's gradients or optimiser results.
+pub fn map_state_dict(
     sd: &BTreeMap<String, HostTensor>,
     config: &Config,
     source: &Path,
-    device: &Device,
-) -> Result<Policy> {
+) -> Result<BTreeMap<String, HostTensor>> {
     let features = config.observation_features();
     let cameras: Vec<String> = features
         .of_kind(FeatureKind::Rgb)
@@ -321,7 +323,6 @@ pub fn policy_from_state_dict(
             });
         }
     }
-    let net = PolicyNet::new(config, device);
     // The reference's context positional embedding has a row per possible token; only the
     // first `context_len` are ever used (`[:, :len]`).
     let context_len = config.context_layout().len();
@@ -331,6 +332,19 @@ pub fn policy_from_state_dict(
             *pe = HostTensor::new(vec![1, context_len, w], pe.data[..context_len * w].to_vec());
         }
     }
+    Ok(mapped)
+}
+
+/// Converts a reference state_dict (already read from `source`) into a policy for `config`.
+pub fn policy_from_state_dict(
+    sd: &BTreeMap<String, HostTensor>,
+    config: &Config,
+    source: &Path,
+    device: &Device,
+) -> Result<Policy> {
+    let features = config.observation_features();
+    let mapped = map_state_dict(sd, config, source)?;
+    let net = PolicyNet::new(config, device);
     let net = load_into(net, &mapped, source)?;
     let mut normalized: Vec<String> = features
         .iter()

@@ -8,6 +8,9 @@ use burn::tensor::Device;
 use maniflow::weights::read_safetensors;
 use maniflow::{Config, Observation};
 
+mod common;
+use common::formula_values;
+
 fn fixture(case: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/parity")
@@ -77,38 +80,6 @@ fn xyz_policy_matches_reference() {
 #[test]
 fn rgb_prenorm_qknorm_policy_matches_reference() {
     check_case("rgb");
-}
-
-/// The value of every element of reference parameter `name` in the image fixture: the same
-/// formula as `formula_values` of `fixtures/parity_image/make_image_fixture.py` (SplitMix64 of
-/// FNV-1a(name) and the index, scaled, rounded to 2^-12), so the 88 MB of two ResNet-18s need
-/// not be committed.
-fn formula_values(name: &str, shape: &[usize]) -> Vec<f32> {
-    let mut h: u64 = 0xCBF2_9CE4_8422_2325;
-    for b in name.bytes() {
-        h = (h ^ b as u64).wrapping_mul(0x100_0000_01B3);
-    }
-    let n: usize = shape.iter().product();
-    (0..n as u64)
-        .map(|i| {
-            let x = h ^ i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-            let mut z = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^= z >> 31;
-            let u = (z >> 40) as f64 / (1u64 << 23) as f64 - 1.0;
-            let v = if shape.len() >= 4 {
-                u / (shape[1..].iter().product::<usize>() as f64).sqrt()
-            } else if shape.len() >= 2 {
-                u / (shape[shape.len() - 1] as f64).sqrt()
-            } else if name.ends_with("weight") {
-                1.0 + 0.1 * u
-            } else {
-                0.1 * u
-            };
-            ((v * 4096.0 + 0.5).floor() / 4096.0) as f32
-        })
-        .collect()
 }
 
 /// Issue 7: the image policy (two cameras, ResNet-18 with GroupNorm per camera, `avg` tokens,

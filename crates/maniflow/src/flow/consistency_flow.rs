@@ -335,6 +335,49 @@ impl ConsistencyFlowObjective {
         (x_t, t, step_in, target)
     }
 
+    /// The loss of one batch on given draws (the seam the training-parity fixtures inject the
+    /// reference's draws through): builds the targets with the teacher (or, with the MeanFlow
+    /// target, the online network's JVP; no gradient either way) and regresses the online
+    /// network's output onto them. Returns the loss parts and the regression target
+    /// `[batch, horizon, action_dim]` on the training device.
+    ///
+    /// # Panics
+    /// If `draws` was not made for this batch (its lengths differ from the batch's rows and
+    /// chunk size).
+    pub fn loss_with_draws(
+        &self,
+        inputs: LossInputs<'_>,
+        draws: &ObjectiveDraws,
+    ) -> (LossParts, Tensor<3>) {
+        let [b, h, a] = inputs.actions.dims();
+        assert!(
+            draws.t.len() == b
+                && draws.dt.len() == b
+                && draws.noise.len() == b * h * a
+                && draws.n_flow <= b,
+            "objective draws for another batch shape (batch {b}, chunk {h} x {a})"
+        );
+        let (pred, target, n_flow) = regress(inputs, |batch| {
+            let context = batch.context.detached();
+            let (x, t, step, target) = match self.cfg.consistency_target {
+                ConsistencyTarget::Teacher => {
+                    self.inputs_and_targets(batch.teacher, context, batch.actions, draws)
+                }
+                ConsistencyTarget::Meanflow => {
+                    // The online network's current weights, off the autodiff graph.
+                    let Trunk::Ditx(online) = batch.online else {
+                        unreachable!(
+                            "config validation refuses ManiFlow on a network without a step input"
+                        )
+                    };
+                    self.meanflow_inputs_and_targets(&online.valid(), context, batch.actions, draws)
+                }
+            };
+            (Regression { x, t, step, target }, draws.n_flow)
+        });
+        (self.loss_parts(pred, target.clone(), n_flow), target)
+    }
+
     /// The flow and consistency parts: the mean squared error of `pred` vs `target` over the
     /// first `n_flow` rows and over the rest.
     ///
@@ -354,37 +397,12 @@ impl Objective for ConsistencyFlowObjective {
         &["flow", "ct"]
     }
 
-    /// Draws noise, t and dt from `seed`, builds the targets with the teacher (or, with the
-    /// MeanFlow target, the online network's JVP; no gradient either way), and regresses the
-    /// online network's velocity onto them.
+    /// Draws noise, t and dt from `seed` and computes [`ConsistencyFlowObjective::loss_with_draws`].
     fn loss(&self, inputs: LossInputs<'_>) -> LossParts {
-        let (pred, target, n_flow) = regress(inputs, |batch| {
-            let [b, h, a] = batch.dims();
-            let mut rng = rand::rngs::StdRng::seed_from_u64(batch.seed);
-            let draws = self.draw(&mut rng, b, h * a);
-            let context = batch.context.detached();
-            let (x, t, step, target) = match self.cfg.consistency_target {
-                ConsistencyTarget::Teacher => {
-                    self.inputs_and_targets(batch.teacher, context, batch.actions, &draws)
-                }
-                ConsistencyTarget::Meanflow => {
-                    // The online network's current weights, off the autodiff graph.
-                    let Trunk::Ditx(online) = batch.online else {
-                        unreachable!(
-                            "config validation refuses ManiFlow on a network without a step input"
-                        )
-                    };
-                    self.meanflow_inputs_and_targets(
-                        &online.valid(),
-                        context,
-                        batch.actions,
-                        &draws,
-                    )
-                }
-            };
-            (Regression { x, t, step, target }, draws.n_flow)
-        });
-        self.loss_parts(pred, target, n_flow)
+        let [b, h, a] = inputs.actions.dims();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(inputs.seed);
+        let draws = self.draw(&mut rng, b, h * a);
+        self.loss_with_draws(inputs, &draws).0
     }
 
     fn trains_with_prefix(&self) -> bool {

@@ -23,8 +23,10 @@ pub struct TrainConfig {
     pub betas: [f64; 2],
     /// AdamW epsilon.
     pub eps: f64,
-    /// Weight decay of linear weights (none on biases, norms, embeddings).
+    /// AdamW's decoupled weight decay.
     pub weight_decay: f64,
+    /// Which parameters `weight_decay` applies to.
+    pub weight_decay_scope: WeightDecayScope,
     /// Linear warm-up steps before the cosine decay.
     pub warmup_steps: usize,
     /// Keep an EMA of the weights (the teacher and the shipped policy).
@@ -88,6 +90,7 @@ impl Default for TrainConfig {
             betas: [0.9, 0.95],
             eps: 1e-8,
             weight_decay: 1e-3,
+            weight_decay_scope: WeightDecayScope::Weights,
             warmup_steps: 500,
             use_ema: true,
             ema_inv_gamma: 1.0,
@@ -109,6 +112,19 @@ impl Default for TrainConfig {
             realtime: None,
         }
     }
+}
+
+/// Which parameters get AdamW's weight decay (`train.weight_decay_scope`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightDecayScope {
+    /// Linear weights only, none on biases, norms and positional embeddings: the paper's
+    /// setting (SPEC section 1) and the authors' `get_optim_groups`.
+    #[default]
+    Weights,
+    /// Every parameter: what the authors' training workspaces actually run
+    /// (`torch.optim.AdamW(model.parameters(), weight_decay=...)`, one group).
+    All,
 }
 
 /// Accepts `n` or `[n, m, ...]` for a list of counts.

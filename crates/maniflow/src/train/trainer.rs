@@ -19,6 +19,7 @@ use super::adamw::{AdamW, AdamWConfig};
 use super::checkpoint::{
     self, check_moments, prune, read_index, recover_resume_point, CheckpointState, IndexEntry,
 };
+use super::config::WeightDecayScope;
 use super::ema::{self, EmaSchedule};
 use super::events::{StepLog, TrainEvent};
 use super::metrics::{self, MetricsLine, MetricsWriter};
@@ -188,7 +189,7 @@ impl TrainState {
                 betas: t.betas,
                 eps: t.eps,
                 weight_decay: t.weight_decay,
-                decay_all: false,
+                decay_all: t.weight_decay_scope == WeightDecayScope::All,
             }),
             objective: cfg.objective.build(),
             ema_sched: EmaSchedule {
