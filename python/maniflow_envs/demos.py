@@ -15,6 +15,7 @@ up after ``--max-attempts`` attempts (default 5 * episodes + 10).
 Layout (zarr v2, Blosc(zstd, clevel 3, byte shuffle), chunks of 100 frames)::
 
     data/point_cloud (T, 512, 3|6) f32   data/state (T, 9) f32   data/full_state (T, 39) f32
+    data/depth (T, 128, 128) f32 with --depth (metres; root attribute ``depth_camera``)
     data/action (T, 4) f32               meta/episode_ends (E,) i64 (cumulative end indices)
 
 Root attributes record the task, seeds and settings. The output is written to a temporary
@@ -57,6 +58,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-attempts", type=int, default=None,
                    help="give up after this many attempts (default 5*episodes+10)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.add_argument("--depth", action="store_true",
+                   help="also record the camera's metric depth frames as data/depth (T, 128, 128) "
+                        "f32, and the camera (intrinsics, extrinsics) as the root attribute "
+                        "`depth_camera`, a maniflow features.<name>.camera table")
     p.add_argument("--instruction", default=None,
                    help="instruction of every episode, stored as the root attribute "
                         "`instruction` (default: the task name, as the authors' multi-task "
@@ -89,8 +94,12 @@ def generate(args: argparse.Namespace) -> dict:
         raise ValueError(f"--image-size must be > 0 (got {args.image_size})")
     image = args.image_size is not None
     visual = "image" if image else "point_cloud"
+    if args.depth and image:
+        raise ValueError("--depth records the point-cloud camera's depth; not with --image-size")
     env = MetaWorldPointCloudEnv(task, num_points=args.num_points, use_rgb=args.rgb,
-                                 with_camera=not image, rgb_image=args.image_size)
+                                 with_camera=not image, rgb_image=args.image_size,
+                                 depth=args.depth)
+    depths: list = []
     if args.max_steps > env.max_path_length:
         env.close()
         raise ValueError(f"--max-steps must be <= {env.max_path_length} (MetaWorld max_path_length)")
@@ -111,11 +120,13 @@ def generate(args: argparse.Namespace) -> dict:
             attempt += 1
             t0 = time.perf_counter()
             obs = env.reset(seed)
-            ep_pc, ep_st, ep_fs, ep_ac = [], [], [], []
+            ep_pc, ep_st, ep_fs, ep_ac, ep_d = [], [], [], [], []
             first_success = None
             for t in range(args.max_steps):
                 action = env.expert_action(obs["full_state"])
                 ep_pc.append(obs[visual])
+                if args.depth:
+                    ep_d.append(obs["depth"])
                 ep_st.append(obs["agent_pos"])
                 ep_fs.append(obs["full_state"].astype(np.float32))
                 ep_ac.append(action)
@@ -138,11 +149,13 @@ def generate(args: argparse.Namespace) -> dict:
             ends.append(total)
             kept_seeds.append(seed)
             pcs += ep_pc
+            depths += ep_d
             states += ep_st
             fulls += ep_fs
             actions += ep_ac
             _log(f"episode {k}/{args.episodes} seed={seed}: success (first at step "
                  f"{first_success}), steps {args.max_steps}, {dt:.1f} s")
+        camera_table = env.camera.maniflow_camera() if args.depth else None
     finally:
         env.close()
 
@@ -154,6 +167,8 @@ def generate(args: argparse.Namespace) -> dict:
         "full_state": np.stack(fulls).astype(np.float32),
         "action": np.stack(actions).astype(np.float32),
     }
+    if args.depth:
+        arrays["depth"] = np.stack(depths).astype(np.float32)
     compressor = Blosc(cname="zstd", clevel=3, shuffle=Blosc.SHUFFLE)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
@@ -179,6 +194,8 @@ def generate(args: argparse.Namespace) -> dict:
             "image_size": args.image_size,
             "episode_convention": "fixed length max_steps, kept iff success at any step (DP3)",
         })
+        if args.depth:
+            root.attrs["depth_camera"] = camera_table
         if out.exists():  # --overwrite: swap in the new output, then delete the old one
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
             os.rename(out, old / "x")

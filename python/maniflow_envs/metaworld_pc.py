@@ -184,6 +184,7 @@ class PointCloudCamera:
         fovy = math.radians(float(model.cam_fovy[cam_id]))
         f = image_size / (2.0 * math.tan(fovy / 2.0))
         c = image_size / 2.0
+        self._f, self._c = f, c
         v, u = np.meshgrid(np.arange(image_size), np.arange(image_size), indexing="ij")
         # per-pixel ray factors in row-major (top row first) order, Open3D convention
         self._ray_x = ((u - c) / f).reshape(-1)
@@ -212,8 +213,24 @@ class PointCloudCamera:
         r.update_scene(data, camera=self.camera)
         return r.render()
 
-    def cloud_from_depth(self, depth: np.ndarray, rgb: np.ndarray | None = None) -> np.ndarray:
-        """Full pipeline after rendering: returns (num_points, 3 or 6) float32."""
+    def maniflow_camera(self) -> dict:
+        """This camera as a maniflow ``features.<name>.camera`` table: the pinhole intrinsics,
+        depth in metres, and the camera-to-base transform that folds the reference's extrinsics
+        and fixed rotation (``[A b; 0 0 0 1]``), so that maniflow's back-projection of a depth
+        frame gives this client's cloud (before sampling)."""
+        ext = np.eye(4)
+        ext[:3, :3] = self._A
+        ext[:3, 3] = self._b
+        return {
+            "width": self.size, "height": self.size, "fx": self._f, "fy": self._f,
+            "cx": self._c, "cy": self._c, "depth_unit": "m",
+            "extrinsic": [[float(v) for v in row] for row in ext],
+            "points": self.num_points,
+        }
+
+    def cropped_from_depth(self, depth: np.ndarray, rgb: np.ndarray | None = None) -> np.ndarray:
+        """Back-projection, extrinsics and crop of one depth frame: the cloud before sampling,
+        (n, 3 or 6) float64."""
         d = depth.reshape(-1).astype(np.float64)
         valid = np.isfinite(d) & (d > 0)
         if not valid.all():
@@ -232,7 +249,11 @@ class PointCloudCamera:
         if self.crop:
             keep = np.all(xyz > CROP_MIN, axis=1) & np.all(xyz < CROP_MAX, axis=1)
             cloud = cloud[keep]
-        return sample_points(cloud, self.num_points).astype(np.float32)
+        return cloud
+
+    def cloud_from_depth(self, depth: np.ndarray, rgb: np.ndarray | None = None) -> np.ndarray:
+        """Full pipeline after rendering: returns (num_points, 3 or 6) float32."""
+        return sample_points(self.cropped_from_depth(depth, rgb), self.num_points).astype(np.float32)
 
     def __call__(self, data: "mujoco.MjData") -> np.ndarray:
         rgb = self.render_rgb(data) if self.use_rgb else None
@@ -255,10 +276,13 @@ class MetaWorldPointCloudEnv:
         image_size: int = IMAGE_SIZE,
         with_camera: bool = True,
         rgb_image: int | None = None,
+        depth: bool = False,
     ) -> None:
         """``with_camera=False`` creates no depth renderer (state-only use, e.g. the fake
         server). ``rgb_image=n`` observes an ``image``: the ``corner2`` camera's ``n x n`` RGB
-        frame (uint8, top row first, no shadows), instead of the point cloud."""
+        frame (uint8, top row first, no shadows), instead of the point cloud. ``depth=True``
+        also observes ``depth``: the camera's metric depth frame (float32, top row first) the
+        cloud is made from; ``camera.maniflow_camera()`` describes it."""
         self.task = normalize_task(task)
         cls = _env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{self.task}-v3-goal-observable"]
         self.env = cls(seed=0)
@@ -278,6 +302,9 @@ class MetaWorldPointCloudEnv:
             self.camera = PointCloudCamera(
                 model, CAMERA, image_size=image_size, num_points=num_points, use_rgb=use_rgb
             )
+        self.depth = depth
+        if depth and self.camera is None:
+            raise ValueError("depth=True needs the depth camera (with_camera=True)")
         self.rgb_image_size = rgb_image
         self._rgb: "mujoco.Renderer | None" = None
         if rgb_image is not None:
@@ -319,6 +346,11 @@ class MetaWorldPointCloudEnv:
         if render:
             if self._rgb is not None:
                 obs["image"] = self.image()
+            elif self.depth:
+                depth = self.camera.render_depth(self.env.data)
+                rgb = self.camera.render_rgb(self.env.data) if self.use_rgb else None
+                obs["depth"] = np.ascontiguousarray(depth, dtype=np.float32)
+                obs["point_cloud"] = self.camera.cloud_from_depth(depth, rgb)
             else:
                 obs["point_cloud"] = self.point_cloud()
         return obs

@@ -163,6 +163,7 @@ mod tests {
             n_points: 32,
             rgb: false,
             image_size: None,
+            depth: Default::default(),
         });
         env.reset(3);
         let mut failed = false;

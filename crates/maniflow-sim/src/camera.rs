@@ -1,11 +1,13 @@
 //! A ray-cast depth camera: one ray per pixel against the scene's colliders gives points on the
 //! visible surfaces; depth noise, workspace crop and farthest point sampling follow, as in the
-//! DP3 point-cloud pipeline.
+//! DP3 point-cloud pipeline. The same rays also give the camera's depth image, which maniflow's
+//! [`DepthCamera`] (see [`Camera::depth_camera`]) turns back into the same cloud.
 
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use rapier3d::prelude::*;
 
+use maniflow::data::depth_camera::{DepthCamera, DepthUnit};
 use maniflow::data::pointcloud::{farthest_point_indices, gather};
 
 use maniflow::features::keys;
@@ -13,7 +15,7 @@ use maniflow::rollout::EnvObs;
 use maniflow::weights::HostTensor;
 
 use crate::scene::{rgb, Scene};
-use crate::ObsOptions;
+use crate::{DepthView, ObsOptions};
 
 /// Camera placement and sensor model (world frame, y up).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -80,26 +82,123 @@ impl Camera {
     /// The observation of `scene`: its point cloud (or its RGB image, with
     /// `opts.image_size`) and the end-effector position.
     pub(crate) fn observe<R: Rng>(&self, scene: &Scene, rng: &mut R, opts: ObsOptions) -> EnvObs {
-        let visual = match opts.image_size {
-            Some(n) => (
-                keys::IMAGE,
-                HostTensor::new(vec![n, n, 3], self.render_rgb(&scene.world, n)),
-            ),
-            None => (
-                keys::POINT_CLOUD,
-                HostTensor::new(
-                    vec![opts.n_points, opts.point_channels()],
-                    self.capture(&scene.world, rng, opts.n_points, opts.rgb),
-                ),
-            ),
-        };
-        EnvObs::from_features([
-            visual,
-            (
-                keys::AGENT_POS,
-                HostTensor::new(vec![2], scene.ee_xy().to_vec()),
-            ),
-        ])
+        let n = self.cfg.resolution;
+        let mut features = Vec::new();
+        match (opts.image_size, opts.depth) {
+            (Some(size), _) => features.push((
+                keys::IMAGE.to_string(),
+                HostTensor::new(vec![size, size, 3], self.render_rgb(&scene.world, size)),
+            )),
+            (None, DepthView::AsCloud) => {
+                let hits = self.cast(&scene.world, rng);
+                features.push((
+                    keys::POINT_CLOUD.to_string(),
+                    HostTensor::new(vec![n, n], self.depth_image(&hits)),
+                ));
+            }
+            (None, depth) => {
+                let hits = self.cast(&scene.world, rng);
+                let cloud = self.cloud_of(&scene.world, &hits, opts.n_points, opts.rgb);
+                features.push((
+                    keys::POINT_CLOUD.to_string(),
+                    HostTensor::new(vec![opts.n_points, opts.point_channels()], cloud),
+                ));
+                if depth == DepthView::Beside {
+                    features.push((
+                        crate::DEPTH.to_string(),
+                        HostTensor::new(vec![n, n], self.depth_image(&hits)),
+                    ));
+                }
+            }
+        }
+        features.push((
+            keys::AGENT_POS.to_string(),
+            HostTensor::new(vec![2], scene.ee_xy().to_vec()),
+        ));
+        EnvObs::from_features(features)
+    }
+
+    /// Side of the depth image in pixels (one ray per pixel).
+    pub fn resolution(&self) -> usize {
+        self.cfg.resolution
+    }
+
+    /// This camera as maniflow's [`DepthCamera`]: the pinhole intrinsics of its ray bundle
+    /// (pixel centres at `(col + 0.5, row + 0.5)`), depth in metres along the optical axis,
+    /// and the transform from the camera frame (x right, y down, z forward) to observation
+    /// coordinates (x, z up, y: the world's x, z, y), so that back-projecting
+    /// [`depth_image`](Self::depth_image) gives the points of [`capture`](Self::capture)
+    /// before the crop. `points`: the cloud size the capture samples to.
+    pub fn depth_camera(&self, points: usize) -> DepthCamera {
+        let c = self.cfg;
+        let n = c.resolution;
+        let (_, forward, right, up) = self.frame();
+        // The rays are built in f32 with `half = tan(fov / 2)`: the same value here.
+        let half = (c.fov_deg.to_radians() / 2.0).tan() as f64;
+        let f = n as f64 / (2.0 * half);
+        let cols = [right, -up, forward];
+        // Observation coordinates are the world's (x, z, y).
+        let world_rows = [0usize, 2, 1];
+        let mut m = [[0.0f64; 4]; 4];
+        for (i, &w) in world_rows.iter().enumerate() {
+            for (j, col) in cols.iter().enumerate() {
+                m[i][j] = col[w] as f64;
+            }
+            m[i][3] = c.eye[w] as f64;
+        }
+        m[3][3] = 1.0;
+        DepthCamera {
+            width: n,
+            height: n,
+            fx: f,
+            fy: f,
+            cx: n as f64 / 2.0 - 0.5,
+            cy: n as f64 / 2.0 - 0.5,
+            depth_unit: DepthUnit::Metres,
+            extrinsic: Some(m),
+            max_depth: None,
+            points: Some(points),
+        }
+    }
+
+    /// The camera's position and its forward, right and up unit vectors.
+    fn frame(&self) -> (Vector, Vector, Vector, Vector) {
+        let c = self.cfg;
+        let eye = Vector::new(c.eye[0], c.eye[1], c.eye[2]);
+        let forward = (Vector::new(c.look_at[0], c.look_at[1], c.look_at[2]) - eye).normalize();
+        let right = forward.cross(Vector::new(0.0, 1.0, 0.0)).normalize();
+        let up = right.cross(forward);
+        (eye, forward, right, up)
+    }
+
+    /// One ray per pixel: the collider hit and the distance along the ray with the sensor's
+    /// depth noise, `None` where nothing is hit within 4 m.
+    fn cast<R: Rng>(
+        &self,
+        world: &PhysicsWorld,
+        rng: &mut R,
+    ) -> Vec<Option<(ColliderHandle, f32)>> {
+        let eye = Vector::new(self.cfg.eye[0], self.cfg.eye[1], self.cfg.eye[2]);
+        let noise = Normal::new(0.0f32, self.cfg.depth_noise.max(1e-9)).expect("valid noise");
+        self.dirs
+            .iter()
+            .map(|dir| {
+                let ray = Ray::new(eye, *dir);
+                world
+                    .cast_ray(&ray, 4.0, true, QueryFilter::default())
+                    .map(|(handle, toi)| (handle, toi + noise.sample(rng)))
+            })
+            .collect()
+    }
+
+    /// The depth image `[resolution, resolution]` of `hits` (row-major, top row first): metres
+    /// along the optical axis, 0 where nothing is hit.
+    fn depth_image(&self, hits: &[Option<(ColliderHandle, f32)>]) -> Vec<f32> {
+        let (_, forward, _, _) = self.frame();
+        hits.iter()
+            .zip(&self.dirs)
+            .map(|(hit, dir)| hit.map_or(0.0, |(_, toi)| (toi * dir.dot(forward)).max(0.0)))
+            .collect()
     }
 
     /// Renders an `n x n` RGB image of `world` (values 0-255, `[n, n, 3]` row-major, top row
@@ -142,15 +241,25 @@ impl Camera {
         n_points: usize,
         with_rgb: bool,
     ) -> Vec<f32> {
+        let hits = self.cast(world, rng);
+        self.cloud_of(world, &hits, n_points, with_rgb)
+    }
+
+    /// The cropped, sampled cloud of `hits` (see [`capture`](Self::capture)).
+    fn cloud_of(
+        &self,
+        world: &PhysicsWorld,
+        hits: &[Option<(ColliderHandle, f32)>],
+        n_points: usize,
+        with_rgb: bool,
+    ) -> Vec<f32> {
         let c = self.cfg;
         let eye = Vector::new(c.eye[0], c.eye[1], c.eye[2]);
-        let noise = Normal::new(0.0f32, c.depth_noise.max(1e-9)).expect("valid noise");
         let channels = if with_rgb { 6 } else { 3 };
         let mut pts: Vec<f32> = Vec::new();
-        for dir in &self.dirs {
-            let ray = Ray::new(eye, *dir);
-            if let Some((handle, toi)) = world.cast_ray(&ray, 4.0, true, QueryFilter::default()) {
-                let p = ray.point_at(toi + noise.sample(rng));
+        for (hit, dir) in hits.iter().zip(&self.dirs) {
+            if let Some((handle, toi)) = *hit {
+                let p = Ray::new(eye, *dir).point_at(toi);
                 let obs = [p.x, p.z, p.y];
                 if (0..3).all(|i| obs[i] >= c.crop_min[i] && obs[i] <= c.crop_max[i]) {
                     pts.extend(obs);

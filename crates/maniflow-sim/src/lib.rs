@@ -72,6 +72,23 @@ pub trait SimEnv: Env {
     fn expert_action(&mut self) -> Vec<f32>;
 }
 
+/// Name of the depth-image feature a task observes beside its cloud ([`DepthView::Beside`]).
+pub const DEPTH: &str = "depth";
+
+/// Where a task's depth image goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DepthView {
+    /// No depth image.
+    #[default]
+    None,
+    /// A feature [`DEPTH`] `[resolution, resolution]` (metres, 0 = no hit) beside the point
+    /// cloud, from the same rays: demonstrations that train cloud and depth policies alike.
+    Beside,
+    /// The `point_cloud` feature carries the depth image `[resolution, resolution]` instead of
+    /// the cloud: what a policy whose cloud comes from a depth camera reads.
+    AsCloud,
+}
+
 /// Observation options shared by the tasks.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ObsOptions {
@@ -81,6 +98,8 @@ pub struct ObsOptions {
     pub rgb: bool,
     /// Observe an `n x n` RGB camera image (feature `image`) instead of the point cloud.
     pub image_size: Option<usize>,
+    /// The camera's depth image (ignored with `image_size`).
+    pub depth: DepthView,
 }
 
 impl ObsOptions {
@@ -88,21 +107,45 @@ impl ObsOptions {
     pub(crate) fn spec(&self, name: &str, max_steps: usize) -> EnvSpec {
         EnvSpec {
             name: name.to_string(),
-            features: vec![
-                match self.image_size {
-                    Some(n) => EnvFeature::new(keys::IMAGE, FeatureKind::Rgb, vec![n, n, 3]),
-                    None => EnvFeature::new(
-                        keys::POINT_CLOUD,
-                        FeatureKind::PointCloud,
-                        vec![self.n_points, self.point_channels()],
-                    ),
-                },
-                EnvFeature::new(keys::AGENT_POS, FeatureKind::LowDim, vec![2]),
-            ],
+            features: self.features(),
             action_dim: 2,
             max_steps,
             control_hz: Some(1.0 / scene::CONTROL_DT as f64),
         }
+    }
+
+    fn features(&self) -> Vec<EnvFeature> {
+        let side = camera::CameraConfig::default().resolution;
+        let cloud = || {
+            EnvFeature::new(
+                keys::POINT_CLOUD,
+                FeatureKind::PointCloud,
+                vec![self.n_points, self.point_channels()],
+            )
+        };
+        let mut features = match (self.image_size, self.depth) {
+            (Some(n), _) => vec![EnvFeature::new(
+                keys::IMAGE,
+                FeatureKind::Rgb,
+                vec![n, n, 3],
+            )],
+            (None, DepthView::None) => vec![cloud()],
+            (None, DepthView::Beside) => vec![
+                cloud(),
+                EnvFeature::new(DEPTH, FeatureKind::Depth, vec![side, side]),
+            ],
+            (None, DepthView::AsCloud) => vec![EnvFeature::new(
+                keys::POINT_CLOUD,
+                FeatureKind::PointCloud,
+                vec![side, side],
+            )],
+        };
+        features.push(EnvFeature::new(
+            keys::AGENT_POS,
+            FeatureKind::LowDim,
+            vec![2],
+        ));
+        features
     }
 
     /// Channels per point: 3 (xyz) or 6 (xyz + rgb).
@@ -121,8 +164,15 @@ impl Default for ObsOptions {
             n_points: 256,
             rgb: false,
             image_size: None,
+            depth: DepthView::None,
         }
     }
+}
+
+/// The tasks' depth camera as maniflow's [`DepthCamera`](maniflow::data::depth_camera::DepthCamera)
+/// (every task uses [`CameraConfig::default`]), with clouds sampled to `points`.
+pub fn depth_camera(points: usize) -> maniflow::data::depth_camera::DepthCamera {
+    Camera::new(CameraConfig::default()).depth_camera(points)
 }
 
 /// Builds the task called `name`.

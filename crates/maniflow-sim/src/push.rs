@@ -158,6 +158,7 @@ mod tests {
             n_points: 32,
             rgb: false,
             image_size: None,
+            depth: Default::default(),
         });
         env.reset(1);
         let p0 = env.puck_xy();

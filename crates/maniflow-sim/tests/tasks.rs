@@ -28,6 +28,7 @@ fn experts_succeed_at_least_95_percent() {
                 n_points: 64,
                 rgb: false,
                 image_size: None,
+                depth: Default::default(),
             },
         )
         .unwrap();

@@ -178,6 +178,7 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("small", include_str!("../../../configs/small.toml")),
     ("sim", include_str!("../../../configs/sim.toml")),
     ("sim_image", include_str!("../../../configs/sim_image.toml")),
+    ("sim_depth", include_str!("../../../configs/sim_depth.toml")),
     (
         "sim_language",
         include_str!("../../../configs/sim_language.toml"),

@@ -24,7 +24,9 @@ pub struct Args {
     /// Record xyz + rgb points.
     #[arg(long)]
     pub rgb: bool,
-    /// What the demonstrations observe: `point_cloud` or `image` (84 x 84 RGB camera).
+    /// What the demonstrations observe: `point_cloud`, `image` (84 x 84 RGB camera), or
+    /// `depth` (the cloud and, beside it, the camera's depth images as `data/depth`; MetaWorld
+    /// also stores its camera as the root attribute `depth_camera`).
     #[arg(long, value_enum, default_value_t = super::sim::Modality::PointCloud)]
     pub modality: super::sim::Modality,
     /// Built-in sim only: standard deviation (action units, metres) of a temporally
@@ -78,6 +80,9 @@ pub fn run(a: Args) -> Result<()> {
         ];
         if a.rgb {
             args.push("--rgb".into());
+        }
+        if a.modality == super::sim::Modality::Depth {
+            args.push("--depth".into());
         }
         if a.modality == super::sim::Modality::Image {
             // The authors' image configs use 84 x 84 camera images.

@@ -157,6 +157,7 @@ pub fn run_eval(
     observer: &mut dyn RolloutObserver,
 ) -> Result<EvalReport> {
     // The simulator shows what the policy was trained on (images, or clouds with RGB or not).
+    crate::envs::check_sim_camera(policy)?;
     let mut env = crate::envs::make(env_name, crate::envs::view_for(policy))?;
     Ok(evaluate(env.as_mut(), policy, settings, device, observer)?)
 }
@@ -229,6 +230,7 @@ fn run_tasks(args: &Args) -> Result<()> {
         let sim = crate::envs::make(env, crate::envs::view_for(&policy))?;
         maniflow::rollout::check_compatible(&sim.spec(), &policy)
             .with_context(|| format!("--env {env}"))?;
+        crate::envs::check_sim_camera(&policy).with_context(|| format!("--env {env}"))?;
     }
     let mut metaworld = None;
     let mut tasks = Vec::new();

@@ -30,8 +30,9 @@ pub struct Args {
     /// Device: cpu or cuda[:N].
     #[arg(long, default_value = "cpu")]
     pub device: crate::device::DeviceArg,
-    /// What the policies observe: `point_cloud` (config `sim`) or `image` (84 x 84 RGB camera,
-    /// ResNet-18 encoder, config `sim_image`).
+    /// What the policies observe: `point_cloud` (config `sim`), `image` (84 x 84 RGB camera,
+    /// ResNet-18 encoder, config `sim_image`) or `depth` (clouds made from the camera's depth
+    /// images, config `sim_depth`).
     #[arg(long, value_enum, default_value_t = super::sim::Modality::PointCloud)]
     pub modality: super::sim::Modality,
 }
@@ -42,6 +43,7 @@ impl Args {
         match self.modality {
             super::sim::Modality::PointCloud => "sim",
             super::sim::Modality::Image => "sim_image",
+            super::sim::Modality::Depth => "sim_depth",
         }
     }
 }
@@ -96,6 +98,7 @@ pub fn run(args: Args) -> Result<()> {
     let suffix = match args.modality {
         super::sim::Modality::PointCloud => "",
         super::sim::Modality::Image => "_image",
+        super::sim::Modality::Depth => "_depth",
     };
     for task in ["push", "avoid"] {
         let path = args.out.join(format!("{task}{suffix}_demos.zarr"));

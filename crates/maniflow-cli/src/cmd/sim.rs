@@ -19,6 +19,9 @@ pub enum Modality {
     PointCloud,
     /// RGB camera images (uint8, `img` in the zarr).
     Image,
+    /// Point clouds and, from the same camera, its depth images (`data/depth`, metres): the
+    /// data a policy with a depth camera (`features.<name>.camera`) trains on.
+    Depth,
 }
 
 impl Modality {
@@ -27,6 +30,7 @@ impl Modality {
         match self {
             Modality::PointCloud => SimView::Cloud { rgb },
             Modality::Image => SimView::Image(crate::envs::SIM_IMAGE),
+            Modality::Depth => SimView::CloudWithDepth,
         }
     }
 }

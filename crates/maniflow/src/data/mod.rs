@@ -3,6 +3,7 @@
 //! loader (SPEC section 5).
 
 pub mod config;
+pub mod depth_camera;
 pub mod image;
 pub mod loader;
 pub mod normalizer;

@@ -18,6 +18,11 @@ pub fn crop(points: &[f32], channels: usize, lo: [f32; 3], hi: [f32; 3]) -> Vec<
 
 /// Indices of `k` points chosen by farthest point sampling on xyz, starting at point 0. When the
 /// cloud has fewer than `k` points, indices cycle through it (so the result always has `k`).
+///
+/// Exact (the same indices as the textbook loop: ties go to the lowest index), on the xyz
+/// copied into separate arrays so that the distance update and the maximum vectorise; AVX2 or
+/// AVX-512 where the CPU has it (chosen at run time). A 640 x 480 frame to 512 points: see
+/// `maniflow bench --fps`.
 pub fn farthest_point_indices(points: &[f32], channels: usize, k: usize) -> Vec<usize> {
     let n = points.len() / channels;
     if n == 0 || k == 0 {
@@ -26,33 +31,108 @@ pub fn farthest_point_indices(points: &[f32], channels: usize, k: usize) -> Vec<
     if n <= k {
         return (0..k).map(|i| i % n).collect();
     }
-    let xyz = |i: usize| {
-        [
-            points[i * channels],
-            points[i * channels + 1],
-            points[i * channels + 2],
-        ]
-    };
+    let mut xs = Vec::with_capacity(n);
+    let mut ys = Vec::with_capacity(n);
+    let mut zs = Vec::with_capacity(n);
+    for p in points.chunks_exact(channels) {
+        xs.push(p[0]);
+        ys.push(p[1]);
+        zs.push(p[2]);
+    }
     let mut dist = vec![f32::INFINITY; n];
     let mut chosen = Vec::with_capacity(k);
     let mut current = 0usize;
+    let simd = crate::nn::inference::kernels::Simd::detect();
     for _ in 0..k {
         chosen.push(current);
-        let c = xyz(current);
-        let mut best = (0usize, -1.0f32);
-        for (i, d) in dist.iter_mut().enumerate() {
-            let p = xyz(i);
-            let dd = (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2);
-            if dd < *d {
-                *d = dd;
-            }
-            if *d > best.1 {
-                best = (i, *d);
-            }
-        }
-        current = best.0;
+        let c = [xs[current], ys[current], zs[current]];
+        let max = update_distances(simd, &xs, &ys, &zs, c, &mut dist);
+        // The first index holding the maximum (a NaN-free maximum always exists).
+        current = dist.iter().position(|&d| d == max).unwrap_or(0);
     }
     chosen
+}
+
+/// `dist[i] = min(dist[i], |p_i - c|^2)` for every point; returns the largest `dist[i]`.
+fn update_distances(
+    simd: crate::nn::inference::kernels::Simd,
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    c: [f32; 3],
+    dist: &mut [f32],
+) -> f32 {
+    use crate::nn::inference::kernels::Simd;
+    match simd {
+        // SAFETY: the CPU has the features (Simd::detect checked them at run time).
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx512 => unsafe { update_distances_avx512(xs, ys, zs, c, dist) },
+        #[cfg(target_arch = "x86_64")]
+        Simd::Avx2 => unsafe { update_distances_avx2(xs, ys, zs, c, dist) },
+        _ => update_distances_portable(xs, ys, zs, c, dist),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vl,avx2,fma")]
+unsafe fn update_distances_avx512(
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    c: [f32; 3],
+    dist: &mut [f32],
+) -> f32 {
+    update_distances_portable(xs, ys, zs, c, dist)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn update_distances_avx2(
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    c: [f32; 3],
+    dist: &mut [f32],
+) -> f32 {
+    update_distances_portable(xs, ys, zs, c, dist)
+}
+
+/// The loop the SIMD variants compile with wider registers: blocks of 16 lanes, each keeping
+/// its own running maximum, so the compiler needs no reordering it may not do on floats.
+#[inline(always)]
+fn update_distances_portable(
+    xs: &[f32],
+    ys: &[f32],
+    zs: &[f32],
+    c: [f32; 3],
+    dist: &mut [f32],
+) -> f32 {
+    const LANES: usize = 16;
+    let n = dist.len();
+    let (xs, ys, zs) = (&xs[..n], &ys[..n], &zs[..n]);
+    let mut lane_max = [f32::NEG_INFINITY; LANES];
+    let blocks = n / LANES;
+    for b in 0..blocks {
+        let r = b * LANES..(b + 1) * LANES;
+        let (x, y, z, d) = (&xs[r.clone()], &ys[r.clone()], &zs[r.clone()], &mut dist[r]);
+        for l in 0..LANES {
+            let (dx, dy, dz) = (x[l] - c[0], y[l] - c[1], z[l] - c[2]);
+            let dd = dx * dx + dy * dy + dz * dz;
+            let v = if dd < d[l] { dd } else { d[l] };
+            d[l] = v;
+            lane_max[l] = if v > lane_max[l] { v } else { lane_max[l] };
+        }
+    }
+    let mut max = lane_max.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for i in blocks * LANES..n {
+        let (dx, dy, dz) = (xs[i] - c[0], ys[i] - c[1], zs[i] - c[2]);
+        let dd = dx * dx + dy * dy + dz * dz;
+        if dd < dist[i] {
+            dist[i] = dd;
+        }
+        max = max.max(dist[i]);
+    }
+    max
 }
 
 /// Gathers points by index.
@@ -109,6 +189,49 @@ mod tests {
         assert_eq!(idx[0], 0);
         assert_eq!(idx[1], 9);
         assert!(idx[2] == 4 || idx[2] == 5);
+    }
+
+    /// The textbook loop the vectorised one must agree with, index for index.
+    fn reference_fps(points: &[f32], channels: usize, k: usize) -> Vec<usize> {
+        let n = points.len() / channels;
+        let p = |i: usize| &points[i * channels..i * channels + 3];
+        let mut dist = vec![f32::INFINITY; n];
+        let mut chosen = vec![0usize];
+        while chosen.len() < k {
+            let c = p(*chosen.last().unwrap());
+            let mut best = (0usize, -1.0f32);
+            for (i, d) in dist.iter_mut().enumerate() {
+                let q = p(i);
+                let dd = (q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2) + (q[2] - c[2]).powi(2);
+                *d = d.min(dd);
+                if *d > best.1 {
+                    best = (i, *d);
+                }
+            }
+            chosen.push(best.0);
+        }
+        chosen
+    }
+
+    #[test]
+    fn fps_matches_the_textbook_loop() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        // Sizes around the 16-lane blocks, colour channels, and a grid with many ties.
+        for (n, channels) in [(17usize, 3usize), (100, 6), (1000, 3), (4099, 6)] {
+            let pts: Vec<f32> = (0..n * channels).map(|_| rng.random::<f32>()).collect();
+            assert_eq!(
+                farthest_point_indices(&pts, channels, 16),
+                reference_fps(&pts, channels, 16)
+            );
+        }
+        let grid: Vec<f32> = (0..400)
+            .flat_map(|i| [(i % 20) as f32, (i / 20) as f32, 0.0])
+            .collect();
+        assert_eq!(
+            farthest_point_indices(&grid, 3, 50),
+            reference_fps(&grid, 3, 50)
+        );
     }
 
     #[test]

@@ -102,6 +102,12 @@ pub trait Kind: Send + Sync {
         false
     }
 
+    /// Whether the feature may declare a depth camera (`features.<name>.camera`), which turns
+    /// the depth images its dataset array and requests hold into its frames.
+    fn takes_camera(&self) -> bool {
+        false
+    }
+
     /// Whether the feature names a text encoder (`features.<name>.encoder`).
     fn has_text_encoder(&self) -> bool {
         false

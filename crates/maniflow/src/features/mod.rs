@@ -29,6 +29,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
+use crate::data::depth_camera::DepthCamera;
 use crate::error::{Error, Result};
 use crate::nn::image_encoder::ImageEncoderConfig;
 use crate::weights::HostTensor;
@@ -192,6 +193,11 @@ pub struct FeatureSpec {
     /// `all-MiniLM-L6-v2`, see `maniflow text-encoder install`) or a model folder.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub encoder: Option<String>,
+    /// Point clouds from a depth camera: the dataset array and requests hold depth images
+    /// `[height, width]`, which this camera turns into clouds (DP3's pipeline, see
+    /// [`DepthCamera`]) when the dataset is loaded and when a request is served.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<DepthCamera>,
 }
 
 /// A resolved observation feature.
@@ -208,6 +214,8 @@ pub struct Feature {
     pub key: String,
     /// Language features: the text encoder's name or folder.
     pub encoder: Option<String>,
+    /// Point clouds made from depth images by this camera (see [`FeatureSpec::camera`]).
+    pub camera: Option<DepthCamera>,
 }
 
 impl Feature {
@@ -220,6 +228,7 @@ impl Feature {
             shape,
             key: name.into(),
             encoder: None,
+            camera: None,
         }
     }
 
@@ -305,6 +314,7 @@ impl Features {
                     shape: s.shape.clone(),
                     key: s.key.clone().unwrap_or_else(|| name.clone()),
                     encoder: s.encoder.clone(),
+                    camera: s.camera.clone(),
                 });
             }
         }
@@ -344,6 +354,18 @@ impl Features {
                         "only language features have a text encoder"
                     },
                 ));
+            }
+            if let Some(cam) = &f.camera {
+                if !spec.takes_camera() {
+                    return Err(Error::config(
+                        key("camera"),
+                        "only point-cloud features take a depth camera (their dataset arrays \
+                         and requests then hold depth images)",
+                    ));
+                }
+                cam.check().map_err(|(field, reason)| {
+                    Error::config(format!("features.{}.camera.{field}", f.name), reason)
+                })?;
             }
             let zero_ok = spec.any_length();
             if f.shape

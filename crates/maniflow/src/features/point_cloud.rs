@@ -1,9 +1,15 @@
 //! Point clouds, `[points, 3 or 6]` xyz (+ rgb): cropped to the workspace box, normalised per
 //! channel, reduced by farthest-point sampling to `encoder.fps_points()`, then the PointNet.
+//!
+//! With a depth camera (`features.<name>.camera`) the dataset array and requests hold depth
+//! images `[height, width]` instead: each frame becomes a cloud of `fps_points` points by
+//! [`DepthCamera::cloud`] (back-projection, crop, FPS on raw xyz: what DP3 stores), in training
+//! and at serving alike, and then takes the path above.
 
 use super::frames::FeatureFrames;
 use super::kind::{fitted, FrameSource, Kind};
 use super::{Feature, FeatureSettings};
+use crate::data::depth_camera::DepthCamera;
 use crate::data::pointcloud::preprocess_points;
 use crate::data::ChannelNormalizer;
 use crate::error::{Error, Result};
@@ -20,7 +26,20 @@ impl Kind for PointCloud {
         true
     }
 
+    fn takes_camera(&self) -> bool {
+        true
+    }
+
     fn check(&self, f: &Feature) -> std::result::Result<(), (&'static str, String)> {
+        if f.camera.is_some() && f.channels() != 3 {
+            return Err((
+                "shape",
+                format!(
+                    "a cloud from a depth camera has 3 channels (xyz), got {}",
+                    f.channels()
+                ),
+            ));
+        }
         match f.channels() {
             3 | 6 => Ok(()),
             c => Err((
@@ -30,9 +49,12 @@ impl Kind for PointCloud {
         }
     }
 
-    /// A cloud of exactly the points FPS keeps.
+    /// A cloud of exactly the points FPS keeps (a depth image with a camera).
     fn example_frame(&self, f: &Feature, s: &FeatureSettings<'_>) -> Vec<usize> {
-        vec![s.points.fps_points, f.channels()]
+        match &f.camera {
+            Some(cam) => vec![cam.height, cam.width],
+            None => vec![s.points.fps_points, f.channels()],
+        }
     }
 
     /// `[fps_points, channels]` after FPS.
@@ -47,8 +69,13 @@ impl Kind for PointCloud {
 
     /// Requests send the channel count of the training data (the normaliser's), which may
     /// exceed the model's.
+    /// With a camera, requests send its depth images `[height, width]`.
     fn request_feature(&self, f: &Feature, norm: Option<&ChannelNormalizer>) -> Feature {
         let mut out = f.clone();
+        if let Some(cam) = &f.camera {
+            out.shape = vec![cam.height, cam.width];
+            return out;
+        }
         if let (Some(n), Some(c)) = (norm, out.shape.last_mut()) {
             *c = n.channels();
         }
@@ -65,7 +92,14 @@ impl Kind for PointCloud {
             path: path.clone(),
             reason,
         };
-        let pc = src.buf.get(&f.key)?;
+        let from_depth;
+        let pc = match &f.camera {
+            Some(cam) => {
+                from_depth = clouds_from_depth(f, cam, src)?;
+                &from_depth
+            }
+            None => src.buf.get(&f.key)?,
+        };
         let c_in = *pc.shape.last().unwrap_or(&0);
         if pc.shape.len() == 3 && pc.shape[1] == 0 {
             return Err(bad(format!(
@@ -116,13 +150,73 @@ impl Kind for PointCloud {
         s: &FeatureSettings<'_>,
     ) -> Result<Vec<f32>> {
         let k = s.points.fps_points;
+        let cloud;
+        let (raw, c_in) = match &f.camera {
+            Some(cam) => {
+                cloud = cam
+                    .cloud(raw, None, s.points.crop, cam.points.unwrap_or(k))
+                    .map_err(|reason| Error::Shape {
+                        name: f.name.clone(),
+                        expected: format!("a depth image that gives a cloud: {reason}"),
+                        got: frame_shape.to_vec(),
+                    })?;
+                (&cloud[..], 3)
+            }
+            None => (raw, frame_shape[1]),
+        };
         Ok(preprocess_points(
             raw,
-            frame_shape[1],
+            c_in,
             f.channels(),
             k,
             s.points.crop,
             fitted(f, norm)?,
         ))
     }
+}
+
+/// The clouds `[T, fps_points, 3]` of a dataset's depth images `[T, height, width]` (the
+/// feature's array) through `cam`: what the point-cloud path reads instead of a stored cloud.
+fn clouds_from_depth(
+    f: &Feature,
+    cam: &DepthCamera,
+    src: &FrameSource<'_>,
+) -> Result<crate::data::ArrayF32> {
+    let path = src.buf.path.join("data").join(&f.key);
+    let depth = src.buf.get(&f.key)?;
+    if depth.shape.len() != 3 || depth.shape[1..] != [cam.height, cam.width] {
+        return Err(Error::Dataset {
+            path,
+            reason: format!(
+                "shape {:?}: feature `{}` has a depth camera of {} x {} pixels and expects \
+                 depth images [T, {}, {}]",
+                depth.shape, f.name, cam.width, cam.height, cam.height, cam.width
+            ),
+        });
+    }
+    let k = cam.points.unwrap_or(src.settings.points.fps_points);
+    let crop = src.settings.points.crop;
+    let t = depth.shape[0];
+    let frames: Vec<Result<Vec<f32>>> = {
+        use rayon::prelude::*;
+        (0..t)
+            .into_par_iter()
+            .map(|i| {
+                cam.cloud(depth.frame(i), None, crop, k)
+                    .map_err(|reason| Error::Dataset {
+                        path: path.clone(),
+                        reason: format!("frame {i}: {reason}"),
+                    })
+            })
+            .collect()
+    };
+    let mut data = Vec::with_capacity(t * k * 3);
+    for frame in frames {
+        data.extend(frame?);
+    }
+    Ok(crate::data::ArrayF32 {
+        shape: vec![t, k, 3],
+        data,
+        stored_dtype: "float32 (from depth)".into(),
+    })
 }
