@@ -4,6 +4,11 @@
 #   .venv-metaworld : MetaWorld v3 + MuJoCo + zarr + the `maniflow_envs` package (python/, editable)
 #                     -> demo generation, evaluation client, fake server, tests.
 #   .venv-openpi    : openpi-client 0.1.2 (pins numpy<2) -> ONLY for the wire compatibility tests.
+#   .venv-lerobot   : lerobot 0.4.4 (torch, ~8 GB) -> ONLY the peer of maniflow's LeRobot reader in
+#                     the dataset tests (python/tests/test_lerobot.py).
+#
+# maniflow decodes LeRobot's camera videos (AV1, H.264) with the ffmpeg program: Debian's is
+# installed with apt-get when it is missing and we are root.
 #
 # Idempotent: a venv is created only if missing; packages are (re)installed only when the pinned
 # requirement files changed (a stamp file in each venv records their hash). Nothing is set
@@ -29,6 +34,8 @@ MW_VENV="$ROOT/.venv-metaworld"
 OP_VENV="$ROOT/.venv-openpi"
 MW_REQ="$ROOT/python/requirements-metaworld.txt"
 OP_REQ="$ROOT/python/requirements-openpi.txt"
+LR_VENV="$ROOT/.venv-lerobot"
+LR_REQ="$ROOT/python/requirements-lerobot.txt"
 
 log() { echo "[setup_python] $*"; }
 die() { echo "[setup_python] ERROR: $*" >&2; exit 1; }
@@ -38,7 +45,7 @@ command -v "$PY" >/dev/null 2>&1 || die "interpreter '$PY' not found (set PYTHON
   || die "$PY is $("$PY" -V 2>&1); need Python >= 3.10 (3.11 is what was tested)"
 "$PY" -c 'import venv, ensurepip' 2>/dev/null \
   || die "$PY lacks venv/ensurepip (Debian: apt-get install python3-venv)"
-[[ -f "$MW_REQ" && -f "$OP_REQ" ]] || die "requirement files missing under $ROOT/python"
+[[ -f "$MW_REQ" && -f "$OP_REQ" && -f "$LR_REQ" ]] || die "requirement files missing under $ROOT/python"
 
 make_venv() {  # $1 = venv dir
   local v="$1"
@@ -138,6 +145,25 @@ install_reqs "$OP_VENV" "$(stamp_of "$OP_REQ")" -r "$OP_REQ"
 "$OP_VENV/bin/python" -c 'import openpi_client.msgpack_numpy, openpi_client.websocket_client_policy' \
   || die "openpi_client import failed in .venv-openpi"
 
+# ---------------------------------------------------------------- .venv-lerobot
+make_venv "$LR_VENV"
+install_reqs "$LR_VENV" "$(stamp_of "$LR_REQ")" -r "$LR_REQ"
+"$LR_VENV/bin/python" -c 'from lerobot.datasets.lerobot_dataset import LeRobotDataset' \
+  || die "lerobot import failed in .venv-lerobot"
+
+# ---------------------------------------------------------------- ffmpeg (LeRobot videos)
+if ! command -v ffmpeg >/dev/null; then
+  if [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null; then
+    log "installing ffmpeg via apt-get (root): maniflow decodes LeRobot camera videos with it"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg) \
+      || die "apt-get install ffmpeg failed"
+  else
+    die "ffmpeg is missing and cannot be installed with apt-get (not root); install it to read LeRobot videos"
+  fi
+fi
+ffmpeg -hide_banner -decoders 2>/dev/null | grep -q libdav1d \
+  || die "this ffmpeg cannot decode AV1 (no libdav1d), LeRobot 0.4's default camera codec"
+
 # ---------------------------------------------------------------- summary
 log "done."
 log "  .venv-metaworld: $("$MW_VENV/bin/python" -c 'import metaworld, mujoco, numpy, zarr, numcodecs, msgpack, websockets, gymnasium
@@ -145,5 +171,8 @@ from importlib.metadata import version as v
 print(" ".join(f"{p}=={v(p)}" for p in ("metaworld","mujoco","gymnasium","numpy","zarr","numcodecs","msgpack","websockets")))')"
 log "  .venv-openpi:    $("$OP_VENV/bin/python" -c 'from importlib.metadata import version as v
 print(" ".join(f"{p}=={v(p)}" for p in ("openpi-client","numpy","msgpack","websockets")))')"
+log "  .venv-lerobot:   $("$LR_VENV/bin/python" -c 'from importlib.metadata import version as v
+print(" ".join(f"{p}=={v(p)}" for p in ("lerobot","torch","av","pyarrow","numpy")))')"
+log "  ffmpeg: $(ffmpeg -hide_banner -version | head -1)"
 log "  rendering backend: MUJOCO_GL=$GL (recorded in .venv-metaworld/maniflow_mujoco_gl)"
 log "  run: .venv-metaworld/bin/python -m maniflow_envs.demos --help ; scripts/test_python.sh"

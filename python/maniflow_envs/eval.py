@@ -89,14 +89,51 @@ class MetadataMismatch(ValueError):
     pass
 
 
+def server_wants_depth(md: dict) -> bool:
+    """Whether the server's policy builds its ``point_cloud`` from depth images (metadata
+    ``depth_cameras``): the client then sends the camera's depth frame under that key."""
+    cams = md.get("depth_cameras")
+    return isinstance(cams, dict) and "point_cloud" in cams
+
+
+def _same_camera(theirs: dict, ours: dict) -> list[str]:
+    """The fields of two ``depth_cameras`` tables that differ (numbers to 1e-6 relative)."""
+    bad = []
+    for key in ("width", "height", "fx", "fy", "cx", "cy", "depth_unit", "extrinsic"):
+        a, b = np.asarray(theirs.get(key), dtype=object), np.asarray(ours.get(key), dtype=object)
+        try:
+            same = a.shape == b.shape and np.allclose(a.astype(float), b.astype(float),
+                                                      rtol=1e-6, atol=1e-9)
+        except (TypeError, ValueError):
+            same = theirs.get(key) == ours.get(key)
+        if not same:
+            bad.append(f"{key} {theirs.get(key)!r} vs {ours.get(key)!r}")
+    return bad
+
+
 def check_metadata(md: dict, num_points: int, channels: int, agent_dim: int = 9,
-                   action_dim: int = 4, image_size: int | None = None) -> None:
+                   action_dim: int = 4, image_size: int | None = None,
+                   depth_camera: dict | None = None) -> None:
     """Fail clearly when the server expects other observation/action shapes (lenient if absent).
-    With ``image_size`` the environment sends an ``image`` [n, n, 3] instead of a point cloud."""
+    With ``image_size`` the environment sends an ``image`` [n, n, 3] instead of a point cloud;
+    when the server builds its cloud from depth (``depth_cameras``), the environment sends its
+    camera's depth frame, and the server's camera must be ``depth_camera`` (the client's)."""
     problems = []
     obs = md.get("observation")
+    depth = image_size is None and server_wants_depth(md)
+    if depth:
+        if depth_camera is None:
+            problems.append("the server builds its point cloud from depth images; this "
+                            "environment records none")
+        else:
+            diff = _same_camera(md["depth_cameras"]["point_cloud"], depth_camera)
+            if diff:
+                problems.append("the server's depth camera for point_cloud is not this "
+                                "environment's: " + "; ".join(diff))
     if isinstance(obs, dict):
         visual = ({"image": [image_size, image_size, 3]} if image_size is not None
+                  else {"point_cloud": [depth_camera["height"], depth_camera["width"]]}
+                  if depth and depth_camera is not None
                   else {"point_cloud": [num_points, channels]})
         want = {**visual, "agent_pos": [agent_dim]}
         for key in ("image", "point_cloud"):
@@ -141,9 +178,13 @@ class ObservationHistory:
     ``n_action_steps`` steps apart instead of the consecutive frames of training.
     """
 
-    def __init__(self, n: int, keys: tuple = ("point_cloud", "agent_pos")) -> None:
+    def __init__(self, n: int, keys: tuple = ("point_cloud", "agent_pos"),
+                 sources: dict | None = None) -> None:
+        """``sources`` maps a request key to the observation key it is read from (``{"point_cloud":
+        "depth"}`` for a server that builds its cloud from depth); default: the same key."""
         self.n = n
         self.keys = keys
+        self.sources = sources or {}
         self.frames: list[dict] = []
 
     def reset(self, obs: dict) -> None:
@@ -153,10 +194,11 @@ class ObservationHistory:
         self.frames = (self.frames + [obs])[-self.n:]
 
     def request(self) -> dict:
+        src = lambda k: self.sources.get(k, k)  # noqa: E731
         if self.n == 1:
             f = self.frames[-1]
-            return {k: f[k] for k in self.keys}
-        return {k: np.stack([f[k] for f in self.frames]) for k in self.keys}
+            return {k: f[src(k)] for k in self.keys}
+        return {k: np.stack([f[src(k)] for f in self.frames]) for k in self.keys}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -212,8 +254,10 @@ def evaluate(args: argparse.Namespace) -> dict:
     image = getattr(args, "image_size", None)
     if image is not None and image <= 0:
         raise ValueError(f"--image-size must be > 0 (got {image})")
+    # The depth frame comes with every cloud (cheap), for a server that builds clouds itself.
     env = MetaWorldPointCloudEnv(task, num_points=args.num_points, use_rgb=args.rgb,
-                                 with_camera=image is None, rgb_image=image)
+                                 with_camera=image is None, rgb_image=image,
+                                 depth=image is None)
     keys = ("image" if image is not None else "point_cloud", "agent_pos")
     if args.max_steps > env.max_path_length:
         env.close()
@@ -239,7 +283,9 @@ def evaluate(args: argparse.Namespace) -> dict:
                 if i == 0:
                     server_metadata = client.metadata
                     check_metadata(server_metadata, args.num_points, env.channels,
-                                   image_size=image)
+                                   image_size=image,
+                                   depth_camera=(env.camera.maniflow_camera()
+                                                 if env.camera is not None else None))
                     # The actions of a chunk executed per cycle: `actions_per_reply` (the
                     # policy's n_action_steps cut at the end of its chunk) where the server says.
                     per_cycle = server_metadata.get("actions_per_reply",
@@ -251,7 +297,9 @@ def evaluate(args: argparse.Namespace) -> dict:
                             f"{server_metadata.get('realtime_modes', [])} (metadata realtime_modes)")
                 obs = env.reset(seed)
                 history = ObservationHistory(
-                    1 if args.one_frame else history_length(server_metadata), keys)
+                    1 if args.one_frame else history_length(server_metadata), keys,
+                    {"point_cloud": "depth"} if image is None and server_wants_depth(server_metadata)
+                    else None)
                 history.reset(obs)
                 length, success, calls, waited = 0, False, 0, 0
                 prompt = args.prompt

@@ -227,23 +227,29 @@ impl PolicyServer {
             .iter()
             .filter(|f| f.kind.spec().transport() == Transport::Tensor)
             .map(|f| {
-                let mut shape: Vec<Value> = p
-                    .input_feature(f)
-                    .shape
-                    .iter()
-                    .map(|&d| (d as i64).into())
-                    .collect();
-                if f.kind.spec().any_length() && f.shape[0] == 0 {
+                let input = p.input_feature(f);
+                let mut shape: Vec<Value> =
+                    input.shape.iter().map(|&d| (d as i64).into()).collect();
+                if f.kind.spec().any_length() && input.shape[0] == 0 {
                     shape[0] = self.cfg.n_points.into();
                 }
                 (Value::from(f.name.as_str()), Value::Array(shape))
             })
+            .collect();
+        // Features sent as depth images: the camera the server back-projects them with.
+        let depth_cameras: Vec<(Value, Value)> = features
+            .iter()
+            .filter_map(|f| f.camera.as_ref().map(|c| (f.name.as_str(), c)))
+            .map(|(name, c)| (Value::from(name), camera_value(c)))
             .collect();
         Value::Map(
             [
                 ("policy".into(), "maniflow".into()),
                 ("name".into(), p.config.name.clone().into()),
                 ("observation".into(), Value::Map(observation)),
+                // `observation.<name>` of these is a depth image `[height, width]` in
+                // `depth_unit`; the server builds the cloud (back-projection, crop, FPS).
+                ("depth_cameras".into(), Value::Map(depth_cameras)),
                 ("action_dim".into(), (c.action_dim as i64).into()),
                 ("horizon".into(), (c.horizon as i64).into()),
                 ("n_action_steps".into(), (c.n_action_steps as i64).into()),
@@ -864,4 +870,40 @@ fn descriptor_budget() -> usize {
         }
     }
     usize::MAX
+}
+
+/// A depth camera as metadata: its `features.<name>.camera` table.
+fn camera_value(c: &maniflow::data::depth_camera::DepthCamera) -> Value {
+    let f = |v: f64| Value::F64(v);
+    let mut fields = vec![
+        ("width", Value::from(c.width as i64)),
+        ("height", Value::from(c.height as i64)),
+        ("fx", f(c.fx)),
+        ("fy", f(c.fy)),
+        ("cx", f(c.cx)),
+        ("cy", f(c.cy)),
+        ("depth_unit", Value::from(c.depth_unit.as_str())),
+    ];
+    if let Some(m) = &c.extrinsic {
+        fields.push((
+            "extrinsic",
+            Value::Array(
+                m.iter()
+                    .map(|row| Value::Array(row.iter().map(|&v| f(v)).collect()))
+                    .collect(),
+            ),
+        ));
+    }
+    if let Some(d) = c.max_depth {
+        fields.push(("max_depth", f(d)));
+    }
+    if let Some(n) = c.points {
+        fields.push(("points", Value::from(n as i64)));
+    }
+    Value::Map(
+        fields
+            .into_iter()
+            .map(|(k, v)| (Value::from(k), v))
+            .collect(),
+    )
 }

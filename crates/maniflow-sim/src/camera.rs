@@ -158,6 +158,7 @@ impl Camera {
             extrinsic: Some(m),
             max_depth: None,
             points: Some(points),
+            decimation: None,
         }
     }
 

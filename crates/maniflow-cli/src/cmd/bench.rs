@@ -3,12 +3,14 @@
 //! (encode, EMA teacher, forward, backward, AdamW, EMA update), on random data of the config's
 //! shapes; the machine's memory read bandwidth, the bytes of weights one sampling step reads and
 //! the time of one step against that bound (the roofline); peak resident memory of inference
-//! (measured before any training) and of training.
+//! (measured before any training) and of training; and depth-to-cloud (back-projection, crop,
+//! farthest-point sampling) of a 640 x 480 depth frame to 512 points.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Result;
+use maniflow::data::depth_camera::{DepthCamera, DepthUnit};
 use maniflow::data::{Batch, Normalizer};
 use maniflow::features::keys;
 use maniflow::train::TrainState;
@@ -38,6 +40,9 @@ pub struct Args {
     /// (0: back to back; with a pause, idle worker threads have gone to sleep by the next call).
     #[arg(long, default_value_t = 0)]
     pub period_ms: u64,
+    /// Timed depth-to-cloud conversions of one 640 x 480 frame to 512 points (0: skip).
+    #[arg(long, default_value_t = 20)]
+    pub depth_iters: usize,
     /// Write the results as JSON here.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -109,6 +114,96 @@ fn stats(mut xs: Vec<f64>) -> (f64, f64) {
     (median, p90)
 }
 
+/// A synthetic depth frame of `cam` (in its unit): a table plane tilted away from the camera at
+/// 0.8-1.1 m with a few boxes standing on it at 0.6-0.7 m, and 2% of pixels without a reading.
+fn synthetic_depth(cam: &DepthCamera) -> Vec<f32> {
+    let (w, h) = (cam.width, cam.height);
+    let per_unit = cam.depth_unit.metres_per_unit() as f32;
+    (0..w * h)
+        .map(|i| {
+            let (v, u) = ((i / w) as f32 / h as f32, (i % w) as f32 / w as f32);
+            let boxed = [(0.2f32, 0.3f32), (0.5, 0.6), (0.7, 0.4)]
+                .iter()
+                .position(|&(bu, bv)| (u - bu).abs() < 0.06 && (v - bv).abs() < 0.08);
+            let metres = match boxed {
+                _ if (i * 7919).is_multiple_of(50) => 0.0,
+                Some(k) => 0.6 + 0.05 * k as f32,
+                None => 1.1 - 0.3 * v,
+            };
+            metres / per_unit
+        })
+        .collect()
+}
+
+/// Median milliseconds of `f` over `iters` calls after one warm-up call.
+fn time_ms(iters: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    stats(
+        (0..iters)
+            .map(|_| {
+                let t0 = Instant::now();
+                f();
+                t0.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+    .0
+}
+
+/// Depth-to-cloud on a 640 x 480 frame (a RealSense D435's depth stream, millimetres) to 512
+/// points: back-projection, crop and FPS, with no crop (every reading into FPS) and with a
+/// crop that keeps the objects and part of the table.
+fn bench_depth_to_cloud(iters: usize) -> Result<serde_json::Value> {
+    let cam = DepthCamera {
+        width: 640,
+        height: 480,
+        fx: 605.0,
+        fy: 605.0,
+        cx: 319.5,
+        cy: 239.5,
+        depth_unit: DepthUnit::Millimetres,
+        extrinsic: None,
+        max_depth: None,
+        points: None,
+        decimation: None,
+    };
+    let depth = synthetic_depth(&cam);
+    let mut rows = Vec::new();
+    let crop = Some(([-1.0f32, -1.0, 0.1], [1.0f32, 1.0, 1.0]));
+    for (label, crop, decimation) in [
+        ("no crop", None, 1),
+        ("crop z < 1.0 m", crop, 1),
+        ("crop z < 1.0 m, decimation 2", crop, 2),
+        ("crop z < 1.0 m, decimation 4", crop, 4),
+    ] {
+        let cam = DepthCamera {
+            decimation: Some(decimation),
+            ..cam.clone()
+        };
+        let n = cam
+            .cropped(&depth, None, crop)
+            .map_err(anyhow::Error::msg)?
+            .len()
+            / 3;
+        let project = time_ms(iters, || {
+            std::hint::black_box(cam.cropped(&depth, None, crop).ok());
+        });
+        let total = time_ms(iters, || {
+            std::hint::black_box(cam.cloud(&depth, None, crop, 512).ok());
+        });
+        println!(
+            "depth to cloud, 640 x 480 -> 512 points, {label} ({n} points into FPS): {total:.2} ms per frame ({project:.2} ms back-projection + crop, {:.2} ms FPS)",
+            total - project
+        );
+        rows.push(
+            serde_json::json!({"frame": [640, 480], "points": 512, "case": label,
+            "decimation": decimation, "points_into_fps": n, "total_ms": total, "back_projection_ms": project,
+            "fps_ms": total - project}),
+        );
+    }
+    Ok(serde_json::Value::Array(rows))
+}
+
 /// Runs `maniflow bench`.
 pub fn run(args: Args) -> Result<()> {
     anyhow::ensure!(args.train_iters >= 1, "--train-iters must be at least 1");
@@ -145,6 +240,11 @@ pub fn run(args: Args) -> Result<()> {
         );
         serde_json::json!({"buffer_mib": bytes >> 20, "threads": n, "gb_per_s": gbs})
     });
+    let depth_to_cloud = if args.depth_iters > 0 {
+        bench_depth_to_cloud(args.depth_iters)?
+    } else {
+        serde_json::Value::Null
+    };
     // Main-memory bandwidth with every worker: the bound of a step whose weights do not fit in
     // the caches.
     let dram_gbs = bandwidth[3]["gb_per_s"].as_f64().unwrap_or(f64::NAN);
@@ -198,7 +298,12 @@ pub fn run(args: Args) -> Result<()> {
             let mut shape = vec![1, p.n_obs_steps];
             shape.extend(f.kind.spec().example_frame(f, &settings));
             let n = shape.iter().product();
-            (f.name.clone(), HostTensor::new(shape, rand_vec(n)))
+            // A depth camera's feature gets depth images (the cloud is built in the call).
+            let values = match &f.camera {
+                Some(cam) => synthetic_depth(cam).repeat(n / cam.pixels()),
+                None => rand_vec(n),
+            };
+            (f.name.clone(), HostTensor::new(shape, values))
         }));
         let mut infer = Vec::new();
         for &steps in &args.steps {
@@ -285,7 +390,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     if let Some(out) = &args.out {
         let doc = serde_json::json!({"device": args.runtime.device.name, "threads": threads,
-            "bandwidth": bandwidth, "results": results});
+            "bandwidth": bandwidth, "depth_to_cloud": depth_to_cloud, "results": results});
         std::fs::write(out, serde_json::to_string_pretty(&doc)?)?;
         println!("wrote {}", out.display());
     }

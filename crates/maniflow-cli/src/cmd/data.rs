@@ -10,9 +10,10 @@ use maniflow::data::{describe_dataset, ReplayBuffer};
 /// Dataset subcommands.
 #[derive(clap::Subcommand, Debug)]
 pub enum Command {
-    /// Episodes, keys, shapes, dtypes and per-channel min/max of a zarr replay buffer.
+    /// Episodes, keys, shapes, dtypes and per-channel min/max of a dataset (a zarr replay
+    /// buffer or a LeRobot v3.0 / v2.1 dataset).
     Inspect {
-        /// The `.zarr` folder.
+        /// The dataset folder.
         path: PathBuf,
     },
     /// Write episodes of a dataset as one Rerun recording (`.rrd`): every array per frame
@@ -32,6 +33,15 @@ pub enum Command {
         /// else `sim:`).
         #[arg(long)]
         env: Option<String>,
+    },
+    /// Convert a LeRobot dataset (v3.0 or v2.1) into a zarr replay buffer: every numeric
+    /// feature (`observation.state`, `action`, ...) under its LeRobot name, every camera
+    /// decoded to uint8 frames, the episodes, and each episode's task as its instruction.
+    Convert {
+        /// The LeRobot dataset folder (holding `meta/info.json`).
+        input: PathBuf,
+        /// The `.zarr` folder to write (must not exist).
+        output: PathBuf,
     },
     /// Write the synthetic point-reaching dataset (a point cloud, the state and the velocity
     /// actions of a point moving to a goal; the tests and the `tiny` config use it).
@@ -64,6 +74,7 @@ pub fn run(cmd: Command) -> Result<()> {
             episodes,
             env,
         } => crate::record::view_dataset(&path, &out, &episodes, env.as_deref()),
+        Command::Convert { input, output } => convert(&input, &output),
         Command::Synth {
             out,
             episodes,
@@ -99,6 +110,45 @@ pub fn run(cmd: Command) -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn convert(input: &std::path::Path, output: &std::path::Path) -> Result<()> {
+    use maniflow::data::lerobot::{camera_keys, LeRobotSource};
+    use maniflow::data::source::DatasetSource;
+    if !LeRobotSource.recognises(input) {
+        anyhow::bail!(
+            "{}: not a LeRobot dataset (no meta/info.json); `data convert` reads LeRobot \
+             datasets and writes zarr",
+            input.display()
+        );
+    }
+    if output.exists() {
+        anyhow::bail!("{} already exists; refusing to overwrite", output.display());
+    }
+    let t0 = std::time::Instant::now();
+    let cams = camera_keys(input)?;
+    let cam_refs: Vec<&str> = cams.iter().map(|s| s.as_str()).collect();
+    let buf = LeRobotSource.read(input, &[], &cam_refs)?;
+    let decoded: usize = buf.images.values().map(|a| a.shape[0]).sum();
+    let secs = t0.elapsed().as_secs_f64();
+    ReplayBuffer::write_with_images(
+        output,
+        &buf.episode_ends,
+        &buf.arrays,
+        &buf.images,
+        &buf.instructions,
+    )?;
+    println!(
+        "wrote {} ({} episodes, {} frames; {} arrays, {} cameras, {decoded} frames decoded in \
+         {secs:.1} s: {:.0} frames/s)",
+        output.display(),
+        buf.n_episodes(),
+        buf.episode_ends.last().copied().unwrap_or(0),
+        buf.arrays.len(),
+        buf.images.len(),
+        decoded as f64 / secs.max(1e-9)
+    );
+    Ok(())
 }
 
 fn inspect(path: &std::path::Path) -> Result<()> {

@@ -21,6 +21,14 @@ pub enum DepthUnit {
 }
 
 impl DepthUnit {
+    /// The unit's name in configs (`m`, `mm`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DepthUnit::Metres => "m",
+            DepthUnit::Millimetres => "mm",
+        }
+    }
+
     /// Metres per stored unit.
     pub fn metres_per_unit(self) -> f64 {
         match self {
@@ -76,6 +84,12 @@ pub struct DepthCamera {
     /// size, as for a stored cloud. Default: the encoder's context size, in one FPS.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub points: Option<usize>,
+    /// Back-project every `decimation`-th pixel of every `decimation`-th row only (a depth
+    /// camera's decimation filter): `decimation^2` times fewer points into farthest-point
+    /// sampling, whose time grows with them (`maniflow bench`); 1 (the default) keeps every pixel,
+    /// as DP3 does.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decimation: Option<usize>,
 }
 
 impl DepthCamera {
@@ -99,6 +113,12 @@ impl DepthCamera {
         }
         if self.points == Some(0) {
             return Err(("points", "must be positive".into()));
+        }
+        if self.decimation == Some(0) {
+            return Err((
+                "decimation",
+                "must be positive (1 keeps every pixel)".into(),
+            ));
         }
         if let Some(d) = self.max_depth {
             if !(d.is_finite() && d > 0.0) {
@@ -142,7 +162,8 @@ impl DepthCamera {
     }
 
     /// Back-projects one depth image `[height, width]` (row-major, top row first, in
-    /// `depth_unit`) into the base frame: `[n, 3]` xyz, or `[n, 6]` xyz + rgb (0-255) when
+    /// `depth_unit`; every `decimation`-th pixel) into the base frame: `[n, 3]` xyz, or `[n, 6]`
+    /// xyz + rgb (0-255) when
     /// `rgb` `[height, width, 3]` is given. Pixels without a reading (depth 0, or beyond
     /// `max_depth`) are dropped, as Open3D does; a NaN, infinite or negative depth is an error
     /// naming the pixel.
@@ -173,10 +194,11 @@ impl DepthCamera {
         ];
         let m = self.extrinsic.unwrap_or(ident);
         let channels = if rgb.is_some() { 6 } else { 3 };
-        let mut out = Vec::with_capacity(depth.len() * channels);
-        for v in 0..h {
+        let step = self.decimation.unwrap_or(1).max(1);
+        let mut out = Vec::with_capacity(depth.len() / (step * step) * channels);
+        for v in (0..h).step_by(step) {
             let ry = (v as f64 - self.cy) / self.fy;
-            for u in 0..w {
+            for u in (0..w).step_by(step) {
                 let i = v * w + u;
                 let raw = depth[i];
                 if !raw.is_finite() || raw < 0.0 {
@@ -267,6 +289,7 @@ mod tests {
             extrinsic: None,
             max_depth: None,
             points: None,
+            decimation: None,
         }
     }
 

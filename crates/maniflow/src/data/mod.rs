@@ -5,6 +5,7 @@
 pub mod config;
 pub mod depth_camera;
 pub mod image;
+pub mod lerobot;
 pub mod loader;
 pub mod normalizer;
 pub mod pointcloud;

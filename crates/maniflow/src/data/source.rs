@@ -3,8 +3,8 @@
 //! a [`ReplayBuffer`], so the loader never knows the format on disk; and each describes a
 //! dataset as a [`DatasetSummary`], so `maniflow data inspect` never knows it either.
 //!
-//! To add a format (e.g. LeRobot v3): write one module with a type implementing
-//! [`DatasetSource`], then add it to [`SOURCES`].
+//! To add a format: write one module with a type implementing [`DatasetSource`] (as
+//! [`super::lerobot`] does for LeRobot datasets), then add it to [`SOURCES`].
 
 use std::path::Path;
 
@@ -128,7 +128,7 @@ impl DatasetSource for ZarrSource {
 }
 
 /// Every registered format, tried in order.
-pub const SOURCES: &[&dyn DatasetSource] = &[&ZarrSource];
+pub const SOURCES: &[&dyn DatasetSource] = &[&ZarrSource, &super::lerobot::LeRobotSource];
 
 /// Reads the dataset at `path` (arrays `keys`, image arrays `image_keys`) with the first source
 /// that recognises it. A path no source recognises is read as zarr, whose reader names what is
