@@ -65,22 +65,31 @@ def write(root: str, expected: str) -> dict:
 
 
 def decode(root: str, out: str) -> dict:
+    """Every feature of every frame as LeRobotDataset returns it (cameras as uint8 [h, w, 3])."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("maniflow/peer-test", root=root)
-    states, actions, frames, episodes, tasks = [], [], [], [], []
+    cameras = set(ds.meta.video_keys)
+    keys = [k for k in ds.meta.features if k not in
+            ("timestamp", "frame_index", "episode_index", "index", "task_index")]
+    cols = {k: [] for k in keys}
+    episodes, tasks = [], []
     for i in range(len(ds)):
         item = ds[i]
-        states.append(item["observation.state"].numpy())
-        actions.append(item["action"].numpy())
-        # LeRobot returns camera frames as float [3, h, w] in [0, 1].
-        img = item["observation.images.front"].numpy().transpose(1, 2, 0)
-        frames.append(np.round(img * 255).astype(np.uint8))
+        for k in keys:
+            v = item[k].numpy()
+            if k in cameras:  # float [3, h, w] in [0, 1]
+                v = np.round(v.transpose(1, 2, 0) * 255).astype(np.uint8)
+            cols[k].append(v)
         episodes.append(int(item["episode_index"]))
         tasks.append(item["task"])
-    np.savez(out, state=np.stack(states), action=np.stack(actions), frames=np.stack(frames),
-             episode=np.array(episodes), tasks=np.array(tasks))
-    return {"ok": True, "frames": len(ds), "episodes": ds.meta.total_episodes}
+    arrays = {k: np.stack(v) for k, v in cols.items()}
+    # The first names kept for the peer test of LeRobot-written data.
+    alias = {"observation.state": "state", "action": "action", "observation.images.front": "frames"}
+    arrays.update({alias[k]: v for k, v in arrays.items() if k in alias})
+    np.savez(out, episode=np.array(episodes), tasks=np.array(tasks), **arrays)
+    return {"ok": True, "frames": len(ds), "episodes": ds.meta.total_episodes,
+            "features": {k: dict(ds.meta.features[k]) for k in keys}}
 
 
 def from_arrays(npz: str, root: str) -> dict:

@@ -242,3 +242,50 @@ def test_sim_demos_as_a_lerobot_dataset_train_a_policy_that_acts_in_the_sim(tmp_
              "--out", report)
     r = json.loads(report.read_text())
     assert r["episodes"] == 3 and 0.0 <= r["success_rate"] <= 1.0, r
+
+
+def test_maniflow_writes_lerobot_that_lerobot_reads(tmp_path):
+    """`maniflow demos --format lerobot` and `maniflow data convert ZARR OUT` write v3.0 datasets
+    that `LeRobotDataset` loads with the recorded values: episodes across data and video files,
+    camera frames within codec tolerance, depth with its metadata and camera."""
+    zarr_demos = tmp_path / "push.zarr"
+    maniflow("demos", "--env", "sim:push", "--episodes", "3", "--modality", "image", "--out", zarr_demos)
+    ref = read_converted(zarr_demos)
+    # zarr -> LeRobot with a new file after 20 frames: 3 episodes over 2+ files.
+    out = tmp_path / "push_lerobot"
+    maniflow("data", "convert", zarr_demos, out, "--fps", "10", "--task", "push",
+             "--frames-per-file", "20")
+    assert len(list((out / "data").rglob("*.parquet"))) >= 2
+    assert len(list((out / "videos").rglob("*.mp4"))) >= 2
+    info = lerobot("decode", out, tmp_path / "decoded.npz")
+    assert info["episodes"] == 3 and info["frames"] == len(ref["state"])
+    got = np.load(tmp_path / "decoded.npz")
+    np.testing.assert_array_equal(got["observation.state"], ref["state"])
+    np.testing.assert_array_equal(got["action"], ref["action"])
+    ends = np.flatnonzero(np.diff(got["episode"])) + 1
+    assert ends.tolist() == ref["ends"][:-1].tolist()
+    err = np.abs(got["observation.images.img"].astype(float) - ref["img"]).mean()
+    assert err < 6.0, err
+    assert set(got["tasks"].tolist()) == {"push"}
+    # The same data through `demos --format lerobot`, and back to zarr with maniflow's reader.
+    direct = tmp_path / "push_direct"
+    maniflow("demos", "--env", "sim:push", "--episodes", "3", "--modality", "image",
+             "--format", "lerobot", "--out", direct)
+    back = tmp_path / "back.zarr"
+    maniflow("data", "convert", direct, back)
+    b = read_converted(back)
+    np.testing.assert_array_equal(b["observation.state"], ref["state"])
+    assert b["ends"].tolist() == ref["ends"].tolist()
+
+    # Depth: a float array with LeRobot's depth metadata and the sim's camera.
+    depth = tmp_path / "push_depth"
+    maniflow("demos", "--env", "sim:push", "--episodes", "2", "--modality", "depth",
+             "--format", "lerobot", "--out", depth)
+    info = lerobot("decode", depth, tmp_path / "depth.npz")
+    feat = info["features"]["observation.depth"]
+    assert feat["shape"] == [72, 72] and feat["info"]["is_depth_map"] is True
+    assert feat["info"]["unit"] == "m" and feat["info"]["camera"]["fx"] > 0, feat
+    d = np.load(tmp_path / "depth.npz")["observation.depth"]
+    zd = tmp_path / "push_depth.zarr"
+    maniflow("demos", "--env", "sim:push", "--episodes", "2", "--modality", "depth", "--out", zd)
+    np.testing.assert_array_equal(d, read_converted(zd)["depth"])

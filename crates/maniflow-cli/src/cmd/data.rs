@@ -34,14 +34,28 @@ pub enum Command {
         #[arg(long)]
         env: Option<String>,
     },
-    /// Convert a LeRobot dataset (v3.0 or v2.1) into a zarr replay buffer: every numeric
-    /// feature (`observation.state`, `action`, ...) under its LeRobot name, every camera
-    /// decoded to uint8 frames, the episodes, and each episode's task as its instruction.
+    /// Convert between a LeRobot dataset and a zarr replay buffer. LeRobot (v3.0 or v2.1) to
+    /// zarr: every numeric feature (`observation.state`, `action`, ...) under its LeRobot name,
+    /// every camera decoded to uint8 frames, the episodes, each episode's task as its
+    /// instruction. Zarr to LeRobot v3.0: `action` stays, `state` becomes `observation.state`,
+    /// uint8 images `observation.images.<key>` (AV1 video), other arrays `observation.<key>`
+    /// (`depth` with LeRobot's depth metadata and, where the dataset has it, its camera).
     Convert {
-        /// The LeRobot dataset folder (holding `meta/info.json`).
+        /// The dataset folder to read: a LeRobot dataset (holding `meta/info.json`) or a zarr
+        /// replay buffer.
         input: PathBuf,
-        /// The `.zarr` folder to write (must not exist).
+        /// The folder to write (must not exist): zarr from LeRobot, LeRobot from zarr.
         output: PathBuf,
+        /// Zarr to LeRobot: the recording's frames per second.
+        #[arg(long, default_value_t = 10.0)]
+        fps: f64,
+        /// Zarr to LeRobot: the task of episodes without an instruction.
+        #[arg(long, default_value = "")]
+        task: String,
+        /// Zarr to LeRobot: start a new data and video file once one holds this many frames
+        /// (default: about LeRobot's 100 MB of parquet data).
+        #[arg(long)]
+        frames_per_file: Option<usize>,
     },
     /// Write the synthetic point-reaching dataset (a point cloud, the state and the velocity
     /// actions of a point moving to a goal; the tests and the `tiny` config use it).
@@ -74,7 +88,20 @@ pub fn run(cmd: Command) -> Result<()> {
             episodes,
             env,
         } => crate::record::view_dataset(&path, &out, &episodes, env.as_deref()),
-        Command::Convert { input, output } => convert(&input, &output),
+        Command::Convert {
+            input,
+            output,
+            fps,
+            task,
+            frames_per_file,
+        } => {
+            use maniflow::data::source::DatasetSource;
+            if maniflow::data::lerobot::LeRobotSource.recognises(&input) {
+                convert(&input, &output)
+            } else {
+                to_lerobot(&input, &output, fps, &task, None, frames_per_file)
+            }
+        }
         Command::Synth {
             out,
             episodes,
@@ -110,6 +137,66 @@ pub fn run(cmd: Command) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// Writes the zarr replay buffer `input` as a LeRobot v3.0 dataset at `output`; `camera` is the
+/// depth camera of its `depth` array, if known (else the root attribute `depth_camera`).
+pub fn to_lerobot(
+    input: &std::path::Path,
+    output: &std::path::Path,
+    fps: f64,
+    task: &str,
+    camera: Option<serde_json::Value>,
+    frames_per_file: Option<usize>,
+) -> Result<()> {
+    use maniflow::data::lerobot::{all_features, write_lerobot};
+    let t0 = std::time::Instant::now();
+    // uint8 `[T, h, w, 3]` arrays are camera images (written as videos); the rest floats.
+    let all = ReplayBuffer::open(input, &[])?;
+    let is_image = |a: &maniflow::data::ArrayF32| {
+        a.stored_dtype.starts_with("uint8") && a.shape.len() == 4 && a.shape[3] == 3
+    };
+    let keys: Vec<&str> = all
+        .arrays
+        .iter()
+        .filter(|(_, a)| !is_image(a))
+        .map(|(k, _)| k.as_str())
+        .collect();
+    let image_keys: Vec<&str> = all
+        .arrays
+        .iter()
+        .filter(|(_, a)| is_image(a))
+        .map(|(k, _)| k.as_str())
+        .collect();
+    let buf = ReplayBuffer::open_with_images(input, &keys, &image_keys)?;
+    let camera = camera.or_else(|| {
+        std::fs::read_to_string(input.join(".zattrs"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|a| a.get("depth_camera").cloned())
+    });
+    let mut features = all_features(&buf);
+    for f in features.iter_mut().filter(|f| f.key == "depth") {
+        let mut info = serde_json::json!({"is_depth_map": true, "unit": "m"});
+        if let Some(c) = &camera {
+            info["camera"] = c.clone();
+        }
+        f.info = Some(info);
+    }
+    write_lerobot(output, &buf, &features, fps, task, frames_per_file)?;
+    println!(
+        "wrote {} (LeRobot v3.0: {} episodes, {} frames, features {}; {:.1} s)",
+        output.display(),
+        buf.n_episodes(),
+        buf.episode_ends.last().copied().unwrap_or(0),
+        features
+            .iter()
+            .map(|f| format!("{} <- {}", f.name, f.key))
+            .collect::<Vec<_>>()
+            .join(", "),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 fn convert(input: &std::path::Path, output: &std::path::Path) -> Result<()> {

@@ -37,12 +37,67 @@ pub struct Args {
     /// Built-in sim only: step-to-step correlation of that perturbation, in [0, 1).
     #[arg(long, default_value_t = 0.9)]
     pub noise_correlation: f32,
+    /// The dataset format: `zarr` (the DP3 layout) or `lerobot` (a LeRobot v3.0 dataset at the
+    /// environment's control rate, cameras as AV1 videos, depth with LeRobot's depth metadata
+    /// and the camera).
+    #[arg(long, value_enum, default_value_t = DemoFormat::Zarr)]
+    pub format: DemoFormat,
 }
+
+/// The format `maniflow demos` writes.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DemoFormat {
+    /// A zarr replay buffer in the DP3 / ManiFlow layout.
+    Zarr,
+    /// A LeRobot v3.0 dataset.
+    Lerobot,
+}
+
+/// MetaWorld's control rate: 5 physics steps of 2.5 ms per action.
+const METAWORLD_FPS: f64 = 80.0;
 
 /// Runs `maniflow demos`.
 pub fn run(a: Args) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
+    }
+    if a.format == DemoFormat::Lerobot {
+        // Recorded as zarr beside the output, then written as LeRobot and removed.
+        if a.out.exists() {
+            bail!("{} already exists; refusing to overwrite", a.out.display());
+        }
+        let name = a
+            .out
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("demos");
+        let tmp = a
+            .out
+            .with_file_name(format!(".{name}.zarr-tmp-{}", std::process::id()));
+        let (fps, camera) = match a.env.strip_prefix("sim:") {
+            Some(_) => {
+                let spec = crate::envs::sim_task(&a.env, a.modality.view(a.rgb))?.spec();
+                let camera = (a.modality == super::sim::Modality::Depth).then(|| {
+                    serde_json::to_value(maniflow_sim::depth_camera(crate::envs::SIM_POINTS))
+                        .unwrap_or_default()
+                });
+                // The control rate, rounded off its f32 step (0.1 s -> 10 fps).
+                let hz = spec.control_hz.unwrap_or(10.0);
+                ((hz * 1e6).round() / 1e6, camera)
+            }
+            None => (METAWORLD_FPS, None),
+        };
+        let zarr = Args {
+            out: tmp.clone(),
+            format: DemoFormat::Zarr,
+            env: a.env.clone(),
+            ..a
+        };
+        let task = a.env.split(':').nth(1).unwrap_or("").to_string();
+        let result =
+            run(zarr).and_then(|_| super::data::to_lerobot(&tmp, &a.out, fps, &task, camera, None));
+        let _ = std::fs::remove_dir_all(&tmp);
+        return result;
     }
     if let Some(task) = a.env.strip_prefix("sim:") {
         let view = a.modality.view(a.rgb);

@@ -8,10 +8,13 @@
 //! A config maps the dataset's features onto the policy's by `key`: `[features.agent_pos] key =
 //! "observation.state"`, `[features.front] kind = "rgb", key = "observation.images.front"`; the
 //! actions are the feature `action`. Images stored in parquet (`dtype = "image"`) are not read
-//! yet.
+//! yet. [`write_lerobot`] writes v3.0 datasets.
 
 mod table;
 mod video;
+mod write;
+
+pub use write::{all_features, lerobot_name, write_lerobot, LeRobotFeature};
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
