@@ -161,7 +161,7 @@ if ! command -v ffmpeg >/dev/null; then
     die "ffmpeg is missing and cannot be installed with apt-get (not root); install it to read LeRobot videos"
   fi
 fi
-ffmpeg -hide_banner -decoders 2>/dev/null | grep -q libdav1d \
+ffmpeg -hide_banner -decoders 2>/dev/null | grep libdav1d >/dev/null \
   || die "this ffmpeg cannot decode AV1 (no libdav1d), LeRobot 0.4's default camera codec"
 
 # ---------------------------------------------------------------- summary

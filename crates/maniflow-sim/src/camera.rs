@@ -61,11 +61,7 @@ pub struct Camera {
 impl Camera {
     /// Builds the ray bundle of `cfg`.
     pub fn new(cfg: CameraConfig) -> Self {
-        let eye = Vector::new(cfg.eye[0], cfg.eye[1], cfg.eye[2]);
-        let forward =
-            (Vector::new(cfg.look_at[0], cfg.look_at[1], cfg.look_at[2]) - eye).normalize();
-        let right = forward.cross(Vector::new(0.0, 1.0, 0.0)).normalize();
-        let up = right.cross(forward);
+        let (_, forward, right, up) = camera_frame(&cfg);
         let half = (cfg.fov_deg.to_radians() / 2.0).tan();
         let n = cfg.resolution;
         let mut dirs = Vec::with_capacity(n * n);
@@ -164,12 +160,7 @@ impl Camera {
 
     /// The camera's position and its forward, right and up unit vectors.
     fn frame(&self) -> (Vector, Vector, Vector, Vector) {
-        let c = self.cfg;
-        let eye = Vector::new(c.eye[0], c.eye[1], c.eye[2]);
-        let forward = (Vector::new(c.look_at[0], c.look_at[1], c.look_at[2]) - eye).normalize();
-        let right = forward.cross(Vector::new(0.0, 1.0, 0.0)).normalize();
-        let up = right.cross(forward);
-        (eye, forward, right, up)
+        camera_frame(&self.cfg)
     }
 
     /// One ray per pixel: the collider hit and the distance along the ray with the sensor's
@@ -207,10 +198,7 @@ impl Camera {
     /// a fixed light, a grey-blue background where nothing is hit.
     pub fn render_rgb(&self, world: &PhysicsWorld, n: usize) -> Vec<f32> {
         let c = self.cfg;
-        let eye = Vector::new(c.eye[0], c.eye[1], c.eye[2]);
-        let forward = (Vector::new(c.look_at[0], c.look_at[1], c.look_at[2]) - eye).normalize();
-        let right = forward.cross(Vector::new(0.0, 1.0, 0.0)).normalize();
-        let up = right.cross(forward);
+        let (eye, forward, right, up) = camera_frame(&c);
         let half = (c.fov_deg.to_radians() / 2.0).tan();
         let light = Vector::new(0.3, 1.0, -0.4).normalize();
         let mut px = Vec::with_capacity(n * n * 3);
@@ -277,4 +265,14 @@ impl Camera {
         let idx = farthest_point_indices(&pts, channels, n_points);
         gather(&pts, channels, &idx)
     }
+}
+
+/// The position and the forward, right and up unit vectors of a camera at `cfg.eye` looking at
+/// `cfg.look_at` (world frame, y up).
+fn camera_frame(cfg: &CameraConfig) -> (Vector, Vector, Vector, Vector) {
+    let eye = Vector::new(cfg.eye[0], cfg.eye[1], cfg.eye[2]);
+    let forward = (Vector::new(cfg.look_at[0], cfg.look_at[1], cfg.look_at[2]) - eye).normalize();
+    let right = forward.cross(Vector::new(0.0, 1.0, 0.0)).normalize();
+    let up = right.cross(forward);
+    (eye, forward, right, up)
 }
