@@ -58,6 +58,16 @@ make_venv() {  # $1 = venv dir
   fi
 }
 
+apt_install() {  # $1 = Debian package, $2 = what it is for; needs root and apt-get
+  if [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null; then
+    log "installing $1 via apt-get (root): $2"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$1") \
+      || die "apt-get install $1 failed"
+  else
+    die "$1 is missing and cannot be installed with apt-get (not root); it is needed for $2"
+  fi
+}
+
 stamp_of() { cat "$@" | sha256sum | cut -d' ' -f1; }
 
 install_reqs() {  # $1 venv, $2 stamp hash, rest: pip install args
@@ -123,14 +133,8 @@ else
   [[ "$FORCED_GL" == osmesa ]] && log "MANIFLOW_MUJOCO_GL=osmesa: skipping the EGL probe" \
     || log "EGL rendering does not work here; trying OSMesa"
   if ! probe_gl osmesa; then
-    if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then
-      if [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null; then
-        log "installing libosmesa6 via apt-get (root)"
-        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6) \
-          || die "apt-get install libosmesa6 failed"
-      else
-        die "neither EGL nor OSMesa rendering works, and cannot apt-get install libosmesa6 (not root)"
-      fi
+    if ! ldconfig -p 2>/dev/null | grep libOSMesa >/dev/null; then
+      apt_install libosmesa6 "MuJoCo rendering (neither EGL nor OSMesa works)"
     fi
     probe_gl osmesa || die "neither MUJOCO_GL=egl nor MUJOCO_GL=osmesa can render"
   fi
@@ -152,15 +156,7 @@ install_reqs "$LR_VENV" "$(stamp_of "$LR_REQ")" -r "$LR_REQ"
   || die "lerobot import failed in .venv-lerobot"
 
 # ---------------------------------------------------------------- ffmpeg (LeRobot videos)
-if ! command -v ffmpeg >/dev/null; then
-  if [[ "$(id -u)" == "0" ]] && command -v apt-get >/dev/null; then
-    log "installing ffmpeg via apt-get (root): maniflow decodes LeRobot camera videos with it"
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq ffmpeg) \
-      || die "apt-get install ffmpeg failed"
-  else
-    die "ffmpeg is missing and cannot be installed with apt-get (not root); install it to read LeRobot videos"
-  fi
-fi
+command -v ffmpeg >/dev/null || apt_install ffmpeg "decoding and encoding LeRobot camera videos"
 ffmpeg -hide_banner -decoders 2>/dev/null | grep libdav1d >/dev/null \
   || die "this ffmpeg cannot decode AV1 (no libdav1d), LeRobot 0.4's default camera codec"
 

@@ -95,8 +95,11 @@ pub fn task_names() -> String {
 /// clouds would be wrong from another camera's intrinsics); `Ok` for other policies.
 pub fn check_sim_camera(policy: &maniflow::Policy) -> Result<()> {
     let sim = maniflow_sim::depth_camera(SIM_POINTS);
-    for f in policy.features().iter().filter(|f| f.camera.is_some()) {
-        let cam = f.camera.as_ref().unwrap();
+    let features = policy.features();
+    for (f, cam) in features
+        .iter()
+        .filter_map(|f| f.camera.as_ref().map(|c| (f, c)))
+    {
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * (1.0 + b.abs());
         let same = cam.width == sim.width
             && cam.height == sim.height

@@ -9,7 +9,7 @@ use maniflow::weights::read_safetensors;
 use maniflow::{Config, Observation};
 
 mod common;
-use common::formula_values;
+use common::formula_state_dict;
 
 fn fixture(case: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -90,19 +90,7 @@ fn image_policy_matches_reference() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/parity_image/avg");
     let device = Device::flex();
     let config = Config::load(dir.join("config.toml").to_str().unwrap(), &[]).unwrap();
-    let (mut sd, _) = read_safetensors(&dir.join("normalizer.safetensors")).unwrap();
-    for line in std::fs::read_to_string(dir.join("names.txt"))
-        .unwrap()
-        .lines()
-    {
-        let mut it = line.split_whitespace();
-        let name = it.next().unwrap();
-        let shape: Vec<usize> = it.map(|d| d.parse().unwrap()).collect();
-        sd.insert(
-            name.to_string(),
-            maniflow::weights::HostTensor::new(shape.clone(), formula_values(name, &shape)),
-        );
-    }
+    let sd = formula_state_dict(&dir, "");
     let policy = maniflow::reference::policy_from_state_dict(&sd, &config, &dir, &device).unwrap();
     let (obs, _) = read_safetensors(&dir.join("obs.safetensors")).unwrap();
     let (noise, _) = read_safetensors(&dir.join("noise.safetensors")).unwrap();

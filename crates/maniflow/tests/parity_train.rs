@@ -22,29 +22,12 @@ use maniflow::weights::{collect, read_safetensors, HostTensor};
 use maniflow::{Config, PolicyNet};
 
 mod common;
-use common::formula_values;
+use common::formula_state_dict as state_dict;
 
 fn fixture(case: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures/parity_train")
         .join(case)
-}
-
-/// The reference state dict of a case: its normaliser and, for every parameter in
-/// `names.txt`, `formula_values(prefix + name)` (the generator's weights).
-fn state_dict(dir: &Path, prefix: &str) -> BTreeMap<String, HostTensor> {
-    let (mut sd, _) = read_safetensors(&dir.join("normalizer.safetensors")).unwrap();
-    for line in std::fs::read_to_string(dir.join("names.txt"))
-        .unwrap()
-        .lines()
-    {
-        let mut it = line.split_whitespace();
-        let name = it.next().unwrap();
-        let shape: Vec<usize> = it.map(|d| d.parse().unwrap()).collect();
-        let values = formula_values(&format!("{prefix}{name}"), &shape);
-        sd.insert(name.to_string(), HostTensor::new(shape, values));
-    }
-    sd
 }
 
 /// The expected tensors under `group/` renamed to maniflow's parameter paths.

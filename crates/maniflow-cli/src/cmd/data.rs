@@ -151,24 +151,29 @@ pub fn to_lerobot(
 ) -> Result<()> {
     use maniflow::data::lerobot::{all_features, write_lerobot};
     let t0 = std::time::Instant::now();
-    // uint8 `[T, h, w, 3]` arrays are camera images (written as videos); the rest floats.
-    let all = ReplayBuffer::open(input, &[])?;
-    let is_image = |a: &maniflow::data::ArrayF32| {
-        a.stored_dtype.starts_with("uint8") && a.shape.len() == 4 && a.shape[3] == 3
-    };
-    let keys: Vec<&str> = all
+    // uint8 `[T, h, w, 3]` arrays are camera images (written as videos); the rest floats. The
+    // store is read once: image arrays move over as the integers they were stored as.
+    let mut buf = ReplayBuffer::open(input, &[])?;
+    let image_keys: Vec<String> = buf
         .arrays
         .iter()
-        .filter(|(_, a)| !is_image(a))
-        .map(|(k, _)| k.as_str())
+        .filter(|(_, a)| {
+            a.stored_dtype.starts_with("uint8") && a.shape.len() == 4 && a.shape[3] == 3
+        })
+        .map(|(k, _)| k.clone())
         .collect();
-    let image_keys: Vec<&str> = all
-        .arrays
-        .iter()
-        .filter(|(_, a)| is_image(a))
-        .map(|(k, _)| k.as_str())
-        .collect();
-    let buf = ReplayBuffer::open_with_images(input, &keys, &image_keys)?;
+    for key in image_keys {
+        if let Some(a) = buf.arrays.remove(&key) {
+            let data = a.data.iter().map(|&v| v as u8).collect();
+            buf.images.insert(
+                key,
+                maniflow::data::ArrayU8 {
+                    shape: a.shape,
+                    data,
+                },
+            );
+        }
+    }
     let camera = camera.or_else(|| {
         std::fs::read_to_string(input.join(".zattrs"))
             .ok()

@@ -116,3 +116,25 @@ pub fn formula_values(name: &str, shape: &[usize]) -> Vec<f32> {
         })
         .collect()
 }
+
+/// A generated reference state dict (`tests/fixtures/parity*/`): the fitted normaliser of
+/// `dir/normalizer.safetensors` and, for every parameter listed in `dir/names.txt` with its
+/// shape, `formula_values(prefix + name)` (the generators' weights; none are stored).
+pub fn formula_state_dict(
+    dir: &Path,
+    prefix: &str,
+) -> std::collections::BTreeMap<String, HostTensor> {
+    let (mut sd, _) =
+        maniflow::weights::read_safetensors(&dir.join("normalizer.safetensors")).unwrap();
+    for line in std::fs::read_to_string(dir.join("names.txt"))
+        .unwrap()
+        .lines()
+    {
+        let mut it = line.split_whitespace();
+        let name = it.next().unwrap();
+        let shape: Vec<usize> = it.map(|d| d.parse().unwrap()).collect();
+        let values = formula_values(&format!("{prefix}{name}"), &shape);
+        sd.insert(name.to_string(), HostTensor::new(shape, values));
+    }
+    sd
+}

@@ -199,15 +199,12 @@ fn read_frames(root: &Path, info: &Info, keys: &[&str]) -> Result<Frames> {
     };
     let mut index = Vec::new();
     for file in &files {
-        let has_task = table::schema_columns(file)?
+        let mut wanted: Vec<&str> = vec!["episode_index", "index"];
+        wanted.extend(keys);
+        let batches = table::read_columns(file, &wanted, &["task_index"])?;
+        let has_task = table::column_names(&batches)
             .iter()
             .any(|c| c == "task_index");
-        let mut wanted: Vec<&str> = vec!["episode_index", "index"];
-        if has_task {
-            wanted.push("task_index");
-        }
-        wanted.extend(keys);
-        let batches = table::read_columns(file, &wanted)?;
         index.extend(table::i64_column(&batches, "index", file)?);
         let ep = table::i64_column(&batches, "episode_index", file)?;
         let n = ep.len();
@@ -297,7 +294,7 @@ fn tasks(root: &Path, info: &Info) -> Result<BTreeMap<i64, String>> {
         if !file.is_file() {
             return Ok(out);
         }
-        let batches = table::read_columns(&file, &[])?;
+        let batches = table::read_columns(&file, &[], &[])?;
         let names = table::column_names(&batches);
         let text = ["task", "__index_level_0__"]
             .into_iter()
@@ -377,7 +374,7 @@ fn video_locations(
     for file in &files {
         let mut wanted = vec!["episode_index"];
         wanted.extend(cols.iter().map(|c| c.as_str()));
-        let batches = table::read_columns(file, &wanted)?;
+        let batches = table::read_columns(file, &wanted, &[])?;
         let ep = table::i64_column(&batches, "episode_index", file)?;
         let chunk = table::i64_column(&batches, &cols[0], file)?;
         let fidx = table::i64_column(&batches, &cols[1], file)?;

@@ -15,17 +15,25 @@ use parquet::arrow::ProjectionMask;
 use crate::data::replay_buffer::dataset_err;
 use crate::error::Result;
 
-/// The record batches of the columns `columns` of one parquet file (every column when empty);
-/// a column the file lacks is an error naming it.
-pub(super) fn read_columns(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>> {
+/// The record batches of the columns `columns` of one parquet file (every column when both
+/// lists are empty), and of those of `optional` the file has; a missing column of `columns` is
+/// an error naming it.
+pub(super) fn read_columns(
+    path: &Path,
+    columns: &[&str],
+    optional: &[&str],
+) -> Result<Vec<RecordBatch>> {
     let file = File::open(path).map_err(|e| dataset_err(path, format!("cannot open: {e}")))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| dataset_err(path, format!("not a parquet file: {e}")))?;
     let schema = builder.schema().clone();
-    let builder = if columns.is_empty() {
+    let builder = if columns.is_empty() && optional.is_empty() {
         builder
     } else {
-        let mut roots = Vec::new();
+        let mut roots: Vec<usize> = optional
+            .iter()
+            .filter_map(|c| schema.index_of(c).ok())
+            .collect();
         for c in columns {
             let i = schema.index_of(c).map_err(|_| {
                 dataset_err(
@@ -204,17 +212,4 @@ pub(super) fn column_names(batches: &[RecordBatch]) -> Vec<String> {
                 .collect()
         })
         .unwrap_or_default()
-}
-
-/// The column names of the parquet file `path`, read from its footer.
-pub(super) fn schema_columns(path: &Path) -> Result<Vec<String>> {
-    let file = File::open(path).map_err(|e| dataset_err(path, format!("cannot open: {e}")))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| dataset_err(path, format!("not a parquet file: {e}")))?;
-    Ok(builder
-        .schema()
-        .fields()
-        .iter()
-        .map(|f| f.name().clone())
-        .collect())
 }

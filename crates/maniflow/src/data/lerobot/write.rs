@@ -510,28 +510,19 @@ fn merge(into: &mut Value, extra: &Value) {
 
 /// The features of a whole replay buffer with maniflow's LeRobot names ([`lerobot_name`]).
 pub fn all_features(buf: &ReplayBuffer) -> Vec<LeRobotFeature> {
-    let mut out: BTreeMap<String, LeRobotFeature> = BTreeMap::new();
-    for key in buf.arrays.keys() {
-        let name = lerobot_name(key, false);
-        out.insert(
-            name.clone(),
-            LeRobotFeature {
+    let arrays = buf.arrays.keys().map(|k| (k, false));
+    let images = buf.images.keys().map(|k| (k, true));
+    let by_name: BTreeMap<String, LeRobotFeature> = arrays
+        .chain(images)
+        .map(|(key, is_image)| {
+            let name = lerobot_name(key, is_image);
+            let feature = LeRobotFeature {
                 key: key.clone(),
-                name,
+                name: name.clone(),
                 info: None,
-            },
-        );
-    }
-    for key in buf.images.keys() {
-        let name = lerobot_name(key, true);
-        out.insert(
-            name.clone(),
-            LeRobotFeature {
-                key: key.clone(),
-                name,
-                info: None,
-            },
-        );
-    }
-    out.into_values().collect()
+            };
+            (name, feature)
+        })
+        .collect();
+    by_name.into_values().collect()
 }
